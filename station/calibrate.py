@@ -3,18 +3,18 @@
 dataset -> observations (ChArUco + PnP, in parallel) -> exclusions -> identification/verification
 split -> Shah's robot-world/hand-eye guess on nominal kinematics -> identifiable parameter set ->
 Gauss-Newton identification (the chosen preconditioning, and the others for comparison) ->
-metrics on both splits (and against the simulator's truth when the shots carry it) -> files:
-``corrected.urdf``, ``calibration.json``, ``report.md``.
+metrics on both splits (and against the simulator's truth when the shots carry it).
 
-The pipeline returns a ``CalibrationRun``; it never prints. Progress goes through a callback.
+The pipeline returns a ``CalibrationRun`` (``station.results``); it never prints and writes no
+files: ``station.report.write_outputs`` turns a run into ``corrected.urdf``, ``calibration.json``,
+``report.md`` and ``errors.png``. Progress goes through a callback.
 """
 
 from __future__ import annotations
 
-import json
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -22,164 +22,26 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import CalibrationError
-from calib.export import corrected_urdf
 from calib.handeye import shah
-from calib.identify import IdentificationResult, SolverOptions, identify, select_identifiable
+from calib.identify import SolverOptions, identify, select_identifiable
 from calib.metrics import error_against_truth, pose_metrics
 from calib.model import KinematicModel
-from calib.precondition import (
-    DEFAULT_L,
-    DEFAULT_SIGMA_FLOOR_M,
-    DEFAULT_SIGMA_FLOOR_RAD,
-    Measurements,
-    Preconditioner,
-    spherical,
-    standard,
-    weighted,
-)
-from station import __version__
+from calib.precondition import Measurements, Preconditioner
 from station.dataset import Dataset, load_dataset
 from station.errors import DatasetError, StationError
+from station.results import (
+    NEEDS_COVARIANCE,
+    PRECONDITIONINGS,
+    TRUTH_KEY,
+    CalibrateOptions,
+    CalibrationRun,
+    MethodResult,
+    Progress,
+    ShotObservation,
+    SplitMetrics,
+)
 
 F64 = NDArray[np.float64]
-
-PRECONDITIONINGS = ("standard", "spherical", "weighted")
-NEEDS_COVARIANCE = frozenset({"weighted"})  # modes that need per-shot PnP covariances (image shots)
-TRUTH_KEY = "sim_true_T_board_camera"  # shot extra written by the simulated camera
-Progress = Callable[[str, int, int], None]
-
-
-@dataclass(frozen=True)
-class CalibrateOptions:
-    """Options of one calibration run.
-
-    preconditioning: "auto" | "standard" | "spherical" | "weighted" (the one exported; with
-    ``compare`` the others are reported beside it). "auto" (default): weighted when the shots carry
-    PnP covariances (image shots), else standard. "weighted" whitens the pose error with each shot's PnP
-    covariance and needs image shots; pose-only datasets refuse it (and skip it in the comparison).
-    verify_fraction: share of usable shots held out for verification (seeded random choice).
-    verify_ids: explicit verification shot ids (overrides verify_fraction).
-    L_m: lever of the rotation term (m); None takes ``calib.precondition.DEFAULT_L``.
-    workers: detection processes (None: one per core). min_corners: fewest ChArUco corners per shot.
-    outlier_factor: a shot whose PnP RMS exceeds this many times the median is excluded.
-    sigma_floor_m / sigma_floor_rad: isotropic std added to every shot's PnP covariance by the
-    weighted mode (encoder noise and model error are not in it); None takes the calib defaults.
-    encoder_sigma_rad: std of the joint readings (rad, m for prismatic joints); when given, the
-    weighted mode adds their effect on each camera pose, sigma^2 J_q J_q^T (J_q the nominal model's
-    joint Jacobian at that shot), to the PnP covariance. None: estimated from the data — the
-    smallest sigma that makes the weighted fit's normalised residual variance 1 (0 if the PnP
-    covariances alone already explain the residuals); see ``estimate_encoder_sigma``.
-    """
-
-    preconditioning: str = "auto"
-    verify_fraction: float = 0.25
-    seed: int = 0
-    verify_ids: tuple[int, ...] | None = None
-    L_m: float | None = None
-    workers: int | None = None
-    min_corners: int = 8
-    outlier_factor: float = 5.0
-    compare: bool = True
-    sigma_floor_m: float | None = None
-    sigma_floor_rad: float | None = None
-    encoder_sigma_rad: float | None = None
-
-    def __post_init__(self) -> None:
-        if self.preconditioning not in PRECONDITIONINGS + ("auto",):
-            raise StationError(
-                f"unknown preconditioning {self.preconditioning!r} "
-                f"(choose from auto, {', '.join(PRECONDITIONINGS)})"
-            )
-        if not (0.0 <= self.verify_fraction < 1.0):
-            raise StationError(f"verify fraction must be in [0, 1), got {self.verify_fraction}")
-        if self.L_m is not None and not (self.L_m > 0 and np.isfinite(self.L_m)):
-            raise StationError(f"L must be a positive length in m, got {self.L_m}")
-        for label, v in (("sigma floor (m)", self.sigma_floor_m), ("sigma floor (rad)", self.sigma_floor_rad),
-                         ("encoder sigma (rad)", self.encoder_sigma_rad)):
-            if v is not None and not (v >= 0 and np.isfinite(v)):
-                raise StationError(f"{label} must be finite and >= 0, got {v}")
-
-    @property
-    def L(self) -> float:
-        return DEFAULT_L if self.L_m is None else float(self.L_m)
-
-    def preconditioner(self, mode: str) -> Preconditioner:
-        """The calib preconditioner of ``mode`` (one of PRECONDITIONINGS) with these options."""
-        if mode == "standard":
-            return standard(self.L)
-        if mode == "spherical":
-            return spherical(self.L)
-        if mode == "weighted":
-            return weighted(
-                DEFAULT_SIGMA_FLOOR_M if self.sigma_floor_m is None else self.sigma_floor_m,
-                DEFAULT_SIGMA_FLOOR_RAD if self.sigma_floor_rad is None else self.sigma_floor_rad,
-            )
-        raise StationError(f"unknown preconditioning {mode!r} (choose from {', '.join(PRECONDITIONINGS)})")
-
-
-@dataclass(frozen=True)
-class SplitMetrics:
-    """The seed's table for one method on one split of shots. SI units; ``reprojection_px`` is NaN
-    when the shots carry measured poses, not images."""
-
-    n_shots: int
-    fitness: float
-    position_m: float
-    rotation_rad: float
-    z_rotation_rad: float
-    reprojection_px: float
-
-
-@dataclass(frozen=True)
-class MethodResult:
-    """One calibration method (Shah on nominal kinematics, or the combined model)."""
-
-    name: str
-    identification: SplitMetrics
-    verification: SplitMetrics | None
-    truth: SplitMetrics | None  # error against the simulator's truth on the verification shots
-    T_board_base: F64
-    T_flange_camera: F64
-    x: F64
-    result: IdentificationResult | None = None
-
-
-@dataclass(frozen=True)
-class ShotObservation:
-    """A usable shot: encoder reading, measured camera pose and (for images) the detected corners."""
-
-    id: int
-    q: F64
-    T_board_camera: F64
-    corner_ids: NDArray[np.int64] | None = None
-    corners_px: F64 | None = None
-    cov: F64 | None = None
-    rms_px: float = float("nan")
-    T_true: F64 | None = None
-
-
-@dataclass(frozen=True)
-class CalibrationRun:
-    """Everything a calibration produced. ``methods[0]`` is Shah-only; the exported one is
-    ``chosen``."""
-
-    dataset: Dataset
-    fingerprint: str
-    options: CalibrateOptions
-    model: KinematicModel
-    used: tuple[ShotObservation, ...]
-    excluded: tuple[tuple[int, str], ...]
-    identification_ids: tuple[int, ...]
-    verification_ids: tuple[int, ...]
-    identifiability: Any
-    methods: tuple[MethodResult, ...]
-    chosen: MethodResult
-    timings_s: dict[str, float] = field(default_factory=dict)
-    files: dict[str, Path] = field(default_factory=dict)
-    # Joint-reading noise (rad) the weighted mode used: given, or estimated from the residuals;
-    # None when the weighted mode did not run.
-    encoder_sigma_rad: float | None = None
-
 
 # --------------------------------------------------------------------------------------------------
 # Observations
@@ -367,21 +229,23 @@ def split_metrics(
 
 def calibrate_dataset(
     dataset: Path | str | Dataset,
-    out_dir: Path | str | None,
-    options: CalibrateOptions = CalibrateOptions(),
+    options: CalibrateOptions | None = None,
     progress: Progress | None = None,
 ) -> CalibrationRun:
-    """Calibrate a dataset and (if out_dir is given) write corrected.urdf, calibration.json and
-    report.md there. Raises DatasetError on bad input and CalibrationError when the data cannot
-    identify the model (too few shots, unobservable parameters, divergence)."""
+    """Calibrate a dataset (a folder or a loaded ``Dataset``) and return the run; nothing is
+    written (``station.report.write_outputs(run, out_dir)`` does that). Raises DatasetError on bad
+    input and CalibrationError when the data cannot identify the model (too few shots,
+    unobservable parameters, divergence)."""
+    if options is None:
+        options = CalibrateOptions()
+    if not isinstance(options, CalibrateOptions):
+        raise TypeError(
+            f"calibrate_dataset(dataset, options, progress): options must be CalibrateOptions, got "
+            f"{type(options).__name__} (it no longer takes an output folder: write the run with "
+            "station.report.write_outputs(run, out_dir))"
+        )
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    if out_dir is not None:
-        # The report's plot needs matplotlib (~0.5 s to import): load it while the images are read
-        # and detected (OpenCV releases the GIL), not after.
-        import threading
-
-        threading.Thread(target=_preload_plotting, name="preload-matplotlib", daemon=True).start()
     # Images are decoded once, by the (parallel) detection, which reports unreadable or wrong-size
     # ones as dataset errors; the loader only checks that they exist.
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset, check_images=False)
@@ -484,35 +348,8 @@ def calibrate_dataset(
         ds, fingerprint, options, model, tuple(used), tuple(excluded), tuple(ident_ids), tuple(ver_ids),
         sel, tuple(methods), chosen, timings, encoder_sigma_rad=encoder_sigma if "weighted" in modes else None,
     )
-    if out_dir is not None:
-        from station.report import write_outputs
-
-        t = time.perf_counter()
-        run.files.update(write_outputs(run, Path(out_dir)))
-        timings["write"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     return run
-
-
-def _preload_plotting() -> None:
-    try:
-        import matplotlib.backends.backend_agg  # noqa: F401
-        import matplotlib.figure  # noqa: F401
-    except Exception:  # the report will say so itself when it plots
-        pass
-
-
-def corrected_urdf_text(run: CalibrationRun) -> str:
-    """The nominal URDF with the chosen calibration folded in (see ``calib.export``)."""
-    ds = run.dataset
-    return corrected_urdf(
-        ds.urdf_text(),
-        base_frame=ds.robot.base_frame,
-        flange_frame=ds.robot.flange_frame,
-        T_board_base=run.chosen.T_board_base,
-        T_flange_camera=run.chosen.T_flange_camera,
-        origin_corrections=run.model.origin_corrections(run.chosen.x),
-    )
 
 
 def _reasons(excluded: Sequence[tuple[int, str]], limit: int = 3) -> str:
@@ -522,35 +359,20 @@ def _reasons(excluded: Sequence[tuple[int, str]], limit: int = 3) -> str:
     return "; ".join(parts)
 
 
-def to_jsonable(v: Any) -> Any:
-    """numpy -> plain JSON types (NaN -> None)."""
-    if isinstance(v, np.ndarray):
-        return [to_jsonable(x) for x in v.tolist()] if v.ndim else to_jsonable(v.item())
-    if isinstance(v, (np.floating, float)):
-        f = float(v)
-        return f if np.isfinite(f) else None
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    if isinstance(v, (list, tuple)):
-        return [to_jsonable(x) for x in v]
-    if isinstance(v, dict):
-        return {str(k): to_jsonable(x) for k, x in v.items()}
-    return v
-
-
-def dumps(obj: Any) -> str:
-    return json.dumps(to_jsonable(obj), indent=2)
-
-
 __all__ = [
+    "NEEDS_COVARIANCE",
+    "PRECONDITIONINGS",
+    "TRUTH_KEY",
     "CalibrateOptions",
     "CalibrationRun",
     "MethodResult",
-    "SplitMetrics",
     "ShotObservation",
+    "SplitMetrics",
     "calibrate_dataset",
-    "corrected_urdf_text",
+    "encoder_covariance",
+    "estimate_encoder_sigma",
     "observe_dataset",
+    "split_metrics",
     "split_shots",
-    "__version__",
+    "with_encoder_noise",
 ]

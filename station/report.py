@@ -1,18 +1,22 @@
-"""What ``station calibrate`` writes: corrected.urdf, calibration.json, report.md, and the summary
-table the CLI prints. Units are converted here (µm, µrad, px, mm, deg) and nowhere else."""
+"""What ``station calibrate`` writes: corrected.urdf, calibration.json, report.md, errors.png, and
+the summary table the CLI prints. Units are converted here (µm, µrad, px, mm, deg) and nowhere else.
+
+Works on a ``station.results.CalibrationRun``; never imports the pipeline (``station.calibrate``)."""
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from calib.export import T_to_urdf_origin
-from station.calibrate import CalibrationRun, MethodResult, SplitMetrics, corrected_urdf_text, dumps
+from calib.export import T_to_urdf_origin, corrected_urdf
 from station.errors import StationError
+from station.results import CalibrationRun, MethodResult, SplitMetrics
 
 ROWS = (
     ("Fitness score (m²)", "fitness", 1.0, ".3e"),
@@ -33,6 +37,53 @@ def _atomic_write_text(path: Path, text: str) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def to_jsonable(v: Any) -> Any:
+    """numpy -> plain JSON types (NaN -> None)."""
+    if isinstance(v, np.ndarray):
+        return [to_jsonable(x) for x in v.tolist()] if v.ndim else to_jsonable(v.item())
+    if isinstance(v, (np.floating, float)):
+        f = float(v)
+        return f if np.isfinite(f) else None
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (list, tuple)):
+        return [to_jsonable(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): to_jsonable(x) for k, x in v.items()}
+    return v
+
+
+def dumps(obj: Any) -> str:
+    return json.dumps(to_jsonable(obj), indent=2)
+
+
+def corrected_urdf_text(run: CalibrationRun) -> str:
+    """The nominal URDF with the chosen calibration folded in (see ``calib.export``)."""
+    ds = run.dataset
+    return corrected_urdf(
+        ds.urdf_text(),
+        base_frame=ds.robot.base_frame,
+        flange_frame=ds.robot.flange_frame,
+        T_board_base=run.chosen.T_board_base,
+        T_flange_camera=run.chosen.T_flange_camera,
+        origin_corrections=run.model.origin_corrections(run.chosen.x),
+    )
+
+
+def _preload() -> None:
+    try:
+        import matplotlib.backends.backend_agg  # noqa: F401
+        import matplotlib.figure  # noqa: F401
+    except Exception:  # the plot will say so itself
+        pass
+
+
+def preload_plotting() -> None:
+    """Start importing matplotlib (~0.5 s) in a daemon thread, so that it overlaps the image
+    detection (OpenCV releases the GIL) of a run whose outputs ``write_outputs`` will write."""
+    threading.Thread(target=_preload, name="preload-matplotlib", daemon=True).start()
 
 
 def _fmt(m: SplitMetrics | None, attr: str, scale: float, spec: str) -> str:

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from mocks.world import SimWorld
-from station.calibrate import TRUTH_KEY
 from station.dataset import RobotInfo, Shot, create_dataset
+from station.results import TRUTH_KEY
 
 
 def make_sim_dataset(

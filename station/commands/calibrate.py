@@ -45,8 +45,11 @@ def register(app: typer.Typer) -> None:
             None, "--encoder-sigma-rad", help="Weighted mode: the robot's joint-reading noise (rad, 1 sigma) added to each shot's covariance (default: estimated from the residuals)."
         ),
     ) -> None:
+        import time
+
         from station.calibrate import CalibrateOptions, calibrate_dataset
         from station.errors import StationError
+        from station.report import preload_plotting, write_outputs
 
         ids = None
         if verify_ids:
@@ -64,9 +67,12 @@ def register(app: typer.Typer) -> None:
             compare=compare,
             encoder_sigma_rad=encoder_sigma_rad,
         )
+        t0 = time.perf_counter()
+        preload_plotting()  # the plot's imports overlap the detection
         with stage_progress() as progress:
-            run = calibrate_dataset(dataset, out, opts, progress)
-        print_summary(run)
+            run = calibrate_dataset(dataset, opts, progress)
+        files = write_outputs(run, out)
+        print_summary(run, files=files, elapsed_s=time.perf_counter() - t0)
 
 
 STAGE_LABELS = {"detect": "detecting ChArUco", "identify": "identifying"}
@@ -101,8 +107,10 @@ def stdout_console():  # noqa: ANN201 - rich.console.Console, imported lazily
     return console if console.is_terminal else Console(width=150)
 
 
-def print_summary(run, console=None) -> None:  # noqa: ANN001 - CalibrationRun, imported lazily
-    """The seed-style table on stdout, then where the files are."""
+def print_summary(run, console=None, files=None, elapsed_s=None) -> None:  # noqa: ANN001 - lazily imported types
+    """The seed-style table on stdout, then where the files are. run: CalibrationRun; files: what
+    ``station.report.write_outputs`` wrote; elapsed_s: the wall time to report (default: the
+    pipeline's own)."""
     from rich.table import Table
 
     from station.report import table_rows
@@ -128,7 +136,8 @@ def print_summary(run, console=None) -> None:  # noqa: ANN001 - CalibrationRun, 
         f"{len(run.used)}/{len(run.dataset.shots)} shots used "
         f"({len(run.identification_ids)} identification, {len(run.verification_ids)} verification, "
         f"{len(run.excluded)} excluded); {len(run.identifiability.kept)} parameters identified; "
-        f"solver: {r.message} in {r.n_iter} iterations; {run.timings_s.get('total', 0):.2f} s"
+        f"solver: {r.message} in {r.n_iter} iterations; "
+        f"{run.timings_s.get('total', 0) if elapsed_s is None else elapsed_s:.2f} s"
     )
-    for f in run.files.values():
+    for f in (files or {}).values():
         console.print(f"wrote {f}")

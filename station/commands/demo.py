@@ -41,6 +41,7 @@ def register(app: typer.Typer) -> None:
         from station.acquire import RichProgress, acquire_simulated
         from station.calibrate import CalibrateOptions, calibrate_dataset
         from station.commands.calibrate import print_summary, stage_progress, stdout_console
+        from station.report import preload_plotting, write_outputs
 
         console = stdout_console()
         root = directory or Path(tempfile.mkdtemp(prefix="station-demo-"))
@@ -57,12 +58,16 @@ def register(app: typer.Typer) -> None:
         t_acq = time.perf_counter() - t0
         if acq.skipped:
             console.print(f"{len(acq.skipped)} view(s) skipped: " + "; ".join(f"{o.view}: {o.reason}" for o in acq.skipped))
+        t_cal = time.perf_counter()
+        preload_plotting()
         with stage_progress() as progress:
-            run = calibrate_dataset(ds_dir, out_dir, CalibrateOptions(preconditioning=preconditioning), progress)
+            run = calibrate_dataset(ds_dir, CalibrateOptions(preconditioning=preconditioning), progress)
+        files = write_outputs(run, out_dir)
+        t_cal = time.perf_counter() - t_cal
         console.print(
             f"simulated acquisition ({robot}): {acq.new_shots} of {acq.planned} planned views in {t_acq:.1f} s → {ds_dir}"
         )
-        print_summary(run, console)
+        print_summary(run, console, files=files, elapsed_s=t_cal)
         shah, comb = run.methods[0].truth, run.chosen.truth
         if shah is not None and comb is not None and comb.position_m > 0:
             console.print(

@@ -44,7 +44,7 @@ def main() -> int:
             make_sim_dataset(Path(d) / "ds", robot=args.robot, seed=seed, n_shots=args.shots)
             t = time.perf_counter()
             opts = CalibrateOptions(preconditioning=args.preconditioning, encoder_sigma_rad=args.encoder_sigma)
-            run = calibrate_dataset(Path(d) / "ds", Path(d) / "out", opts)
+            run = calibrate_dataset(Path(d) / "ds", opts)
             times.append(time.perf_counter() - t)
             if run.encoder_sigma_rad is not None:
                 sigmas.append(run.encoder_sigma_rad)

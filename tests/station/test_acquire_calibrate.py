@@ -7,6 +7,7 @@ import json
 from station.acquire import acquire_simulated
 from station.calibrate import CalibrateOptions, calibrate_dataset
 from station.dataset import load_dataset
+from station.report import write_outputs
 
 
 def test_acquire_then_calibrate_beats_shah_twentyfold(tmp_path):
@@ -14,7 +15,8 @@ def test_acquire_then_calibrate_beats_shah_twentyfold(tmp_path):
     assert res.new_shots == 20 and not res.skipped
     ds = load_dataset(tmp_path / "ds")
     assert len(ds.shots) == 20 and "plan" in ds.extra
-    run = calibrate_dataset(ds, tmp_path / "out", CalibrateOptions())
+    run = calibrate_dataset(ds, CalibrateOptions())
+    write_outputs(run, tmp_path / "out")
     shah, comb = run.methods[0].truth, run.chosen.truth
     assert comb is not None and shah is not None
     assert shah.position_m / comb.position_m >= 20, (shah.position_m, comb.position_m)

@@ -14,6 +14,7 @@ import pytest
 from calib.se3 import inv, rotation_angle
 from station.calibrate import CalibrateOptions, calibrate_dataset
 from station.errors import CalibrationError, StationError
+from station.report import write_outputs
 from station.simdata import make_sim_dataset
 
 STATION = [sys.executable, "-m", "station.cli"]
@@ -36,13 +37,14 @@ def _truth_error(run, world, n=30, seed=99):
 def image_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("cal")
     world = make_sim_dataset(root / "ds", robot="ur5e", seed=3, n_shots=20)
-    run = calibrate_dataset(root / "ds", root / "out", CalibrateOptions())
+    run = calibrate_dataset(root / "ds", CalibrateOptions())
+    write_outputs(run, root / "out")
     return root, world, run
 
 
 def test_noise_free_poses_recover_the_truth(tmp_path):
     world = make_sim_dataset(tmp_path / "ds", seed=5, n_shots=25, images=False, encoder_noise=False)
-    run = calibrate_dataset(tmp_path / "ds", None, CalibrateOptions())
+    run = calibrate_dataset(tmp_path / "ds", CalibrateOptions())
     assert run.chosen.result.success
     assert len(run.identifiability.kept) == 30
     rng = np.random.default_rng(1)
@@ -119,7 +121,7 @@ def test_frozen_joint_is_reported_unobservable(tmp_path):
         out.append(json.dumps(d))
     (tmp_path / "ds" / "shots.jsonl").write_text("\n".join(out) + "\n")
     with pytest.raises(CalibrationError, match="wrist_3_joint"):
-        calibrate_dataset(tmp_path / "ds", None, CalibrateOptions())
+        calibrate_dataset(tmp_path / "ds", CalibrateOptions())
     r = subprocess.run(STATION + ["calibrate", str(tmp_path / "ds"), "--out", str(tmp_path / "o")],
                        capture_output=True, text=True)
     assert r.returncode != 0
@@ -163,22 +165,22 @@ def test_weighted_mode_on_images_and_refused_without_covariances(image_run, tmp_
     assert 3e-6 < run.encoder_sigma_rad < 3e-5
     assert w.truth.position_m < 30e-6 and run.methods[0].truth.position_m / w.truth.position_m >= 20
     # With the encoder noise left out (0), the PnP covariances alone under-explain the scatter.
-    run0 = calibrate_dataset(root / "ds", None, CalibrateOptions(preconditioning="weighted", encoder_sigma_rad=0.0,
+    run0 = calibrate_dataset(root / "ds", CalibrateOptions(preconditioning="weighted", encoder_sigma_rad=0.0,
                                                                  compare=False))
     assert 1.0 < run0.chosen.result.sigma2 < 100.0
     # Modelling the encoder noise (the simulator's 1e-5 rad) brings sigma^2 close to 1.
-    run2 = calibrate_dataset(root / "ds", None, CalibrateOptions(preconditioning="weighted", encoder_sigma_rad=1e-5,
+    run2 = calibrate_dataset(root / "ds", CalibrateOptions(preconditioning="weighted", encoder_sigma_rad=1e-5,
                                                                  compare=False))
     assert [m.name for m in run2.methods] == ["Shah HEW (nominal)", "combined weighted"]
     assert 0.3 < run2.chosen.result.sigma2 < 3.0
     assert run2.chosen.truth.position_m < 30e-6
     # Pose-only shots have no covariance: skipped in the comparison, refused as the chosen mode.
     make_sim_dataset(tmp_path / "poses", seed=4, n_shots=20, images=False, pose_noise=(1e-6, 5e-6))
-    r = calibrate_dataset(tmp_path / "poses", None, CalibrateOptions())
+    r = calibrate_dataset(tmp_path / "poses", CalibrateOptions())
     assert [m.name for m in r.methods] == ["Shah HEW (nominal)", "combined standard", "combined spherical"]
     assert r.options.preconditioning == "standard" and r.encoder_sigma_rad is None  # auto falls back
     with pytest.raises(StationError, match="weighted preconditioning needs per-shot PnP pose covariances"):
-        calibrate_dataset(tmp_path / "poses", None, CalibrateOptions(preconditioning="weighted"))
+        calibrate_dataset(tmp_path / "poses", CalibrateOptions(preconditioning="weighted"))
 
 
 def test_unreadable_or_wrong_size_image_is_a_dataset_error(image_run, tmp_path):
@@ -193,7 +195,7 @@ def test_unreadable_or_wrong_size_image_is_a_dataset_error(image_run, tmp_path):
     shutil.copytree(root / "ds", ds)
     (ds / "images" / "000003.png").write_bytes(b"not a png")
     with pytest.raises(DatasetError, match=r"000003\.png: shot 3: cannot read image"):
-        calibrate_dataset(ds, None, CalibrateOptions())
+        calibrate_dataset(ds, CalibrateOptions())
     cv2.imwrite(str(ds / "images" / "000003.png"), np.zeros((100, 120), np.uint8))
     with pytest.raises(DatasetError, match=r"shot 3: image is .* but the camera model is 1920x1080"):
-        calibrate_dataset(ds, None, CalibrateOptions())
+        calibrate_dataset(ds, CalibrateOptions())
