@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from enum import Enum, IntEnum
 
 import numpy as np
 import scipy.linalg
@@ -42,21 +43,38 @@ F64 = NDArray[np.float64]
 DEFAULT_TOL = 1e-6
 MIN_JOINT_RANGE = 1e-3  # rad (or m): a joint moving less than this over all shots counts as still
 
-# Status codes of IdentificationResult.status (success == status > 0)
-STATUS_GTOL = 1  # converged: gradient (cosine between residual and every column) below gtol
-STATUS_FTOL = 2  # converged: relative cost decrease below ftol
-STATUS_XTOL = 3  # converged: scaled step below xtol
-STATUS_MAX_ITER = 0  # stopped: max_iter reached before any convergence test held
-STATUS_RANK_DEFICIENT = -1  # some requested parameters are not identifiable from these shots
-STATUS_DIVERGED = -2  # non-finite values, parameters out of their validity range, or no descent
+
+class SolverStatus(IntEnum):
+    """IdentificationResult.status; success == status > 0."""
+
+    GTOL = 1  # converged: gradient (cosine between residual and every column) below gtol
+    FTOL = 2  # converged: relative cost decrease below ftol
+    XTOL = 3  # converged: scaled step below xtol
+    MAX_ITER = 0  # stopped: max_iter reached before any convergence test held
+    RANK_DEFICIENT = -1  # some requested parameters are not identifiable from these shots
+    DIVERGED = -2  # non-finite values, parameters out of their validity range, or no descent
+
+    @property
+    def text(self) -> str:
+        """The one-line message of this status."""
+        return STATUS_TEXT[self]
+
+
+# The names the module had before SolverStatus (kept: callers and tests use them).
+STATUS_GTOL = SolverStatus.GTOL
+STATUS_FTOL = SolverStatus.FTOL
+STATUS_XTOL = SolverStatus.XTOL
+STATUS_MAX_ITER = SolverStatus.MAX_ITER
+STATUS_RANK_DEFICIENT = SolverStatus.RANK_DEFICIENT
+STATUS_DIVERGED = SolverStatus.DIVERGED
 
 STATUS_TEXT = {
-    STATUS_GTOL: "converged (gradient below gtol)",
-    STATUS_FTOL: "converged (relative cost change below ftol)",
-    STATUS_XTOL: "converged (step below xtol)",
-    STATUS_MAX_ITER: "not converged: max_iter reached",
-    STATUS_RANK_DEFICIENT: "rank-deficient",
-    STATUS_DIVERGED: "diverged",
+    SolverStatus.GTOL: "converged (gradient below gtol)",
+    SolverStatus.FTOL: "converged (relative cost change below ftol)",
+    SolverStatus.XTOL: "converged (step below xtol)",
+    SolverStatus.MAX_ITER: "not converged: max_iter reached",
+    SolverStatus.RANK_DEFICIENT: "rank-deficient",
+    SolverStatus.DIVERGED: "diverged",
 }
 
 
@@ -65,15 +83,47 @@ STATUS_TEXT = {
 # ---------------------------------------------------------------------------------------------
 
 
+class DropKind(Enum):
+    """Why a candidate parameter is not identified.
+
+    REDUNDANT: structurally a combination of kept parameters, whatever the poses (nothing to do).
+    UNOBSERVABLE: these shots do not separate it from the kept ones (or it does not move the
+    camera at all); more varied shots would. STILL: its joint hardly moves across the shots."""
+
+    REDUNDANT = "redundant"
+    UNOBSERVABLE = "unobservable"
+    STILL = "still"
+
+
+@dataclass(frozen=True)
+class DroppedParameter:
+    """One candidate left out of the identification. index: into ``KinematicModel.candidates``;
+    name: its name; kind: see ``DropKind``; related: the kept parameters it is (nearly) a
+    combination of, largest share first (empty when it does not move the camera); message: the
+    reason for people, e.g. "redundant with shoulder_pan_joint.offset" or "unobservable from these
+    poses: ... vary joint wrist_2_joint"."""
+
+    index: int
+    name: str
+    kind: DropKind
+    related: tuple[str, ...]
+    message: str
+
+    @property
+    def identifiable_with_more_shots(self) -> bool:
+        """True for UNOBSERVABLE and STILL: the model could identify it from other poses."""
+        return self.kind is not DropKind.REDUNDANT
+
+
 @dataclass(frozen=True, eq=False)
 class Identifiability:
-    """kept: candidate indices to identify (ascending); dropped: (index, reason) for the others;
+    """kept: candidate indices to identify (ascending); dropped: a ``DroppedParameter`` each for the others;
     rank: numerical rank of the scaled Jacobian (pivoted QR, relative tolerance ``tolerance``);
     singular_values: of the scaled (N*6, n_candidates) Jacobian, descending; names: of kept;
     note: non-empty when the greedy selection and the QR rank disagree (borderline conditioning)."""
 
     kept: tuple[int, ...]
-    dropped: tuple[tuple[int, str], ...]
+    dropped: tuple[DroppedParameter, ...]
     rank: int
     singular_values: F64
     tolerance: float
@@ -81,11 +131,21 @@ class Identifiability:
     note: str = ""
 
     def reason(self, index: int) -> str | None:
-        """Why candidate ``index`` was dropped, or None if it is kept."""
-        for i, r in self.dropped:
-            if i == index:
-                return r
+        """Why candidate ``index`` was dropped (its message), or None if it is kept."""
+        d = self.dropped_record(index)
+        return None if d is None else d.message
+
+    def dropped_record(self, index: int) -> DroppedParameter | None:
+        """The record of candidate ``index``, or None if it is kept."""
+        for d in self.dropped:
+            if d.index == index:
+                return d
         return None
+
+    @property
+    def unobservable(self) -> tuple[DroppedParameter, ...]:
+        """The dropped parameters that other shots could identify (kinds UNOBSERVABLE and STILL)."""
+        return tuple(d for d in self.dropped if d.identifiable_with_more_shots)
 
 
 def _stacked_standard_jacobian(model: KinematicModel, q: F64, x: F64, T0bb: F64, T0fc: F64,
@@ -134,16 +194,23 @@ def _greedy(A: F64, order: Sequence[int], tol: float) -> tuple[list[int], list[i
     return kept, dropped
 
 
-def _combo(model: KinematicModel, A: F64, c: int, basis: Sequence[int]) -> str:
-    """Names of the kept parameters that column c is (nearly) a combination of."""
+def _related(model: KinematicModel, A: F64, c: int, basis: Sequence[int]) -> tuple[str, ...]:
+    """Names of the kept parameters (columns ``basis`` of A) that column c is (nearly) a
+    combination of, largest coefficient first."""
     if not basis:
-        return "nothing"
+        return ()
     coef, *_ = np.linalg.lstsq(A[:, list(basis)], A[:, c], rcond=None)
     mag = np.abs(coef)
     big = [i for i in np.argsort(-mag) if mag[i] > 1e-6 * mag.max()]
-    names = [model.candidates[basis[i]].name for i in big[:4]]
-    more = f" and {len(big) - 4} more" if len(big) > 4 else ""
-    return ", ".join(names) + more
+    return tuple(model.candidates[basis[i]].name for i in big)
+
+
+def _combo_text(related: Sequence[str]) -> str:
+    """"A, B, C, D and 3 more" (at most four names), or "nothing"."""
+    if not related:
+        return "nothing"
+    more = f" and {len(related) - 4} more" if len(related) > 4 else ""
+    return ", ".join(related[:4]) + more
 
 
 def _reference_kept(model: KinematicModel, T0bb: F64, T0fc: F64, cols: Sequence[int], L: float,
@@ -164,9 +231,10 @@ def _reference_kept(model: KinematicModel, T0bb: F64, T0fc: F64, cols: Sequence[
 
 
 def _analyse(model: KinematicModel, q: F64, T0bb: F64, T0fc: F64, cols: Sequence[int], L: float,
-             tol: float, x: F64 | None = None, min_range: float = MIN_JOINT_RANGE):
+             tol: float, x: F64 | None = None,
+             min_range: float = MIN_JOINT_RANGE) -> tuple[list[int], list[DroppedParameter], int, F64, str]:
     """Shared by select_identifiable and identify's rank check. Returns
-    (kept, dropped [(idx, reason)], rank, singular values, note) with indices into candidates."""
+    (kept, dropped records, rank, singular values, note) with indices into candidates."""
     cols = list(cols)
     xx = model.zeros() if x is None else x
     A = _stacked_standard_jacobian(model, q, xx, T0bb, T0fc, cols, L)
@@ -191,7 +259,7 @@ def _analyse(model: KinematicModel, q: F64, T0bb: F64, T0fc: F64, cols: Sequence
     if rank != len(kept):
         note = (f"borderline conditioning: the priority selection keeps {len(kept)} parameters but the "
                 f"pivoted-QR rank at tolerance {tol:g} is {rank}")
-    dropped: list[tuple[int, str]] = []
+    dropped: list[DroppedParameter] = []
     if dropped_l:
         ref = None
         slow = [(model.joint_names[k], ptp[k]) for k in np.argsort(ptp) if ptp[k] < 0.2]
@@ -200,24 +268,29 @@ def _analyse(model: KinematicModel, q: F64, T0bb: F64, T0fc: F64, cols: Sequence
         for i in sorted(dropped_l):
             c = cols[i]
             p = model.candidates[c]
+            related = () if zero[i] else _related(model, As, i, kept_pos)
             if p.joint is not None and p.joint in still:
                 k = model.joint_names.index(p.joint)
+                kind = DropKind.STILL
                 reason = (f"unobservable from these poses: joint {p.joint} hardly moves across the shots "
                           f"(range {ptp[k]:.2g}); vary joint {p.joint}")
             elif zero[i]:
+                kind = DropKind.UNOBSERVABLE
                 reason = ("unobservable from these poses: it does not change the camera pose at all"
                           + (f"; vary the joints ({hint_slow})" if hint_slow else ""))
             else:
                 if ref is None:
                     ref = _reference_kept(model, T0bb, T0fc, cols, L, tol)
-                combo = _combo(model, As, i, kept_pos)
+                combo = _combo_text(related)
                 if c in ref:
+                    kind = DropKind.UNOBSERVABLE
                     reason = (f"unobservable from these poses: the shots do not separate it from {combo}; "
                               "add shots with more varied joint angles"
                               + (f" ({hint_slow})" if hint_slow else ""))
                 else:
+                    kind = DropKind.REDUNDANT
                     reason = f"redundant with {combo}"
-            dropped.append((c, reason))
+            dropped.append(DroppedParameter(c, p.name, kind, related, reason))
     return kept, dropped, rank, sv, note
 
 
@@ -322,8 +395,8 @@ class SolverOptions:
 @dataclass(frozen=True, eq=False)
 class IdentificationResult:
     """x: (n_candidates,) full candidate vector (not-identified entries stay at x0, zeros by default);
-    params: identified candidate indices; names: their names; success (status > 0), status (see
-    STATUS_*), message; n_iter; cost = sum of squared residuals at x (units of the preconditioner,
+    params: identified candidate indices; names: their names; success (status > 0), status (a
+    ``SolverStatus``), message; n_iter; cost = sum of squared residuals at x (units of the preconditioner,
     m^2 for standard); cost_history (cost per accepted iterate, starting at x0); std (n_candidates,)
     1-sigma from (J^T J)^-1 sigma^2 with sigma^2 = cost / (m - k), NaN for dropped; corr (k, k);
     cond: condition number of the column-scaled Jacobian at x; T_board_base, T_flange_camera (4, 4)
@@ -333,7 +406,7 @@ class IdentificationResult:
     params: tuple[int, ...]
     names: tuple[str, ...]
     success: bool
-    status: int
+    status: SolverStatus
     message: str
     n_iter: int
     cost: float
@@ -435,7 +508,7 @@ def identify(
             f"{k // per + 1} shots"
         )
 
-    def fail(status: int, message: str, n_iter: int, hist: list[float], xv: F64) -> IdentificationResult:
+    def fail(status: SolverStatus, message: str, n_iter: int, hist: list[float], xv: F64) -> IdentificationResult:
         cost_v = hist[-1] if hist else float("nan")
         return IdentificationResult(
             x=xv, params=tuple(cols), names=names, success=False, status=status, message=message,
@@ -458,12 +531,14 @@ def identify(
         _, dropped, _, _, _ = _analyse(model, q, T0bb, T0fc, cols, L, options.rank_tol, x=x)
         if dropped or np.any(D == 0):
             if not dropped:
-                dropped = [(cols[i], "does not change the camera pose at all") for i in np.nonzero(D == 0)[0]]
-            detail = "; ".join(f"{model.candidates[c].name}: {why}" for c, why in dropped)
+                dropped = [DroppedParameter(cols[i], model.candidates[cols[i]].name, DropKind.UNOBSERVABLE, (),
+                                            "does not change the camera pose at all")
+                           for i in np.nonzero(D == 0)[0]]
+            detail = "; ".join(f"{d.name}: {d.message}" for d in dropped)
             return fail(
                 STATUS_RANK_DEFICIENT,
                 f"rank-deficient: {len(dropped)} of the {k} requested parameters cannot be identified from "
-                f"these {q.shape[0]} shots ({', '.join(model.candidates[c].name for c, _ in dropped)}): {detail}",
+                f"these {q.shape[0]} shots ({', '.join(d.name for d in dropped)}): {detail}",
                 0, hist, x,
             )
     lim = _limits(model, cols, options)

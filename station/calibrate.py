@@ -275,11 +275,11 @@ def calibrate_dataset(
     q_id = np.stack([s.q for s in ident])
     meas = _measurements(ident, ds)
     sel = select_identifiable(model, q_id, he.T_board_base, he.T_flange_camera, L=options.L)
-    unobservable = [(model.candidates[i].name, why) for i, why in sel.dropped if "unobservable" in why]
+    unobservable = sel.unobservable  # redundant parameters are fine; these need other shots
     if unobservable:
-        names = ", ".join(n for n, _ in unobservable)
+        names = ", ".join(d.name for d in unobservable)
         raise CalibrationError(
-            f"the {len(ident)} identification shots cannot observe {names}: {unobservable[0][1]}"
+            f"the {len(ident)} identification shots cannot observe {names}: {unobservable[0].message}"
         )
     if options.preconditioning == "auto":
         # Weighted when the shots carry PnP covariances (images): it beats standard on the simulator

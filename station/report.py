@@ -113,7 +113,7 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
 
     res = run.chosen.result
     kept = set(int(i) for i in run.identifiability.kept)
-    dropped = {int(i): why for i, why in run.identifiability.dropped}
+    dropped = {d.index: d.message for d in run.identifiability.dropped}
     params = []
     for i, p in enumerate(run.model.candidates):
         unit = "rad" if p.kind.startswith("r") or (p.kind == "offset" and run.model.joint_types[run.model.joint_names.index(p.joint)] == "revolute") else "m"
@@ -145,7 +145,7 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
             r = m.result
             d["solver"] = {
                 "success": r.success,
-                "status": r.status,
+                "status": int(r.status),
                 "message": r.message,
                 "iterations": r.n_iter,
                 "cost": r.cost,
@@ -231,7 +231,7 @@ def report_markdown(run: CalibrationRun) -> str:
         )
     out += ["", "## Parameters", "", "| parameter | identified | std | status |", "|---|---|---|---|"]
     kept = set(int(i) for i in run.identifiability.kept)
-    dropped = {int(i): why for i, why in run.identifiability.dropped}
+    dropped = {d.index: d.message for d in run.identifiability.dropped}
     for i, p in enumerate(run.model.candidates):
         if i in kept:
             scale, unit = (1e6, "µrad") if p.kind.startswith("r") or p.kind == "offset" else (1e6, "µm")

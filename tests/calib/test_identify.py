@@ -13,7 +13,9 @@ from calib.identify import (
     STATUS_DIVERGED,
     STATUS_MAX_ITER,
     STATUS_RANK_DEFICIENT,
+    DropKind,
     SolverOptions,
+    SolverStatus,
     identify,
     select_identifiable,
 )
@@ -46,11 +48,14 @@ def test_identifiable_count_and_reasons(name):
     # a clear gap at the rank: structural redundancies are exact
     assert idf.singular_values[k - 1] > 1e-3 and idf.singular_values[k] < 1e-10
     names = set(m.names)
-    for i, why in idf.dropped:
-        assert why.startswith("redundant with "), (m.candidates[i].name, why)
-        listed = why[len("redundant with "):].split(" and ")[0].split(", ")
+    for d in idf.dropped:
+        assert d.kind is DropKind.REDUNDANT and d.name == m.candidates[d.index].name
+        assert d.message.startswith("redundant with "), (d.name, d.message)
+        listed = d.message[len("redundant with "):].split(" and ")[0].split(", ")
         assert listed and all(n in names for n in listed)
-        assert i not in idf.kept
+        assert list(d.related[:len(listed)]) == listed and set(d.related) <= {m.candidates[i].name for i in idf.kept}
+        assert d.index not in idf.kept
+    assert idf.unobservable == ()
     # priorities: every joint offset is kept; each origin's rotation about its own joint axis is
     # the offset again and is dropped in its favour
     for j, jn in enumerate(m.joint_names):
@@ -75,10 +80,12 @@ def test_a_joint_that_never_moves_is_reported_with_what_to_do():
     q[:, 4] = 0.7  # wrist_2 fixed in every shot
     idf = select_identifiable(m, q)
     assert len(idf.kept) < 30
-    wrist2 = [(i, why) for i, why in idf.dropped if m.candidates[i].joint == "wrist_2_joint"]
+    wrist2 = [d for d in idf.dropped if m.candidates[d.index].joint == "wrist_2_joint"]
     assert len(wrist2) == 7  # its whole line and offset fold into the neighbours
-    for _, why in wrist2:
-        assert "unobservable from these poses" in why and "vary joint wrist_2_joint" in why
+    for d in wrist2:
+        assert d.kind is DropKind.STILL and d.identifiable_with_more_shots
+        assert "unobservable from these poses" in d.message and "vary joint wrist_2_joint" in d.message
+    assert set(wrist2) <= set(idf.unobservable)
     # identify with the structural set on these shots: status + message, not garbage
     rich = select_identifiable(m, random_q(m, np.random.default_rng(14), 30))
     P = make_problem("ur5e", 30, 15, q=q)
@@ -94,9 +101,10 @@ def test_too_few_poses_are_reported_as_unobservable():
     m = load_model("kr6_r900")
     idf = select_identifiable(m, random_q(m, np.random.default_rng(16), 4))  # 24 equations
     assert len(idf.kept) <= 24
-    lost = [why for _, why in idf.dropped if why.startswith("unobservable from these poses")]
+    lost = [d.message for d in idf.dropped if d.message.startswith("unobservable from these poses")]
     assert len(lost) == 30 - len(idf.kept)
     assert all("add shots with more varied joint angles" in why for why in lost)
+    assert [d.message for d in idf.dropped if d.kind is DropKind.UNOBSERVABLE] == lost
 
 
 def test_redundant_request_is_rank_deficient():
@@ -105,6 +113,7 @@ def test_redundant_request_is_rank_deficient():
     res = identify(P.model, P.q, Measurements(P.T_meas), he.T_board_base, he.T_flange_camera,
                    params=range(P.model.n_candidates))
     assert res.status == STATUS_RANK_DEFICIENT and not res.success
+    assert res.status is SolverStatus.RANK_DEFICIENT and res.status == -1  # an IntEnum: old codes hold
     assert "24 of the 54 requested" in res.message and "redundant with" in res.message
 
 
