@@ -27,7 +27,7 @@ above run, to name the parameters and say why.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum, IntEnum
 
 import numpy as np
@@ -35,7 +35,7 @@ import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from calib.errors import CalibrationError
-from calib.model import KinematicModel, exp6_batch
+from calib.model import KinematicModel, PoseEvaluator
 from calib.precondition import DEFAULT_L, Measurements, Preconditioner, standard
 
 F64 = NDArray[np.float64]
@@ -331,8 +331,8 @@ def _as_q(model: KinematicModel, q: ArrayLike, name: str = "q") -> F64:
 def select_identifiable(
     model: KinematicModel,
     q: ArrayLike,
-    T0_board_base: ArrayLike = np.eye(4),
-    T0_flange_camera: ArrayLike = np.eye(4),
+    T0_board_base: ArrayLike | None = None,
+    T0_flange_camera: ArrayLike | None = None,
     *,
     L: float | None = DEFAULT_L,
     tol: float = DEFAULT_TOL,
@@ -341,14 +341,16 @@ def select_identifiable(
     """A complete, non-redundant parameter set for these shots.
 
     q: (N, n) joint values of the shots (random well-spread poses give the structural set: 4 per
-    revolute joint + 6 for a serial arm with board and camera unknown). T0_*: nominal mounts (4, 4).
+    revolute joint + 6 for a serial arm with board and camera unknown). T0_*: nominal mounts (4, 4)
+    (None: identity).
     L: rotation lever of the standard delta (m). tol: relative tolerance (sine of the angle between
     a unit column and the span of the kept ones). See the module docstring for the priority order.
     Dropped reasons read "redundant with A, B" (structural) or "unobservable from these poses: ..."
     with what would help (e.g. "vary joint X")."""
     q = _as_q(model, q)
     L = DEFAULT_L if L is None else float(L)
-    T0bb, T0fc = _as_pose(T0_board_base, "T0_board_base"), _as_pose(T0_flange_camera, "T0_flange_camera")
+    T0bb = np.eye(4) if T0_board_base is None else _as_pose(T0_board_base, "T0_board_base")
+    T0fc = np.eye(4) if T0_flange_camera is None else _as_pose(T0_flange_camera, "T0_flange_camera")
     kept, dropped, rank, sv, note = _analyse(model, q, T0bb, T0fc, range(model.n_candidates), L, tol,
                                              min_range=min_joint_range)
     return Identifiability(
@@ -421,7 +423,8 @@ class IdentificationResult:
     sigma2: float = float("nan")
 
 
-def _resolve_params(model: KinematicModel, params, q: F64, T0bb: F64, T0fc: F64, L: float) -> list[int]:
+def _resolve_params(model: KinematicModel, params: Identifiability | Sequence[int] | None, q: F64, T0bb: F64,
+                    T0fc: F64, L: float) -> list[int]:
     if params is None:
         params = select_identifiable(model, q, T0bb, T0fc, L=L)
     if isinstance(params, Identifiability):
@@ -443,6 +446,185 @@ def _resolve_params(model: KinematicModel, params, q: F64, T0bb: F64, T0fc: F64,
     return sorted(cols)
 
 
+@dataclass(frozen=True, eq=False)
+class _Problem:
+    """One identification problem: min_x |r(x)|^2 over the candidates ``ev.cols``, r the
+    preconditioner's rows of every shot stacked, (m,); J its (m, k) Jacobian w.r.t. x[cols]."""
+
+    ev: PoseEvaluator
+    pre: Preconditioner
+    meas: Measurements
+    n_equations: int  # true equation count (rows may include padding)
+
+    def residual_and_jacobian(self, x: F64) -> tuple[F64, F64]:
+        T, Jm = self.ev.poses_and_jacobian(x)
+        r, Jf = self.pre.residual(T, self.meas)
+        N = self.ev.n_shots
+        Jh = np.asarray(Jf, dtype=np.float64).reshape(N, -1, 6) @ Jm
+        return np.asarray(r, dtype=np.float64).reshape(-1), Jh.reshape(-1, len(self.ev.cols))
+
+
+@dataclass
+class _Iterate:
+    """The solver's state: x (n_candidates,), its cost |r|^2, residual r (m,), the column-scaled
+    Jacobian Js (m, k) and, once formed, its normal matrix A (k, k)."""
+
+    x: F64
+    cost: float
+    r: F64
+    Js: F64
+    A: F64 | None = None
+
+    def normal_matrix(self) -> F64:
+        if self.A is None:
+            self.A = self.Js.T @ self.Js
+        return self.A
+
+
+@dataclass(frozen=True)
+class _Outcome:
+    status: SolverStatus
+    message: str
+    n_iter: int
+
+
+def _check_inputs(model: KinematicModel, q: ArrayLike, meas: Measurements, pre: Preconditioner, x0: ArrayLike | None
+                  ) -> tuple[F64, F64]:
+    """Validated q (N, n) and start x (n_candidates,)."""
+    if not hasattr(pre, "residual"):
+        raise CalibrationError(f"preconditioner {pre!r} has no residual(T_pred, meas) method")
+    if not isinstance(meas, Measurements):
+        raise CalibrationError(f"meas must be calib.precondition.Measurements, got {type(meas).__name__}")
+    qa = _as_q(model, q)
+    if qa.shape[0] != meas.n_shots:
+        raise CalibrationError(f"q has {qa.shape[0]} shots but meas has {meas.n_shots}")
+    x = model.zeros() if x0 is None else np.array(x0, dtype=np.float64)
+    if x.shape != (model.n_candidates,) or not np.all(np.isfinite(x)):
+        raise CalibrationError(f"x0 must be finite with shape ({model.n_candidates},), got {x.shape}")
+    return qa, x
+
+
+def _equation_count(pre: Preconditioner, meas: Measurements, n_rows: int, n_shots: int, k: int) -> int:
+    """The preconditioner's true equation count; raises when it cannot determine k parameters."""
+    n_eq = getattr(pre, "n_equations", None)
+    m_eq = int(n_eq(meas)) if callable(n_eq) else n_rows
+    if m_eq <= k:
+        per = max(1, n_rows // max(1, n_shots))
+        raise CalibrationError(
+            f"{n_shots} shots give {m_eq} equations for {k} parameters: need at least {k // per + 1} shots"
+        )
+    return m_eq
+
+
+def _rank_deficiency(model: KinematicModel, prob: _Problem, D: F64, A: F64, x: F64, L: float,
+                     tol: float) -> str | None:
+    """None when the scaled normal matrix A has full rank; else the rank-deficient message naming
+    the parameters and why. A cheap Cholesky screen first; the exact analysis (which also explains
+    what is missing) runs only when it flags, so the common case costs one k x k factorisation."""
+    if not (np.any(D == 0) or _gram_suspect(A, tol)):
+        return None
+    ev = prob.ev
+    cols = list(ev.cols)
+    _, dropped, _, _, _ = _analyse(model, ev.q, ev.T0_board_base, ev.T0_flange_camera, cols, L, tol, x=x)
+    if not dropped and not np.any(D == 0):
+        return None
+    if not dropped:
+        dropped = [DroppedParameter(cols[i], model.candidates[cols[i]].name, DropKind.UNOBSERVABLE, (),
+                                    "does not change the camera pose at all")
+                   for i in np.nonzero(D == 0)[0]]
+    detail = "; ".join(f"{d.name}: {d.message}" for d in dropped)
+    return (f"rank-deficient: {len(dropped)} of the {len(cols)} requested parameters cannot be identified from "
+            f"these {ev.n_shots} shots ({', '.join(d.name for d in dropped)}): {detail}")
+
+
+def _damped_step(prob: _Problem, it: _Iterate, D: F64, ca: NDArray[np.intp], g: F64, lam: float,
+                 opts: SolverOptions) -> tuple[_Iterate | None, bool, float]:
+    """One Levenberg-Marquardt step from ``it``: (damped) normal equations of the scaled
+    Jacobian, the damping raised until the cost decreases. Returns (the accepted iterate or None,
+    whether the step was below xtol, the damping to continue with)."""
+    A = it.normal_matrix()
+    k = A.shape[0]
+    dmax = float(A.diagonal().max())
+    z = D * it.x[ca]
+    small = False
+    for _ in range(opts.max_tries):
+        try:
+            dz = -np.linalg.solve(A + lam * np.eye(k) if lam > 0 else A, g)  # numpy: less overhead than scipy
+        except np.linalg.LinAlgError:
+            lam = max(lam * opts.damping_up, opts.damping_start * dmax)
+            continue
+        small = float(np.sqrt(dz @ dz)) <= opts.xtol * (float(np.sqrt(z @ z)) + opts.xtol)
+        x_new = it.x.copy()
+        x_new[ca] += dz / D
+        # The trial's Jacobian comes along: accepted steps are the rule, and it is then the next
+        # iteration's (and, at the end, the statistics') Jacobian without another evaluation.
+        r_new, J_new = prob.residual_and_jacobian(x_new)
+        c_new = float(r_new @ r_new)
+        if not (np.isfinite(c_new) and np.isfinite(J_new.sum())):  # one reduction each, not a mask
+            c_new = np.inf
+        if c_new < it.cost or (small and c_new <= it.cost):
+            lam = lam / opts.damping_down if lam > opts.damping_start * dmax * 1e-6 else 0.0
+            return _Iterate(x_new, c_new, r_new, J_new / D), small, lam
+        if small:
+            break
+        lam = max(lam * opts.damping_up, opts.damping_start * dmax)
+    return None, small, lam
+
+
+def _gauss_newton(prob: _Problem, it: _Iterate, D: F64, cols: list[int], names: tuple[str, ...],
+                  lim: F64, opts: SolverOptions, hist: list[float]) -> tuple[_Iterate, _Outcome]:
+    """Iterate ``_damped_step`` until a convergence test holds, max_iter, or divergence; appends
+    each accepted cost to hist. Returns the last iterate and the outcome."""
+    ca = np.asarray(cols)
+    lam = opts.damping_init
+    n = 0
+    for n in range(1, opts.max_iter + 1):
+        A = it.normal_matrix()
+        g = it.Js.T @ it.r
+        rn = float(np.sqrt(it.cost))
+        if rn == 0.0 or float((np.abs(g) / np.maximum(np.sqrt(A.diagonal()) * rn, 1e-300)).max()) <= opts.gtol:
+            return it, _Outcome(SolverStatus.GTOL, SolverStatus.GTOL.text, n - 1)
+        new, small, lam = _damped_step(prob, it, D, ca, g, lam, opts)
+        if new is not None:
+            decrease = it.cost - new.cost
+            it = new
+            hist.append(it.cost)
+            over = np.nonzero(np.abs(it.x[ca]) > lim)[0]
+            if over.size:
+                i = int(over[0])
+                return it, _Outcome(
+                    SolverStatus.DIVERGED,
+                    f"diverged: {names[i]} reached {it.x[cols][i]:.3g} (limit {lim[i]:g}); the initial "
+                    "guess of the mounts or kinematics is too far off (check the hand-eye init)", n)
+        if small:
+            return it, _Outcome(SolverStatus.XTOL, SolverStatus.XTOL.text, n)
+        if new is None:
+            return it, _Outcome(SolverStatus.DIVERGED,
+                                f"diverged: no step reduces the cost after {opts.max_tries} damping increases "
+                                f"(cost {it.cost:.3g})", n)
+        if decrease <= opts.ftol * (it.cost + decrease):
+            return it, _Outcome(SolverStatus.FTOL, SolverStatus.FTOL.text, n)
+    return it, _Outcome(SolverStatus.MAX_ITER, SolverStatus.MAX_ITER.text, n)
+
+
+def _statistics(A: F64, D: F64, cost: float, dof: int) -> tuple[F64, F64, float, float]:
+    """(std (k,), corr (k, k), cond, sigma2) at the solution, from the scaled normal matrix A
+    (k, k) only: C_x = (J^T J)^-1 sigma^2 with sigma^2 = cost / dof."""
+    k = A.shape[0]
+    w = np.linalg.eigvalsh(A)
+    cond = float(np.sqrt(w[-1] / w[0])) if w[0] > 0 else float("inf")
+    try:
+        Cz = np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        Cz = np.full((k, k), np.nan)
+    sigma2 = cost / dof
+    Cx = Cz / np.outer(D, D) * sigma2
+    sd = np.sqrt(np.maximum(np.diag(Cx), 0.0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = Cx / np.outer(sd, sd)
+    return sd, corr, cond, sigma2
+
+
 def _limits(model: KinematicModel, cols: list[int], opts: SolverOptions) -> F64:
     """Per identified parameter, its validity bound: rad for angles, m for lengths."""
     return np.where(model.angular[cols], opts.max_rotation_rad, opts.max_translation_m)
@@ -457,175 +639,60 @@ def identify(
     *,
     preconditioner: Preconditioner | None = None,
     params: Identifiability | Sequence[int] | None = None,
-    options: SolverOptions = SolverOptions(),
+    options: SolverOptions | None = None,
     x0: ArrayLike | None = None,
 ) -> IdentificationResult:
     """Identify the error parameters ``params`` (default: ``select_identifiable`` on these shots)
     from joint values q (N, n) and measured poses ``meas`` (N shots), starting from x0 (default
     nominal) with the mounts T0_board_base / T0_flange_camera (e.g. from ``calib.handeye.shah``).
-    preconditioner: default ``standard()``. Raises CalibrationError on invalid inputs (shapes,
-    non-finite values, too few shots); a failed solve is reported through status and message."""
+    preconditioner: default ``standard()``; options: default ``SolverOptions()``. Raises
+    CalibrationError on invalid inputs (shapes, non-finite values, too few shots); a failed solve
+    is reported through status and message.
+
+    Steps: check the inputs; evaluate r and J at x0; scale the columns to unit norm (z = D x);
+    screen the scaled normal matrix for rank deficiency; Gauss-Newton with a Levenberg-Marquardt
+    safeguard (``_gauss_newton``); the statistics at the solution (``_statistics``)."""
     pre = standard() if preconditioner is None else preconditioner
-    if not hasattr(pre, "residual"):
-        raise CalibrationError(f"preconditioner {pre!r} has no residual(T_pred, meas) method")
-    if not isinstance(meas, Measurements):
-        raise CalibrationError(f"meas must be calib.precondition.Measurements, got {type(meas).__name__}")
-    q = _as_q(model, q)
-    if q.shape[0] != meas.n_shots:
-        raise CalibrationError(f"q has {q.shape[0]} shots but meas has {meas.n_shots}")
+    opts = SolverOptions() if options is None else options
+    qa, x = _check_inputs(model, q, meas, pre, x0)
     T0bb, T0fc = _as_pose(T0_board_base, "T0_board_base"), _as_pose(T0_flange_camera, "T0_flange_camera")
     L = float(getattr(pre, "L", DEFAULT_L))
-    cols = _resolve_params(model, params, q, T0bb, T0fc, L)
+    cols = _resolve_params(model, params, qa, T0bb, T0fc, L)
     k = len(cols)
-    x = model.zeros() if x0 is None else np.array(x0, dtype=np.float64)
-    if x.shape != (model.n_candidates,) or not np.all(np.isfinite(x)):
-        raise CalibrationError(f"x0 must be finite with shape ({model.n_candidates},), got {x.shape}")
     name = str(getattr(pre, "name", type(pre).__name__))
     names = tuple(model.candidates[c].name for c in cols)
+    ev = model.evaluator(qa, T0bb, T0fc, cols)
+    prob = _Problem(ev, pre, meas, n_equations=0)
+    r0, J0 = prob.residual_and_jacobian(x)
+    prob = replace(prob, n_equations=_equation_count(pre, meas, r0.size, qa.shape[0], k))
 
-    idx = model._colmap[cols]  # inputs are checked once here, so the hot path skips the checks
-
-    def evaluate(xv: F64, with_jac: bool):
-        if with_jac:
-            T, Jm = model._jacobian(q, xv, T0bb, T0fc, idx)
+    def result(status: SolverStatus, message: str, n_iter: int, hist: list[float], xv: F64,
+               stats: tuple[F64, F64, float, float] | None = None) -> IdentificationResult:
+        std = np.full(model.n_candidates, np.nan)
+        if stats is None:
+            corr, cond, sigma2 = np.full((k, k), np.nan), float("inf"), float("nan")
         else:
-            T, Jm = model._predict(q, xv, T0bb, T0fc), None
-        r, Jf = pre.residual(T, meas)
-        r = np.asarray(r, dtype=np.float64)
-        rv = r.reshape(-1)
-        Jh = None
-        if with_jac:
-            Jf = np.asarray(Jf, dtype=np.float64).reshape(q.shape[0], -1, 6)
-            Jh = (Jf @ Jm).reshape(-1, k)
-        return rv, Jh
-
-    rv, Jh = evaluate(x, True)
-    m_eq = int(pre.n_equations(meas)) if hasattr(pre, "n_equations") else int(rv.size)
-    if m_eq <= k:
-        per = max(1, rv.size // max(1, q.shape[0]))
-        raise CalibrationError(
-            f"{q.shape[0]} shots give {m_eq} equations for {k} parameters: need at least "
-            f"{k // per + 1} shots"
-        )
-
-    def fail(status: SolverStatus, message: str, n_iter: int, hist: list[float], xv: F64) -> IdentificationResult:
-        cost_v = hist[-1] if hist else float("nan")
+            std[cols], corr, cond, sigma2 = stats
+        Tbb, Tfc = ev.mounts(xv)
         return IdentificationResult(
-            x=xv, params=tuple(cols), names=names, success=False, status=status, message=message,
-            n_iter=n_iter, cost=cost_v, cost_history=tuple(hist), std=np.full(model.n_candidates, np.nan),
-            corr=np.full((k, k), np.nan), cond=float("inf"), T_board_base=model.T_board_base(xv, T0bb),
-            T_flange_camera=model.T_flange_camera(xv, T0fc), preconditioner=name, n_equations=m_eq,
+            x=xv, params=tuple(cols), names=names, success=status > 0, status=status, message=message,
+            n_iter=n_iter, cost=hist[-1] if hist else float("nan"), cost_history=tuple(hist), std=std, corr=corr,
+            cond=cond, T_board_base=Tbb, T_flange_camera=Tfc, preconditioner=name,
+            n_equations=prob.n_equations, sigma2=sigma2,
         )
 
-    if not (np.isfinite(rv).all() and np.isfinite(Jh).all()):
-        return fail(STATUS_DIVERGED, "diverged: non-finite residual or Jacobian at the initial guess", 0, [], x)
-    cost = float(rv @ rv)
+    if not (np.isfinite(r0).all() and np.isfinite(J0).all()):
+        return result(SolverStatus.DIVERGED, "diverged: non-finite residual or Jacobian at the initial guess", 0, [], x)
+    cost = float(r0 @ r0)
     hist = [cost]
-    D = np.sqrt((Jh * Jh).sum(axis=0))
-    # Column scaling: z = D x makes every column of the Jacobian unit-norm at the start.
-    Js = Jh / np.where(D > 0, D, 1.0)
-    # Cheap rank test on the scaled normal matrix; the exact analysis (which also explains what is
-    # missing) runs only when it flags, so the common case costs one 30x30 eigen-decomposition.
-    A = Js.T @ Js
-    if np.any(D == 0) or _gram_suspect(A, options.rank_tol):
-        _, dropped, _, _, _ = _analyse(model, q, T0bb, T0fc, cols, L, options.rank_tol, x=x)
-        if dropped or np.any(D == 0):
-            if not dropped:
-                dropped = [DroppedParameter(cols[i], model.candidates[cols[i]].name, DropKind.UNOBSERVABLE, (),
-                                            "does not change the camera pose at all")
-                           for i in np.nonzero(D == 0)[0]]
-            detail = "; ".join(f"{d.name}: {d.message}" for d in dropped)
-            return fail(
-                STATUS_RANK_DEFICIENT,
-                f"rank-deficient: {len(dropped)} of the {k} requested parameters cannot be identified from "
-                f"these {q.shape[0]} shots ({', '.join(d.name for d in dropped)}): {detail}",
-                0, hist, x,
-            )
-    lim = _limits(model, cols, options)
-    ca = np.asarray(cols)
-    lam = options.damping_init
-    status, message, it = STATUS_MAX_ITER, STATUS_TEXT[STATUS_MAX_ITER], 0
-    for it in range(1, options.max_iter + 1):
-        if A is None:  # normal matrix of the current Js
-            A = Js.T @ Js
-        g = Js.T @ rv
-        diag = A.diagonal()
-        rn = float(np.sqrt(cost))
-        if rn == 0.0 or float((np.abs(g) / np.maximum(np.sqrt(diag) * rn, 1e-300)).max()) <= options.gtol:
-            status, message = STATUS_GTOL, STATUS_TEXT[STATUS_GTOL]
-            it -= 1
-            break
-        dmax = float(diag.max())
-        z = D * x[ca]
-        accepted = small = False
-        for _ in range(options.max_tries):
-            try:
-                dz = -np.linalg.solve(A + lam * np.eye(k) if lam > 0 else A, g)  # numpy: less overhead than scipy
-            except np.linalg.LinAlgError:
-                lam = max(lam * options.damping_up, options.damping_start * dmax)
-                continue
-            small = float(np.sqrt(dz @ dz)) <= options.xtol * (float(np.sqrt(z @ z)) + options.xtol)
-            x_new = x.copy()
-            x_new[ca] += dz / D
-            # The trial's Jacobian comes along: accepted steps are the rule, and it is then the next
-            # iteration's (and, at the end, the statistics') Jacobian without another evaluation.
-            r_new, J_new = evaluate(x_new, True)
-            c_new = float(r_new @ r_new)
-            if not (np.isfinite(c_new) and np.isfinite(J_new.sum())):  # one reduction each, not a mask
-                c_new = np.inf
-            if c_new < cost or (small and c_new <= cost):
-                accepted = True
-                decrease = cost - c_new
-                x, cost, rv, Js, A = x_new, c_new, r_new, J_new / D, None
-                hist.append(cost)
-                lam = lam / options.damping_down if lam > options.damping_start * dmax * 1e-6 else 0.0
-                break
-            if small:
-                break
-            lam = max(lam * options.damping_up, options.damping_start * dmax)
-        if accepted and (np.abs(x[ca]) > lim).any():
-            over = np.nonzero(np.abs(x[ca]) > lim)[0]
-            if over.size:
-                i = int(over[0])
-                status = STATUS_DIVERGED
-                message = (f"diverged: {names[i]} reached {x[cols][i]:.3g} (limit {lim[i]:g}); the initial "
-                           "guess of the mounts or kinematics is too far off (check the hand-eye init)")
-                break
-        if small:
-            status, message = STATUS_XTOL, STATUS_TEXT[STATUS_XTOL]
-            break
-        if not accepted:
-            status = STATUS_DIVERGED
-            message = (f"diverged: no step reduces the cost after {options.max_tries} damping increases "
-                       f"(cost {cost:.3g})")
-            break
-        if decrease <= options.ftol * (cost + decrease):
-            status, message = STATUS_FTOL, STATUS_TEXT[STATUS_FTOL]
-            break
-    if status == STATUS_DIVERGED:
-        return fail(status, message, it, hist, x)
-    # Statistics at the final x (Js is its scaled Jacobian), from the k x k normal matrix only.
-    if A is None:
-        A = Js.T @ Js
-    w = np.linalg.eigvalsh(A)
-    cond = float(np.sqrt(w[-1] / w[0])) if w[0] > 0 else float("inf")
-    try:
-        Cz = np.linalg.inv(A)
-    except np.linalg.LinAlgError:
-        Cz = np.full((k, k), np.nan)
-    dof = m_eq - k
-    sigma2 = cost / dof
-    Cx = Cz / np.outer(D, D) * sigma2
-    sd = np.sqrt(np.maximum(np.diag(Cx), 0.0))
-    std = np.full(model.n_candidates, np.nan)
-    std[cols] = sd
-    with np.errstate(invalid="ignore", divide="ignore"):
-        corr = Cx / np.outer(sd, sd)
-    E = exp6_batch(x[model._twist_idx[[0, -1]]])  # base and camera twists
-    return IdentificationResult(
-        x=x, params=tuple(cols), names=names, success=status > 0, status=status,
-        message=message if status > 0 else message + f" after {it} iterations (cost {cost:.3g})",
-        n_iter=it, cost=cost, cost_history=tuple(hist), std=std, corr=corr, cond=cond,
-        T_board_base=T0bb @ E[0], T_flange_camera=T0fc @ E[1],
-        preconditioner=name, n_equations=m_eq, sigma2=sigma2,
-    )
+    D = np.sqrt((J0 * J0).sum(axis=0))  # column scaling: z = D x makes every column unit-norm at x0
+    it = _Iterate(x, cost, r0, J0 / np.where(D > 0, D, 1.0))
+    deficient = _rank_deficiency(model, prob, D, it.normal_matrix(), x, L, opts.rank_tol)
+    if deficient is not None:
+        return result(SolverStatus.RANK_DEFICIENT, deficient, 0, hist, x)
+    it, out = _gauss_newton(prob, it, D, cols, names, _limits(model, cols, opts), opts, hist)
+    if out.status == SolverStatus.DIVERGED:
+        return result(out.status, out.message, out.n_iter, hist, it.x)
+    message = out.message if out.status > 0 else out.message + f" after {out.n_iter} iterations (cost {it.cost:.3g})"
+    stats = _statistics(it.normal_matrix(), D, it.cost, prob.n_equations - k)
+    return result(out.status, message, out.n_iter, hist, it.x, stats)

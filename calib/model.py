@@ -523,6 +523,17 @@ class KinematicModel:
         J = Jall[:, :, idx]
         return T, J
 
+    def evaluator(
+        self,
+        q: ArrayLike,
+        T0_board_base: ArrayLike,
+        T0_flange_camera: ArrayLike,
+        cols: Sequence[int] | None = None,
+    ) -> PoseEvaluator:
+        """A ``PoseEvaluator`` of these shots q (N, n), nominal mounts (4, 4) and candidate columns
+        (all if None): the inputs are checked once here, not at every evaluation."""
+        return PoseEvaluator(self, q, T0_board_base, T0_flange_camera, cols)
+
     def origin_corrections(self, x: ArrayLike) -> dict[str, F64]:
         """Per joint name, the (4, 4) matrix C_i to right-multiply into that joint's URDF <origin>
         so the corrected joint reads O_i @ C_i with the joint value q unchanged:
@@ -541,6 +552,61 @@ class KinematicModel:
                 M[:3, 3] = self.axes[i] * o
             out[nm] = E[i] @ M
         return out
+
+
+class PoseEvaluator:
+    """Predicted camera poses and their Jacobian w.r.t. a fixed subset of the candidates, for
+    fixed shots and nominal mounts: what a solver evaluates at every iterate. Build with
+    ``KinematicModel.evaluator``; the inputs are validated once there, so each evaluation only
+    checks the shape of x.
+
+    Attributes: model; q (N, n) joint values; T0_board_base, T0_flange_camera (4, 4); cols
+    (k,) the candidate indices the Jacobian columns stand for, in that order."""
+
+    __slots__ = ("model", "q", "T0_board_base", "T0_flange_camera", "cols", "_idx")
+
+    def __init__(self, model: KinematicModel, q: ArrayLike, T0_board_base: ArrayLike, T0_flange_camera: ArrayLike,
+                 cols: Sequence[int] | None = None) -> None:
+        q2, _ = model._q(q)
+        T0bb = np.array(T0_board_base, dtype=np.float64)
+        T0fc = np.array(T0_flange_camera, dtype=np.float64)
+        for name, T in (("T0_board_base", T0bb), ("T0_flange_camera", T0fc)):
+            if T.shape != (4, 4):
+                raise CalibrationError(f"{name} must be a (4, 4) transform, got shape {T.shape}")
+        c = tuple(range(model.n_candidates)) if cols is None else tuple(int(i) for i in cols)
+        bad = [i for i in c if not 0 <= i < model.n_candidates]
+        if bad:
+            raise CalibrationError(f"candidate indices {bad} out of range 0..{model.n_candidates - 1}")
+        self.model = model
+        self.q = q2
+        self.T0_board_base = T0bb
+        self.T0_flange_camera = T0fc
+        self.cols = c
+        self._idx = model._colmap[np.asarray(c, dtype=np.int64)]
+
+    @property
+    def n_shots(self) -> int:
+        return int(self.q.shape[0])
+
+    def _check_x(self, x: F64) -> F64:
+        if x.shape != (self.model.n_candidates,):
+            raise CalibrationError(f"x must have shape ({self.model.n_candidates},), got {x.shape}")
+        return x
+
+    def poses(self, x: F64) -> F64:
+        """T_board_camera (N, 4, 4) at the full candidate vector x (n_candidates,) float64."""
+        return self.model._predict(self.q, self._check_x(x), self.T0_board_base, self.T0_flange_camera)
+
+    def poses_and_jacobian(self, x: F64) -> tuple[F64, F64]:
+        """T_board_camera (N, 4, 4) and its Jacobian (N, 6, k) w.r.t. x[cols] (rows as
+        ``KinematicModel.jacobian``: dP in m, then the board-frame angular velocity in rad)."""
+        return self.model._jacobian(self.q, self._check_x(x), self.T0_board_base, self.T0_flange_camera, self._idx)
+
+    def mounts(self, x: F64) -> tuple[F64, F64]:
+        """(T_board_base, T_flange_camera) (4, 4) each at x: the nominal mounts with x's base and
+        camera twists applied."""
+        E = exp6_batch(self._check_x(x)[self.model._twist_idx[[0, -1]]])
+        return self.T0_board_base @ E[0], self.T0_flange_camera @ E[1]
 
 
 def _inv(T: F64) -> F64:

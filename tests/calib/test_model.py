@@ -9,7 +9,7 @@ import pytest
 import scipy.linalg
 
 from calib import se3
-from calib.errors import ModelError
+from calib.errors import CalibrationError, ModelError
 from calib.model import KinematicModel, Param, exp6_batch, right_jacobian_batch
 from tests.calib.calib_synth import ROBOTS, load_model, random_q, urdf_text
 
@@ -276,6 +276,31 @@ def test_analytic_jacobian_matches_finite_differences(name):
     cols = [0, 7, 12, m.n_candidates - 1]
     _, Jc = m.jacobian(q, x, T0b, T0c, cols=cols)
     assert np.array_equal(Jc, J[:, :, cols])
+
+
+def test_pose_evaluator_matches_the_checked_api():
+    """The solver's evaluator (inputs checked once) gives the same poses, Jacobian columns and
+    mounts as the per-call API, and refuses a wrong-sized x or out-of-range columns."""
+    m = odd_model()
+    rng = np.random.default_rng(8)
+    q = random_q(m, rng, 5)
+    x = rng.normal(0, 1e-2, m.n_candidates)
+    T0b, T0c = se3.exp6(rng.normal(0, 1, 6)), se3.exp6(rng.normal(0, 0.3, 6))
+    cols = [1, 9, 13, m.n_candidates - 2]
+    ev = m.evaluator(q, T0b, T0c, cols)
+    assert ev.n_shots == 5 and ev.cols == tuple(cols)
+    assert np.array_equal(ev.poses(x), m.predict(q, x, T0b, T0c))
+    T, J = ev.poses_and_jacobian(x)
+    T_ref, J_ref = m.jacobian(q, x, T0b, T0c, cols=cols)
+    assert np.array_equal(T, T_ref) and np.array_equal(J, J_ref)
+    Tbb, Tfc = ev.mounts(x)
+    assert np.allclose(Tbb, m.T_board_base(x, T0b), atol=1e-15)
+    assert np.allclose(Tfc, m.T_flange_camera(x, T0c), atol=1e-15)
+    assert m.evaluator(q, T0b, T0c).cols == tuple(range(m.n_candidates))
+    with pytest.raises(CalibrationError, match="x must have shape"):
+        ev.poses(x[:-1])
+    with pytest.raises(CalibrationError, match="out of range"):
+        m.evaluator(q, T0b, T0c, [m.n_candidates])
 
 
 def test_offset_columns_equal_pinocchio_frame_jacobian():
