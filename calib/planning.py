@@ -722,12 +722,27 @@ def _plan(scene: PlanningScene, o: PlanOptions, q_start: F64 | None) -> Plan:
     if k < o.n_views:
         why = sorted(((c, r) for r, c in rejected.items() if c), reverse=True)
         parts = [f"{r} {c}" for c, r in why]
-        hint = f" (most common: {why[0][1]}: {_HINTS[why[0][1]]})" if why else ""
+        hint = f" (most common: {why[0][1]}: {_hint(why[0][1], scene, o)})" if why else ""
         msg += f"; only {k} feasible, rejected: " + ", ".join(parts) + hint
         if timed_out:
             msg += f"; stopped by time_budget_s={o.time_budget_s}"
     return Plan(tuple(views), o.n_views, {r: c for r, c in rejected.items() if c}, msg, q_start,
                 tour, unordered, n_cand, o)
+
+
+def _hint(reason: str, scene: PlanningScene, o: PlanOptions) -> str:
+    """What to change for the most common rejection. Too few corners is told apart: a board larger
+    than the image at the standoff (a size in the wrong unit, or too close) is not helped by
+    lowering min_corners."""
+    if reason == "too_few_corners":
+        cam = scene.camera
+        fov = sorted((o.standoff_m * cam.width / cam.K[0, 0], o.standoff_m * cam.height / cam.K[1, 1]))
+        ext = sorted(np.ptp(scene.corners[:, :2], axis=0).tolist())
+        if ext[0] > fov[0] or ext[1] > fov[1]:
+            return (f"the board ({ext[1]:.3g} x {ext[0]:.3g} m) is larger than the image at standoff_m = "
+                    f"{o.standoff_m:g} m (about {fov[1]:.3g} x {fov[0]:.3g} m there): check the board's size "
+                    "(square size in metres), or raise standoff_m")
+    return _HINTS[reason]
 
 
 def order_tour(cost: F64, start_cost: F64 | None = None) -> list[int]:

@@ -27,6 +27,7 @@ from calib.handeye import shah
 from calib.identify import IdentificationResult, SolverOptions, identify, select_identifiable
 from calib.metrics import error_against_truth, pose_metrics
 from calib.model import KinematicModel
+from calib.sanity import check_identification_shots, check_motion_consistency, structural_parameter_count
 from calib.precondition import (
     DEFAULT_L,
     DEFAULT_SIGMA_FLOOR_M,
@@ -402,11 +403,16 @@ def calibrate_dataset(
     by_id = {s.id: s for s in used}
     ident = [by_id[i] for i in ident_ids]
     ver = [by_id[i] for i in ver_ids]
+    # Said in words before any solve: too few shots, and data that does not follow the arm.
+    check_identification_shots(len(ident), structural_parameter_count(model),
+                               hint=f"{len(ver)} of {len(used)} usable shots are held out: hold out fewer or add views")
 
     t = time.perf_counter()
     if progress:
         progress("identify", 0, 1)
     q_all = np.stack([s.q for s in used])
+    check_motion_consistency(model.fk_base_flange(q_all), np.stack([s.T_board_camera for s in used]), [s.id for s in used],
+                             q=q_all, joint_names=model.joint_names)
     he = shah(model.fk_base_flange(q_all), np.stack([s.T_board_camera for s in used]))
     q_id = np.stack([s.q for s in ident])
     meas = _measurements(ident, ds)

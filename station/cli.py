@@ -1,61 +1,199 @@
-"""The ``station`` command line. Every user error becomes one clear line and a non-zero exit."""
+"""The ``station`` command line. Every user error becomes one clear line and a non-zero exit.
+
+``main()`` is the console script. It runs the typer app without click's own error handling
+(``standalone_mode=False``) so that every way a command can end is mapped here, once, to one line
+on stderr and a code of ``station.exitcodes.ExitCode``:
+
+- a usage error (unknown option, bad value, missing argument): ``error: ...`` and 2;
+- a ``StationError`` (bad file, config, dataset; a device fault): ``error: ...`` and the error's
+  ``exit_code`` attribute when it has one (device faults: 4 or 5), else 2;
+- Ctrl-C: 130 (commands that move the arm print their own line about its state first);
+- anything else is a defect: ``internal error ...`` naming the exception, where it was raised and
+  the log file holding the full traceback, and 1.
+
+Every run is recorded in ``station.log`` (see ``station.log``).
+
+New command modules expose ``register(app)``; add one line to ``_COMMANDS`` below.
+"""
 
 from __future__ import annotations
 
 import sys
+import traceback
+from importlib import import_module
+from typing import Any, Optional
 
 import typer
 
 from station.errors import StationError
+from station.exitcodes import EXIT_CODES_HELP, ExitCode
+
+HELP = f"""Robot-camera calibration station: acquire ChArUco views, calibrate one combined model
+(board -> base, the robot's geometric errors, flange -> camera), export a corrected URDF.
+
+\b
+Examples:
+  station demo                                   # the whole simulated station, ~30 s
+  station acquire --sim --out /tmp/ds            # a simulated dataset (20 views)
+  station calibrate /tmp/ds                      # -> /tmp/ds/calibration
+  station acquire --config station.toml --out runs/cell-1 --yes
+  station robot status --config station.toml
+  station sim ur --help
+
+{EXIT_CODES_HELP}
+"""
 
 app = typer.Typer(
     name="station",
-    help="Robot-camera calibration station: acquire ChArUco views, calibrate one combined model, export a corrected URDF.",
+    help=HELP,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
+    rich_markup_mode=None,  # plain help: no boxes, no <bool> placeholders, examples kept as written
+    context_settings={"max_content_width": 100},
 )
 
 
+def _version(value: bool) -> None:
+    if value:
+        from station import __version__
+
+        typer.echo(f"station {__version__}")
+        raise typer.Exit(0)
+
+
 @app.callback()
-def _root() -> None:
+def _root(
+    version: Optional[bool] = typer.Option(
+        None, "--version", callback=_version, is_eager=True, help="Print the station's version and exit."
+    ),
+) -> None:
     """Robot-camera calibration station. Typical session: `station acquire`, then `station calibrate`."""
 
 
-@app.command()
+@app.command(epilog=EXIT_CODES_HELP)
 def version() -> None:
     """Print the station's version.
 
-    Example: station version
+    \b
+    Example:
+      station version
     """
     from station import __version__
 
     typer.echo(__version__)
 
 
-from station.commands import calibrate as _calibrate  # noqa: E402
+# Each module's register(app) adds its command(s). Order = order in `station --help`.
+_COMMANDS = (
+    "station.commands.demo",
+    "station.commands.acquire",
+    "station.commands.calibrate",
+    "station.commands.robot",
+    "station.commands.camera",
+    "station.commands.sim",
+)
+for _name in _COMMANDS:
+    import_module(_name).register(app)
 
-from station.commands import demo as _demo  # noqa: E402
-from station.commands import sim as _sim  # noqa: E402
-from station.commands import acquire as _acquire_cmd  # noqa: E402
-from station.commands import camera as _camera_cmd  # noqa: E402
-from station.commands import robot as _robot_cmd  # noqa: E402
 
-_calibrate.register(app)
-_demo.register(app)
-_sim.register(app)
-_acquire_cmd.register(app)
-_robot_cmd.register(app)
-_camera_cmd.register(app)
+# ----------------------------------------------------------------------------------------------
+# The console script
+
+
+def _one_line(text: str) -> str:
+    """Messages may carry newlines (library errors); the operator gets one line."""
+    return " ".join(str(text).split())
+
+
+def _is_click_error(e: BaseException) -> bool:
+    # typer vendors click; its exceptions are recognised by their interface, not imported privately.
+    return hasattr(e, "exit_code") and hasattr(e, "format_message") and hasattr(e, "show")
+
+
+def _command_path(e: Any, argv: list[str]) -> str:
+    ctx = getattr(e, "ctx", None)
+    if ctx is not None and getattr(ctx, "command_path", None):
+        return str(ctx.command_path)
+    words = [a for a in argv[:2] if not a.startswith("-")]
+    return " ".join(["station", *words[:1]])
+
+
+def _where(e: BaseException) -> str:
+    """file:line of the innermost frame of the project's own code (else the innermost frame)."""
+    frames = traceback.extract_tb(e.__traceback__)
+    if not frames:
+        return "?"
+    ours = [f for f in frames if any(f"/{p}/" in f.filename for p in ("station", "calib", "drivers", "mocks"))]
+    f = (ours or frames)[-1]
+    parts = f.filename.replace("\\", "/").split("/")
+    return f"{'/'.join(parts[-2:])}:{f.lineno}"
+
+
+def _error(text: str) -> None:
+    typer.secho(_one_line(text), fg=typer.colors.RED, err=True)
+
+
+def run(argv: list[str] | None = None) -> int:
+    """Run one ``station`` command line; return its exit code (see the module docstring)."""
+    from station import log
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    log.start(argv)
+    code = int(ExitCode.INTERNAL)
+    try:
+        code = _run(argv)
+    finally:
+        log.finish(code)
+    return code
+
+
+def _run(argv: list[str]) -> int:
+    import logging
+
+    from station import log
+
+    logger = logging.getLogger("station")
+    try:
+        rv = app(args=argv, prog_name="station", standalone_mode=False)
+        return int(rv) if isinstance(rv, int) else int(ExitCode.OK)
+    except StationError as e:
+        code = int(getattr(e, "exit_code", ExitCode.USAGE))
+        logger.error("%s (exit code %d)", e, code, exc_info=True)
+        _error(f"error: {e}")
+        return code
+    except KeyboardInterrupt:
+        logger.warning("interrupted")
+        _error("interrupted")
+        return int(ExitCode.INTERRUPTED)
+    except SystemExit as e:  # a command that exits on its own
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else int(ExitCode.INTERNAL))
+    except Exception as e:
+        if type(e).__name__ == "NoArgsIsHelpError":  # `station robot` alone: show the group's help
+            typer.echo(e.format_message(), err=True)  # type: ignore[attr-defined]
+            return int(ExitCode.USAGE)
+        if type(e).__name__ == "Abort":  # end of input at a question: nothing was done
+            _error("aborted: no answer (end of input)")
+            return int(ExitCode.INTERRUPTED)
+        if _is_click_error(e):
+            path = _command_path(e, argv)
+            msg = e.format_message()  # type: ignore[attr-defined]
+            logger.error("%s: %s", path, msg)
+            _error(f"error: {path}: {msg} (see: {path} --help)")
+            return int(getattr(e, "exit_code", ExitCode.USAGE))
+        if isinstance(e, BrokenPipeError):  # `station ... | head`: the reader left
+            return int(ExitCode.OK)
+        where = _where(e)
+        path = log.log_exception(f"internal error: {type(e).__name__}: {e} at {where}")
+        tail = f"the full traceback is in {path}" if path else "no log file could be written"
+        _error(f"internal error (a defect of the station, please report it): {type(e).__name__}: {e} "
+               f"at {where}; {tail}")
+        return int(ExitCode.INTERNAL)
 
 
 def main() -> None:
-    """Console-script entry point: run the app, turning StationErrors into one line on stderr."""
-    try:
-        app()  # standalone: click prints usage errors itself and exits non-zero
-    except StationError as e:
-        typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
-        sys.exit(2)
+    """Console-script entry point."""
+    sys.exit(run())
 
 
 if __name__ == "__main__":

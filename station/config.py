@@ -49,6 +49,10 @@ F64 = NDArray[np.float64]
 
 DEG = math.pi / 180.0
 
+# Views planned when nothing says otherwise (the config's [plan] views, `--sim`, `station demo`):
+# the method's split of 15 identification and 5 held-out verification shots.
+DEFAULT_VIEWS = 20
+
 
 def rpy_to_R(rpy: tuple[float, float, float] | F64) -> F64:
     """(3,) roll, pitch, yaw in rad -> (3, 3) rotation, URDF convention R = Rz(y) Ry(p) Rx(r)."""
@@ -120,11 +124,11 @@ class RobotConfig:
 
     address: str
     urdf: Path
-    base_frame: str
-    flange_frame: str
-    speed: float
-    accel: float
-    joint_margin: float
+    base_frame: str = "base_link"
+    flange_frame: str = "tool0"
+    speed: float = 0.5
+    accel: float = 1.0
+    joint_margin: float = 2 * DEG
 
 
 @dataclass(frozen=True)
@@ -164,9 +168,9 @@ class PlanConfig:
     min_corners: corners a planned view must show; table_z_m: table plane height in the base frame
     (the planner keeps the arm above it), m; order: reorder the views for short joint travel."""
 
-    views: int
-    standoff_m: float
-    cone: float
+    views: int = DEFAULT_VIEWS
+    standoff_m: float = 0.3
+    cone: float = 30 * DEG
     seed: int = 0
     min_corners: int = 20
     table_z_m: float = 0.0
@@ -278,6 +282,12 @@ class StationConfig:
 
 # ----------------------------------------------------------------------------------------------
 # Parsing
+
+
+def _default(cls: type, name: str) -> Any:
+    """The dataclass default of cls.name: every config default is written once, on its dataclass."""
+    f = cls.__dataclass_fields__[name]  # type: ignore[attr-defined]
+    return f.default
 
 
 class _Section:
@@ -403,6 +413,103 @@ _LENGTH = {"_m": 1.0, "_mm": 1e-3}
 _LENGTH_BARE = {"": 1.0, "_m": 1.0, "_mm": 1e-3}
 
 
+# Values plausible only in other units: said with what was probably meant, as the dataset says
+# "were degrees written instead of radians?". A value is suspect when it is outside the plausible
+# range [lo, hi] in the unit given and inside it in the other unit.
+
+
+def _given(sec: _Section, key: str, units: Mapping[str, float]) -> tuple[str, float] | None:
+    for suf, f in units.items():
+        if key + suf in sec.data:
+            return key + suf, f
+    return None
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def _scaled(v: Any, f: float) -> Any:
+    if isinstance(v, (list, tuple)):
+        return [_scaled(x, f) for x in v]
+    return round(float(v) * f, 9)
+
+
+def _suspect_length(sec: _Section, key: str, units: Mapping[str, float], size_m: float, lo: float, hi: float, what: str) -> None:
+    """ConfigError when size_m (the largest magnitude given, m) is plausible only in the other unit."""
+    g = _given(sec, key, units)
+    if g is None or lo <= size_m <= hi:
+        return
+    k, f = g
+    raw = sec.data[k]
+    if f == 1.0 and size_m > hi and lo <= size_m * 1e-3 <= hi:  # metres given, millimetres meant
+        meant = f"{key}_mm = {_fmt(raw)} (or {key}_m = {_fmt(_scaled(raw, 1e-3))})"
+        unit = "millimetres"
+    elif f == 1e-3 and size_m < lo and size_m * 1e3 <= hi:  # millimetres given, metres meant
+        meant = f"{key}_m = {_fmt(raw)} (or {key}_mm = {_fmt(_scaled(raw, 1e3))})"
+        unit = "metres"
+    else:
+        return
+    raise ConfigError(
+        f"{sec.where(k)} = {_fmt(raw)}: {size_m:g} m is not a plausible {what} (expected {lo:g} to {hi:g} m); "
+        f"were {unit} meant? write {meant}"
+    )
+
+
+def _suspect_angle(sec: _Section, key: str, v_rad: float, lo: float, hi: float, what: str) -> None:
+    """ConfigError when an angle (rad) is plausible only if the other unit (deg or rad) was meant."""
+    g = _given(sec, key, _ANGLE)
+    if g is None or lo <= v_rad <= hi:
+        return
+    k, f = g
+    raw = sec.data[k]
+    if f == 1.0 and v_rad > hi and lo <= v_rad * DEG <= hi:
+        meant, unit = f"{key}_deg = {_fmt(raw)}", "degrees"
+    elif f == DEG and v_rad < lo and lo <= v_rad / DEG <= hi:
+        meant, unit = f"{key} = {_fmt(raw)} (rad) or {key}_deg = {_fmt(_scaled(raw, 1 / DEG))}", "radians"
+    else:
+        return
+    raise ConfigError(
+        f"{sec.where(k)} = {_fmt(raw)}: {v_rad / DEG:g} deg is not a plausible {what} "
+        f"(expected {lo / DEG:g} to {hi / DEG:g} deg); were {unit} meant? write {meant}"
+    )
+
+
+def _radian_key_hint(sec: _Section, key: str, cap: float, deg_unit: str) -> str:
+    """"; were deg/s meant? write speed_deg = 30" when a bare (rad) key is over its cap only in rad."""
+    if key not in sec.data:
+        return ""
+    raw = sec.data[key]
+    if isinstance(raw, (int, float)) and not isinstance(raw, bool) and float(raw) * DEG <= cap:
+        return f"; were {deg_unit} meant? write {key}_deg = {_fmt(raw)}"
+    return ""
+
+
+_RADIAN_LANDMARKS = (math.pi / 2, math.pi, 3 * math.pi / 2, 2 * math.pi)
+
+
+def _suspect_rpy(sec: _Section, rpy: tuple[float, ...]) -> None:
+    """Radians in rpy_deg (e.g. [3.1416, 0, 1.5708]) or degrees in rpy (e.g. [180, 0, 90])."""
+    if "rpy_deg" in sec.data:
+        deg = [v / DEG for v in rpy]
+        small = all(abs(v) <= 2 * math.pi + 0.01 for v in deg)
+        landmark = [v for v in deg if any(abs(abs(v) - m) < 0.06 for m in _RADIAN_LANDMARKS)]
+        if small and landmark and max(abs(v) for v in deg) > 1.0:
+            raw = sec.data["rpy_deg"]
+            raise ConfigError(
+                f"{sec.where('rpy_deg')} = {_fmt(raw)}: {landmark[0]:g} looks like radians "
+                f"({landmark[0] / math.pi:.2g} pi); were radians meant? write rpy = {_fmt(raw)} "
+                f"or rpy_deg = {_fmt([round(v * 180 / math.pi, 4) for v in deg])}"
+            )
+    elif "rpy" in sec.data and any(abs(v) > 2 * math.pi + 0.01 for v in rpy):
+        raw = sec.data["rpy"]
+        raise ConfigError(
+            f"{sec.where('rpy')} = {_fmt(raw)}: angles beyond 2 pi rad; were degrees meant? write rpy_deg = {_fmt(raw)}"
+        )
+
+
 def _address(sec: _Section, key: str = "address") -> str:
     a = sec.string(key, required=True)
     assert a is not None
@@ -423,12 +530,16 @@ def _path(sec: _Section, key: str, base_dir: Path, required: bool = True) -> Pat
     return p.resolve()
 
 
-def _pose(sec: _Section | None, source: str, name: str) -> Pose:
+def _pose(sec: _Section | None, source: str, name: str, reach_m: float) -> Pose:
+    """A rough pose; reach_m: the largest plausible distance of its origin (m)."""
     if sec is None:
         raise ConfigError(f"{source}: [{name}] missing (required: xyz_m and rpy_deg)")
     xyz = sec.vector("xyz", _LENGTH, 3, required=True)
     rpy = sec.vector("rpy", _ANGLE, 3, default=(0.0, 0.0, 0.0))
     sec.finish()
+    assert xyz is not None and rpy is not None
+    _suspect_length(sec, "xyz", _LENGTH, max(abs(v) for v in xyz), 0.0, reach_m, "offset")
+    _suspect_rpy(sec, rpy)
     return Pose(xyz, rpy)  # type: ignore[arg-type]
 
 
@@ -442,6 +553,8 @@ def _board_fields(sec: _Section) -> BoardSpec:
         raise ConfigError(f"{sec.where('squares')}: expected [columns, rows] integers, got {squares!r}")
     square = sec.quantity("square", _LENGTH, required=True, positive=True)
     marker = sec.quantity("marker", _LENGTH, required=True, positive=True)
+    _suspect_length(sec, "square", _LENGTH, float(square or 0), 0.001, 0.5, "ChArUco square size")  # type: ignore[arg-type]
+    _suspect_length(sec, "marker", _LENGTH, float(marker or 0), 0.001, 0.5, "ChArUco marker size")  # type: ignore[arg-type]
     dictionary = sec.string("dictionary", required=True)
     legacy = sec.boolean("legacy", False)
     try:
@@ -497,16 +610,19 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     robot = RobotConfig(
         address=_address(rs),
         urdf=_path(rs, "urdf", base_dir),  # type: ignore[arg-type]
-        base_frame=rs.string("base_frame", "base_link") or "base_link",
-        flange_frame=rs.string("flange_frame", "tool0") or "tool0",
-        speed=rs.quantity("speed", _RATE, default=0.5, positive=True),  # type: ignore[arg-type]
-        accel=rs.quantity("accel", _RATE, default=1.0, positive=True),  # type: ignore[arg-type]
-        joint_margin=rs.quantity("joint_margin", _ANGLE, default=2 * DEG, nonnegative=True),  # type: ignore[arg-type]
+        base_frame=rs.string("base_frame", _default(RobotConfig, "base_frame")) or _default(RobotConfig, "base_frame"),
+        flange_frame=rs.string("flange_frame", _default(RobotConfig, "flange_frame")) or _default(RobotConfig, "flange_frame"),
+        speed=rs.quantity("speed", _RATE, default=_default(RobotConfig, "speed"), positive=True),  # type: ignore[arg-type]
+        accel=rs.quantity("accel", _RATE, default=_default(RobotConfig, "accel"), positive=True),  # type: ignore[arg-type]
+        joint_margin=rs.quantity("joint_margin", _ANGLE, default=_default(RobotConfig, "joint_margin"), nonnegative=True),  # type: ignore[arg-type]
     )
     if robot.speed > math.pi:
-        raise ConfigError(f"{rs.where('speed')}: {robot.speed:.3f} rad/s is above the station's hard cap of pi rad/s")
+        raise ConfigError(f"{rs.where('speed')}: {robot.speed:.3f} rad/s is above the station's hard cap of pi rad/s"
+                          + _radian_key_hint(rs, "speed", math.pi, "deg/s"))
     if robot.accel > 10 * math.pi:
-        raise ConfigError(f"{rs.where('accel')}: {robot.accel:.3f} rad/s^2 is above the station's hard cap of 10 pi rad/s^2")
+        raise ConfigError(f"{rs.where('accel')}: {robot.accel:.3f} rad/s^2 is above the station's hard cap of 10 pi rad/s^2"
+                          + _radian_key_hint(rs, "accel", 10 * math.pi, "deg/s^2"))
+    _suspect_angle(rs, "joint_margin", robot.joint_margin, 0.0, 30 * DEG, "joint margin")
     rs.finish()
 
     # [camera]
@@ -520,7 +636,7 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     )
     isec = cs.sub("intrinsics")
     intr = _intrinsics(isec) if isec is not None else None
-    mount = _pose(cs.sub("mount"), source, "camera.mount")
+    mount = _pose(cs.sub("mount"), source, "camera.mount", reach_m=1.0)
     cs.finish()
     camera = CameraConfig(cam_address, settings, intr, mount)
 
@@ -528,7 +644,8 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     instrument = None
     ins = top.sub("instrument")
     if ins is not None:
-        instrument = InstrumentConfig(_address(ins), ins.string("temperature_query", "MEAS:TEMP?") or "MEAS:TEMP?")
+        tq = _default(InstrumentConfig, "temperature_query")
+        instrument = InstrumentConfig(_address(ins), ins.string("temperature_query", tq) or tq)
         ins.finish()
 
     # [board]
@@ -545,23 +662,27 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     else:
         spec = _board_fields(bs)
         bsource = "inline"
-    bpose = _pose(bs.sub("pose"), source, "board.pose") if bs.has("pose") else None
+    bpose = _pose(bs.sub("pose"), source, "board.pose", reach_m=10.0) if bs.has("pose") else None
     bs.finish()
     board = BoardConfig(spec, bsource, bpose)
 
     # [plan]
     ps = top.sub("plan") or _Section({}, source, "plan")
     plan = PlanConfig(
-        views=ps.integer("views", 20, minimum=1),  # type: ignore[arg-type]
-        standoff_m=ps.quantity("standoff", _LENGTH_BARE, default=0.3, positive=True),  # type: ignore[arg-type]
-        cone=ps.quantity("cone", _ANGLE, default=30 * DEG, positive=True),  # type: ignore[arg-type]
-        seed=ps.integer("seed", 0),  # type: ignore[arg-type]
-        min_corners=ps.integer("min_corners", 20, minimum=4),  # type: ignore[arg-type]
-        table_z_m=ps.quantity("table_z", _LENGTH, default=0.0),  # type: ignore[arg-type]
-        order=ps.boolean("order", True),
+        views=ps.integer("views", _default(PlanConfig, "views"), minimum=1),  # type: ignore[arg-type]
+        standoff_m=ps.quantity("standoff", _LENGTH_BARE, default=_default(PlanConfig, "standoff_m"), positive=True),  # type: ignore[arg-type]
+        cone=ps.quantity("cone", _ANGLE, default=_default(PlanConfig, "cone"), positive=True),  # type: ignore[arg-type]
+        seed=ps.integer("seed", _default(PlanConfig, "seed")),  # type: ignore[arg-type]
+        min_corners=ps.integer("min_corners", _default(PlanConfig, "min_corners"), minimum=4),  # type: ignore[arg-type]
+        table_z_m=ps.quantity("table_z", _LENGTH, default=_default(PlanConfig, "table_z_m")),  # type: ignore[arg-type]
+        order=ps.boolean("order", _default(PlanConfig, "order")),
     )
+    _suspect_length(ps, "standoff", _LENGTH_BARE, plan.standoff_m, 0.02, 5.0, "camera-board distance")
+    _suspect_length(ps, "table_z", _LENGTH, abs(plan.table_z_m), 0.0, 5.0, "table height")
     if plan.cone >= math.pi / 2:
-        raise ConfigError(f"{source}: [plan] cone must be below 90 deg, got {plan.cone / DEG:.1f} deg")
+        raise ConfigError(f"{source}: [plan] cone must be below 90 deg, got {plan.cone / DEG:.1f} deg"
+                          + _radian_key_hint(ps, "cone", math.pi / 2, "deg"))
+    _suspect_angle(ps, "cone", plan.cone, 2 * DEG, 89 * DEG, "viewing cone half-angle")
     ps.finish()
 
     # [workspace]
@@ -569,8 +690,11 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     assert ws is not None
     lo = ws.vector("min", _LENGTH, 3, required=True)
     hi = ws.vector("max", _LENGTH, 3, required=True)
-    margin = ws.quantity("margin", _LENGTH, default=0.0, nonnegative=True)
+    margin = ws.quantity("margin", _LENGTH, default=_default(StationConfig, "workspace_margin_m"), nonnegative=True)
     ws.finish()
+    for key, v in (("min", lo), ("max", hi)):
+        _suspect_length(ws, key, _LENGTH, max(abs(x) for x in v), 0.0, 10.0, "workspace corner (base frame)")  # type: ignore[union-attr]
+    _suspect_length(ws, "margin", _LENGTH, float(margin or 0.0), 0.0, 1.0, "workspace margin")
     assert lo is not None and hi is not None
     for ax, a, b in zip("xyz", lo, hi):
         if not a < b:
@@ -580,15 +704,16 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     # [settle]
     ss = top.sub("settle") or _Section({}, source, "settle")
     settle = SettleConfig(
-        velocity_threshold=ss.quantity("velocity_threshold", _RATE, default=0.002, positive=True),  # type: ignore[arg-type]
-        dwell_s=ss.quantity("dwell", {"_s": 1.0, "_ms": 1e-3}, default=0.2, nonnegative=True),  # type: ignore[arg-type]
-        timeout_s=ss.quantity("timeout", {"_s": 1.0}, default=5.0, positive=True),  # type: ignore[arg-type]
+        velocity_threshold=ss.quantity("velocity_threshold", _RATE, default=_default(SettleConfig, "velocity_threshold"), positive=True),  # type: ignore[arg-type]
+        dwell_s=ss.quantity("dwell", {"_s": 1.0, "_ms": 1e-3}, default=_default(SettleConfig, "dwell_s"), nonnegative=True),  # type: ignore[arg-type]
+        timeout_s=ss.quantity("timeout", {"_s": 1.0}, default=_default(SettleConfig, "timeout_s"), positive=True),  # type: ignore[arg-type]
     )
     ss.finish()
 
     # [retries]
     rt = top.sub("retries") or _Section({}, source, "retries")
-    retries = RetryConfig(capture=rt.integer("capture", 1, minimum=0), connect=rt.integer("connect", 1, minimum=0))  # type: ignore[arg-type]
+    retries = RetryConfig(capture=rt.integer("capture", _default(RetryConfig, "capture"), minimum=0),  # type: ignore[arg-type]
+                          connect=rt.integer("connect", _default(RetryConfig, "connect"), minimum=0))  # type: ignore[arg-type]
     rt.finish()
 
     top.finish()

@@ -822,6 +822,32 @@ class DatasetWriter:
             pass
 
 
+def check_new_dataset_folder(folder: Path | str) -> None:
+    """Raise DatasetError unless ``folder`` can become a new dataset: it does not exist yet and its
+    nearest existing parent is a writable folder, or it is an empty writable folder. Creates
+    nothing: callers check before planning or moving anything."""
+    folder = Path(folder)
+    if folder.exists() or folder.is_symlink():
+        if not folder.is_dir():
+            raise DatasetError(f"{folder}: exists and is not a folder; choose a new folder for the dataset")
+        if (folder / META_FILE).exists() or (folder / SHOTS_FILE).exists():
+            raise DatasetError(
+                f"{folder}: already holds a dataset; continue it with `station acquire --resume {folder}` "
+                "or choose another folder"
+            )
+        if any(folder.iterdir()):
+            raise DatasetError(f"{folder}: folder is not empty; a new dataset needs a new or empty folder")
+        parent = folder
+    else:
+        parent = folder.absolute().parent
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+        if not parent.is_dir():
+            raise DatasetError(f"{folder}: cannot be created: {parent} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise DatasetError(f"{folder}: cannot be created: {parent} is not writable")
+
+
 def create_dataset(
     folder: Path | str,
     robot: RobotInfo,
@@ -873,8 +899,11 @@ def create_dataset(
         shots_path.unlink(missing_ok=True)
         meta_path.unlink(missing_ok=True)
         shutil.rmtree(folder / IMAGES_DIR, ignore_errors=True)
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / urdf_rel).parent.mkdir(parents=True, exist_ok=True)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / urdf_rel).parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:  # a file in the way, no permission
+        raise DatasetError(f"{folder}: cannot create the dataset folder: {e.strerror or e}") from e
     _atomic_write(folder / urdf_rel, urdf_bytes)
     _atomic_write(meta_path, text.encode())
     fd = os.open(shots_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)

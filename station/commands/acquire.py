@@ -39,7 +39,7 @@ def register(app: typer.Typer) -> None:
         sim: bool = typer.Option(False, "--sim", help="Use the simulated station (no config needed)."),
         robot: str = typer.Option("sim", "--robot", help="With --sim: sim (in-process) | ur (UR RTDE simulator) | kuka (KUKA RSI simulator)."),
         arm: Optional[str] = typer.Option(None, "--arm", help="With --sim: fixture robot ur5e | kr6_r900 | iiwa7 (default per --robot)."),
-        views: Optional[int] = typer.Option(None, "--views", "-n", help="Views to plan (overrides the config; --sim default 12)."),
+        views: Optional[int] = typer.Option(None, "--views", "-n", help="Views to plan (default: the config's [plan] views; 20 with --sim)."),
         seed: int = typer.Option(0, "--seed", help="With --sim: seed of the simulated world."),
         time_scale: Optional[float] = typer.Option(None, "--time-scale", help="With --sim: simulated seconds per wall second (default 20; 2 for kuka)."),
         yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before the first motion (hardware)."),
@@ -52,21 +52,31 @@ def register(app: typer.Typer) -> None:
             raise StationError("give exactly one of --config FILE, --sim or --resume DATASET (see station acquire --help)")
         if sim and config is not None:
             raise StationError("--sim needs no --config (the simulated station makes its own)")
+        if resume_dir is not None and out is not None:
+            raise StationError("--resume continues the dataset where it is: drop --out")
         if resume_dir is None and out is None:
             raise StationError("--out DATASET is required for a new acquisition")
         if views is not None and views < 1:
             raise StationError(f"--views must be >= 1, got {views}")
         if time_scale is not None and not time_scale > 0:
             raise StationError(f"--time-scale must be > 0, got {time_scale}")
+        if resume_dir is not None:  # checked first: --resume DATASET --config FILE is a resume
+            run_resume(resume_dir, config=config, yes=yes, time_scale=time_scale)
+            return
+        # Outputs before anything is planned, started or moved.
+        from station.dataset import check_new_dataset_folder
+
+        assert out is not None
+        check_new_dataset_folder(out)
         if sim:
             from mocks.sim_station import DEFAULT_TIME_SCALE
+            from station.config import DEFAULT_VIEWS
 
             ts = time_scale or DEFAULT_TIME_SCALE.get(robot, 20.0)
-            run_sim(out, robot=robot, arm=arm, views=views or 12, seed=seed, time_scale=ts, fault=fault)  # type: ignore[arg-type]
-        elif config is not None:
-            run_config(config, out, views=views, yes=yes)  # type: ignore[arg-type]
+            run_sim(out, robot=robot, arm=arm, views=views or DEFAULT_VIEWS, seed=seed, time_scale=ts, fault=fault)
         else:
-            run_resume(resume_dir, config=config, yes=yes, time_scale=time_scale)  # type: ignore[arg-type]
+            assert config is not None
+            run_config(config, out, views=views, yes=yes)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -83,6 +93,37 @@ def _prompt() -> Any:
 
         return ask
     return None
+
+
+def logged_progress(folder: Path | None) -> Any:
+    """The acquisition's rich progress bar that also records to station.log: the log moves into
+    the dataset folder as soon as the acquisition has created it (``start`` is called then), so a
+    run refused before that leaves no file behind."""
+    import logging
+
+    from station.acquire import RichProgress
+
+    logger = logging.getLogger("station.acquire")
+
+    class _Logged(RichProgress):
+        def start(self, total: int, done: int, planned: int) -> None:
+            if folder is not None:
+                from station.log import open_log
+
+                open_log(folder)
+            logger.info("acquiring %d views (%d of %d planned already recorded)", total, done, planned)
+            super().start(total, done, planned)
+
+        def end(self, outcome: Any) -> None:
+            logger.info("view %s: %s%s (%.2f s)", outcome.view, outcome.status,
+                        f": {outcome.reason}" if outcome.reason else "", outcome.seconds)
+            super().end(outcome)
+
+        def note(self, text: str) -> None:
+            logger.info("%s", text)
+            super().note(text)
+
+    return _Logged()
 
 
 def _finish(fn: Any, robot: Any) -> None:
@@ -102,15 +143,18 @@ def _finish(fn: Any, robot: Any) -> None:
         _safe_stop(robot)
         typer.secho("interrupted: the arm is stopped", fg=typer.colors.YELLOW, err=True)
         raise typer.Exit(130) from None
+    import logging
+
     for line in summary_lines(result):
+        logging.getLogger("station.acquire").info("%s", line)
         typer.echo(line)
 
 
 def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, time_scale: float, fault: str | None = None) -> None:
     """`station acquire --sim`: build the simulated station and acquire into out."""
-    from station.acquire import RichProgress, acquire_simulated
+    from station.acquire import acquire_simulated
 
-    progress = RichProgress()
+    progress = logged_progress(out)
 
     def go(stop: Any) -> Any:
         return acquire_simulated(out, robot=robot, arm=arm, seed=seed, views=views, time_scale=time_scale,
@@ -165,7 +209,7 @@ def run_config(config: Path, out: Path, *, views: int | None, yes: bool) -> None
     """`station acquire --config FILE --out DATASET`."""
     from dataclasses import replace
 
-    from station.acquire import RichProgress, acquire
+    from station.acquire import acquire
     from station.config import load_config
 
     cfg = load_config(config)
@@ -173,7 +217,7 @@ def run_config(config: Path, out: Path, *, views: int | None, yes: bool) -> None
         cfg = replace(cfg, plan=replace(cfg.plan, views=views))
     robot, camera, instrument = open_devices(cfg)
     try:
-        progress = RichProgress()
+        progress = logged_progress(out)
         _finish(
             lambda stop: acquire(
                 cfg, robot, camera, out, instrument=instrument, clock=_clock_for(robot), yes=yes, prompt=_prompt(),
@@ -188,11 +232,13 @@ def run_config(config: Path, out: Path, *, views: int | None, yes: bool) -> None
 def run_resume(folder: Path, *, config: Path | None = None, yes: bool, time_scale: float | None) -> None:
     """`station acquire --resume DATASET [--config FILE]`: rebuild the devices (or the simulated
     station) and go on; --config replaces the config saved in the dataset (new addresses...)."""
-    from station.acquire import RichProgress, resume, saved_config
+    from station.acquire import resume, saved_config
     from station.dataset import load_dataset
+    from station.log import open_log
 
     ds = load_dataset(folder, check_images=False)
-    progress = RichProgress()
+    open_log(folder)
+    progress = logged_progress(None)
     if isinstance(ds.extra.get("sim"), dict) and config is None:
         from station.acquire import resume_simulated
 

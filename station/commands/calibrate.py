@@ -9,27 +9,51 @@ from typing import Optional
 
 import typer
 
-HELP = """Calibrate a dataset and export the corrected model (corrected.urdf, calibration.json, report.md).
+HELP = """Calibrate a dataset and export the corrected model.
 
 Detects the ChArUco board in every shot (in parallel), identifies ONE combined model (board->base,
 the robot's geometric errors, flange->camera) starting from Shah's hand-eye-world guess, verifies it
-on held-out shots and writes OUT/corrected.urdf, OUT/calibration.json and OUT/report.md.
+on held-out shots and writes corrected.urdf, calibration.json, report.md and errors.png into OUT
+(default DATASET/calibration; files of an earlier run there are replaced, and said so).
 
 \b
 Examples:
-  station calibrate runs/2026-12-14 --out runs/2026-12-14/calib
-  station calibrate DATASET --out OUT --preconditioning spherical
-  station calibrate DATASET --out OUT -p weighted --encoder-sigma-rad 1e-5
-  station calibrate DATASET --out OUT --verify-fraction 0.3 --seed 7
-  station calibrate DATASET --out OUT --verify-ids 3,8,12
+  station calibrate runs/2026-12-14
+  station calibrate runs/2026-12-14 --out runs/2026-12-14/calib-spherical -p spherical
+  station calibrate DATASET -p weighted --encoder-sigma-rad 1e-5
+  station calibrate DATASET --verify-fraction 0.3 --seed 7
+  station calibrate DATASET --verify-ids 3,8,12
 """
+
+# What a run writes into OUT; a re-run says which of these it replaced.
+OUTPUT_NAMES = ("corrected.urdf", "calibration.json", "report.md", "report.html", "errors.png")
+
+
+def check_output_folder(out: Path) -> None:
+    """StationError unless OUT is (or can be created as) a writable folder. Creates nothing."""
+    import os
+
+    from station.errors import StationError
+
+    if out.exists() and not out.is_dir():
+        raise StationError(f"--out {out}: exists and is not a folder")
+    parent = out if out.is_dir() else out.absolute().parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise StationError(f"--out {out}: cannot be created: {parent} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise StationError(f"--out {out}: {parent} is not writable")
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("calibrate", help=HELP)
+    from station.exitcodes import EXIT_CODES_HELP
+
+    @app.command("calibrate", help=HELP, epilog=EXIT_CODES_HELP,
+                 short_help="Identify the combined model from a dataset and export corrected.urdf and a report.")
     def calibrate(
-        dataset: Path = typer.Argument(..., help="Dataset folder (station.dataset/1)."),
-        out: Path = typer.Option(..., "--out", "-o", help="Output folder (created)."),
+        dataset: Path = typer.Argument(..., metavar="DATASET", help="Dataset folder (station.dataset/1)."),
+        out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output folder (default: DATASET/calibration)."),
         preconditioning: str = typer.Option(
             "auto", "--preconditioning", "-p",
             help="auto | standard | spherical | weighted (by the PnP pose covariances and the estimated encoder noise); "
@@ -45,8 +69,12 @@ def register(app: typer.Typer) -> None:
             None, "--encoder-sigma-rad", help="Weighted mode: the robot's joint-reading noise (rad, 1 sigma) added to each shot's covariance (default: estimated from the residuals)."
         ),
     ) -> None:
+        import logging
+
         from station.calibrate import CalibrateOptions, calibrate_dataset
+        from station.dataset import load_dataset
         from station.errors import StationError
+        from station.log import open_log
 
         ids = None
         if verify_ids:
@@ -64,9 +92,24 @@ def register(app: typer.Typer) -> None:
             compare=compare,
             encoder_sigma_rad=encoder_sigma_rad,
         )
+        if workers is not None and workers < 1:
+            raise StationError(f"--workers must be >= 1, got {workers}")
+        # Inputs and outputs before any work: the dataset loads, OUT can be written.
+        ds = load_dataset(dataset, check_images=False)
+        open_log(dataset)
+        out = out if out is not None else dataset / "calibration"
+        check_output_folder(out)
+        for w in ds.warnings:  # e.g. a truncated last line of shots.jsonl (skipped)
+            logging.getLogger("station.calibrate").warning("%s", w)
+            typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
+        before = {n for n in OUTPUT_NAMES if (out / n).exists()}
         with stage_progress() as progress:
-            run = calibrate_dataset(dataset, out, opts, progress)
+            run = calibrate_dataset(ds, out, opts, progress)
         print_summary(run)
+        replaced = sorted(n for n in before if any(Path(f).name == n for f in run.files.values()))
+        if replaced:
+            typer.echo(f"replaced the previous run's {', '.join(replaced)} in {out}")
+        logging.getLogger("station.calibrate").info("calibrated %s into %s", dataset, out)
 
 
 STAGE_LABELS = {"detect": "detecting ChArUco", "identify": "identifying"}
@@ -79,9 +122,10 @@ def stage_progress() -> Iterator[Callable[[str, int, int], None]]:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+    console = Console(stderr=True)
     with Progress(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-        console=Console(stderr=True), transient=True,
+        console=console, transient=True, disable=not console.is_terminal,  # no bar (nor blank line) in logs
     ) as bar:
         tasks: dict[str, int] = {}
 

@@ -36,23 +36,46 @@ def register(app: typer.Typer) -> None:
         import tempfile
         import time
 
-        from rich.console import Console
-
-        from station.acquire import RichProgress, acquire_simulated
+        from station.acquire import acquire_simulated
+        from station.commands.acquire import logged_progress
         from station.calibrate import CalibrateOptions, calibrate_dataset
         from station.commands.calibrate import print_summary, stage_progress, stdout_console
 
+        from mocks.sim_station import DEFAULT_TIME_SCALE, ROBOT_KINDS
+        from station.dataset import check_new_dataset_folder
+        from station.errors import StationError
+        from station.log import open_log
+
+        # Every option and the output folder before anything is built or started.
+        if robot not in ROBOT_KINDS:
+            raise StationError(f"--robot must be one of {', '.join(ROBOT_KINDS)}, got {robot!r}")
+        if views < 1:
+            raise StationError(f"--views must be >= 1, got {views}")
+        if time_scale is not None and not time_scale > 0:
+            raise StationError(f"--time-scale must be > 0, got {time_scale}")
+        CalibrateOptions(preconditioning=preconditioning)  # validates the name
         console = stdout_console()
+        if directory is not None and directory.exists() and not directory.is_dir():
+            raise StationError(f"--dir {directory}: exists and is not a folder")
         root = directory or Path(tempfile.mkdtemp(prefix="station-demo-"))
-        root.mkdir(parents=True, exist_ok=True)
         ds_dir, out_dir = root / "dataset", root / "calibration"
-        from mocks.sim_station import DEFAULT_TIME_SCALE
+        replaced = _previous_demo(ds_dir)
+        if not replaced:
+            check_new_dataset_folder(ds_dir)
+        root.mkdir(parents=True, exist_ok=True)
+        open_log(root)
+        if replaced:
+            import shutil
+
+            shutil.rmtree(ds_dir)
+            shutil.rmtree(out_dir, ignore_errors=True)
+            console.print(f"replacing the previous demo in {root} (its dataset/ and calibration/)")
 
         t0 = time.perf_counter()
         acq = acquire_simulated(
             ds_dir, robot=robot, arm=arm, seed=seed, views=views,
             time_scale=time_scale or DEFAULT_TIME_SCALE.get(robot, 20.0),
-            progress=RichProgress(Console(stderr=True)),
+            progress=logged_progress(None),
         )
         t_acq = time.perf_counter() - t0
         if acq.skipped:
@@ -70,3 +93,15 @@ def register(app: typer.Typer) -> None:
                 f"combined {comb.position_m * 1e6:.1f} µm ({shah.position_m / comb.position_m:.0f}x better)"
             )
         console.print(f"demo finished in {time.perf_counter() - t0:.1f} s; results in {root}")
+
+
+def _previous_demo(ds_dir: Path) -> bool:
+    """True when ds_dir holds a dataset a simulated acquisition made (a "sim" block): a previous
+    demo in the same --dir, which a new demo replaces. Anything else there is refused."""
+    import json
+
+    try:
+        meta = json.loads((ds_dir / "dataset.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and isinstance(meta.get("sim"), dict)
