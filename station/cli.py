@@ -155,8 +155,12 @@ def _run(argv: list[str]) -> int:
 
     logger = logging.getLogger("station")
     try:
-        rv = app(args=argv, prog_name="station", standalone_mode=False)
-        return int(rv) if isinstance(rv, int) else int(ExitCode.OK)
+        # The click command behind the app, invoked directly: typer's own runner would turn Ctrl-C
+        # into a silent exit code and print usage errors on several lines.
+        command = typer.main.get_command(app)
+        with command.make_context("station", list(argv)) as ctx:
+            command.invoke(ctx)
+        return int(ExitCode.OK)
     except StationError as e:
         code = int(getattr(e, "exit_code", ExitCode.USAGE))
         logger.error("%s (exit code %d)", e, code, exc_info=True)
@@ -169,11 +173,13 @@ def _run(argv: list[str]) -> int:
     except SystemExit as e:  # a command that exits on its own
         return e.code if isinstance(e.code, int) else (0 if e.code is None else int(ExitCode.INTERNAL))
     except Exception as e:
+        if type(e).__name__ == "Exit":  # typer.Exit / --help / --version: the command's own code
+            return int(getattr(e, "exit_code", 0) or 0)
         if type(e).__name__ == "NoArgsIsHelpError":  # `station robot` alone: show the group's help
             typer.echo(e.format_message(), err=True)  # type: ignore[attr-defined]
             return int(ExitCode.USAGE)
-        if type(e).__name__ == "Abort":  # end of input at a question: nothing was done
-            _error("aborted: no answer (end of input)")
+        if type(e).__name__ == "Abort":  # Ctrl-C or end of input at a question
+            _error("aborted at the question: nothing was done")
             return int(ExitCode.INTERRUPTED)
         if _is_click_error(e):
             path = _command_path(e, argv)

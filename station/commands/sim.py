@@ -41,6 +41,33 @@ def _not_available(what: str, e: Exception) -> None:
     raise StationError(f"the {what} simulator is not available yet ({e})") from e
 
 
+def _check(time_scale: float, arm: str | None = None) -> None:
+    """Options of every simulator, before anything binds or starts."""
+    from station.errors import StationError
+
+    if not time_scale > 0:
+        raise StationError(f"--time-scale must be > 0, got {time_scale:g}")
+    if arm is not None:
+        from mocks.world import ROBOTS_DIR
+
+        known = sorted(p.stem for p in ROBOTS_DIR.glob("*.urdf"))
+        if arm not in known:
+            raise StationError(f"--arm: no fixture robot {arm!r} (known: {', '.join(known)})")
+
+
+def _check_loopback(host: str, option: str = "--host") -> None:
+    import ipaddress
+
+    from station.errors import StationError
+
+    try:
+        ok = ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        ok = host == "localhost"
+    if not ok:
+        raise StationError(f"{option} {host}: a simulator binds a loopback address only (127.0.0.x)")
+
+
 @sim_app.command("ur", help=UR_HELP, short_help="Run the UR e-Series controller simulator on a loopback address.")
 def ur(
     host: str = typer.Option("127.0.0.2", "--host", help="Loopback address to bind (the robot address is ur://HOST)."),
@@ -53,6 +80,8 @@ def ur(
 
     if port is not None:
         raise StationError("a UR controller's ports are fixed (29999, 30003, 30004); choose another --host instead of --port")
+    _check(time_scale, arm)
+    _check_loopback(host)
     try:
         from mocks.ur_controller import serve_forever
     except ImportError as e:
@@ -68,6 +97,12 @@ def kuka(
     seed: int = typer.Option(0, "--seed", help="Seed of the simulated encoder noise."),
     time_scale: float = typer.Option(1.0, "--time-scale", help="Simulated seconds per wall second."),
 ) -> None:
+    from station.errors import StationError
+
+    if not 1 <= port <= 65535:
+        raise StationError(f"--port must be a UDP port 1..65535, got {port}")
+    _check(time_scale)
+    _check_loopback(host)
     try:
         from mocks.kuka_rsi import serve_forever
     except ImportError as e:
@@ -89,6 +124,10 @@ def serial(
     baudrate: int = typer.Option(115200, "--baudrate", help="Line speed the simulated instrument expects, bit/s."),
     seed: int = typer.Option(0, "--seed", help="Seed of the temperature drift."),
 ) -> None:
+    from station.errors import StationError
+
+    if baudrate <= 0:
+        raise StationError(f"--baudrate must be > 0 bit/s, got {baudrate}")
     from mocks.serial_instrument import serve_forever
 
     serve_forever(baudrate=baudrate, seed=seed)
