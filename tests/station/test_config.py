@@ -150,3 +150,65 @@ def test_inline_intrinsics(tmp_path):
     bad = text.replace("dist = [0.1, 0, 0, 0, 0]", "dist = [0.1, 0, 0]")
     with pytest.raises(ConfigError, match=r"\[camera.intrinsics\] dist must have 4, 5, 8, 12 or 14"):
         load_config(_write(tmp_path, bad))
+
+
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        # metres written where millimetres were meant, and the other way round
+        (("standoff_mm = 250", "standoff_m = 250"), r"\[plan\] standoff_m = 250: 250 m is not a plausible camera-board "
+         r"distance .* were millimetres meant\? write standoff_mm = 250 \(or standoff_m = 0.25\)"),
+        (("standoff_mm = 250", "standoff = 250"), r"write standoff_mm = 250"),
+        (("standoff_mm = 250", "standoff_mm = 0.25"), r"were metres meant\? write standoff_m = 0.25"),
+        (("square_mm = 20\nmarker_mm = 15", "square_m = 20\nmarker_m = 15"), r"\[board\] square_m = 20: .* write square_mm = 20"),
+        (("square_mm = 20", "square_mm = 0.02"), r"\[board\] square_mm = 0.02: .* were metres meant\? write square_m = 0.02"),
+        (("xyz_mm = [0, -60, 45]", "xyz_m = [0, -60, 45]"), r"\[camera.mount\] xyz_m = \[0, -60, 45\]: .* write xyz_mm = \[0, -60, 45\]"),
+        (("xyz_m = [0.4, 0.0, 0.0]", "xyz_m = [400, 0, 0]"), r"\[board.pose\] xyz_m = \[400, 0, 0\]: .* write xyz_mm"),
+        (("max_m = [1, 1, 1.2]", "max_m = [1000, 1000, 1200]"), r"\[workspace\] max_m = .* write max_mm = \[1000, 1000, 1200\]"),
+        # radians written where degrees were meant, and the other way round
+        (("rpy_deg = [180, 0, 0]", "rpy_deg = [3.1416, 0, 0]"), r"\[board.pose\] rpy_deg = \[3.1416, 0, 0\]: 3.1416 looks like "
+         r"radians .* write rpy = \[3.1416, 0, 0\] or rpy_deg = \[180, 0, 0\]"),
+        (("rpy_deg = [180, 0, 0]", "rpy = [180, 0, 0]"), r"\[board.pose\] rpy = \[180, 0, 0\]: .* were degrees meant\? write rpy_deg"),
+        (("cone_deg = 30", "cone = 30"), r"\[plan\] cone must be below 90 deg, got 1718.9 deg; were deg meant\? write cone_deg = 30"),
+        (("cone_deg = 30", "cone_deg = 0.5"), r"\[plan\] cone_deg = 0.5: .* were radians meant\? write cone = 0.5 \(rad\)"),
+        (("speed_deg = 30", "speed = 30"), r"\[robot\] speed: .* hard cap of pi rad/s; were deg/s meant\? write speed_deg = 30"),
+        (("[camera]", "[camera]\n"), None),  # unchanged: plausible values pass
+    ],
+)
+def test_values_plausible_only_in_other_units_say_what_was_meant(tmp_path, edit, match):
+    old, new = edit
+    assert old in BASE
+    p = _write(tmp_path, BASE.replace(old, new))
+    if match is None:
+        load_config(p)
+        return
+    with pytest.raises(ConfigError, match=match) as e:
+        load_config(p)
+    assert str(p) in str(e.value)
+
+
+def test_one_place_for_the_defaults(tmp_path):
+    """What the file leaves out is the dataclass default (no second copy in the parser)."""
+    from station.config import DEFAULT_VIEWS, PlanConfig, RobotConfig, SettleConfig
+
+    text = BASE.replace("views = 15\nstandoff_mm = 250\ncone_deg = 30\n", "").replace("speed_deg = 30\naccel_deg = 60\n", "")
+    c = load_config(_write(tmp_path, text))
+    assert c.plan == PlanConfig() and c.plan.views == DEFAULT_VIEWS == 20
+    assert (c.robot.speed, c.robot.accel, c.robot.joint_margin) == (RobotConfig.speed, RobotConfig.accel, RobotConfig.joint_margin)
+    assert c.settle == SettleConfig()
+
+
+def test_the_planner_says_when_the_board_does_not_fit_the_image():
+    """A board size in the wrong unit is not helped by "raise standoff_m" or "lower min_corners"."""
+    from dataclasses import replace
+
+    from calib.board import BoardSpec
+    from mocks.world import SimWorld
+    from station.acquire import plan_acquisition
+
+    cfg = load_config(STATIONS / "sim.toml")
+    big = BoardSpec((11, 8), 0.2, 0.15, "DICT_5X5_100", False)
+    cfg = replace(cfg, board=replace(cfg.board, spec=big), plan=replace(cfg.plan, views=2))
+    plan = plan_acquisition(cfg, SimWorld.create("ur5e", 0).camera, None)
+    assert not plan.views
+    assert "is larger than the image at standoff_m = 0.2 m" in plan.message and "check the board's size" in plan.message
