@@ -668,7 +668,7 @@ def acquire_simulated(
     robot: str = "sim",
     arm: str | None = None,
     seed: int = 0,
-    views: int = 12,
+    views: int = 20,
     time_scale: float = 20.0,
     progress: ProgressSink | None = None,
     stop: StopRequest | None = None,
@@ -716,7 +716,7 @@ def resume_simulated(
         raise DatasetError(f"{folder / 'dataset.json'}: not a simulated acquisition (no 'sim' block); resume it with its config")
     try:
         ts = float(time_scale or sim.get("time_scale", 20.0))
-        st = build_sim_station(str(sim["robot"]), str(sim["arm"]), int(sim["seed"]), ts, views=int(sim.get("views", 12)))
+        st = build_sim_station(str(sim["robot"]), str(sim["arm"]), int(sim["seed"]), ts, views=int(sim.get("views", 20)))
     except (KeyError, TypeError, ValueError) as e:
         raise DatasetError(f"{folder / 'dataset.json'}: malformed 'sim' block: {e}") from e
     try:

@@ -19,6 +19,12 @@ On hardware the station asks before the first motion (--yes skips the question).
 the arm at once and leaves a valid dataset; exit code 130 and a line telling how to resume.
 A device fault stops the arm too and names the device; the dataset can be resumed.
 
+With --sim the station is simulated (20 views unless --views says otherwise). The same --seed
+gives the same world, plan and views; the numbers are not bit-exact from run to run: the
+simulated arm runs on a clock that follows wall time (times --time-scale), so where it is
+sampled at each exposure and the encoder noise drawn at each joint reading depend on the
+machine's timing (results differ by a few micrometres).
+
 \b
 Examples:
   station acquire --config station.toml --out runs/2024-04-04
@@ -238,6 +244,11 @@ def run_resume(folder: Path, *, config: Path | None = None, yes: bool, time_scal
 
     ds = load_dataset(folder, check_images=False)
     open_log(folder)
+    for w in ds.warnings:  # a truncated last line: cut off before appending
+        import logging
+
+        logging.getLogger("station.acquire").warning("%s", w)
+        typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
     progress = logged_progress(None)
     if isinstance(ds.extra.get("sim"), dict) and config is None:
         from station.acquire import resume_simulated

@@ -9,9 +9,16 @@ import typer
 
 HELP = """Run the whole simulated station: acquire, calibrate, report (no hardware needed).
 
-Acquires N views of the board with a simulated robot and camera (a true robot that differs from its URDF, a board and camera mount the station does not
-know), calibrate, and print the seed-style table (Shah hand-eye-world vs combined calibration) plus
-the error against the simulator's truth, which only a simulation can show.
+Acquires N views (default 20) of the board with a simulated robot and camera (a true robot that
+differs from its URDF, a board and camera mount the station does not know), calibrates, and
+prints the seed-style table (Shah hand-eye-world vs combined calibration) plus the error against
+the simulator's truth, which only a simulation can show. DIR gets dataset/ and calibration/; a
+previous demo there is replaced.
+
+The same --seed gives the same world, plan and views; the numbers are not bit-exact from run to
+run: the simulated arm runs on a clock that follows wall time (times --time-scale), so where it
+is sampled at each exposure and the encoder noise drawn at each joint reading depend on the
+machine's timing (results differ by a few micrometres).
 
 \b
 Examples:
