@@ -15,7 +15,6 @@ URDF ``rpy`` is fixed-axis roll-pitch-yaw: ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)`
 
 from __future__ import annotations
 
-import math
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 
@@ -23,57 +22,25 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from calib.errors import ModelError
-from calib.se3 import inv, is_rigid
+from calib.se3 import R_to_rpy, inv, is_rigid, make_T, rpy_to_R
 
 F64 = NDArray[np.float64]
 
 
-def _rx(a: float) -> F64:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def _ry(a: float) -> F64:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _rz(a: float) -> F64:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def urdf_origin_to_T(xyz: ArrayLike = (0.0, 0.0, 0.0), rpy: ArrayLike = (0.0, 0.0, 0.0)) -> F64:
     """URDF ``<origin xyz rpy>`` (m, rad) -> (4, 4) transform, ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
-    x = np.asarray(xyz, dtype=np.float64).reshape(3)
-    r, p, y = (float(v) for v in np.asarray(rpy, dtype=np.float64).reshape(3))
-    T = np.eye(4)
-    T[:3, :3] = _rz(y) @ _ry(p) @ _rx(r)
-    T[:3, 3] = x
-    return T
+    return make_T(rpy_to_R(rpy), np.asarray(xyz, dtype=np.float64).reshape(3))
 
 
 def T_to_urdf_origin(T: ArrayLike) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-    """(4, 4) rigid transform -> (xyz in m, rpy in rad) with ``urdf_origin_to_T(xyz, rpy) == T``.
-
-    Extracts yaw, then pitch, then roll, each from the rotation left after removing the previous
-    ones. Near gimbal lock (pitch = +-pi/2) yaw is ill-determined, but whatever yaw is chosen the
-    residual roll absorbs it, so the reconstruction stays exact to rounding. Ranges: roll, yaw in (-pi, pi], pitch in [-pi/2, pi/2].
-    """
+    """(4, 4) rigid transform -> (xyz in m, rpy in rad) with ``urdf_origin_to_T(xyz, rpy) == T``
+    (``calib.se3.R_to_rpy``: exact at gimbal lock too; roll, yaw in (-pi, pi], pitch in
+    [-pi/2, pi/2])."""
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise ValueError(f"expected a finite 4x4 transform, got shape {T.shape}")
-    R = T[:3, :3]
-    # No threshold: even when R[0, 0] and R[1, 0] are rounding noise the residual absorbs the
-    # arbitrary yaw; a threshold would instead drop a real O(cos pitch) part of the rotation.
-    yaw = math.atan2(R[1, 0], R[0, 0])
-    R1 = _rz(yaw).T @ R  # = Ry(pitch) Rx(roll)
-    # R1[0, 0] = cos(pitch) >= 0 up to rounding; clamping keeps pitch inside [-pi/2, pi/2].
-    pitch = math.atan2(-R1[2, 0], max(R1[0, 0], 0.0))
-    R2 = _ry(pitch).T @ R1  # = Rx(roll)
-    roll = math.atan2(R2[2, 1], R2[1, 1])
     xyz = (float(T[0, 3]), float(T[1, 3]), float(T[2, 3]))
-    return xyz, (roll, pitch, yaw)
+    return xyz, R_to_rpy(T[:3, :3])
 
 
 def _fmt(values: Sequence[float]) -> str:

@@ -37,6 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 from calib.errors import CalibrationError
 from calib.model import KinematicModel, PoseEvaluator
 from calib.precondition import DEFAULT_L, Measurements, Preconditioner, standard
+from calib.se3 import is_rigid
 
 F64 = NDArray[np.float64]
 
@@ -310,10 +311,7 @@ def _as_pose(T: ArrayLike, name: str) -> F64:
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise CalibrationError(f"{name} must be a finite (4, 4) transform, got shape {T.shape}")
-    R = T[:3, :3]
-    det = (R[0, 0] * (R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1]) - R[0, 1] * (R[1, 0] * R[2, 2] - R[1, 2] * R[2, 0])
-           + R[0, 2] * (R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0]))
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or det < 0:
+    if not is_rigid(T):
         raise CalibrationError(f"{name} is not a rigid transform (rotation not orthonormal)")
     return T
 

@@ -33,10 +33,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from calib.errors import CalibrationError, ModelError
+from calib.se3 import exp6_and_right_jacobian, exp6_batch, inv, skew
 
 F64 = NDArray[np.float64]
-_I3 = np.eye(3)
-_I3.setflags(write=False)
 
 POSE_KINDS = ("tx", "ty", "tz", "rx", "ry", "rz")
 JOINT_KINDS = POSE_KINDS + ("offset",)
@@ -52,108 +51,6 @@ class Param:
     group: str
     joint: str | None
     kind: str
-
-
-# ---------------------------------------------------------------------------------------------
-# Batched SE(3) helpers (vectorised over a leading axis; calib.se3 works on single transforms)
-# ---------------------------------------------------------------------------------------------
-
-
-_SKEW_GEN = np.array([
-    [0, 0, 0, 0, 0, -1, 0, 1, 0],
-    [0, 0, 1, 0, 0, 0, -1, 0, 0],
-    [0, -1, 0, 1, 0, 0, 0, 0, 0],
-], dtype=np.float64)  # row i: the 3x3 generator of rotations about axis i, flattened
-
-
-def _skew_batch(w: F64) -> F64:
-    """(..., 3) -> (..., 3, 3) cross-product matrices (one small product: sum_i w_i G_i)."""
-    return (w @ _SKEW_GEN).reshape(w.shape[:-1] + (3, 3))
-
-
-_POW = np.arange(4.0)
-_SERIES = np.array([
-    [1.0, -1.0 / 6, 1.0 / 120, -1.0 / 5040],  # sin t / t
-    [0.5, -1.0 / 24, 1.0 / 720, -1.0 / 40320],  # (1 - cos t) / t^2
-    [1.0 / 6, -1.0 / 120, 1.0 / 5040, -1.0 / 362880],  # (t - sin t) / t^3
-    [1.0 / 24, -1.0 / 720, 1.0 / 40320, -1.0 / 3628800],  # (t^2 + 2 cos t - 2) / (2 t^4)
-    [1.0 / 120, -1.0 / 2520, 1.0 / 120960, -1.0 / 9979200],  # (2 t - 3 sin t + t cos t) / (2 t^5)
-])
-
-
-def _coeffs(th: F64) -> F64:
-    """Angle functions of SO(3)/SE(3) exp and Jacobians, accurate at any angle th (M,):
-    a = sin t / t, b = (1 - cos t) / t^2, c = (t - sin t) / t^3,
-    d = (t^2 + 2 cos t - 2) / (2 t^4), e = (2 t - 3 sin t + t cos t) / (2 t^5).
-    Taylor series (to t^6) below 0.03 rad, where the closed forms cancel; error ~1e-18 there.
-    Returns (5, M): rows a, b, c, d, e."""
-    t2 = th * th
-    # all five series at once: [1, t^2, t^4, t^6] @ coefficients (one small product, not 35 ufuncs)
-    ser = (t2[:, None] ** _POW) @ _SERIES.T  # (M, 5)
-    small = th < 0.03
-    if small.all():  # the usual case: error parameters are small rotations
-        return ser.T
-    sa, sb, sc, sd, se = ser.T
-    t = np.where(small, 1.0, th)
-    s_, c_ = np.sin(t), np.cos(t)
-    a = np.where(small, sa, s_ / t)
-    b = np.where(small, sb, (1.0 - c_) / t**2)
-    c = np.where(small, sc, (t - s_) / t**3)
-    d = np.where(small, sd, (t**2 + 2 * c_ - 2) / (2 * t**4))
-    e = np.where(small, se, (2 * t - 3 * s_ + t * c_) / (2 * t**5))
-    return np.stack([a, b, c, d, e])
-
-
-def _exp_jr(xi: F64, with_jr: bool) -> tuple[F64, F64 | None]:
-    """exp6 (M, 4, 4) and, if asked, the right Jacobians (M, 6, 6) of twists xi (M, 6)."""
-    if not xi.any():  # nominal (e.g. the first evaluation): identities, no arithmetic
-        M = xi.shape[0]
-        return np.broadcast_to(np.eye(4), (M, 4, 4)), (np.broadcast_to(np.eye(6), (M, 6, 6)) if with_jr else None)
-    v, w = xi[:, :3], xi[:, 3:]
-    th = np.sqrt((w * w).sum(axis=1))
-    a, b, c, d, e = _coeffs(th)[:, :, None, None]
-    W = _skew_batch(w)
-    WW = W @ W
-    eye = _I3
-    T = np.zeros((xi.shape[0], 4, 4))
-    T[:, :3, :3] = eye + a * W + b * WW
-    T[:, :3, 3] = ((eye + b * W + c * WW) @ v[:, :, None])[:, :, 0]
-    T[:, 3, 3] = 1.0
-    if not with_jr:
-        return T, None
-    # Jr(xi) = Jl(-xi), Jl(v, w) = [[Jl3, Q], [0, Jl3]], Jl3 = I + b W + c W^2 and
-    # Q(v, w) = V/2 + c (WV + VW + WVW) + d (WWV + VWW - 3 WVW) + e (WVWW + WWVW);
-    # substituting (-v, -w) flips the sign of the odd terms.
-    # W and V are skew, so VW = (WV)^T, VWW = -(WWV)^T and WWVW = (WVWW)^T: four products suffice.
-    Vx = _skew_batch(v)
-    WV = W @ Vx
-    WVW = WV @ W
-    WWV = W @ WV
-    WVWW = WVW @ W
-    tr = lambda X: X.transpose(0, 2, 1)  # noqa: E731
-    Q = (-0.5 * Vx + c * (WV + tr(WV) - WVW) - d * (WWV - tr(WWV) - 3.0 * WVW) + e * (WVWW + tr(WVWW)))
-    J3 = eye - b * W + c * WW
-    J = np.zeros((xi.shape[0], 6, 6))
-    J[:, :3, :3] = J3
-    J[:, 3:, 3:] = J3
-    J[:, :3, 3:] = Q
-    return T, J
-
-
-def exp6_batch(xi: ArrayLike) -> F64:
-    """Twists (M, 6) = (v, w) -> (M, 4, 4) transforms; the same map as ``calib.se3.exp6``."""
-    return np.array(_exp_jr(np.asarray(xi, dtype=np.float64).reshape(-1, 6), False)[0])
-
-
-def right_jacobian_batch(xi: ArrayLike) -> F64:
-    """SE(3) right Jacobians (M, 6, 6) of twists (M, 6) = (v, w):
-    ``exp6(xi + d) = exp6(xi) @ exp6(Jr(xi) @ d) + O(|d|^2)``.
-
-    Closed form Jr(xi) = Jl(-xi), Jl = [[Jl3(w), Q(v, w)], [0, Jl3(w)]] (Q the usual sum of nested
-    skew products). Needed because the error parameters enter through exp6 and are not zero at the
-    current estimate.
-    """
-    return np.array(_exp_jr(np.asarray(xi, dtype=np.float64).reshape(-1, 6), True)[1])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -277,7 +174,7 @@ class KinematicModel:
         fb, ff = _find_frame(red, base_frame), _find_frame(red, flange_frame)
         if red.frames[fb].parentJoint != 0 or red.frames[ff].parentJoint != n:
             raise ModelError(f"unexpected frame parents after reducing the chain {base_frame!r} -> {flange_frame!r}")
-        self._T_base_world = _inv(data.oMf[fb].homogeneous)  # world: the reduced model's root
+        self._T_base_world = inv(data.oMf[fb].homogeneous)  # world: the reduced model's root
         self._T_last_flange = np.array(red.frames[ff].placement.homogeneous)
         self._A = np.stack([red.jointPlacements[j].homogeneous for j in ids])  # (n, 4, 4)
         axes, types = [], []
@@ -304,7 +201,7 @@ class KinematicModel:
         self._revolute = np.array([t == "revolute" for t in types])
         self.lower = lower
         self.upper = upper
-        self._K = _skew_batch(self.axes)  # (n, 3, 3)
+        self._K = skew(self.axes)  # (n, 3, 3)
         self._K2 = self._K @ self._K
         # 4x4 motion generators: revolute I + s K + (1-c) K^2, prismatic I + t K (translation).
         # joint screws in their own frames (twist (v, w)); candidate -> column of the 7-wide blocks
@@ -401,7 +298,7 @@ class KinematicModel:
         (n, 4, 4), the stacked coefficient matrices C (n, 3, 16) and, with_jr, the right
         Jacobians (n + 2, 6, 6) of the same twists."""
         n = self.n
-        E, Jr = _exp_jr(x[self._twist_idx], with_jr)
+        E, Jr = exp6_and_right_jacobian(x[self._twist_idx], with_jr)
         B = self._A @ E[1:n + 1]
         C = np.concatenate([B, B @ self._G1, B @ self._G2], axis=1).reshape(n, 3, 16)
         return (E, B, C, Jr) if with_jr else (E, B, C)
@@ -513,7 +410,7 @@ class KinematicModel:
         Bk = np.zeros((n + 2, N, 6, 6))
         Bk[:, :, :3, :3] = RG
         Bk[:, :, 3:, 3:] = RG
-        Bk[:, :, :3, 3:] = -((d @ _SKEW_GEN).reshape(n + 2, N, 3, 3) @ RG)
+        Bk[:, :, :3, 3:] = -(skew(d) @ RG)
         # One product for every column: each frame's 6 twist columns go through its right Jacobian,
         # a joint's 7th (offset) column is its screw S = (0, axis) or (axis, 0) at that frame.
         Jr7 = np.zeros((n + 2, 6, 7))
@@ -607,12 +504,3 @@ class PoseEvaluator:
         camera twists applied."""
         E = exp6_batch(self._check_x(x)[self.model._twist_idx[[0, -1]]])
         return self.T0_board_base @ E[0], self.T0_flange_camera @ E[1]
-
-
-def _inv(T: F64) -> F64:
-    T = np.asarray(T, dtype=np.float64)
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
-

@@ -509,11 +509,7 @@ def pose_jacobian(obj: F64, T_board_camera: F64, dpx_dXc: F64) -> F64:
     M = len(obj)
     Jc = dpx_dXc.reshape(M, 2, 3)
     d = obj - P  # (M, 3)
-    # [X - P]x w  ==  skew(d) @ w
-    S = np.zeros((M, 3, 3))
-    S[:, 0, 1], S[:, 0, 2] = -d[:, 2], d[:, 1]
-    S[:, 1, 0], S[:, 1, 2] = d[:, 2], -d[:, 0]
-    S[:, 2, 0], S[:, 2, 1] = -d[:, 1], d[:, 0]
+    S = se3.skew(d)  # [X - P]x w == S @ w
     JP = -Jc @ R.T  # (M, 2, 3)
     Jw = Jc @ R.T @ S  # (M, 2, 3)
     return np.concatenate([JP, Jw], axis=2).reshape(2 * M, 6)

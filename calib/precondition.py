@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from calib.camera import CameraModel
 from calib.errors import CalibrationError
-from calib.se3 import R_to_mrp
+from calib.se3 import R_to_mrp, rigidity_defect, skew
 
 F64 = NDArray[np.float64]
 
@@ -63,9 +63,7 @@ class Measurements:
         bad = np.nonzero(~np.all(np.isfinite(T), axis=(1, 2)))[0]
         if bad.size:
             raise CalibrationError(f"Measurements.T_board_camera has non-finite values at shot(s) {bad.tolist()}")
-        R = T[:, :3, :3]
-        orth = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
-        bad = np.nonzero((orth > 1e-6) | (np.linalg.det(R) < 0))[0]
+        bad = np.nonzero(rigidity_defect(T) > 1e-6)[0]
         if bad.size:
             raise CalibrationError(f"Measurements.T_board_camera is not a rigid transform at shot(s) {bad.tolist()}")
         object.__setattr__(self, "T_board_camera", T)
@@ -127,16 +125,12 @@ class Preconditioner(Protocol):
     def residual(self, T_pred: F64, meas: Measurements) -> tuple[F64, F64]: ...
 
 
-# row i of the flattened generator: the 3x3 matrix of rotations about axis i ([e_i]x)
-_SKEW_GEN = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0], [0, 0, 1, 0, 0, 0, -1, 0, 0], [0, -1, 0, 1, 0, 0, 0, 0, 0]], dtype=np.float64)
-
-
 def mrp_rate_matrix(sigma: F64, scale: float = 1.0) -> F64:
     """B(sigma) (..., 3, 3) with d(sigma) = B(sigma) @ eta for a right (body-frame) rotation
     increment eta: B = ((1 - |s|^2) I + 2 [s]x + 2 s s^T) / 4. With scale L, pass L sigma and get
     L B(sigma) (the Jacobian of L x MRP) in the same few operations."""
     sig = sigma / scale if scale != 1.0 else sigma  # sigma of the rotation itself
-    B = ((0.5 * sigma) @ _SKEW_GEN).reshape(sigma.shape[:-1] + (3, 3))
+    B = skew(0.5 * sigma)
     B += (0.5 * sigma)[..., :, None] * sig[..., None, :]
     B.reshape(B.shape[:-2] + (9,))[..., ::4] += 0.25 * scale * (1.0 - (sig * sig).sum(axis=-1))[..., None]
     return B
@@ -312,11 +306,6 @@ def _rotvec(R: F64) -> F64:
     return v * f[:, None]
 
 
-def _skew_batch(e: F64) -> F64:
-    """(N, 3) -> (N, 3, 3) cross-product matrices."""
-    return (e @ _SKEW_GEN).reshape(e.shape[0], 3, 3)
-
-
 def so3_left_jacobian_inv(e: F64) -> F64:
     """J_l^-1(e) (N, 3, 3) for rotation vectors e (N, 3) in rad: log(exp([w]x) exp([e]x)) =
     e + J_l^-1(e) w + O(w^2). J_l^-1 = I - [e]x / 2 + c(theta) [e]x^2 with
@@ -325,7 +314,7 @@ def so3_left_jacobian_inv(e: F64) -> F64:
     small = th < 1e-3
     ts = np.where(small, 1.0, th)
     c = np.where(small, 1.0 / 12.0 + th * th / 720.0, 1.0 / (ts * ts) - (1.0 + np.cos(ts)) / (2.0 * ts * np.sin(ts)))
-    K = _skew_batch(e)
+    K = skew(e)
     return _I3 - 0.5 * K + c[:, None, None] * (K @ K)
 
 

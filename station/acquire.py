@@ -51,6 +51,7 @@ from drivers.errors import DriverError, DriverTimeoutError, MoveRefusedError
 from drivers.protocols import Camera, Instrument, Robot, Still
 from station.config import StationConfig, parse_config
 from station.errors import ConfigError, DatasetError
+from station.fileio import to_jsonable
 from station.safety import SafetyError, SafetyGuard, confirm_motion
 
 F64 = NDArray[np.float64]
@@ -450,22 +451,6 @@ def _read_temperature(instrument: Instrument, query: str) -> float:
     return float(m.group(0))
 
 
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, (str, bool, int)) or v is None:
-        return v
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
-    if isinstance(v, (np.integer, np.floating, np.bool_)):
-        return _jsonable(v.item())
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, Mapping):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    return str(v)
-
-
 def _now_iso() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
 
@@ -735,7 +720,7 @@ def saved_config(folder: str | Path) -> StationConfig:
     d = ds.extra.get("station_config")
     if not isinstance(d, Mapping):
         raise DatasetError(f"{folder / 'dataset.json'}: no saved station_config (was it made by `station acquire`?)")
-    d = _plain(d)
+    d = to_jsonable(d)  # plain dicts and lists (the loaded extra is read-only)
     d["robot"]["urdf"] = str(ds.urdf_path.resolve())
     return parse_config(d, source=f"{folder / 'dataset.json'} [station_config]", base_dir=folder)
 
@@ -748,14 +733,6 @@ def _check_start(guard: SafetyGuard, q: F64, robot: Robot) -> None:
         guard.check_pose(q, what)
     except SafetyError as e:
         raise SafetyError(f"{e}; jog the arm inside first (station robot move); nothing moved") from e
-
-
-def _plain(v: Any) -> Any:
-    if isinstance(v, Mapping):
-        return {k: _plain(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_plain(x) for x in v]
-    return v
 
 
 def _open_writer(folder: Path) -> Any:
@@ -846,7 +823,7 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
     acq = dict(run.writer.extra.get("acquisition", {}))
     acq["runs"] = list(acq.get("runs", [])) + [run_record]
     with contextlib.suppress(StationError, OSError):
-        run.writer.update_extra("acquisition", _jsonable(acq))
+        run.writer.update_extra("acquisition", to_jsonable(acq))
     where = f"{result.folder}: {len(shot_views)} of {planned} views recorded"
     if interrupted:
         raise AcquisitionInterrupted(
@@ -981,7 +958,7 @@ def _do_view(run: _Run, view: int) -> dict[str, Any]:
         extras["camera_settings"] = cam_settings
     for k, val in dict(still.meta or {}).items():
         if k not in extras and k not in ("id", "q", "image", "T_board_camera"):
-            extras[str(k)] = _jsonable(val)
+            extras[str(k)] = to_jsonable(val)
     from station.dataset import Shot
 
     run.device = "dataset"

@@ -41,36 +41,13 @@ from numpy.typing import NDArray
 
 from calib.board import BoardSpec
 from calib.camera import CameraModel
-from calib.se3 import make_T
+from calib.se3 import R_to_rpy, make_T, rpy_to_R  # rpy: one home, re-exported here
 from drivers.protocols import CameraSettings
 from station.errors import ConfigError
 
 F64 = NDArray[np.float64]
 
 DEG = math.pi / 180.0
-
-
-def rpy_to_R(rpy: tuple[float, float, float] | F64) -> F64:
-    """(3,) roll, pitch, yaw in rad -> (3, 3) rotation, URDF convention R = Rz(y) Ry(p) Rx(r)."""
-    r, p, y = (float(v) for v in rpy)
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return Rz @ Ry @ Rx
-
-
-def R_to_rpy(R: F64) -> tuple[float, float, float]:
-    """(3, 3) rotation -> (roll, pitch, yaw) in rad, the inverse of ``rpy_to_R`` (pitch in [-pi/2, pi/2])."""
-    R = np.asarray(R, dtype=np.float64)
-    pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
-    if abs(R[2, 0]) < 1.0 - 1e-12:
-        roll = math.atan2(R[2, 1], R[2, 2])
-        yaw = math.atan2(R[1, 0], R[0, 0])
-    else:  # gimbal lock: put everything in yaw
-        roll = 0.0
-        yaw = math.atan2(-R[0, 1], R[1, 1])
-    return roll, pitch, yaw
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,9 @@ from calib.board import BoardSpec
 from calib.camera import VALID_DIST_LENGTHS, CameraModel
 from calib.se3 import is_rigid
 from station.errors import DatasetError
+from station.fileio import atomic_write_bytes as _atomic_write
+from station.fileio import dumps
+from station.fileio import fsync_dir as _fsync_dir
 
 F64 = NDArray[np.float64]
 
@@ -586,24 +589,9 @@ def load_dataset(folder: Path | str, *, check_images: bool = True) -> Dataset:
 # Writing
 
 
-def _to_json(v: Any) -> Any:
-    """json ``default``: numpy arrays and scalars become lists and numbers; Paths become strings."""
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, np.integer):
-        return int(v)
-    if isinstance(v, np.floating):
-        return float(v)
-    if isinstance(v, np.bool_):
-        return bool(v)
-    if isinstance(v, Path):
-        return PurePosixPath(v).as_posix()
-    raise TypeError(f"{type(v).__name__} is not JSON-serialisable")
-
-
 def _dumps(obj: Any, what: str, **kw: Any) -> str:
     try:
-        return json.dumps(obj, allow_nan=False, default=_to_json, **kw)
+        return dumps(obj, indent=None, strict=True, **kw)  # NaN and unknown objects refused
     except (TypeError, ValueError) as e:
         raise DatasetError(f"{what}: cannot be written as JSON: {e}") from e
 
@@ -633,34 +621,6 @@ def _pretty(v: Any, level: int = 0) -> str:
 def _dumps_pretty(obj: Any, what: str) -> str:
     plain = json.loads(_dumps(obj, what))  # numpy -> plain types, NaN refused
     return _pretty(plain) + "\n"
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return  # platforms without directory fds
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write to a temp file in the same folder, fsync, rename over path, fsync the folder."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
 
 
 def _camera_block(c: CameraModel) -> dict:

@@ -5,9 +5,7 @@ Works on a ``station.results.CalibrationRun``; never imports the pipeline (``sta
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
+import io
 import threading
 from pathlib import Path
 from typing import Any
@@ -16,6 +14,7 @@ import numpy as np
 
 from calib.export import T_to_urdf_origin, corrected_urdf
 from station.errors import StationError
+from station.fileio import atomic_write_bytes, atomic_write_text, dumps
 from station.results import CalibrationRun, MethodResult, SplitMetrics
 
 ROWS = (
@@ -25,38 +24,6 @@ ROWS = (
     ("z-axis (optical) rotation error (µrad)", "z_rotation_rad", 1e6, ".1f"),
     ("Reprojection error (px)", "reprojection_px", 1.0, ".3f"),
 )
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def to_jsonable(v: Any) -> Any:
-    """numpy -> plain JSON types (NaN -> None)."""
-    if isinstance(v, np.ndarray):
-        return [to_jsonable(x) for x in v.tolist()] if v.ndim else to_jsonable(v.item())
-    if isinstance(v, (np.floating, float)):
-        f = float(v)
-        return f if np.isfinite(f) else None
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    if isinstance(v, (list, tuple)):
-        return [to_jsonable(x) for x in v]
-    if isinstance(v, dict):
-        return {str(k): to_jsonable(x) for k, x in v.items()}
-    return v
-
-
-def dumps(obj: Any) -> str:
-    return json.dumps(to_jsonable(obj), indent=2)
 
 
 def corrected_urdf_text(run: CalibrationRun) -> str:
@@ -299,9 +266,9 @@ def plot_errors(run: CalibrationRun, path: Path) -> None:
     fig.legend(handles, labels, fontsize=7, ncol=4, loc="lower center", frameon=False)
     fig.suptitle("Per-shot error against the measured camera pose")
     fig.tight_layout(rect=(0, 0.05, 1, 1))
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    tmp.replace(path)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def write_outputs(run: CalibrationRun, out_dir: Path) -> dict[str, Path]:
@@ -316,8 +283,8 @@ def write_outputs(run: CalibrationRun, out_dir: Path) -> dict[str, Path]:
         "report": out_dir / "report.md",
         "plot": out_dir / "errors.png",
     }
-    _atomic_write_text(files["urdf"], corrected_urdf_text(run))
-    _atomic_write_text(files["json"], dumps(calibration_json(run)) + "\n")
+    atomic_write_text(files["urdf"], corrected_urdf_text(run))
+    atomic_write_text(files["json"], dumps(calibration_json(run)) + "\n")
     plot_errors(run, files["plot"])
-    _atomic_write_text(files["report"], report_markdown(run))
+    atomic_write_text(files["report"], report_markdown(run))
     return files

@@ -10,7 +10,8 @@ import scipy.linalg
 
 from calib import se3
 from calib.errors import CalibrationError, ModelError
-from calib.model import KinematicModel, Param, exp6_batch, right_jacobian_batch
+from calib.model import KinematicModel, Param
+from calib.se3 import exp6_batch, right_jacobian_batch
 from tests.calib.calib_synth import ROBOTS, load_model, random_q, urdf_text
 
 ROBOT_NAMES = list(ROBOTS)

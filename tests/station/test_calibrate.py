@@ -4,6 +4,8 @@ identification -> corrected URDF, and the `station calibrate` command."""
 from __future__ import annotations
 
 import json
+import os
+import stat
 import subprocess
 import sys
 
@@ -108,6 +110,11 @@ def test_outputs_on_disk(image_run):
     assert "Verification shots" in report and "Average position error" in report
     png = (root / "out" / "errors.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and "errors.png" in report
+    umask = os.umask(0)
+    os.umask(umask)
+    for f in ("calibration.json", "corrected.urdf", "report.md", "errors.png"):  # the user's umask, not 0600
+        assert stat.S_IMODE((root / "out" / f).stat().st_mode) == 0o666 & ~umask, f
+    assert not [p for p in (root / "out").iterdir() if p.name.startswith(".")]
 
 
 def test_frozen_joint_is_reported_unobservable(tmp_path):

@@ -1,0 +1,99 @@
+"""The app's one JSON normaliser and one crash-safe file writer.
+
+``to_jsonable`` turns numpy arrays and scalars, paths, mappings and tuples into plain JSON types;
+``atomic_write_bytes`` / ``atomic_write_text`` write a file so that a crash leaves either the old
+or the new content, never a mix: temp file in the same folder, fsync, rename, fsync the folder.
+Files get the permissions the user's umask gives (as ``open`` would), not mkstemp's 0600.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import math
+import os
+import uuid
+from collections.abc import Mapping
+from pathlib import Path, PurePath, PurePosixPath
+from typing import Any
+
+import numpy as np
+
+
+def to_jsonable(v: Any, *, strict: bool = False) -> Any:
+    """v as plain JSON types: numpy arrays -> (nested) lists, numpy scalars -> bool/int/float,
+    paths -> POSIX strings, mappings -> dicts with string keys, tuples -> lists, enums -> their
+    value. Non-finite floats become None and other objects their str(), unless ``strict``: then
+    both raise (ValueError, TypeError), so that what is written is exactly what was given."""
+    if v is None or isinstance(v, (str, bool)):
+        return v
+    if isinstance(v, enum.Enum):
+        return to_jsonable(v.value, strict=strict)
+    if isinstance(v, (int, np.integer)) and not isinstance(v, np.bool_):
+        return int(v)
+    if isinstance(v, np.bool_):
+        return bool(v)
+    if isinstance(v, (float, np.floating)):
+        f = float(v)
+        if math.isfinite(f):
+            return f
+        if strict:
+            raise ValueError(f"non-finite number {f}")
+        return None
+    if isinstance(v, np.ndarray):
+        return to_jsonable(v.tolist(), strict=strict)
+    if isinstance(v, PurePath):
+        return PurePosixPath(v).as_posix()
+    if isinstance(v, Mapping):
+        if strict and not all(isinstance(k, (str, int)) for k in v):
+            raise TypeError(f"mapping keys must be strings, got {sorted({type(k).__name__ for k in v})}")
+        return {str(k): to_jsonable(x, strict=strict) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [to_jsonable(x, strict=strict) for x in v]
+    if strict:
+        raise TypeError(f"{type(v).__name__} is not JSON-serialisable")
+    return str(v)
+
+
+def dumps(obj: Any, *, indent: int | None = 2, strict: bool = False, **kw: Any) -> str:
+    """``json.dumps(to_jsonable(obj, strict=strict))``, NaN never written (see ``to_jsonable``)."""
+    return json.dumps(to_jsonable(obj, strict=strict), indent=indent, allow_nan=False, **kw)
+
+
+def fsync_dir(path: Path) -> None:
+    """fsync a folder, so a rename or a new file in it survives a crash (no-op where unsupported)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return  # platforms without directory fds
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write data to path atomically: a temp file in the same folder, fsync, rename over path,
+    fsync the folder. The file's mode follows the umask (0666 & ~umask). Raises OSError."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    try:
+        with open(tmp, "xb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """``atomic_write_bytes`` of UTF-8 text."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+__all__ = ["atomic_write_bytes", "atomic_write_text", "dumps", "fsync_dir", "to_jsonable"]
