@@ -259,3 +259,19 @@ def _prolog_comments(text: str) -> list[str]:
             break
         out.append(item.text or "")
     return out
+
+
+def right_multiply_origins(urdf_text: str, corrections: Mapping[str, ArrayLike]) -> str:
+    """The URDF with joint name -> (4, 4) C applied as origin <- origin @ C (every other byte of the
+    elements kept; comments dropped). Raises ModelError for unknown joints or non-rigid C."""
+    try:
+        robot = ET.fromstring(urdf_text)
+    except ET.ParseError as e:
+        raise ModelError(f"URDF is not well-formed XML: {e}") from e
+    joints = {j.get("name"): j for j in robot.findall("joint")}
+    for name, C in corrections.items():
+        if name not in joints:
+            raise ModelError(f"origin correction for unknown joint {name!r}")
+        j = joints[name]
+        _set_origin(j, _origin_T(j, f"joint {name!r}") @ _check_T(C, f"origin correction of joint {name!r}"))
+    return '<?xml version="1.0"?>\n' + ET.tostring(robot, encoding="unicode") + "\n"
