@@ -275,3 +275,100 @@ def right_multiply_origins(urdf_text: str, corrections: Mapping[str, ArrayLike])
         j = joints[name]
         _set_origin(j, _origin_T(j, f"joint {name!r}") @ _check_T(C, f"origin correction of joint {name!r}"))
     return '<?xml version="1.0"?>\n' + ET.tostring(robot, encoding="unicode") + "\n"
+
+
+# --------------------------------------------------------------------------------------------------
+# Exports for the ROS ecosystem (pure text builders)
+
+
+def _yaml_list(values: Sequence[float]) -> str:
+    return "[" + ", ".join(repr(float(v) + 0.0) for v in values) + "]"
+
+
+def _comment_lines(comment: str | None) -> list[str]:
+    return [f"# {c}" if c else "#" for c in comment.splitlines()] if comment else []
+
+
+def joint_origins_yaml(
+    nominal_urdf: str,
+    origin_corrections: Mapping[str, ArrayLike],
+    *,
+    offsets_rad: Mapping[str, float] | None = None,
+    comment: str | None = None,
+) -> str:
+    """YAML of the corrected joint origins, for xacro users (``xacro.load_yaml``).
+
+    Per joint of origin_corrections (name -> (4, 4) C, as ``corrected_urdf`` takes them): parent and
+    child links, ``origin`` (the corrected ``<origin>``: xyz m, rpy rad, URDF convention),
+    ``nominal`` (the URDF's), ``correction`` (C, so origin = nominal @ C) and, when offsets_rad is
+    given, ``offset_rad`` (the joint-zero error, already inside correction and origin: the joint
+    values a controller reports are used unchanged). Format ``station.joint_origins/1``.
+    """
+    try:
+        robot = ET.fromstring(nominal_urdf)
+    except ET.ParseError as e:
+        raise ModelError(f"nominal URDF is not well-formed XML: {e}") from e
+    joints = {j.get("name"): j for j in robot.findall("joint")}
+    lines = _comment_lines(comment) + ["format: station.joint_origins/1", "joints:"]
+    for name, C in origin_corrections.items():
+        if name not in joints:
+            raise ModelError(f"origin correction for unknown joint {name!r}")
+        j = joints[name]
+        O = _origin_T(j, f"joint {name!r}")
+        C = _check_T(C, f"origin correction of joint {name!r}")
+        lines += [f"  {name}:", f"    parent: {j.find('parent').get('link')}", f"    child: {j.find('child').get('link')}"]
+        for key, T in (("origin", O @ C), ("nominal", O), ("correction", C)):
+            xyz, rpy = T_to_urdf_origin(T)
+            lines += [f"    {key}:", f"      xyz: {_yaml_list(xyz)}", f"      rpy: {_yaml_list(rpy)}"]
+        if offsets_rad is not None and name in offsets_rad:
+            lines.append(f"    offset_rad: {float(offsets_rad[name]) + 0.0!r}")
+    return "\n".join(lines) + "\n"
+
+
+def rotation_to_quaternion_xyzw(R: ArrayLike) -> tuple[float, float, float, float]:
+    """(3, 3) rotation -> unit quaternion (x, y, z, w) with w >= 0 (ROS order)."""
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()
+    if q[3] < 0:
+        q = -q
+    return tuple(float(v) + 0.0 for v in q)  # type: ignore[return-value]
+
+
+def static_transform_commands(transforms: Sequence[tuple[str, str, ArrayLike]], *, comment: str | None = None) -> str:
+    """A POSIX shell script publishing each (parent, child, (4, 4) T_parent_child) as a static TF
+    with ROS 2's ``static_transform_publisher`` (named arguments --x .. --qw, --frame-id,
+    --child-frame-id; all in the background, then ``wait``), and the ROS 1 / positional form
+    (x y z qx qy qz qw parent child) in comments. Translation m, rotation quaternion."""
+    lines = ["#!/bin/sh"] + _comment_lines(comment)
+    ros1 = []
+    for parent, child, T in transforms:
+        T = _check_T(T, f"transform {parent} -> {child}")
+        x, y, z = (repr(float(v) + 0.0) for v in T[:3, 3])
+        qx, qy, qz, qw = (repr(v) for v in rotation_to_quaternion_xyzw(T[:3, :3]))
+        lines.append(f"ros2 run tf2_ros static_transform_publisher --x {x} --y {y} --z {z} --qx {qx} --qy {qy} "
+                     f"--qz {qz} --qw {qw} --frame-id {parent} --child-frame-id {child} &")
+        ros1.append(f"# rosrun tf2_ros static_transform_publisher {x} {y} {z} {qx} {qy} {qz} {qw} {parent} {child}")
+    return "\n".join(lines + ["wait", "", "# ROS 1 (positional: x y z qx qy qz qw parent child):"] + ros1) + "\n"
+
+
+def tf_yaml(transforms: Sequence[tuple[str, str, ArrayLike]], *, comment: str | None = None) -> str:
+    """YAML list of transforms shaped like geometry_msgs/TransformStamped (header.frame_id,
+    child_frame_id, transform.translation x y z in m, transform.rotation x y z w), plus the
+    URDF-style xyz / rpy of each, under ``transforms:``. Format ``station.transforms/1``."""
+    lines = _comment_lines(comment) + ["format: station.transforms/1", "transforms:"]
+    for parent, child, T in transforms:
+        T = _check_T(T, f"transform {parent} -> {child}")
+        x, y, z = (repr(float(v) + 0.0) for v in T[:3, 3])
+        qx, qy, qz, qw = (repr(v) for v in rotation_to_quaternion_xyzw(T[:3, :3]))
+        xyz, rpy = T_to_urdf_origin(T)
+        lines += [
+            f"  - header: {{frame_id: {parent}}}",
+            f"    child_frame_id: {child}",
+            "    transform:",
+            f"      translation: {{x: {x}, y: {y}, z: {z}}}",
+            f"      rotation: {{x: {qx}, y: {qy}, z: {qz}, w: {qw}}}",
+            f"    xyz: {_yaml_list(xyz)}",
+            f"    rpy: {_yaml_list(rpy)}",
+        ]
+    return "\n".join(lines) + "\n"

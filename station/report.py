@@ -269,4 +269,6 @@ def write_outputs(run: CalibrationRun, out_dir: Path) -> dict[str, Path]:
     _atomic_write_text(files["json"], dumps(calibration_json(run)) + "\n")
     plot_errors(run, files["plot"])
     _atomic_write_text(files["report"], report_markdown(run))
+    from station.exports import write_exports  # ROS exports next to corrected.urdf (issue 11)
+    files.update(write_exports(run, out_dir))
     return files
