@@ -40,6 +40,7 @@ from station.commands import sim as _sim  # noqa: E402
 from station.commands import acquire as _acquire_cmd  # noqa: E402
 from station.commands import camera as _camera_cmd  # noqa: E402
 from station.commands import correct as _correct_cmd  # noqa: E402
+from station.commands import import_ as _import_cmd  # noqa: E402
 from station.commands import robot as _robot_cmd  # noqa: E402
 
 _calibrate.register(app)
@@ -49,6 +50,7 @@ _acquire_cmd.register(app)
 _robot_cmd.register(app)
 _camera_cmd.register(app)
 _correct_cmd.register(app)
+_import_cmd.register(app)
 
 
 def main() -> None:
