@@ -92,6 +92,8 @@ _COMMANDS = (
     "station.commands.robot",
     "station.commands.camera",
     "station.commands.sim",
+    "station.commands.correct",
+    "station.commands.import_",
 )
 for _name in _COMMANDS:
     import_module(_name).register(app)
