@@ -37,7 +37,7 @@ def test_the_rule_is_enough_for_the_identification():
 
     prob = make_problem("ur5e", min_identification_shots(30), seed=4)
     sel = select_identifiable(prob.model, prob.q, prob.T_board_base, prob.T_flange_camera)
-    assert len(sel.kept) == 30 and not [r for _, r in sel.dropped if "unobservable" in r]
+    assert len(sel.kept) == 30 and not sel.unobservable
 
 
 def _flange(prob, q):
