@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -124,14 +125,14 @@ def corrected_urdf(
     if robot.tag != "robot":
         raise ModelError(f"nominal URDF root element is <{robot.tag}>, expected <robot>")
 
-    links = {l.get("name"): l for l in robot.findall("link")}
-    joints = {j.get("name"): j for j in robot.findall("joint")}
+    links = {lk.get("name", ""): lk for lk in robot.findall("link")}
+    joints = {j.get("name", ""): j for j in robot.findall("joint")}
     parent_joint: dict[str, ET.Element] = {}
     for name, j in joints.items():
         c, p = j.find("child"), j.find("parent")
         if c is None or p is None:
             raise ModelError(f"URDF joint {name!r} lacks a <parent> or <child>")
-        parent_joint[c.get("link")] = j
+        parent_joint[c.get("link", "")] = j
 
     for frame, role in ((base_frame, "base_frame"), (flange_frame, "flange_frame")):
         if frame not in links:
@@ -144,11 +145,11 @@ def corrected_urdf(
     chain: list[str] = []
     link = flange_frame
     while link != base_frame:
-        j = parent_joint.get(link)
-        if j is None:
+        pj = parent_joint.get(link)
+        if pj is None:
             raise ModelError(f"flange_frame {flange_frame!r} is not below base_frame {base_frame!r} in the URDF tree")
-        chain.append(j.get("name"))
-        link = j.find("parent").get("link")
+        chain.append(pj.get("name", ""))
+        link = _parent_link(pj)
     chain_set = set(chain)
 
     # root -> base: fixed joints only, so the board pose of the root is a constant.
@@ -162,7 +163,7 @@ def corrected_urdf(
                 "the board can only be attached through fixed joints"
             )
         T_root_base = _origin_T(j, f"joint {j.get('name')!r}") @ T_root_base
-        link = j.find("parent").get("link")
+        link = _parent_link(j)
     root_link = link
 
     for name, C in origin_corrections.items():
@@ -185,12 +186,12 @@ def corrected_urdf(
     ET.SubElement(j_board, "parent", {"link": board_link})
     ET.SubElement(j_board, "child", {"link": root_link})
     _set_origin(j_board, T_bb @ inv(T_root_base))
-    head: list[ET.Element] = []
+    head: list[ET.Element[Any]] = []
     if comment:
         head.append(ET.Comment(f" {comment.replace('--', '- -')} "))
     head += [board, j_board]
-    for i, e in enumerate(head):
-        robot.insert(i, e)
+    for i, el in enumerate(head):
+        robot.insert(i, el)
 
     j_cam = ET.Element("joint", {"name": new_joint_names[1], "type": "fixed"})
     ET.SubElement(j_cam, "parent", {"link": flange_frame})
@@ -199,9 +200,9 @@ def corrected_urdf(
     tail = [j_cam, ET.Element("link", {"name": camera_link})]
 
     # Indent only what we add, so the nominal file's own layout survives byte for byte.
-    for e in head + tail:
-        ET.indent(e, space="  ", level=1)
-        e.tail = "\n  "
+    for el in head + tail:
+        ET.indent(el, space="  ", level=1)
+        el.tail = "\n  "
     if len(robot) > len(head):
         head[-1].tail = "\n\n  "
         last = robot[-1]
@@ -218,11 +219,19 @@ def corrected_urdf(
 
 def _prolog_comments(text: str) -> list[str]:
     """Comments before the root element (ElementTree drops them; they often carry provenance)."""
-    pull = ET.XMLPullParser(events=("comment", "start"))
+    pull: ET.XMLPullParser[Any] = ET.XMLPullParser(events=("comment", "start"))
     pull.feed(text)
     out = []
-    for event, item in pull.read_events():
-        if event == "start":
+    for ev in pull.read_events():  # (event, element)
+        if ev[0] == "start":
             break
-        out.append(item.text or "")
+        item = ev[-1]
+        if isinstance(item, ET.Element):  # a comment event carries the comment element
+            out.append(item.text or "")
     return out
+
+
+def _parent_link(joint: ET.Element) -> str:
+    """The parent link name of a URDF joint element (checked to have a <parent>)."""
+    p = joint.find("parent")
+    return "" if p is None else p.get("link", "")

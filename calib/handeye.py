@@ -13,6 +13,7 @@ Frame mapping onto OpenCV's ``calibrateRobotWorldHandEye`` (world = board, gripp
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import cv2
 import numpy as np
@@ -38,7 +39,7 @@ def orthonormalize(R: ArrayLike) -> F64:
     """Nearest rotation (Frobenius) to a (3, 3) matrix, via SVD with det = +1."""
     U, _, Vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
+    return cast(F64, U @ D @ Vt)
 
 
 def _check_poses(T: ArrayLike, name: str) -> F64:

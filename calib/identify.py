@@ -249,7 +249,7 @@ def _analyse(model: KinematicModel, q: F64, T0bb: F64, T0fc: F64, cols: Sequence
     pos = {c: i for i, c in enumerate(cols)}
     kept_l, dropped_l = _greedy(As, [pos[c] for c in order], tol)
     kept = sorted(cols[i] for i in kept_l)
-    sv = np.linalg.svd(As, compute_uv=False) if As.size else np.zeros(0)
+    sv = np.asarray(np.linalg.svd(As, compute_uv=False) if As.size else np.zeros(0), dtype=np.float64)
     if As.shape[1]:
         Rq = scipy.linalg.qr(As, mode="r", pivoting=True)[0]
         dg = np.abs(np.diag(Rq))

@@ -14,6 +14,7 @@ TRUE robot uses this; the station's nominal model does not.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 import pinocchio as pin
@@ -97,7 +98,7 @@ class Chain:
         urdf_text: str,
         base_frame: str | None = None,
         tip_frame: str | None = None,
-        **kw,
+        **kw: Any,
     ) -> "Chain":
         """Build from URDF text. base_frame / tip_frame default to the root link and the last link."""
         model = model_from_urdf(urdf_text)
@@ -116,7 +117,7 @@ class Chain:
         """(n,) rad -> (4, 4) T_base_tool."""
         qi = np.asarray(q, dtype=np.float64) + self.q_offset
         pin.framesForwardKinematics(self.model, self.data, qi)
-        return (self.baseMo * self.data.oMf[self.tool_id]).homogeneous
+        return cast(F64, (self.baseMo * self.data.oMf[self.tool_id]).homogeneous)
 
     def fk_frames(self, q: ArrayLike) -> None:
         """Update self.data (joint and frame placements, universe frame) at q; for callers that
@@ -125,7 +126,7 @@ class Chain:
 
     def frame_pose(self, name: str) -> F64:
         """(4, 4) T_base_<name> from the last ``fk``/``fk_frames`` call."""
-        return (self.baseMo * self.data.oMf[self.model.getFrameId(name)]).homogeneous
+        return cast(F64, (self.baseMo * self.data.oMf[self.model.getFrameId(name)]).homogeneous)
 
     def clamp(self, q: ArrayLike) -> F64:
         return np.clip(np.asarray(q, dtype=np.float64), self.lower, self.upper)
@@ -134,7 +135,8 @@ class Chain:
         q = np.asarray(q, dtype=np.float64)
         return bool(np.all(q >= self.lower - tol) and np.all(q <= self.upper + tol))
 
-    def nearest_equivalent(self, q: ArrayLike, q_ref: ArrayLike, lower=None, upper=None) -> F64:
+    def nearest_equivalent(self, q: ArrayLike, q_ref: ArrayLike, lower: ArrayLike | None = None,
+                           upper: ArrayLike | None = None) -> F64:
         """Shift revolute joints by multiples of 2*pi towards q_ref while staying within limits."""
         lo = self.lower if lower is None else np.asarray(lower, float)
         hi = self.upper if upper is None else np.asarray(upper, float)

@@ -83,7 +83,8 @@ def _poses(T: ArrayLike, name: str) -> F64:
     return T
 
 
-def _pose_errors(T_pred: F64, T_ref: F64, L: float):
+def _pose_errors(T_pred: F64, T_ref: F64, L: float) -> tuple[float, F64, F64, F64]:
+    """(fitness, position errors (N,) m, rotation errors (N,) rad, optical-axis rotation errors (N,) rad)."""
     if T_pred.shape != T_ref.shape:
         raise CalibrationError(f"metrics: predicted {T_pred.shape} and reference {T_ref.shape} poses differ in shape")
     E = np.swapaxes(T_ref[:, :3, :3], 1, 2) @ T_pred[:, :3, :3]
@@ -104,7 +105,7 @@ def project(camera: CameraModel, T_board_camera: ArrayLike, points_board: ArrayL
     if pts.shape[0] == 0:
         return np.zeros((0, 2))
     uv, _ = cv2.projectPoints(pts, rvec, np.ascontiguousarray(T_cb[:3, 3]), camera.K, camera.dist)
-    return uv.reshape(-1, 2)
+    return np.asarray(uv, dtype=np.float64).reshape(-1, 2)
 
 
 def reprojection_rms_px(
@@ -120,16 +121,18 @@ def reprojection_rms_px(
     return float(np.sqrt(sq / cnt)) if cnt else float("nan")
 
 
-def _reprojection(T_pred: F64, corners, camera: CameraModel, board_points: ArrayLike):
+def _reprojection(T_pred: F64, corners: Sequence[tuple[ArrayLike, ArrayLike]], camera: CameraModel,
+                  board_points: ArrayLike) -> tuple[float, int, F64]:
+    """(sum of squared px errors, corner count, per-shot RMS (N,) px, NaN without corners)."""
     N = T_pred.shape[0]
     if len(corners) != N:
         raise CalibrationError(f"metrics: corners has {len(corners)} entries for {N} shots")
     P = np.asarray(board_points, dtype=np.float64).reshape(-1, 3)
     per = np.full(N, np.nan)
     sq, cnt = 0.0, 0
-    for i, (ids, px) in enumerate(corners):
-        ids = np.asarray(ids, dtype=int).reshape(-1)
-        px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
+    for i, (ids_in, px_in) in enumerate(corners):
+        ids = np.asarray(ids_in, dtype=int).reshape(-1)
+        px = np.asarray(px_in, dtype=np.float64).reshape(-1, 2)
         if ids.size == 0:
             continue
         if ids.min() < 0 or ids.max() >= P.shape[0] or px.shape[0] != ids.size:
@@ -142,7 +145,8 @@ def _reprojection(T_pred: F64, corners, camera: CameraModel, board_points: Array
     return sq, cnt, per
 
 
-def _make(fitness, pos, rot, rz, reproj_shot, sq_sum, count, L) -> PoseMetrics:
+def _make(fitness: float, pos: F64, rot: F64, rz: F64, reproj_shot: F64, sq_sum: float, count: int,
+          L: float) -> PoseMetrics:
     rms = float(np.sqrt(sq_sum / count)) if count > 0 else float("nan")
     return PoseMetrics(
         fitness=fitness,

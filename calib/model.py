@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -58,7 +59,7 @@ class Param:
 # ---------------------------------------------------------------------------------------------
 
 
-def _find_frame(model, name: str) -> int:
+def _find_frame(model: Any, name: str) -> int:  # model: pinocchio.Model (pinocchio ships no types)
     """Frame id for a link (preferred) or joint/frame name, or -1."""
     import pinocchio as pin
 
@@ -153,7 +154,8 @@ class KinematicModel:
         self._init_from_reduced(full, red, base_frame, flange_frame, chain_names)
         return self
 
-    def _init_from_reduced(self, full, red, base_frame: str, flange_frame: str, names: list[str]) -> None:
+    def _init_from_reduced(self, full: Any, red: Any, base_frame: str, flange_frame: str, names: list[str]) -> None:
+        # full, red: the full and the reduced pinocchio.Model
         import pinocchio as pin
 
         ids = [red.getJointId(nm) for nm in names]
@@ -234,7 +236,8 @@ class KinematicModel:
         self.n_candidates = len(cands)
         # True where the candidate is an angle (rad): rotations and revolute-joint offsets
         self.angular = np.array([
-            p.kind.startswith("r") or (p.kind == "offset" and types[names.index(p.joint)] == "revolute")
+            p.kind.startswith("r")
+            or (p.kind == "offset" and p.joint is not None and types[names.index(p.joint)] == "revolute")
             for p in cands
         ])
         self._index = {p.name: i for i, p in enumerate(cands)}
@@ -293,15 +296,15 @@ class KinematicModel:
     # with constant C's: all joints of all shots come out of one small matrix product, and the
     # chain is then n batched 4x4 products. Constant end factors are folded into the first/last.
 
-    def _consts(self, x: F64, with_jr: bool = False):
+    def _consts(self, x: F64, with_jr: bool = False) -> tuple[F64, F64, F64, F64 | None]:
         """exp6 of every twist block (n + 2, 4, 4) (base, joints, camera), corrected origins B
         (n, 4, 4), the stacked coefficient matrices C (n, 3, 16) and, with_jr, the right
-        Jacobians (n + 2, 6, 6) of the same twists."""
+        Jacobians (n + 2, 6, 6) of the same twists (else None)."""
         n = self.n
         E, Jr = exp6_and_right_jacobian(x[self._twist_idx], with_jr)
         B = self._A @ E[1:n + 1]
         C = np.concatenate([B, B @ self._G1, B @ self._G2], axis=1).reshape(n, 3, 16)
-        return (E, B, C, Jr) if with_jr else (E, B, C)
+        return E, B, C, Jr
 
     def _motions(self, q: F64, x: F64, C: F64) -> F64:
         """(n, N, 4, 4) joint transforms M_i(q_i + offset_i) for every shot."""
@@ -317,7 +320,7 @@ class KinematicModel:
             coef[:, :, 2] = np.where(rev, 1.0 - np.cos(thT), 0.0)
         return (coef @ C).reshape(self.n, q.shape[0], 4, 4)
 
-    def _chain(self, q: F64, x: F64, C: F64, left: F64, right: F64, keep: bool):
+    def _chain(self, q: F64, x: F64, C: F64, left: F64, right: F64, keep: bool) -> tuple[F64, F64 | None]:
         """left @ prod_i M_i @ right for every shot (N, 4, 4); with keep, also the stacked frames
         in front of each joint's *corrected origin* ("prefixes", (n, N, 4, 4)), else None."""
         M = self._motions(q, x, C)
@@ -338,19 +341,22 @@ class KinematicModel:
         (only the joint entries matter here; None = nominal)."""
         q2, single = self._q(q)
         x = self._x(x)
-        _, _, C = self._consts(x)
+        _, _, C, _ = self._consts(x)
         T, _ = self._chain(q2, x, C, self._T_base_world, self._T_last_flange, keep=False)
-        return T[0] if single else T
+        out: F64 = T[0] if single else T
+        return out
 
     def T_board_base(self, x: ArrayLike | None, T0_board_base: ArrayLike) -> F64:
         """T0_board_base @ exp6(x_base), (4, 4)."""
         x = self._x(x)
-        return np.asarray(T0_board_base, dtype=np.float64) @ exp6_batch(x[:6])[0]
+        E: F64 = exp6_batch(x[:6])[0]
+        return np.asarray(T0_board_base, dtype=np.float64) @ E
 
     def T_flange_camera(self, x: ArrayLike | None, T0_flange_camera: ArrayLike) -> F64:
         """T0_flange_camera @ exp6(x_cam), (4, 4)."""
         x = self._x(x)
-        return np.asarray(T0_flange_camera, dtype=np.float64) @ exp6_batch(x[-6:])[0]
+        E: F64 = exp6_batch(x[-6:])[0]
+        return np.asarray(T0_flange_camera, dtype=np.float64) @ E
 
     def predict(
         self, q: ArrayLike, x: ArrayLike | None, T0_board_base: ArrayLike, T0_flange_camera: ArrayLike
@@ -359,11 +365,12 @@ class KinematicModel:
         q2, single = self._q(q)
         T = self._predict(q2, self._x(x), np.asarray(T0_board_base, dtype=np.float64),
                           np.asarray(T0_flange_camera, dtype=np.float64))
-        return T[0] if single else T
+        out: F64 = T[0] if single else T
+        return out
 
     def _predict(self, q: F64, x: F64, T0bb: F64, T0fc: F64) -> F64:
         """predict without input checks (q (N, n), x (n_candidates,), T0s (4, 4) float arrays)."""
-        E, _, C = self._consts(x)
+        E, _, C, _ = self._consts(x)
         return self._chain(q, x, C, T0bb @ E[0] @ self._T_base_world, self._T_last_flange @ T0fc @ E[-1],
                            keep=False)[0]
 
@@ -396,8 +403,10 @@ class KinematicModel:
         n = self.n
         N = q2.shape[0]
         E, B, C, Jr = self._consts(x, with_jr=True)  # Jr: (n+2, 6, 6), blocks [[J3, Q], [0, J3]]
+        assert Jr is not None  # asked for
         Tbb = T0bb @ E[0]
         T, pre = self._chain(q2, x, C, Tbb @ self._T_base_world, self._T_last_flange @ T0fc @ E[-1], keep=True)
+        assert pre is not None  # kept
         Pc = T[:, :3, 3]
         # Frames G: base (constant), each joint right after its corrected origin, camera.
         G = np.empty((n + 2, N, 4, 4))

@@ -12,12 +12,15 @@ in rad, both expressed in the board frame (R, P the estimate's rotation and posi
 from __future__ import annotations
 
 import threading
+from collections.abc import Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any
 
 import cv2
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
+from threadpoolctl import ThreadpoolController
 
 from calib import se3
 from calib.board import BoardSpec
@@ -102,9 +105,12 @@ _HALF_RES_MIN_WIDTH = 1280
 _FALLBACK_BELOW = 12
 
 
+_BoardKey = tuple[tuple[int, ...], float, float, str, bool]
+
+
 @dataclass
 class _Detectors:
-    key: tuple
+    key: _BoardKey
     fast_markers: "cv2.aruco.ArucoDetector"
     charuco: "cv2.aruco.CharucoDetector"  # interpolation from given markers / thorough search
 
@@ -113,7 +119,7 @@ class _Detectors:
 _cache = threading.local()
 
 
-def _board_key(board: BoardSpec) -> tuple:
+def _board_key(board: BoardSpec) -> _BoardKey:
     return (tuple(board.squares), board.square_m, board.marker_m, board.dictionary, board.legacy)
 
 
@@ -139,7 +145,7 @@ def _detectors(board: BoardSpec) -> _Detectors:
     return d
 
 
-def _to_gray(image: NDArray) -> NDArray[np.uint8]:
+def _to_gray(image: NDArray[Any]) -> NDArray[np.uint8]:
     img = np.asarray(image)
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
@@ -148,13 +154,16 @@ def _to_gray(image: NDArray) -> NDArray[np.uint8]:
     return np.ascontiguousarray(img)
 
 
-def _charuco(gray: NDArray[np.uint8], board: BoardSpec, detector) -> tuple:
+def _charuco(
+    gray: NDArray[np.uint8], board: BoardSpec, detector: cv2.aruco.CharucoDetector | None
+) -> tuple[NDArray[Any] | None, NDArray[Any] | None, int]:
     """(corners (M, 1, 2) | None, ids (M, 1) | None, n_markers) from OpenCV."""
     if detector is not None:
-        cc, ci, _, mi = detector.detectBoard(gray)
-        return cc, ci, 0 if mi is None else len(mi)
+        corners, cids, _, mids = detector.detectBoard(gray)
+        return corners, cids, 0 if mids is None else len(mids)
     d = _detectors(board)
-    cc = ci = None
+    cc: NDArray[Any] | None = None
+    ci: NDArray[Any] | None = None
     n_markers = 0
     if gray.shape[1] >= _HALF_RES_MIN_WIDTH:
         small = cv2.resize(gray, (gray.shape[1] // 2, gray.shape[0] // 2), interpolation=cv2.INTER_AREA)
@@ -174,7 +183,7 @@ def _charuco(gray: NDArray[np.uint8], board: BoardSpec, detector) -> tuple:
 
 
 def detect(
-    image: NDArray,
+    image: NDArray[Any],
     board: BoardSpec,
     *,
     camera: CameraModel | None = None,
@@ -194,12 +203,13 @@ def detect(
     cc, ci, n_markers = _charuco(gray, board, detector)
     if ci is None or len(ci) == 0:
         return Detection(np.zeros(0, np.int32), np.zeros((0, 2)), n_markers)
+    assert cc is not None  # OpenCV returns corners with their ids
     ids = ci.reshape(-1).astype(np.int32)
     pts = cc.reshape(-1, 2).astype(np.float64)
     order = np.argsort(ids)
     ids, pts = ids[order], pts[order]
     if refine and len(ids) >= 4:
-        with _SingleThreadBLAS():
+        with _single_thread_blas():
             pts = refine_corners(gray, board, ids, pts, camera)
     return Detection(ids, pts, n_markers)
 
@@ -214,7 +224,7 @@ def _from_ideal_px(q: F64, camera: CameraModel) -> F64:
     n = (q - camera.K[:2, 2]) @ np.linalg.inv(camera.K[:2, :2]).T
     X = np.column_stack([n, np.ones(len(n))])
     p, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), camera.K, camera.dist)
-    return p.reshape(-1, 2)
+    return np.asarray(p, dtype=np.float64).reshape(-1, 2)
 
 
 # --------------------------------------------------------------------------------------------
@@ -231,48 +241,21 @@ _MAX_HALF_PX = 40
 _MAX_SHIFT_PX = 1.5
 
 
-class _SingleThreadBLAS:
-    """Context: OpenBLAS limited to one thread (restored on exit), if numpy's OpenBLAS is found.
+_blas: ThreadpoolController | None = None
+
+
+def _single_thread_blas() -> AbstractContextManager[object]:
+    """A context in which numpy's BLAS runs on one thread (threadpoolctl; restored on exit).
 
     The refinement's matrix products are small (60 x 5000 x 55): OpenBLAS would split them over
     threads whose wake-up and spinning cost 5-40x the work on two shared cores (measured:
-    0.2 ms single-threaded vs 7 ms CPU threaded for a 60 x 5000 x 6 product)."""
-
-    _get = _set = None
-    _looked = False
-
-    @classmethod
-    def _lookup(cls) -> None:
-        cls._looked = True
-        try:
-            import ctypes
-            import glob
-            import os
-
-            libdir = os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs")
-            for path in glob.glob(os.path.join(libdir, "*openblas*")):
-                lib = ctypes.CDLL(path)
-                for prefix in ("scipy_openblas", "openblas"):
-                    for suffix in ("64_", ""):
-                        get = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
-                        set_ = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
-                        if get is not None and set_ is not None:
-                            cls._get, cls._set = get, set_
-                            return
-        except OSError:
-            pass
-
-    def __enter__(self) -> "_SingleThreadBLAS":
-        if not self._looked:
-            self._lookup()
-        self._n = self._get() if self._get is not None else 1
-        if self._n > 1:
-            self._set(1)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._n > 1:
-            self._set(self._n)
+    0.2 ms single-threaded vs 7 ms CPU threaded for a 60 x 5000 x 6 product). The controller
+    (which lists the loaded BLAS libraries, ~3 ms) is made once; each use then costs ~30 us."""
+    global _blas
+    if _blas is None:
+        _blas = ThreadpoolController()
+    cm: AbstractContextManager[object] = _blas.limit(limits=1, user_api="blas")
+    return cm
 
 
 def refine_corners(
@@ -310,15 +293,17 @@ def refine_corners(
     M = len(ids)
     if M < 4:
         return pts
-    distorted = camera is not None and bool(np.any(camera.dist != 0))
+    # the camera when it has lens distortion (then the fit runs in ideal coordinates), else None
+    dcam = camera if camera is not None and bool(np.any(camera.dist != 0)) else None
     cols = board.squares[0] - 1
     gi = (ids % cols + 1).astype(np.float64)
     gj = (ids // cols + 1).astype(np.float64)
-    grid = np.column_stack([gi, gj])  # board coordinates in squares
-    ideal_pts = _to_ideal_px(pts, camera) if distorted else pts
-    Hm, _ = cv2.findHomography(grid, ideal_pts, cv2.RANSAC, 2.0)
-    if Hm is None:
+    grid: F64 = np.column_stack([gi, gj])  # board coordinates in squares
+    ideal_pts = _to_ideal_px(pts, dcam) if dcam is not None else pts
+    H_found, _ = cv2.findHomography(grid, ideal_pts, cv2.RANSAC, 2.0)
+    if H_found is None:
         return pts
+    Hm = np.asarray(H_found, dtype=np.float64)
     Hinv = np.linalg.inv(Hm)
     # Image vectors of one square along the board's x and y at each corner.
     ex = _apply_h(Hm, grid + [0.5, 0]) - _apply_h(Hm, grid - [0.5, 0])
@@ -340,11 +325,11 @@ def refine_corners(
     flat = np.clip(py, 0, Himg - 1) * Wimg + np.clip(px, 0, Wimg - 1)
     Gx = gx_img.reshape(-1)[flat].astype(np.float32)
     Gy = gy_img.reshape(-1)[flat].astype(np.float32)
-    if distorted:
+    if dcam is not None:
         # Ideal coordinates relative to the ideal image of the window centre: a cubic model per
         # corner, rel = basis(o) @ coef. The masks only need ~1 px, so they use its affine part;
         # the fit's moments use the full model through the basis moments (no per-pixel map).
-        centre, coef = _undistortion_model(camera, c.astype(np.float64), half)
+        centre, coef = _undistortion_model(dcam, c.astype(np.float64), half)
         J = np.stack([coef[:, 1, :], coef[:, 2, :]], axis=2) / half  # J[m, i, j] = d ideal_i/d raw_j
         J32 = J.astype(np.float32)
         rx = J32[:, 0, 0:1] * ox + J32[:, 0, 1:2] * oy + coef[:, 0, 0:1].astype(np.float32)
@@ -378,7 +363,7 @@ def refine_corners(
         w = gn * gn * band
         # Weighted moments 1, x, y, xx, xy, yy of the line's pixels (ideal coordinates).
         mom = np.matmul(w, basis2).astype(np.float64)  # (M, K)
-        if distorted:
+        if dcam is not None:
             m = _moments_from_basis(mom, coef)
         else:
             m = mom
@@ -399,8 +384,8 @@ def refine_corners(
     safe = np.where(ok, det, 1.0)
     q = centre + np.column_stack([(c1 * b2 - c2 * b1) / safe, (a1 * c2 - a2 * c1) / safe])
     ok &= np.hypot(q[:, 0] - ideal_pts[:, 0], q[:, 1] - ideal_pts[:, 1]) < _MAX_SHIFT_PX
-    if distorted and ok.any():
-        q[ok] = _from_ideal_px(q[ok], camera)
+    if dcam is not None and ok.any():
+        q[ok] = _from_ideal_px(q[ok], dcam)
     out = pts.copy()
     out[ok] = q[ok]
     return out
@@ -468,8 +453,8 @@ def _undistortion_model(camera: CameraModel, centres: F64, half: int) -> tuple[F
     Returns the ideal image of each centre (M, 2) and coefficients (M, 10, 2) such that
     ideal(centre + o) - ideal(centre) ~= basis(o / half) @ coef (error ~1e-3 px at 40 px)."""
     t = np.linspace(-1.0, 1.0, _FIT_N)
-    fx, fy = np.meshgrid(t, t)
-    fx, fy = fx.ravel(), fy.ravel()
+    gx, gy = np.meshgrid(t, t)
+    fx, fy = gx.ravel(), gy.ravel()
     pinv = np.linalg.pinv(_cubic_basis(fx, fy))  # (10, F)
     M = len(centres)
     sample = centres[:, None, :] + half * np.stack([fx, fy], axis=-1)[None]  # (M, F, 2)
@@ -480,7 +465,9 @@ def _undistortion_model(camera: CameraModel, centres: F64, half: int) -> tuple[F
     return cc, coef
 
 
-def _apply_h(H: F64, p: F64) -> F64:
+def _apply_h(H: F64, p: ArrayLike) -> F64:
+    """Points p (M, 2) through the homography H (3, 3)."""
+    p = np.asarray(p, dtype=np.float64)
     h = np.column_stack([p, np.ones(len(p))]) @ H.T
     return h[:, :2] / h[:, 2:3]
 
@@ -491,11 +478,11 @@ def _apply_h(H: F64, p: F64) -> F64:
 _LM_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
 
 
-def _residuals(obj: F64, img: F64, rvec: F64, tvec: F64, camera: CameraModel) -> tuple[F64, F64]:
+def _residuals(obj: F64, img: F64, rvec: NDArray[Any], tvec: NDArray[Any], camera: CameraModel) -> tuple[F64, F64]:
     """Residuals (M, 2) px = observed - projected, and the projection's (2M, 3) d(px)/d(X_camera)."""
     proj, jac = cv2.projectPoints(obj, rvec, tvec, camera.K, camera.dist)
     # d(px)/d(tvec) is d(px)/d(X_camera) for each point (X_camera = R X + t).
-    return img - proj.reshape(-1, 2), jac[:, 3:6]
+    return img - np.asarray(proj, dtype=np.float64).reshape(-1, 2), np.asarray(jac[:, 3:6], dtype=np.float64)
 
 
 def pose_jacobian(obj: F64, T_board_camera: F64, dpx_dXc: F64) -> F64:
@@ -588,7 +575,7 @@ def estimate_pose(det: Detection, camera: CameraModel, board: BoardSpec) -> Pose
 
 
 def observe(
-    image: NDArray,
+    image: NDArray[Any],
     camera: CameraModel,
     board: BoardSpec,
     shot_id: int | str,

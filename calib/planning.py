@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -464,7 +464,7 @@ class PlanningScene:
         self.reach_m = float(sum(np.linalg.norm(p) for p in jp[1:]) + np.linalg.norm(tip.placement.translation))
         self.T_camera_flange = se3.inv(self.T_flange_camera)
 
-    def _check_static(self, objs) -> None:
+    def _check_static(self, objs: Any) -> None:  # objs: pinocchio GeometryModel.geometryObjects
         """Fixed robot geometry (on the universe) against the board: a config error, not a view."""
         req, res = coal.CollisionRequest(), coal.CollisionResult()
         b = self.env["board"]
@@ -707,6 +707,7 @@ def _plan(scene: PlanningScene, o: PlanOptions, q_start: F64 | None) -> Plan:
                 q_ok = rb.q
                 break
         if q_ok is None:
+            assert reason is not None  # q_ok is set whenever a branch is valid
             rejected[reason] += 1
             continue
         accepted.append(PlannedView(q_ok, T, target, d, roll, int(vis.sum())))
@@ -772,7 +773,8 @@ def order_tour(cost: F64, start_cost: F64 | None = None) -> list[int]:
     return path
 
 
-def _order_and_reseed(scene: PlanningScene, views: list[PlannedView], q_start: F64 | None, o: PlanOptions, valid) -> list[PlannedView]:
+def _order_and_reseed(scene: PlanningScene, views: list[PlannedView], q_start: F64 | None, o: PlanOptions,
+                      valid: Callable[[F64, F64, NDArray[np.bool_]], str | None]) -> list[PlannedView]:
     """Order for short travel, then re-solve each view's IK from its predecessor when that shortens
     the tour and keeps every check, then order again."""
     chain = scene.chain

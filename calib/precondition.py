@@ -23,7 +23,7 @@ standoff, which makes the position and rotation rows commensurate (both in m).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Protocol, cast, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -120,7 +120,10 @@ class Preconditioner(Protocol):
     Optional: ``n_equations(meas) -> int`` when some rows are padding (r = 0, J = 0), and
     ``delta(T_pred, meas) -> r`` for the rows alone (the built-in modes have it)."""
 
-    name: str
+    # Read-only: the built-in modes are frozen dataclasses (a bare ``name: str`` member would
+    # demand a settable attribute, which they do not have).
+    @property
+    def name(self) -> str: ...
 
     def residual(self, T_pred: F64, meas: Measurements) -> tuple[F64, F64]: ...
 
@@ -151,7 +154,7 @@ def _mrp(R: F64) -> F64:
     if not (qw > 1e-6).all():
         return R_to_mrp(R)
     v = (R - np.swapaxes(R, 1, 2))[:, _AX_I, _AX_J]  # (R21 - R12, R02 - R20, R10 - R01)
-    return v / (4.0 * qw * (1.0 + qw))[:, None]
+    return cast(F64, v / (4.0 * qw * (1.0 + qw))[:, None])
 
 
 _AX_I, _AX_J = np.array([2, 0, 1]), np.array([1, 2, 0])
@@ -303,7 +306,7 @@ def _rotvec(R: F64) -> F64:
     # theta / (2 sin theta), with its series below 1e-4 rad (1/2 + theta^2/12)
     small = th < 1e-4
     f = np.where(small, 0.5 + th * th / 12.0, th / (2.0 * np.where(small, 1.0, s)))
-    return v * f[:, None]
+    return cast(F64, v * f[:, None])
 
 
 def so3_left_jacobian_inv(e: F64) -> F64:
@@ -366,7 +369,7 @@ class Weighted:
         C = ((V * w[:, None, :]) @ np.swapaxes(V, 1, 2)) / np.outer(s, s)
         C[:, [0, 1, 2], [0, 1, 2]] += self.sigma_floor_m ** 2
         C[:, [3, 4, 5], [3, 4, 5]] += self.sigma_floor_rad ** 2
-        return 0.5 * (C + np.swapaxes(C, 1, 2))
+        return cast(F64, 0.5 * (C + np.swapaxes(C, 1, 2)))
 
     def whitening(self, meas: Measurements) -> F64:
         """W (N, 6, 6) with W^T W = C^-1 (C from ``covariance``), memoised on ``meas``."""

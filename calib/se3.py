@@ -85,7 +85,7 @@ def exp_coefficients(th: ArrayLike) -> F64:
     ser = (t2[:, None] ** _POW) @ _SERIES.T  # (M, 5)
     small = th < SERIES_BELOW_RAD
     if small.all():  # the usual case: error parameters are small rotations
-        return ser.T
+        return np.ascontiguousarray(ser.T)
     sa, sb, sc, sd, se = ser.T
     t = np.where(small, 1.0, th)
     s_, c_ = np.sin(t), np.cos(t)
@@ -156,7 +156,8 @@ def right_jacobian_batch(xi: ArrayLike) -> F64:
 
 def exp6(xi: ArrayLike) -> F64:
     """Twist (6,) = (v, w) -> (4, 4) transform, the SE(3) exponential (``exp6_batch`` of one)."""
-    return exp6_batch(np.asarray(xi, dtype=np.float64).reshape(1, 6))[0]
+    T: F64 = exp6_batch(np.asarray(xi, dtype=np.float64).reshape(1, 6))[0]
+    return T
 
 
 def rotvec_to_R(w: ArrayLike) -> F64:
@@ -181,7 +182,7 @@ def R_to_rotvec(R: ArrayLike) -> F64:
         axis = B[:, i] / np.sqrt(max(B[i, i], 1e-300))
         if np.dot(axis, v) < 0:
             axis = -axis
-        return axis * th
+        return np.asarray(axis * th, dtype=np.float64)
     sinc = float(exp_coefficients(th)[0, 0])
     return v / (2.0 * sinc)
 
@@ -234,7 +235,7 @@ def rotation_angle(R: ArrayLike) -> F64:
     )
     s = 0.5 * np.linalg.norm(v, axis=-1)
     c = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
-    return np.arctan2(s, c)
+    return np.asarray(np.arctan2(s, c), dtype=np.float64)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -383,6 +383,9 @@ def plan_acquisition(
         )
     except ValueError as e:
         raise ConfigError(f"{cfg.source}: [plan] {e}") from e
+    if cfg.board.pose is None:  # acquire() estimates it first (estimate_board_pose)
+        raise ConfigError(f"{cfg.source}: [board.pose] is needed to plan the views (or let `station acquire` "
+                          "estimate it from a first detection)")
     return plan_views(
         Path(cfg.robot.urdf).read_text(),
         cfg.robot.base_frame,

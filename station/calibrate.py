@@ -16,18 +16,17 @@ import time
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import CalibrationError
 from calib.handeye import shah
-from calib.identify import SolverOptions, identify, select_identifiable
+from calib.identify import Identifiability, SolverOptions, identify, select_identifiable
 from calib.metrics import error_against_truth, pose_metrics
 from calib.model import KinematicModel
 from calib.precondition import Measurements, Preconditioner
-from station.dataset import Dataset, load_dataset
+from station.dataset import Dataset, Shot, load_dataset
 from station.errors import DatasetError, StationError
 from station.results import (
     NEEDS_COVARIANCE,
@@ -89,7 +88,7 @@ def observe_dataset(
     return [used[i] for i in order], excluded
 
 
-def _truth_of(shot: Any, ds: Dataset) -> F64 | None:
+def _truth_of(shot: Shot, ds: Dataset) -> F64 | None:
     v = shot.extra.get(TRUTH_KEY)
     if v is None:
         return None
@@ -121,16 +120,30 @@ def split_shots(
 # Metrics
 
 
+def _covariances(shots: Sequence[ShotObservation]) -> F64 | None:
+    """The shots' PnP covariances (N, 6, 6), or None unless every shot has one."""
+    covs = [s.cov for s in shots if s.cov is not None]
+    return np.stack(covs) if covs and len(covs) == len(shots) else None
+
+
+def _corners(shots: Sequence[ShotObservation]) -> tuple[tuple[NDArray[np.int64], F64], ...] | None:
+    """Per shot (corner ids (M,), px (M, 2)), or None unless every shot has detected corners."""
+    out = []
+    for s in shots:
+        if s.corner_ids is None or s.corners_px is None:
+            return None
+        out.append((s.corner_ids, s.corners_px))
+    return tuple(out)
+
+
 def _measurements(shots: Sequence[ShotObservation], ds: Dataset) -> Measurements:
-    T = np.stack([s.T_board_camera for s in shots])
-    with_corners = all(s.corner_ids is not None for s in shots)
-    covs = [s.cov for s in shots]
+    corners = _corners(shots) if ds.board is not None else None
     return Measurements(
-        T,
-        cov=np.stack(covs) if all(c is not None for c in covs) else None,
-        corners=tuple((s.corner_ids, s.corners_px) for s in shots) if with_corners else None,
-        camera=ds.camera if with_corners else None,
-        board_points=ds.board.corners_board() if with_corners and ds.board is not None else None,
+        np.stack([s.T_board_camera for s in shots]),
+        cov=_covariances(shots),
+        corners=corners,
+        camera=ds.camera if corners is not None else None,
+        board_points=ds.board.corners_board() if corners is not None and ds.board is not None else None,
     )
 
 
@@ -144,13 +157,16 @@ def encoder_covariance(model: KinematicModel, q: F64, T0_board_base: F64, T0_fla
 
 
 def with_encoder_noise(meas: Measurements, JJt: F64, sigma_q: float) -> Measurements:
-    """``meas`` with sigma_q^2 J_q J_q^T (``encoder_covariance``) added to every shot's covariance."""
+    """``meas`` with sigma_q^2 J_q J_q^T (``encoder_covariance``) added to every shot's covariance.
+    Raises CalibrationError when the measurements carry no covariances (pose-only shots)."""
+    if meas.cov is None:
+        raise CalibrationError("encoder noise can only be added to PnP pose covariances; these shots have none")
     return Measurements(meas.T_board_camera, meas.cov + sigma_q**2 * JJt, meas.corners, meas.camera,
                         meas.board_points)
 
 
 def estimate_encoder_sigma(model: KinematicModel, q: F64, meas: Measurements, T0_board_base: F64,
-                           T0_flange_camera: F64, pre: Preconditioner, params: Any,
+                           T0_flange_camera: F64, pre: Preconditioner, params: Identifiability | Sequence[int] | None,
                            lo: float = 1e-7, hi: float = 1e-3, steps: int = 12) -> float:
     """The joint-reading noise (rad, 1 sigma) that the residuals call for: bisection (in log sigma)
     for normalised residual variance sigma^2_hat = 1 of the weighted fit with sigma^2 J_q J_q^T added to
@@ -194,9 +210,10 @@ def split_metrics(
     if not shots:
         return None
     if against_truth:
-        if any(s.T_true is None for s in shots):
+        truth = [s.T_true for s in shots if s.T_true is not None]
+        if len(truth) != len(shots):
             return None
-        ref = np.stack([s.T_true for s in shots])
+        ref = np.stack(truth)
     else:
         ref = np.stack([s.T_board_camera for s in shots])
     q = np.stack([s.q for s in shots])
@@ -204,14 +221,14 @@ def split_metrics(
     if against_truth:
         pm = error_against_truth(T_pred, ref, L=L)
     else:
-        with_corners = ds.camera is not None and ds.board is not None and all(s.corner_ids is not None for s in shots)
+        corners = _corners(shots) if ds.camera is not None and ds.board is not None else None
         pm = pose_metrics(
             T_pred,
             ref,
             L=L,
-            corners=[(s.corner_ids, s.corners_px) for s in shots] if with_corners else None,
-            camera=ds.camera if with_corners else None,
-            board_points=ds.board.corners_board() if with_corners else None,
+            corners=corners,
+            camera=ds.camera if corners is not None else None,
+            board_points=ds.board.corners_board() if corners is not None and ds.board is not None else None,
         )
     return SplitMetrics(
         len(shots),

@@ -10,7 +10,8 @@ import multiprocessing as mp
 import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
-from typing import Callable, Hashable, Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import cv2
 
@@ -25,11 +26,20 @@ from calib.observations import Observation, Rejection, observe
 # fixed); 60 images x1.31 / x1.42.
 SERIAL_BELOW = 24
 
-Item = tuple[Hashable, "str | os.PathLike[str]"]
+ShotId = int | str
+Item = tuple[ShotId, "str | os.PathLike[str]"]
 Result = Observation | Rejection
 
+
+@dataclass(frozen=True)
+class _WorkerState:
+    camera: CameraModel
+    board: BoardSpec
+    min_corners: int
+
+
 # Per-worker state, set once by the pool initializer.
-_worker: dict = {}
+_worker: _WorkerState | None = None
 
 
 def usable_cores() -> int:
@@ -55,7 +65,7 @@ def default_workers() -> int:
 
 
 def _read_and_observe(
-    shot_id: Hashable, path: "str | os.PathLike[str]", camera: CameraModel, board: BoardSpec, min_corners: int
+    shot_id: ShotId, path: "str | os.PathLike[str]", camera: CameraModel, board: BoardSpec, min_corners: int
 ) -> Result:
     p = Path(path)
     img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
@@ -69,11 +79,14 @@ def _init_worker(camera: CameraModel, board: BoardSpec, min_corners: int) -> Non
     # One OpenCV thread per worker: the pool already fills the cores, nested threads only
     # oversubscribe them (measurably slower on 2 cores).
     cv2.setNumThreads(1)
-    _worker.update(camera=camera, board=board, min_corners=min_corners)
+    global _worker
+    _worker = _WorkerState(camera, board, min_corners)
 
 
-def _work(index: int, shot_id: Hashable, path: str) -> tuple[int, Result]:
-    return index, _read_and_observe(shot_id, path, _worker["camera"], _worker["board"], _worker["min_corners"])
+def _work(index: int, shot_id: ShotId, path: str) -> tuple[int, Result]:
+    w = _worker
+    assert w is not None, "worker initializer did not run"
+    return index, _read_and_observe(shot_id, path, w.camera, w.board, w.min_corners)
 
 
 def _context() -> mp.context.BaseContext:
@@ -108,13 +121,14 @@ def observe_images(
     total = len(items)
     n_workers = default_workers() if workers is None else max(1, int(workers))
     n_workers = min(n_workers, total) if total else 1
-    results: list[Result | None] = [None] * total
     if n_workers == 1 or total < SERIAL_BELOW:
+        out: list[Result] = []
         for i, (sid, path) in enumerate(items):
-            results[i] = _read_and_observe(sid, path, camera, board, min_corners)
+            out.append(_read_and_observe(sid, path, camera, board, min_corners))
             if progress is not None:
                 progress(i + 1, total)
-        return results  # type: ignore[return-value]
+        return out
+    results: list[Result | None] = [None] * total
     with ProcessPoolExecutor(
         max_workers=n_workers,
         mp_context=_context(),
@@ -129,4 +143,4 @@ def observe_images(
             done += 1
             if progress is not None:
                 progress(done, total)
-    return results  # type: ignore[return-value]
+    return [r for r in results if r is not None]  # every future set its slot

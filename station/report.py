@@ -83,7 +83,7 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
     dropped = {d.index: d.message for d in run.identifiability.dropped}
     params = []
     for i, p in enumerate(run.model.candidates):
-        unit = "rad" if p.kind.startswith("r") or (p.kind == "offset" and run.model.joint_types[run.model.joint_names.index(p.joint)] == "revolute") else "m"
+        unit = "rad" if run.model.angular[i] else "m"  # rotations and revolute offsets
         params.append(
             {
                 "name": p.name,
@@ -93,7 +93,7 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
                 "unit": unit,
                 "nominal": 0.0,
                 "identified": float(run.chosen.x[i]),
-                "std": float(res.std[i]) if i in kept else None,
+                "std": float(res.std[i]) if res is not None and i in kept else None,
                 "status": "identified" if i in kept else "dropped",
                 "reason": dropped.get(i),
             }
@@ -175,7 +175,7 @@ def report_markdown(run: CalibrationRun) -> str:
         given = run.options.encoder_sigma_rad is not None
         out.append(f"- Encoder noise used by the weighted mode: {run.encoder_sigma_rad * 1e6:.2f} µrad "
                    f"({'given' if given else 'estimated from the residuals'})")
-        if r.preconditioner == "weighted":
+        if r is not None and r.preconditioner == "weighted":
             out.append(f"- Residual variance σ̂² = {r.sigma2:.3g} (whitened by the PnP covariances; ≈ 1 when they "
                        "and the floors account for all the noise, > 1: noise they do not contain)")
     for split, title in (

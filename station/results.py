@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.identify import IdentificationResult, Identifiability
+from calib.identify import Identifiability, IdentificationResult
 from calib.model import KinematicModel
 from calib.precondition import (
     DEFAULT_L,
