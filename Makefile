@@ -6,6 +6,8 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test bench lint typecheck install clean
 
+# '.[dev]' pulls every device SDK extra ([ur], [oak], [serial]) too: `make install`, `make demo`
+# and `make test` get the whole station. An analysis-only install is `pip install .`.
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip

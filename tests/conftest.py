@@ -29,3 +29,24 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "hardware" in item.keywords:
             item.add_marker(skip)
+
+
+# -- shared fixtures ------------------------------------------------------------------------------
+# Frozen values, so one instance serves the whole session; a test module that needs another
+# camera or board defines its own fixture of the same name, which takes precedence.
+
+
+@pytest.fixture(scope="session")
+def board():
+    """The fixture ChArUco board (fixtures/boards/charuco_a4.json), as the simulated world uses it."""
+    from mocks.world import default_board
+
+    return default_board()
+
+
+@pytest.fixture(scope="session")
+def camera():
+    """An ideal (distortion-free) 1920 x 1080 camera with a 60 deg horizontal field of view."""
+    from calib.camera import CameraModel
+
+    return CameraModel.ideal(1920, 1080, 60.0)

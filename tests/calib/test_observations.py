@@ -13,24 +13,12 @@ import pytest
 
 from calib import observations as ob
 from calib import se3
-from calib.board import BoardSpec
 from calib.camera import CameraModel
 from calib.observations import Detection, Observation, Rejection, detect, estimate_pose, observe, reject_outliers
 from mocks.render import look_at_board, render_board
-from mocks.world import default_board
 
 ROOT = Path(__file__).resolve().parents[2]
 DIST = np.array([-0.10, 0.05, 0.0003, -0.0002, -0.01])
-
-
-@pytest.fixture(scope="module")
-def board() -> BoardSpec:
-    return default_board()  # fixtures/boards/charuco_a4.json
-
-
-@pytest.fixture(scope="module")
-def camera() -> CameraModel:
-    return CameraModel.ideal(1920, 1080, 60.0)
 
 
 @pytest.fixture(scope="module")

@@ -14,20 +14,9 @@ from calib.board import BoardSpec
 from calib.camera import CameraModel
 from calib.observations import Observation, observe
 from mocks.render import INK_LEVEL, PAPER_LEVEL, look_at_board, render_board
-from mocks.world import default_board
 
 ROOT = Path(__file__).resolve().parents[2]
 DIST = np.array([-0.12, 0.09, 0.0004, -0.0003, -0.02])
-
-
-@pytest.fixture(scope="module")
-def board() -> BoardSpec:
-    return default_board()  # fixtures/boards/charuco_a4.json
-
-
-@pytest.fixture(scope="module")
-def camera() -> CameraModel:
-    return CameraModel.ideal(1920, 1080, 60.0)
 
 
 def _pose_errors(obs: Observation, T_camera_board: np.ndarray) -> tuple[float, float]:

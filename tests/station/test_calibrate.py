@@ -206,3 +206,27 @@ def test_unreadable_or_wrong_size_image_is_a_dataset_error(image_run, tmp_path):
     cv2.imwrite(str(ds / "images" / "000003.png"), np.zeros((100, 120), np.uint8))
     with pytest.raises(DatasetError, match=r"shot 3: image is .* but the camera model is 1920x1080"):
         calibrate_dataset(ds, CalibrateOptions())
+
+
+BLOCK_SDKS = """
+import importlib.abc, sys
+class _Block(importlib.abc.MetaPathFinder):  # as if the [ur], [oak] and [serial] extras were not installed
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("rtde_control", "rtde_receive", "rtde_io", "dashboard_client", "depthai", "serial"):
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+sys.meta_path.insert(0, _Block())
+sys.argv = ["station"] + sys.argv[1:]
+from station.cli import main
+sys.exit(main())
+"""
+
+
+def test_analysis_needs_no_device_sdk(tmp_path):
+    """An analysis-only install (no [ur], [oak], [serial] extras): --help and calibrate work."""
+    make_sim_dataset(tmp_path / "ds", seed=4, n_shots=12, images=False, encoder_noise=False)
+    r = subprocess.run([sys.executable, "-c", BLOCK_SDKS, "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "calibrate" in r.stdout, r.stderr
+    r = subprocess.run([sys.executable, "-c", BLOCK_SDKS, "calibrate", str(tmp_path / "ds"), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "o" / "calibration.json").read_text())["n_identified"] == 30

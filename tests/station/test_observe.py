@@ -10,18 +10,11 @@ import numpy as np
 import pytest
 
 import station.observe as so
-from calib.board import BoardSpec
 from calib.camera import CameraModel
 from calib.observations import Observation, Rejection
 from mocks.render import look_at_board, render_board
-from mocks.world import default_board
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="module")
-def board() -> BoardSpec:
-    return default_board()  # fixtures/boards/charuco_a4.json
 
 
 @pytest.fixture(scope="module")
