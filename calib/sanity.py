@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from calib.errors import CalibrationError
+from calib.model import KinematicModel
 from calib.se3 import make_T, rotation_angle, rotvec_to_R
 
 F64 = NDArray[np.float64]
@@ -66,7 +67,7 @@ def check_identification_shots(n_shots: int, n_parameters: int, hint: str = "") 
         )
 
 
-def structural_parameter_count(model, tol: float = 1e-6) -> int:  # noqa: ANN001 - calib.model.KinematicModel
+def structural_parameter_count(model: KinematicModel, tol: float = 1e-6) -> int:
     """P: how many of the model's candidate parameters well-spread poses identify, e.g. 30 for a
     6-axis arm: the numerical rank (relative tolerance tol, as ``calib.identify.DEFAULT_TOL``) of
     the column-normalised identification Jacobian stacked over seeded random poses. The rank does

@@ -90,7 +90,8 @@ def _z_to(a: F64) -> F64:
     k = v / s
     K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     ang = math.atan2(s, c)
-    return np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K
+    R: F64 = np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K
+    return R
 
 
 def ur_kinematics(urdf_text: str, base_frame: str, joint_names: Sequence[str], tool_frame: str | None = None,
@@ -168,8 +169,8 @@ def _axis_of(model: pin.Model, j: int) -> F64:
     q = pin.neutral(model)
     pin.computeJointJacobians(model, data, q)
     S = np.asarray(pin.getJointJacobian(model, data, j, pin.LOCAL))[:, model.joints[j].idx_v]
-    w = S[3:]
-    return w / np.linalg.norm(w)
+    w: F64 = S[3:] / np.linalg.norm(S[3:])
+    return w
 
 
 def ur_kinematics_yaml(kin: URKinematics, *, comment: str | None = None) -> str:

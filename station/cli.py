@@ -192,8 +192,8 @@ def _run(argv: list[str]) -> int:
         if isinstance(e, BrokenPipeError):  # `station ... | head`: the reader left
             return int(ExitCode.OK)
         where = _where(e)
-        path = log.log_exception(f"internal error: {type(e).__name__}: {e} at {where}")
-        tail = f"the full traceback is in {path}" if path else "no log file could be written"
+        log_file = log.log_exception(f"internal error: {type(e).__name__}: {e} at {where}")
+        tail = f"the full traceback is in {log_file}" if log_file else "no log file could be written"
         _error(f"internal error (a defect of the station, please report it): {type(e).__name__}: {e} "
                f"at {where}; {tail}")
         return int(ExitCode.INTERNAL)

@@ -530,8 +530,8 @@ def _board_fields(sec: _Section) -> BoardSpec:
         raise ConfigError(f"{sec.where('squares')}: expected [columns, rows] integers, got {squares!r}")
     square = sec.quantity("square", _LENGTH, required=True, positive=True)
     marker = sec.quantity("marker", _LENGTH, required=True, positive=True)
-    _suspect_length(sec, "square", _LENGTH, float(square or 0), 0.001, 0.5, "ChArUco square size")  # type: ignore[arg-type]
-    _suspect_length(sec, "marker", _LENGTH, float(marker or 0), 0.001, 0.5, "ChArUco marker size")  # type: ignore[arg-type]
+    _suspect_length(sec, "square", _LENGTH, float(square or 0), 0.001, 0.5, "ChArUco square size")
+    _suspect_length(sec, "marker", _LENGTH, float(marker or 0), 0.001, 0.5, "ChArUco marker size")
     dictionary = sec.string("dictionary", required=True)
     legacy = sec.boolean("legacy", False)
     try:

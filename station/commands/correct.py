@@ -84,6 +84,7 @@ def load_models(path: Path, *, need_nominal: bool = False) -> Models:
         except (KeyError, TypeError, ValueError, StopIteration) as e:
             raise StationError(f"{cal_path}: no parameters or Shah (baseline) method to rebuild the nominal model from") from e
         try:
+            assert base is not None and flange is not None  # read with the calibration above
             nominal = nominal_from_corrected(urdf_text, base, flange, params, T_bb, T_fc)
         except StationError as e:
             raise StationError(f"{cal_path}: {e}") from e
@@ -147,7 +148,7 @@ class _SixValuePose(TyperCommand):
                 out += args[i:]
                 break
             if a == "--pose" and i + 1 < len(args):
-                vals = []
+                vals: list[str] = []
                 j = i + 1
                 while j < len(args) and len(vals) < 6 and _is_number(args[j]):
                     vals.append(args[j])
