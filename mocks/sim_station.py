@@ -158,10 +158,18 @@ def _open_sim_camera(address: str, **_: Any) -> SimCamera:
     return SimCamera(address, world, lambda: q, clock=SimClock(time_scale), seed=seed)
 
 
+def _open_standalone_camera(address: str, **options: Any) -> Any:
+    from mocks.standalone_camera import open_standalone_camera
+
+    return open_standalone_camera(address, **options)
+
+
 def register_sim_schemes() -> None:
-    """Register the sim:// robot and camera schemes with drivers.registry (idempotent)."""
+    """Register the sim:// robot and camera schemes with drivers.registry (idempotent), and the
+    simcam:// camera of the standalone simulators (mocks.standalone_camera)."""
     registry.register("robot", "sim", _open_sim_robot)
     registry.register("camera", "sim", _open_sim_camera)
+    registry.register("camera", "simcam", _open_standalone_camera)
 
 
 def inject_fault(st: SimStation, spec: str) -> None:

@@ -184,7 +184,7 @@ def open_devices(cfg: Any) -> tuple[Any, Any, Any]:
     from drivers.registry import open_camera, open_instrument, open_robot
 
     addrs = [cfg.robot.address, cfg.camera.address] + ([cfg.instrument.address] if cfg.instrument else [])
-    if any(urlsplit(a).scheme == "sim" for a in addrs):
+    if any(urlsplit(a).scheme in ("sim", "simcam") for a in addrs):
         from mocks.sim_station import register_sim_schemes
 
         register_sim_schemes()

@@ -45,7 +45,7 @@ def register(app: typer.Typer) -> None:
                 cfg = replace_addresses(cfg, camera=address)
             address = cfg.camera.address
         assert address is not None
-        if urlsplit(address).scheme == "sim":
+        if urlsplit(address).scheme in ("sim", "simcam"):
             from mocks.sim_station import register_sim_schemes
 
             register_sim_schemes()

@@ -1,37 +1,83 @@
-"""``station sim ...``: run one device simulator on this machine, for trying drivers by hand.
+"""``station sim ...``: run one device simulator on this machine, for the operator's whole workflow
+without hardware (``station sim ur &``, then status, acquire, calibrate with
+``fixtures/stations/ur_sim.toml``) and for trying drivers by hand.
+
+The UR and KUKA simulators come with a simulated camera that sees what their arm does: they
+publish their true joints (``mocks.standalone_camera``) and the camera address
+``simcam://ur/HOST`` / ``simcam://kuka/HOST:PORT`` renders the same simulated world from them.
 
 Other simulators can add their command to ``sim_app`` the same way ``serial`` does.
 """
 
 from __future__ import annotations
 
+import contextlib
+import signal
+import sys
+from collections.abc import Iterator
 from typing import Optional
 
 import typer
 
+from station.exitcodes import EXIT_CODES_HELP
+
+SIM_HELP = """Run a simulator of one station device on this machine, until Ctrl-C (or kill).
+
+The UR and KUKA simulators come with a simulated camera on their arm (address
+simcam://ur/HOST or simcam://kuka/HOST:PORT), so the whole workflow runs without
+hardware with fixtures/stations/ur_sim.toml or kuka_sim.toml, as they are.
+
+\b
+Ports (loopback only):
+  ur      binds HOST (default 127.0.0.2): dashboard 29999, script 30003,
+          RTDE 30004, and 29990, the simulator's own test channel (not a UR
+          port). Robot address ur://HOST; camera simcam://ur/HOST.
+  kuka    sends RSI XML every 4 ms (UDP) to the driver at HOST:PORT (default
+          127.0.0.1:49152). Robot address kuka-rsi://HOST:PORT; camera
+          simcam://kuka/HOST:PORT.
+  serial  a pseudo-terminal /dev/pts/N; address serial:///dev/pts/N.
+
+\b
+Examples:
+  station sim ur &
+  station robot status --config fixtures/stations/ur_sim.toml
+  station sim kuka --time-scale 2 &
+  station sim serial
+"""
+
 sim_app = typer.Typer(
     name="sim",
-    help="Run a simulator of one station device on this machine (until Ctrl-C).",
+    help=SIM_HELP,
+    short_help="Run a UR, KUKA RSI or serial-instrument simulator on this machine (until Ctrl-C).",
     no_args_is_help=True,
 )
 
-UR_HELP = """Run the UR e-Series controller simulator (dashboard 29999, RTDE 30004, script 30003) on
-HOST until Ctrl-C; point a config's robot address at ur://HOST. UR ports are fixed, so each
+UR_HELP = """Run the UR e-Series controller simulator on HOST until Ctrl-C, with a simulated
+camera on its arm. The station talks to it through ur_rtde exactly as to a real controller:
+robot address ur://HOST, camera address simcam://ur/HOST. A UR controller's ports are fixed
+(dashboard 29999, script 30003, RTDE 30004; 29990 is the simulator's test channel), so each
 simulator needs its own loopback address (127.0.0.2, 127.0.0.3, ...).
+fixtures/stations/ur_sim.toml is the station config for the default HOST, arm and seed.
 
 \b
 Examples:
-  station sim ur
-  station sim ur --host 127.0.0.3 --seed 4 --time-scale 5
+  station sim ur &
+  station sim ur --time-scale 10 &
+  station sim ur --host 127.0.0.3 --seed 4 -v
 """
 
-KUKA_HELP = """Run the KUKA KR C4 RSI simulator: it sends RSI XML every 4 ms to the driver at
-HOST:PORT (where `kuka-rsi://HOST:PORT` listens) until Ctrl-C.
+KUKA_HELP = """Run the KUKA KR C4 RSI simulator (a KR 6 R900) until Ctrl-C, with a simulated
+camera on its arm: it sends RSI XML every 4 ms (divided by --time-scale) over UDP to the driver
+at HOST:PORT, where the robot address kuka-rsi://HOST:PORT listens; camera address
+simcam://kuka/HOST:PORT. RSI stops after 100 late replies (as on the controller) and this
+simulator starts it again 2 s later, as an operator restarting the KRL program would.
+fixtures/stations/kuka_sim.toml is the station config for the default HOST, PORT and seed.
 
 \b
 Examples:
-  station sim kuka
-  station sim kuka --host 127.0.0.1 --port 49152 --time-scale 2
+  station sim kuka &
+  station sim kuka --time-scale 2 &
+  station sim kuka --host 127.0.0.1 --port 49153 -v
 """
 
 
@@ -68,14 +114,38 @@ def _check_loopback(host: str, option: str = "--host") -> None:
         raise StationError(f"{option} {host}: a simulator binds a loopback address only (127.0.0.x)")
 
 
-@sim_app.command("ur", help=UR_HELP, short_help="Run the UR e-Series controller simulator on a loopback address.")
+@contextlib.contextmanager
+def _terminate_cleanly() -> Iterator[None]:
+    """SIGTERM (``kill %1`` of ``station sim ur &``) stops the simulator like Ctrl-C, so its
+    shared memory and announcement are removed."""
+
+    def handler(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _say(text: str) -> None:
+    typer.echo(text, err=True)
+    sys.stderr.flush()
+
+
+@sim_app.command("ur", help=UR_HELP, epilog=EXIT_CODES_HELP,
+                 short_help="Run the UR e-Series controller simulator, with a camera on its arm.")
 def ur(
     host: str = typer.Option("127.0.0.2", "--host", help="Loopback address to bind (the robot address is ur://HOST)."),
-    port: Optional[int] = typer.Option(None, "--port", help="Not used: a UR controller's ports are fixed."),
-    arm: str = typer.Option("ur5e", "--arm", help="Fixture robot of the simulated world."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the simulated world."),
-    time_scale: float = typer.Option(1.0, "--time-scale", help="Simulated seconds per wall second."),
+    port: Optional[int] = typer.Option(None, "--port", hidden=True, help="Refused: a UR controller's ports are fixed."),
+    arm: str = typer.Option("ur5e", "--arm", help="Fixture robot of the simulated world (ur5e, iiwa7, kr6_r900)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the simulated world (the fixture configs are for seed 0)."),
+    time_scale: float = typer.Option(1.0, "--time-scale", help="Simulated seconds per wall second (10: ten times faster than life)."),
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="Print the simulator's log (connections, programs, faults)."),
 ) -> None:
+    import logging
+
     from station.errors import StationError
 
     if port is not None:
@@ -83,20 +153,45 @@ def ur(
     _check(time_scale, arm)
     _check_loopback(host)
     try:
-        from mocks.ur_controller import serve_forever
+        from mocks.standalone_camera import announce, camera_address, shared_state_name, withdraw
+        from mocks.ur_controller import ports_free, serve_forever
     except ImportError as e:
         _not_available("UR controller", e)
-    typer.echo(f"UR simulator on {host} (robot address ur://{host}); Ctrl-C to stop", err=True)
-    serve_forever(host, time_scale=time_scale, robot=arm, seed=seed)
+    if not ports_free(host):
+        raise StationError(f"--host {host}: the UR ports (29999, 30003, 30004, 29990) are taken there, "
+                           "by another simulator? stop it, or choose another --host (127.0.0.3, ...)")
+    name = shared_state_name("ur", host)
+    announced: list = []
+
+    def ready() -> None:
+        announced.append(announce("ur", host, arm=arm, seed=seed, time_scale=time_scale, shared_state=name))
+        logging.getLogger("station.sim").info("UR simulator on %s (arm %s, seed %d, time scale %g)", host, arm, seed, time_scale)
+        _say(f"UR simulator on {host}: robot ur://{host}, camera {camera_address('ur', host)} (arm {arm}, seed {seed}, "
+             f"time scale {time_scale:g}); Ctrl-C to stop")
+
+    try:
+        with _terminate_cleanly():
+            serve_forever(host, time_scale=time_scale, robot=arm, seed=seed, shared_state_name=name,
+                          verbose=verbose, ready=ready)
+    except OSError as e:  # a port taken between the check and the bind
+        raise StationError(f"--host {host}: cannot bind the UR ports: {e}") from e
+    finally:
+        for p in announced:
+            withdraw(p)
 
 
-@sim_app.command("kuka", help=KUKA_HELP, short_help="Run the KUKA RSI controller simulator.")
+@sim_app.command("kuka", help=KUKA_HELP, epilog=EXIT_CODES_HELP,
+                 short_help="Run the KUKA RSI controller simulator, with a camera on its arm.")
 def kuka(
     host: str = typer.Option("127.0.0.1", "--host", help="The driver's (station's) RSI address."),
     port: int = typer.Option(49152, "--port", help="The driver's RSI UDP port."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the simulated encoder noise."),
-    time_scale: float = typer.Option(1.0, "--time-scale", help="Simulated seconds per wall second."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the simulated world (the fixture config is for seed 0)."),
+    time_scale: float = typer.Option(1.0, "--time-scale", help="Simulated seconds per wall second (keep it <= 2: RSI's cycle is real time)."),
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="Print the RSI state every second."),
 ) -> None:
+    import logging
+    import math
+
     from station.errors import StationError
 
     if not 1 <= port <= 65535:
@@ -105,12 +200,42 @@ def kuka(
     _check_loopback(host)
     try:
         from mocks.kuka_rsi import serve_forever
+        from mocks.shared_state import SharedJointState
+        from mocks.sim_station import world_for
+        from mocks.standalone_camera import DEFAULT_ARM, announce, camera_address, shared_state_name, withdraw
     except ImportError as e:
         _not_available("KUKA RSI", e)
-    serve_forever(f"kuka-rsi://{host}:{port}", seed=seed, time_scale=time_scale)
+    key = f"{host}:{port}"
+    arm = DEFAULT_ARM["kuka"]
+    world = world_for(arm, seed)
+    name = shared_state_name("kuka", key)
+    # The simulator attaches to this block and publishes its true joints there for the camera.
+    shm = SharedJointState.create(name, world.n_joints, world.q_home)
+    path = announce("kuka", key, arm=arm, seed=seed, time_scale=time_scale, shared_state=name)
+    log = logging.getLogger("station.sim")
+    log.info("KUKA RSI simulator for the driver at %s (arm %s, seed %d, time scale %g)", key, arm, seed, time_scale)
+    _say(f"KUKA RSI simulator sending to kuka-rsi://{key}: camera {camera_address('kuka', key)} (arm {arm}, seed {seed}, "
+         f"time scale {time_scale:g}); Ctrl-C to stop")
+
+    def report(line: str) -> None:
+        log.debug("%s", line)
+        if verbose:
+            _say(line)
+
+    try:
+        with _terminate_cleanly():
+            serve_forever(f"kuka-rsi://{key}", seed=seed, time_scale=time_scale, print_fn=report,
+                          q_start_deg=tuple(math.degrees(v) for v in world.q_home), urdf=str(world.urdf_path),
+                          shared_state=name)
+    finally:
+        withdraw(path)
+        shm.close()
+        shm.unlink()
 
 
-SERIAL_HELP = """Simulate the lighting/trigger/temperature instrument on a pseudo-terminal and print its path and address (serial:///dev/pts/N) for the station's instrument setting. It answers *IDN?, LIGHT ON, LIGHT OFF, LIGHT:LEVEL <0..1>, TRIG and MEAS:TEMP?, and runs until Ctrl-C.
+SERIAL_HELP = """Simulate the lighting/trigger/temperature instrument on a pseudo-terminal and print
+its path and address (serial:///dev/pts/N) for the station's [instrument] address. It answers
+*IDN?, LIGHT ON, LIGHT OFF, LIGHT:LEVEL <0..1>, TRIG and MEAS:TEMP?, and runs until Ctrl-C.
 
 \b
 Examples:
@@ -119,7 +244,8 @@ Examples:
 """
 
 
-@sim_app.command("serial", help=SERIAL_HELP)
+@sim_app.command("serial", help=SERIAL_HELP, epilog=EXIT_CODES_HELP,
+                 short_help="Simulate the serial lighting/trigger/temperature instrument on a pty.")
 def serial(
     baudrate: int = typer.Option(115200, "--baudrate", help="Line speed the simulated instrument expects, bit/s."),
     seed: int = typer.Option(0, "--seed", help="Seed of the temperature drift."),
@@ -130,7 +256,8 @@ def serial(
         raise StationError(f"--baudrate must be > 0 bit/s, got {baudrate}")
     from mocks.serial_instrument import serve_forever
 
-    serve_forever(baudrate=baudrate, seed=seed)
+    with _terminate_cleanly():
+        serve_forever(baudrate=baudrate, seed=seed)
 
 
 def register(app: typer.Typer) -> None:
