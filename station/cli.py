@@ -33,9 +33,9 @@ HELP = f"""Robot-camera calibration station: acquire ChArUco views, calibrate on
 
 \b
 Examples:
-  station demo                                   # the whole simulated station, ~30 s
-  station acquire --sim --out /tmp/ds            # a simulated dataset (20 views)
-  station calibrate /tmp/ds                      # -> /tmp/ds/calibration
+  station demo                          # the simulated station, end to end
+  station acquire --sim --out /tmp/ds   # a simulated dataset (20 views)
+  station calibrate /tmp/ds             # writes /tmp/ds/calibration
   station acquire --config station.toml --out runs/cell-1 --yes
   station robot status --config station.toml
   station sim ur --help

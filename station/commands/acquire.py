@@ -29,15 +29,17 @@ machine's timing (results differ by a few micrometres).
 Examples:
   station acquire --config station.toml --out runs/2024-04-04
   station acquire --config station.toml --out runs/2024-04-04 --yes --views 30
-  station acquire --sim --out /tmp/sim-ds                   # simulated station, no config needed
-  station acquire --sim --robot ur --views 20 --seed 3 --out /tmp/sim-ur
-  station acquire --resume runs/2024-04-04                  # continue where it stopped
+  station acquire --sim --out /tmp/ds             # no config needed
+  station acquire --sim --robot ur --seed 3 --out /tmp/sim-ur
+  station acquire --resume runs/2024-04-04        # go on where it stopped
   station acquire --resume runs/2024-04-04 --config new-ip.toml
 """
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("acquire", help=HELP, short_help="Plan views, move the robot through them and record a dataset (--config, --sim or --resume).")
+    from station.exitcodes import EXIT_CODES_HELP
+
+    @app.command("acquire", help=HELP, epilog=EXIT_CODES_HELP, short_help="Plan views, move the robot through them and record a dataset (--config, --sim or --resume).")
     def acquire_cmd(
         config: Optional[Path] = typer.Option(None, "--config", "-c", help="Station config (TOML)."),
         out: Optional[Path] = typer.Option(None, "--out", "-o", help="New dataset folder."),
@@ -58,6 +60,8 @@ def register(app: typer.Typer) -> None:
             raise StationError("give exactly one of --config FILE, --sim or --resume DATASET (see station acquire --help)")
         if sim and config is not None:
             raise StationError("--sim needs no --config (the simulated station makes its own)")
+        if not sim and (robot != "sim" or arm is not None or seed != 0 or fault is not None):
+            raise StationError("--robot, --arm, --seed and --sim-fault apply to --sim only (a config names its devices)")
         if resume_dir is not None and out is not None:
             raise StationError("--resume continues the dataset where it is: drop --out")
         if resume_dir is None and out is None:

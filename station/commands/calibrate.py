@@ -19,10 +19,10 @@ on held-out shots and writes corrected.urdf, calibration.json, report.md and err
 \b
 Examples:
   station calibrate runs/2026-12-14
-  station calibrate runs/2026-12-14 --out runs/2026-12-14/calib-spherical -p spherical
+  station calibrate runs/2026-12-14 -p spherical --out /tmp/spherical
   station calibrate DATASET -p weighted --encoder-sigma-rad 1e-5
   station calibrate DATASET --verify-fraction 0.3 --seed 7
-  station calibrate DATASET --verify-ids 3,8,12
+  station calibrate DATASET --verify-ids 2,7
 """
 
 # What a run writes into OUT; a re-run says which of these it replaced.
@@ -172,7 +172,8 @@ def print_summary(run, console=None) -> None:  # noqa: ANN001 - CalibrationRun, 
         f"{len(run.used)}/{len(run.dataset.shots)} shots used "
         f"({len(run.identification_ids)} identification, {len(run.verification_ids)} verification, "
         f"{len(run.excluded)} excluded); {len(run.identifiability.kept)} parameters identified; "
-        f"solver: {r.message} in {r.n_iter} iterations; {run.timings_s.get('total', 0):.2f} s"
+        f"solver: {r.message} in {r.n_iter} iterations; {run.timings_s.get('total', 0):.2f} s",
+        soft_wrap=True,
     )
     for f in run.files.values():
         console.print(f"wrote {f}")

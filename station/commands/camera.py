@@ -15,14 +15,25 @@ the image and the number of ChArUco corners found is printed.
 Examples:
   station camera capture --config station.toml --out still.png
   station camera capture --address oak:// --out still.png
-  station camera capture --address "sim://ur5e?seed=3" --out sim.png
+  station camera capture --config fixtures/stations/sim.toml --out sim.png
+  station camera capture --address simcam://ur/127.0.0.2 --out ur.png
+"""
+
+CAMERA_HELP = """Camera checks: take a still (and see whether the board shows).
+
+\b
+Examples:
+  station camera capture --config station.toml --out still.png
+  station camera capture --address oak://192.168.1.44 --out still.png
 """
 
 
 def register(app: typer.Typer) -> None:
-    camera_app = typer.Typer(help="Camera checks: take a still.", no_args_is_help=True)
+    from station.exitcodes import EXIT_CODES_HELP
 
-    @camera_app.command("capture", help=CAPTURE_HELP, short_help="Take one still, save it, and report whether the board shows.")
+    camera_app = typer.Typer(help=CAMERA_HELP, no_args_is_help=True, short_help="Camera checks: take a still.")
+
+    @camera_app.command("capture", help=CAPTURE_HELP, epilog=EXIT_CODES_HELP, short_help="Take one still, save it, and report whether the board shows.")
     def capture(
         out: Path = typer.Option(..., "--out", "-o", help="Image file to write."),
         config: Optional[Path] = typer.Option(None, "--config", "-c", help="Station config (TOML)."),

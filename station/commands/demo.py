@@ -24,13 +24,16 @@ machine's timing (results differ by a few micrometres).
 Examples:
   station demo
   station demo --views 30 --seed 4 --dir runs/demo
-  station demo --robot ur                     # through ur_rtde and the UR simulator
-  station demo --robot kuka --preconditioning spherical
+  station demo --robot ur        # through ur_rtde and the UR simulator
+  station demo --robot kuka -p spherical
 """
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("demo", help=HELP)
+    from station.exitcodes import EXIT_CODES_HELP
+
+    @app.command("demo", help=HELP, epilog=EXIT_CODES_HELP,
+                 short_help="The whole simulated station: acquire, calibrate, report, with the error against the truth.")
     def demo(
         directory: Optional[Path] = typer.Option(None, "--dir", help="Where to put the dataset and results (default: a temporary folder)."),
         views: int = typer.Option(20, "--views", "-n", help="Number of views to acquire."),

@@ -15,7 +15,16 @@ STATUS_HELP = """Connect read-only and print the robot's state, joint positions 
 Examples:
   station robot status --config station.toml
   station robot status --address ur://192.168.1.10
+  station robot status --config fixtures/stations/ur_sim.toml
   station robot status --address "sim://ur5e?seed=3"
+"""
+
+ROBOT_HELP = """Look at the robot, or move it with the acquisition's safety checks.
+
+\b
+Examples:
+  station robot status --config station.toml
+  station robot move --config station.toml --deg --joints "0,-90,90,-90,-90,0"
 """
 
 MOVE_HELP = """Move the robot to a joint position, with the same checks as `station acquire`: the
@@ -26,9 +35,11 @@ Ctrl-C stops the arm.
 
 \b
 Examples:
-  station robot move --config station.toml --joints "0,-1.57,1.57,-1.57,-1.57,0"
-  station robot move --config station.toml --deg --joints "0,-90,90,-90,-90,0" --speed 20 --yes
-  station robot move --config fixtures/stations/sim.toml --deg --joints "30,-120,-80,110,-90,-160"
+  station robot move --config station.toml -j "0,-1.57,1.57,-1.57,-1.57,0"
+  station robot move --config station.toml --deg -j "0,-90,90,-90,-90,0" \\
+      --speed 20 --yes
+  station robot move --config fixtures/stations/sim.toml \\
+      --deg -j "30,-120,-80,110,-90,-160"
 """
 
 
@@ -136,9 +147,12 @@ def _move_or_exit_130(robot: Any, fn: Callable[[], np.ndarray]) -> np.ndarray:
 
 
 def register(app: typer.Typer) -> None:
-    robot_app = typer.Typer(help="Look at the robot, or move it with the acquisition's safety checks.", no_args_is_help=True)
+    from station.exitcodes import EXIT_CODES_HELP
 
-    @robot_app.command("status", help=STATUS_HELP, short_help="Print the robot's state, joints and flange pose (read-only).")
+    robot_app = typer.Typer(help=ROBOT_HELP, no_args_is_help=True,
+                            short_help="Look at the robot, or move it with the acquisition's safety checks.")
+
+    @robot_app.command("status", help=STATUS_HELP, epilog=EXIT_CODES_HELP, short_help="Print the robot's state, joints and flange pose (read-only).")
     def status(
         config: Optional[Path] = typer.Option(None, "--config", "-c", help="Station config (TOML)."),
         address: Optional[str] = typer.Option(None, "--address", "-a", help="Robot address (overrides the config's)."),
@@ -165,7 +179,7 @@ def register(app: typer.Typer) -> None:
         finally:
             robot.close()
 
-    @robot_app.command("move", help=MOVE_HELP, short_help="Move to a joint position with the acquisition's safety checks.")
+    @robot_app.command("move", help=MOVE_HELP, epilog=EXIT_CODES_HELP, short_help="Move to a joint position with the acquisition's safety checks.")
     def move(
         joints: str = typer.Option(..., "--joints", "-j", help='Target joints "j1,j2,...": rad, or deg with --deg.'),
         config: Optional[Path] = typer.Option(None, "--config", "-c", help="Station config (TOML): URDF, limits, box, caps."),
