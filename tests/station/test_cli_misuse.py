@@ -101,6 +101,8 @@ CASES = [
     ("acquire-config-rpy-in-radians", ["acquire", "--config", f"{P}/rpy.toml", "--out", f"{P}/new"], 2, "looks like radians"),
     ("acquire-config-speed-in-deg", ["acquire", "--config", f"{P}/speed.toml", "--out", f"{P}/new"], 2, "speed_deg = 60"),
     ("acquire-config-out-is-a-file", ["acquire", "--config", str(SIM_TOML), "--out", f"{P}/afile"], 2, "not a folder"),
+    ("acquire-config-with-sim-options", ["acquire", "--config", str(SIM_TOML), "--seed", "3", "--out", f"{P}/new"], 2,
+     "apply to --sim only"),
     ("acquire-resume-not-found", ["acquire", "--resume", f"{P}/nope"], 2, "not found"),
     ("acquire-resume-with-out", ["acquire", "--resume", f"{P}/ds", "--out", f"{P}/new"], 2, "drop --out"),
     ("acquire-resume-not-acquired", ["acquire", "--resume", f"{P}/ds"], 2, "no saved station_config"),
