@@ -160,10 +160,37 @@ def _finish(fn: Any, robot: Any) -> None:
         typer.echo(line)
 
 
+def warn_if_too_few_views(views: int, urdf: Path, base_frame: str, flange_frame: str) -> None:
+    """A warning line (before anything moves) when `station calibrate` with its default 25 %
+    held out could not identify the model from this many views (calib.sanity's rule)."""
+    import logging
+
+    from calib.model import KinematicModel
+    from calib.sanity import min_identification_shots, structural_parameter_count
+
+    try:
+        model = KinematicModel.from_urdf(Path(urdf).read_text(), base_frame, flange_frame)
+    except Exception:  # the acquisition itself reports a bad URDF, with its own message
+        return
+    p = structural_parameter_count(model)
+    need = min_identification_shots(p)
+    ident = views - int(round(0.25 * views))
+    if ident < need:
+        enough = next(n for n in range(need, 4 * need + 8) if n - int(round(0.25 * n)) >= need)
+        msg = (f"{views} views give {ident} identification shots with calibrate's default 25 % held out; "
+               f"{p} parameters need at least {need}: ask for at least {enough} views")
+        logging.getLogger("station.acquire").warning("%s", msg)
+        typer.secho(f"warning: {msg}", fg=typer.colors.YELLOW, err=True)
+
+
 def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, time_scale: float, fault: str | None = None) -> None:
     """`station acquire --sim`: build the simulated station and acquire into out."""
+    from mocks.sim_station import DEFAULT_ARM, world_for
     from station.acquire import acquire_simulated
 
+    if robot in DEFAULT_ARM:
+        world = world_for(arm or DEFAULT_ARM[robot], seed)
+        warn_if_too_few_views(views, world.urdf_path, world.base_frame, world.flange_frame)
     progress = logged_progress(out)
 
     def go(stop: Any) -> Any:
@@ -225,6 +252,7 @@ def run_config(config: Path, out: Path, *, views: int | None, yes: bool) -> None
     cfg = load_config(config)
     if views is not None:
         cfg = replace(cfg, plan=replace(cfg.plan, views=views))
+    warn_if_too_few_views(cfg.plan.views, cfg.robot.urdf, cfg.robot.base_frame, cfg.robot.flange_frame)
     robot, camera, instrument = open_devices(cfg)
     try:
         progress = logged_progress(out)
