@@ -29,15 +29,17 @@ machine's timing (results differ by a few micrometres).
 Examples:
   station acquire --config station.toml --out runs/2024-04-04
   station acquire --config station.toml --out runs/2024-04-04 --yes --views 30
-  station acquire --sim --out /tmp/sim-ds                   # simulated station, no config needed
-  station acquire --sim --robot ur --views 20 --seed 3 --out /tmp/sim-ur
-  station acquire --resume runs/2024-04-04                  # continue where it stopped
+  station acquire --sim --out /tmp/ds             # no config needed
+  station acquire --sim --robot ur --seed 3 --out /tmp/sim-ur
+  station acquire --resume runs/2024-04-04        # go on where it stopped
   station acquire --resume runs/2024-04-04 --config new-ip.toml
 """
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("acquire", help=HELP, short_help="Plan views, move the robot through them and record a dataset (--config, --sim or --resume).")
+    from station.exitcodes import EXIT_CODES_HELP
+
+    @app.command("acquire", help=HELP, epilog=EXIT_CODES_HELP, short_help="Plan views, move the robot through them and record a dataset (--config, --sim or --resume).")
     def acquire_cmd(
         config: Optional[Path] = typer.Option(None, "--config", "-c", help="Station config (TOML)."),
         out: Optional[Path] = typer.Option(None, "--out", "-o", help="New dataset folder."),
@@ -58,6 +60,8 @@ def register(app: typer.Typer) -> None:
             raise StationError("give exactly one of --config FILE, --sim or --resume DATASET (see station acquire --help)")
         if sim and config is not None:
             raise StationError("--sim needs no --config (the simulated station makes its own)")
+        if not sim and (robot != "sim" or arm is not None or seed != 0 or fault is not None):
+            raise StationError("--robot, --arm, --seed and --sim-fault apply to --sim only (a config names its devices)")
         if resume_dir is not None and out is not None:
             raise StationError("--resume continues the dataset where it is: drop --out")
         if resume_dir is None and out is None:
@@ -156,10 +160,37 @@ def _finish(fn: Any, robot: Any) -> None:
         typer.echo(line)
 
 
+def warn_if_too_few_views(views: int, urdf: Path, base_frame: str, flange_frame: str) -> None:
+    """A warning line (before anything moves) when `station calibrate` with its default 25 %
+    held out could not identify the model from this many views (calib.sanity's rule)."""
+    import logging
+
+    from calib.model import KinematicModel
+    from calib.sanity import min_identification_shots, structural_parameter_count
+
+    try:
+        model = KinematicModel.from_urdf(Path(urdf).read_text(), base_frame, flange_frame)
+    except Exception:  # the acquisition itself reports a bad URDF, with its own message
+        return
+    p = structural_parameter_count(model)
+    need = min_identification_shots(p)
+    ident = views - int(round(0.25 * views))
+    if ident < need:
+        enough = next(n for n in range(need, 4 * need + 8) if n - int(round(0.25 * n)) >= need)
+        msg = (f"{views} views give {ident} identification shots with calibrate's default 25 % held out; "
+               f"{p} parameters need at least {need}: ask for at least {enough} views")
+        logging.getLogger("station.acquire").warning("%s", msg)
+        typer.secho(f"warning: {msg}", fg=typer.colors.YELLOW, err=True)
+
+
 def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, time_scale: float, fault: str | None = None) -> None:
     """`station acquire --sim`: build the simulated station and acquire into out."""
+    from mocks.sim_station import DEFAULT_ARM, world_for
     from station.acquire import acquire_simulated
 
+    if robot in DEFAULT_ARM:
+        world = world_for(arm or DEFAULT_ARM[robot], seed)
+        warn_if_too_few_views(views, world.urdf_path, world.base_frame, world.flange_frame)
     progress = logged_progress(out)
 
     def go(stop: Any) -> Any:
@@ -184,7 +215,7 @@ def open_devices(cfg: Any) -> tuple[Any, Any, Any]:
     from drivers.registry import open_camera, open_instrument, open_robot
 
     addrs = [cfg.robot.address, cfg.camera.address] + ([cfg.instrument.address] if cfg.instrument else [])
-    if any(urlsplit(a).scheme == "sim" for a in addrs):
+    if any(urlsplit(a).scheme in ("sim", "simcam") for a in addrs):
         from mocks.sim_station import register_sim_schemes
 
         register_sim_schemes()
@@ -221,6 +252,7 @@ def run_config(config: Path, out: Path, *, views: int | None, yes: bool) -> None
     cfg = load_config(config)
     if views is not None:
         cfg = replace(cfg, plan=replace(cfg.plan, views=views))
+    warn_if_too_few_views(cfg.plan.views, cfg.robot.urdf, cfg.robot.base_frame, cfg.robot.flange_frame)
     robot, camera, instrument = open_devices(cfg)
     try:
         progress = logged_progress(out)
