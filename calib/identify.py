@@ -12,8 +12,9 @@ are visited in a fixed priority order, i.e. QR with restricted column pivoting: 
 (the physically meaningful encoder zeros), then base and camera parameters, then joint-origin
 rotations, then joint-origin translations, in chain order within each group; every parameter of a
 joint that hardly moves over the shots goes last. Of two redundant columns the one earlier in that
-order is kept, whatever the poses, so the choice is deterministic. The numerical rank from SciPy's
-pivoted QR of the same matrix, with the same relative tolerance, is reported alongside.
+order is kept, whatever the poses, so the choice is deterministic. The numerical rank of the same
+unit-column matrix (its singular values above ``tol``; the smallest singular value never exceeds
+the smallest of those sines) is reported alongside.
 
 Solver. Columns are scaled by their norms at x0 (z = D x). Each iteration solves the (damped)
 normal equations of the scaled Jacobian; a step is kept only if the cost decreases, otherwise the
@@ -31,7 +32,6 @@ from dataclasses import dataclass, replace
 from enum import Enum, IntEnum
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from calib.errors import CalibrationError
@@ -119,9 +119,9 @@ class DroppedParameter:
 @dataclass(frozen=True, eq=False)
 class Identifiability:
     """kept: candidate indices to identify (ascending); dropped: a ``DroppedParameter`` each for the others;
-    rank: numerical rank of the scaled Jacobian (pivoted QR, relative tolerance ``tolerance``);
+    rank: numerical rank of the scaled Jacobian (singular values above ``tolerance``);
     singular_values: of the scaled (N*6, n_candidates) Jacobian, descending; names: of kept;
-    note: non-empty when the greedy selection and the QR rank disagree (borderline conditioning)."""
+    note: non-empty when the greedy selection and the rank disagree (borderline conditioning)."""
 
     kept: tuple[int, ...]
     dropped: tuple[DroppedParameter, ...]
@@ -250,16 +250,12 @@ def _analyse(model: KinematicModel, q: F64, T0bb: F64, T0fc: F64, cols: Sequence
     kept_l, dropped_l = _greedy(As, [pos[c] for c in order], tol)
     kept = sorted(cols[i] for i in kept_l)
     sv = np.asarray(np.linalg.svd(As, compute_uv=False) if As.size else np.zeros(0), dtype=np.float64)
-    if As.shape[1]:
-        Rq = scipy.linalg.qr(As, mode="r", pivoting=True)[0]
-        dg = np.abs(np.diag(Rq))
-        rank = int(np.count_nonzero(dg > tol * max(float(dg[0]), 1e-300))) if dg.size else 0
-    else:
-        rank = 0
+    # Unit columns: singular values and the greedy sines share one scale (no scipy import needed).
+    rank = int(np.count_nonzero(sv > tol))
     note = ""
     if rank != len(kept):
         note = (f"borderline conditioning: the priority selection keeps {len(kept)} parameters but the "
-                f"pivoted-QR rank at tolerance {tol:g} is {rank}")
+                f"numerical rank (singular values above {tol:g}) is {rank}")
     dropped: list[DroppedParameter] = []
     if dropped_l:
         ref = None

@@ -12,8 +12,8 @@ in rad, both expressed in the board frame (R, P the estimate's rotation and posi
 from __future__ import annotations
 
 import threading
-from collections.abc import Sequence
-from contextlib import AbstractContextManager
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -209,8 +209,7 @@ def detect(
     order = np.argsort(ids)
     ids, pts = ids[order], pts[order]
     if refine and len(ids) >= 4:
-        with _single_thread_blas():
-            pts = refine_corners(gray, board, ids, pts, camera)
+        pts = refine_corners(gray, board, ids, pts, camera)
     return Detection(ids, pts, n_markers)
 
 
@@ -242,20 +241,39 @@ _MAX_SHIFT_PX = 1.5
 
 
 _blas: ThreadpoolController | None = None
+_blas_lock = threading.Lock()
+_blas_depth = 0
+_blas_limiter: Any = None  # threadpoolctl's limiter (untyped) while _blas_depth > 0
 
 
-def _single_thread_blas() -> AbstractContextManager[object]:
-    """A context in which numpy's BLAS runs on one thread (threadpoolctl; restored on exit).
+@contextmanager
+def single_thread_blas() -> Iterator[None]:
+    """A context in which numpy's BLAS runs on one thread (threadpoolctl), restored when the
+    outermost such context exits (nested uses share one limit). The limit is process-wide: enter
+    it in the thread that starts the work (e.g. around a pool of detection threads), not in each
+    worker; OpenBLAS does not reliably restore a count set from another thread.
+
+    Use it around ``detect`` / ``observe`` calls (``station.observe.observe_images`` does).
 
     The refinement's matrix products are small (60 x 5000 x 55): OpenBLAS would split them over
     threads whose wake-up and spinning cost 5-40x the work on two shared cores (measured:
     0.2 ms single-threaded vs 7 ms CPU threaded for a 60 x 5000 x 6 product). The controller
     (which lists the loaded BLAS libraries, ~3 ms) is made once; each use then costs ~30 us."""
-    global _blas
-    if _blas is None:
-        _blas = ThreadpoolController()
-    cm: AbstractContextManager[object] = _blas.limit(limits=1, user_api="blas")
-    return cm
+    global _blas, _blas_depth, _blas_limiter
+    with _blas_lock:
+        if _blas_depth == 0:
+            if _blas is None:
+                _blas = ThreadpoolController()
+            _blas_limiter = _blas.limit(limits=1, user_api="blas")
+        _blas_depth += 1
+    try:
+        yield
+    finally:
+        with _blas_lock:
+            _blas_depth -= 1
+            if _blas_depth == 0:
+                _blas_limiter.restore_original_limits()
+                _blas_limiter = None
 
 
 def refine_corners(

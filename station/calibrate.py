@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -266,13 +267,20 @@ def calibrate_dataset(
     # Images are decoded once, by the (parallel) detection, which reports unreadable or wrong-size
     # ones as dataset errors; the loader only checks that they exist.
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset, check_images=False)
-    fingerprint = ds.fingerprint()
     timings["load"] = time.perf_counter() - t0
-    model = KinematicModel.from_urdf(ds.urdf_text(), ds.robot.base_frame, ds.robot.flange_frame, ds.robot.joints)
 
+    # The fingerprint (hashing every image) and the model (importing pinocchio, ~0.3 s) are made
+    # in two side threads while the images are detected: hashing and the detection release the
+    # GIL, so all three overlap.
     t = time.perf_counter()
-    used, excluded = observe_dataset(ds, options, progress)
-    timings["observe"] = time.perf_counter() - t
+    with ThreadPoolExecutor(2, "calibrate-side") as side:
+        fingerprint_f = side.submit(ds.fingerprint)
+        model_f = side.submit(KinematicModel.from_urdf, ds.urdf_text(), ds.robot.base_frame, ds.robot.flange_frame,
+                              ds.robot.joints)
+        used, excluded = observe_dataset(ds, options, progress)
+        timings["observe"] = time.perf_counter() - t
+        model = model_f.result()
+        fingerprint = fingerprint_f.result()
     if len(used) < 4:
         raise CalibrationError(
             f"{ds.folder}: only {len(used)} usable shot(s) of {len(ds.shots)} (need at least 4; "

@@ -5,8 +5,6 @@ Works on a ``station.results.CalibrationRun``; never imports the pipeline (``sta
 
 from __future__ import annotations
 
-import io
-import threading
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +12,8 @@ import numpy as np
 
 from calib.export import T_to_urdf_origin, corrected_urdf
 from station.errors import StationError
-from station.fileio import atomic_write_bytes, atomic_write_text, dumps
+from station.fileio import atomic_write_text, dumps
+from station.plotting import Plotter, render_errors
 from station.results import CalibrationRun, MethodResult, SplitMetrics
 
 ROWS = (
@@ -37,20 +36,6 @@ def corrected_urdf_text(run: CalibrationRun) -> str:
         T_flange_camera=run.chosen.T_flange_camera,
         origin_corrections=run.model.origin_corrections(run.chosen.x),
     )
-
-
-def _preload() -> None:
-    try:
-        import matplotlib.backends.backend_agg  # noqa: F401
-        import matplotlib.figure  # noqa: F401
-    except Exception:  # the plot will say so itself
-        pass
-
-
-def preload_plotting() -> None:
-    """Start importing matplotlib (~0.5 s) in a daemon thread, so that it overlaps the image
-    detection (OpenCV releases the GIL) of a run whose outputs ``write_outputs`` will write."""
-    threading.Thread(target=_preload, name="preload-matplotlib", daemon=True).start()
 
 
 def _fmt(m: SplitMetrics | None, attr: str, scale: float, spec: str) -> str:
@@ -153,8 +138,9 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
     }
 
 
-def report_markdown(run: CalibrationRun) -> str:
-    """An operator-readable report: what was used, the seed's table, parameters, exclusions."""
+def report_markdown(run: CalibrationRun, plot: bool = True) -> str:
+    """An operator-readable report: what was used, the seed's table, parameters, exclusions;
+    plot: link errors.png (written beside it by ``write_outputs``)."""
     ds = run.dataset
     heads = [m.name for m in run.methods]
     out = [
@@ -188,7 +174,8 @@ def report_markdown(run: CalibrationRun) -> str:
             continue
         out += ["", f"## {title}", "", "| | " + " | ".join(heads) + " |", "|---" * (len(heads) + 1) + "|"]
         out += ["| " + " | ".join(row) + " |" for row in rows]
-    out += ["", "![Per-shot errors](errors.png)"]
+    if plot:
+        out += ["", "![Per-shot errors](errors.png)"]
     out += ["", "## Identified transforms", ""]
     for name, T in (("board → base", run.chosen.T_board_base), ("flange → camera", run.chosen.T_flange_camera)):
         xyz, rpy = T_to_urdf_origin(T)
@@ -236,55 +223,62 @@ def per_shot_errors(run: CalibrationRun, method: MethodResult) -> tuple[np.ndarr
     return np.array([s.id for s in run.used]), dp, dr
 
 
-def plot_errors(run: CalibrationRun, path: Path) -> None:
-    """errors.png: per-shot position and rotation error (log scale) of Shah and the exported
-    combined calibration; verification shots marked, so an operator sees outliers at a glance."""
-    # The object API with the Agg canvas: no pyplot (faster to import, no display needed).
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
+def error_plot_spec(run: CalibrationRun) -> dict[str, Any]:
+    """The data of errors.png, plain JSON (``station.plotting.render_errors`` draws it): per-shot
+    position (µm) and rotation (µrad) error against the measured poses of Shah and of the
+    exported combined calibration, verification shots flagged."""
     ver = set(run.verification_ids)
-    fig = Figure(figsize=(9, 5.5))
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(2, 1, sharex=True)
+    series = []
     for m, colour in ((run.methods[0], "tab:gray"), (run.chosen, "tab:blue")):
         ids, dp, dr = per_shot_errors(run, m)
-        is_ver = np.array([i in ver for i in ids])
-        for ax, v, scale in ((axes[0], dp, 1e6), (axes[1], dr, 1e6)):
-            ax.plot(ids, v * scale, "-", color=colour, alpha=0.4, lw=1)
-            ax.plot(ids[~is_ver], v[~is_ver] * scale, "o", color=colour, ms=4, label=f"{m.name} (identification)")
-            ax.plot(ids[is_ver], v[is_ver] * scale, "s", color=colour, ms=6, mfc="none",
-                    label=f"{m.name} (verification)")
-    axes[0].set_ylabel("position error (µm)")
-    axes[1].set_ylabel("rotation error (µrad)")
-    axes[1].set_xlabel("shot id")
-    for ax in axes:
-        ax.set_yscale("log")
-        ax.grid(True, which="both", alpha=0.3)
-    axes[1].xaxis.get_major_locator().set_params(integer=True)
-    handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, fontsize=7, ncol=4, loc="lower center", frameon=False)
-    fig.suptitle("Per-shot error against the measured camera pose")
-    fig.tight_layout(rect=(0, 0.05, 1, 1))
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    atomic_write_bytes(path, buf.getvalue())
+        series.append({
+            "name": m.name, "colour": colour, "ids": [int(i) for i in ids],
+            "verification": [int(i) in ver for i in ids],
+            "position_um": (dp * 1e6).tolist(), "rotation_urad": (dr * 1e6).tolist(),
+        })
+    return {"title": "Per-shot error against the measured camera pose", "series": series}
 
 
-def write_outputs(run: CalibrationRun, out_dir: Path) -> dict[str, Path]:
-    """Write corrected.urdf, calibration.json, report.md and errors.png into out_dir (atomically)."""
+def plot_errors(run: CalibrationRun, path: Path) -> None:
+    """errors.png, drawn in this process (see ``station.plotting`` for the second-process way)."""
+    render_errors(error_plot_spec(run), path)
+
+
+REPORTS = ("md", "html", "all")
+"""``write_outputs``'s report choices: "md" report.md alone (text, no plot: the fast choice);
+"html" report.html with its plots (not produced yet: the HTML report is still to come, so this
+writes only the model files); "all" (default) every report: report.md with errors.png (and
+report.html once it exists)."""
+
+
+def write_outputs(run: CalibrationRun, out_dir: Path | str, report: str = "all",
+                  plotter: Plotter | None = None) -> dict[str, Path]:
+    """Write corrected.urdf and calibration.json, and the reports chosen by ``report`` (see
+    REPORTS), into out_dir, each file atomically. The plot is drawn by ``plotter`` (a
+    ``station.plotting.Plotter`` started at the beginning of the run, so matplotlib's import
+    overlapped the detection) while the other files are written, else in this process. Returns
+    {kind: path} of what was written."""
+    if report not in REPORTS:
+        raise StationError(f"unknown report {report!r} (choose from {', '.join(REPORTS)})")
+    out_dir = Path(out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise StationError(f"cannot create output folder {out_dir}: {e}") from e
-    files = {
-        "urdf": out_dir / "corrected.urdf",
-        "json": out_dir / "calibration.json",
-        "report": out_dir / "report.md",
-        "plot": out_dir / "errors.png",
-    }
+    plot = report == "all"
+    files = {"urdf": out_dir / "corrected.urdf", "json": out_dir / "calibration.json"}
+    if plot:
+        files["plot"] = out_dir / "errors.png"
+        if plotter is not None:
+            plotter.plot("errors", error_plot_spec(run), files["plot"])  # drawn while we write the rest
     atomic_write_text(files["urdf"], corrected_urdf_text(run))
     atomic_write_text(files["json"], dumps(calibration_json(run)) + "\n")
-    plot_errors(run, files["plot"])
-    atomic_write_text(files["report"], report_markdown(run))
+    if report in ("md", "all"):
+        files["report"] = out_dir / "report.md"
+        atomic_write_text(files["report"], report_markdown(run, plot=plot))
+    if plot:
+        if plotter is not None:
+            plotter.wait()
+        else:
+            plot_errors(run, files["plot"])
     return files

@@ -22,6 +22,7 @@ Examples:
   station calibrate DATASET --out OUT -p weighted --encoder-sigma-rad 1e-5
   station calibrate DATASET --out OUT --verify-fraction 0.3 --seed 7
   station calibrate DATASET --out OUT --verify-ids 3,8,12
+  station calibrate DATASET --out OUT --report md     # text report only, no plot
 """
 
 
@@ -41,6 +42,11 @@ def register(app: typer.Typer) -> None:
         lever_m: Optional[float] = typer.Option(None, "--lever-m", help="L of the rotation term, m (default 0.8)."),
         workers: Optional[int] = typer.Option(None, "--workers", help="Detection processes (default: one per core)."),
         compare: bool = typer.Option(True, "--compare/--no-compare", help="Also run the other preconditionings."),
+        report: str = typer.Option(
+            "all", "--report",
+            help="md (report.md alone: text, no plot; fastest) | html (report.html: not produced yet, the HTML "
+            "report is still to come) | all (every report: report.md + errors.png).",
+        ),
         encoder_sigma_rad: Optional[float] = typer.Option(
             None, "--encoder-sigma-rad", help="Weighted mode: the robot's joint-reading noise (rad, 1 sigma) added to each shot's covariance (default: estimated from the residuals)."
         ),
@@ -49,8 +55,11 @@ def register(app: typer.Typer) -> None:
 
         from station.calibrate import CalibrateOptions, calibrate_dataset
         from station.errors import StationError
-        from station.report import preload_plotting, write_outputs
+        from station.plotting import Plotter
+        from station.report import REPORTS, write_outputs
 
+        if report not in REPORTS:
+            raise StationError(f"--report must be one of {', '.join(REPORTS)}, got {report!r}")
         ids = None
         if verify_ids:
             try:
@@ -68,10 +77,11 @@ def register(app: typer.Typer) -> None:
             encoder_sigma_rad=encoder_sigma_rad,
         )
         t0 = time.perf_counter()
-        preload_plotting()  # the plot's imports overlap the detection
-        with stage_progress() as progress:
-            run = calibrate_dataset(dataset, opts, progress)
-        files = write_outputs(run, out)
+        # The plot's process starts first: its matplotlib import overlaps the detection.
+        with Plotter() if report == "all" else contextlib.nullcontext() as plotter:
+            with stage_progress() as progress:
+                run = calibrate_dataset(dataset, opts, progress)
+            files = write_outputs(run, out, report, plotter)
         print_summary(run, files=files, elapsed_s=time.perf_counter() - t0)
 
 

@@ -41,7 +41,8 @@ def register(app: typer.Typer) -> None:
         from station.acquire import RichProgress, acquire_simulated
         from station.calibrate import CalibrateOptions, calibrate_dataset
         from station.commands.calibrate import print_summary, stage_progress, stdout_console
-        from station.report import preload_plotting, write_outputs
+        from station.plotting import Plotter
+        from station.report import write_outputs
 
         console = stdout_console()
         root = directory or Path(tempfile.mkdtemp(prefix="station-demo-"))
@@ -59,10 +60,10 @@ def register(app: typer.Typer) -> None:
         if acq.skipped:
             console.print(f"{len(acq.skipped)} view(s) skipped: " + "; ".join(f"{o.view}: {o.reason}" for o in acq.skipped))
         t_cal = time.perf_counter()
-        preload_plotting()
-        with stage_progress() as progress:
-            run = calibrate_dataset(ds_dir, CalibrateOptions(preconditioning=preconditioning), progress)
-        files = write_outputs(run, out_dir)
+        with Plotter() as plotter:  # imports matplotlib in a second process while we detect
+            with stage_progress() as progress:
+                run = calibrate_dataset(ds_dir, CalibrateOptions(preconditioning=preconditioning), progress)
+            files = write_outputs(run, out_dir, plotter=plotter)
         t_cal = time.perf_counter() - t_cal
         console.print(
             f"simulated acquisition ({robot}): {acq.new_shots} of {acq.planned} planned views in {t_acq:.1f} s → {ds_dir}"

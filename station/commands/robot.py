@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import TYPE_CHECKING, Any, Callable, Optional
 
-import numpy as np
 import typer
+
+if TYPE_CHECKING:  # numpy is imported where used: `station --help` does not need it
+    import numpy as np
 
 STATUS_HELP = """Connect read-only and print the robot's state, joint positions and flange pose.
 
@@ -62,6 +64,8 @@ def _open_robot(address: str) -> Any:
 
 def parse_joints(text: str, n: int | None, deg: bool) -> np.ndarray:
     """"j1,j2,..." -> (n,) rad (degrees when deg)."""
+    import numpy as np
+
     from station.errors import StationError
 
     try:
@@ -89,6 +93,8 @@ def move_robot(
     """Check and perform one joint move (rad; speed rad/s, accel rad/s^2; None = the config caps).
     Connects the robot read-only first; nothing is sent when a check fails (SafetyError).
     Returns the joints read after the move."""
+    import numpy as np
+
     from station.acquire import POLL_S, RealClock, StopRequest, move_time_estimate
     from station.errors import StationError
     from station.safety import SafetyGuard, confirm_motion
@@ -143,6 +149,8 @@ def register(app: typer.Typer) -> None:
         config: Optional[Path] = typer.Option(None, "--config", "-c", help="Station config (TOML)."),
         address: Optional[str] = typer.Option(None, "--address", "-a", help="Robot address (overrides the config's)."),
     ) -> None:
+        import numpy as np
+
         from drivers.errors import DriverError
 
         _, addr = _config_and_address(config, address, need_config=False)

@@ -3,7 +3,7 @@
 Measures, in one run: render time per frame, detection + refinement + PnP per image (median over
 N images; target <= 60 ms), the parts of it, pose accuracy vs the rendering truth, and the
 wall time of station.observe.observe_images over the same images written as PNG, serial
-(workers=1) vs parallel (all cores), plus the pool's fixed start-up cost.
+(workers=1) vs worker threads (one per core).
 
 Run: .venv/bin/python tests/benchmarks/bench_detection.py [--n 20] [--no-dist]
 Exit status 1 if the median observe time exceeds 60 ms or the render median exceeds 80 ms (the
@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 from calib import se3  # noqa: E402
 from calib.board import BoardSpec  # noqa: E402
 from calib.camera import CameraModel  # noqa: E402
-from calib.observations import Observation, detect, estimate_pose, observe  # noqa: E402
+from calib.observations import Observation, detect, estimate_pose, observe, single_thread_blas  # noqa: E402
 from mocks.render import look_at_board, render_board  # noqa: E402
 import station.observe as so  # noqa: E402
 
@@ -86,7 +86,9 @@ def main() -> int:
 
     observe(imgs[0], camera, board, "warm-up")  # builds the detector
     t_obs, c_obs, t_det, t_raw, t_pose, pos_err, rot_err, ncorn, rms = [], [], [], [], [], [], [], [], []
-    for i, (img, T) in enumerate(zip(imgs, Ts)):
+    blas = single_thread_blas()  # as station.observe.observe_images runs it
+    blas.__enter__()
+    for i, (img, T) in enumerate(zip(imgs, Ts, strict=True)):
         t0, c0 = time.perf_counter(), time.process_time()
         o = observe(img, camera, board, i)
         t_obs.append(time.perf_counter() - t0)
@@ -108,6 +110,7 @@ def main() -> int:
             rms.append(o.rms_px)
         else:
             print(f"  shot {i} rejected: {o.reason}")
+    blas.__exit__(None, None, None)
 
     workers = so.usable_cores()
     with tempfile.TemporaryDirectory() as tmp:
@@ -116,29 +119,18 @@ def main() -> int:
             p = Path(tmp) / f"shot_{i:03d}.png"
             cv2.imwrite(str(p), img)
             items.append((i, p))
-        so_serial_below = so.SERIAL_BELOW
-        so.SERIAL_BELOW = 0  # force the pool to measure it
-        t0 = time.perf_counter()
-        serial = so.observe_images(items, camera, board, workers=1)
-        t_serial = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        parallel = so.observe_images(items, camera, board, workers=workers)  # first pool: starts the fork server
-        t_par_cold = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        so.observe_images(items, camera, board, workers=workers)
-        t_par = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        so.observe_images(items[:2], camera, board, workers=2)
-        t_pool2 = time.perf_counter() - t0
-        so.SERIAL_BELOW = so_serial_below
+        t_serial, t_par = [], []
+        for _ in range(3):  # alternate, so both see the same load
+            t0 = time.perf_counter()
+            serial = so.observe_images(items, camera, board, workers=1)
+            t_serial.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            parallel = so.observe_images(items, camera, board, workers=workers)
+            t_par.append(time.perf_counter() - t0)
         same = all(
             type(a) is type(b) and (not isinstance(a, Observation) or np.allclose(a.T_board_camera, b.T_board_camera))
-            for a, b in zip(serial, parallel)
+            for a, b in zip(serial, parallel, strict=True)
         )
-    per_serial = t_serial / len(items)
-    # Pool overhead ~ t_pool2 - 2 images' parallel work; crossover where serial = overhead + n/w.
-    overhead = max(t_pool2 - per_serial, 0.0)
-    crossover = overhead / max(per_serial * (1 - 1 / workers), 1e-9) if workers > 1 else float("inf")
 
     med = lambda x: float(np.median(x))  # noqa: E731
     print(f"camera 1920x1080 HFOV 60 deg, dist={np.round(dist, 4).tolist()}; board {board.squares} "
@@ -162,11 +154,8 @@ def main() -> int:
         print(f"{'pose error, camera position (um)':44s} {med(pos_err) * 1e6:10.1f} {max(pos_err) * 1e6:10.1f}")
         print(f"{'pose error, rotation (urad)':44s} {med(rot_err) * 1e6:10.1f} {max(rot_err) * 1e6:10.1f}")
         print(f"{'corners per view / reprojection RMS (px)':44s} {med(ncorn):10.0f} {med(rms):10.4f}")
-    print(f"observe_images, {len(items)} PNGs: serial {t_serial:.2f} s; {workers} workers {t_par_cold:.2f} s "
-          f"(first pool of the process, x{t_serial / t_par_cold:.2f}), {t_par:.2f} s (later pools, "
-          f"x{t_serial / t_par:.2f}); results identical: {same}")
-    print(f"later pools' fixed cost ~{overhead:.2f} s (2 images on 2 workers: {t_pool2:.2f} s); "
-          f"crossover ~{crossover:.0f} images (SERIAL_BELOW = {so.SERIAL_BELOW})")
+    print(f"observe_images, {len(items)} PNGs (median of 3 alternating runs): serial {med(t_serial):.2f} s; "
+          f"{workers} threads {med(t_par):.2f} s (x{med(t_serial) / med(t_par):.2f}); results identical: {same}")
     # On a loaded machine wall time measures the neighbours too; CPU time (this process, all
     # threads) is the cost on an idle one, so the lower of the two is judged.
     ok = (min(med(t_obs), med(c_obs)) * 1e3 <= OBSERVE_TARGET_MS

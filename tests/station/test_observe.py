@@ -1,5 +1,6 @@
-"""observe_images: a dataset's images observed serially or in worker processes, same results in
-the same order, unreadable files named in their rejection, progress reported."""
+"""observe_images: a dataset's images observed serially or in worker threads, same results in
+the same order, unreadable files named in their rejection, progress reported, the BLAS and OpenCV
+thread settings restored."""
 
 from __future__ import annotations
 
@@ -8,13 +9,27 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import threadpoolctl
 
 import station.observe as so
 from calib.camera import CameraModel
-from calib.observations import Observation, Rejection
+from calib.observations import Observation, Rejection, single_thread_blas
 from mocks.render import look_at_board, render_board
 
 ROOT = Path(__file__).resolve().parents[2]
+
+
+def threadpool_info_blas() -> list[int]:
+    return [d["num_threads"] for d in threadpoolctl.threadpool_info() if d["user_api"] == "blas"]
+
+
+def test_single_thread_blas_nests_and_restores():
+    before = threadpool_info_blas()
+    with single_thread_blas():
+        with single_thread_blas():
+            assert threadpool_info_blas() == [1] * len(before)
+        assert threadpool_info_blas() == [1] * len(before)  # the outer one still holds
+    assert threadpool_info_blas() == before
 
 
 @pytest.fixture(scope="module")
@@ -53,17 +68,19 @@ def _check(results, items):
     assert "file not found" in results[5].reason
 
 
-def test_serial_and_parallel_agree_in_order(dataset, camera, board, monkeypatch):
+def test_serial_and_parallel_agree_in_order(dataset, camera, board):
     calls = []
     serial = so.observe_images(dataset, camera, board, workers=1, progress=lambda d, t: calls.append((d, t)))
     _check(serial, dataset)
     assert calls == [(i + 1, len(dataset)) for i in range(len(dataset))]
-    monkeypatch.setattr(so, "SERIAL_BELOW", 0)  # force the pool for a handful of images
     calls.clear()
+    blas_before = threadpool_info_blas()
+    cv_before = cv2.getNumThreads()
     parallel = so.observe_images(dataset, camera, board, workers=2, progress=lambda d, t: calls.append((d, t)))
+    assert threadpool_info_blas() == blas_before and cv2.getNumThreads() == cv_before  # restored
     _check(parallel, dataset)
     assert sorted(calls) == [(i + 1, len(dataset)) for i in range(len(dataset))]
-    for a, b in zip(serial[:3], parallel[:3]):
+    for a, b in zip(serial[:3], parallel[:3], strict=True):
         assert np.array_equal(a.corner_ids, b.corner_ids)
         assert np.allclose(a.T_board_camera, b.T_board_camera, atol=1e-12)
         assert np.allclose(a.corners_px, b.corners_px, atol=1e-9)
