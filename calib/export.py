@@ -300,12 +300,14 @@ def joint_origins_yaml(
 
 def rotation_to_quaternion_xyzw(R: ArrayLike) -> tuple[float, float, float, float]:
     """(3, 3) rotation -> unit quaternion (x, y, z, w) with w >= 0 (ROS order)."""
-    from scipy.spatial.transform import Rotation
+    from calib.se3 import R_to_rotvec
 
-    q = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()
-    if q[3] < 0:
-        q = -q
-    return tuple(float(v) + 0.0 for v in q)  # type: ignore[return-value]
+    # From the rotation vector (angle in [0, pi]) so that w = cos(angle / 2) >= 0; no scipy import.
+    w = R_to_rotvec(np.asarray(R, dtype=np.float64))
+    th = float(np.linalg.norm(w))
+    xyz = w * (np.sin(th / 2.0) / th) if th > 1e-12 else w / 2.0
+    x, y, z = (float(v) + 0.0 for v in xyz)
+    return x, y, z, float(np.cos(th / 2.0)) + 0.0
 
 
 def static_transform_commands(transforms: Sequence[tuple[str, str, ArrayLike]], *, comment: str | None = None) -> str:
