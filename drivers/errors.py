@@ -6,7 +6,14 @@ from calib.errors import StationError
 
 
 class DriverError(StationError):
-    """A device failed, refused, timed out or reported a fault. The message names device and address."""
+    """A device failed, refused, timed out or reported a fault. The message names device and address.
+
+    ``exit_code``: a device fault that reaches the command line leaves the arm's state unconfirmed
+    unless the caller confirmed it stopped (station.exitcodes.ExitCode.FAULT_UNCONFIRMED = 5; the
+    acquisition sets 4 when it saw the arm at rest). drivers/ never imports station/: the number.
+    """
+
+    exit_code: int = 5
 
 
 class ProtectiveStopError(DriverError):

@@ -57,6 +57,7 @@ from urllib.parse import parse_qsl, urlsplit
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers import realtime
 from drivers.errors import ConnectionLostError, DriverError, DriverTimeoutError, MoveRefusedError
 from drivers.protocols import RobotState
 from drivers.registry import register
@@ -108,7 +109,9 @@ class RsiConfig:
     connect_timeout_s: float = 10.0
     settle_tol_deg: float = 0.01  # |AIPos - target| to call a blocking move finished
     settle_timeout_s: float = 1.0
-    rt_priority: int = 0  # >0: SCHED_FIFO priority for the receive thread (needs CAP_SYS_NICE); 0: normal
+    # >0: SCHED_FIFO priority for the receive thread, and the memory of the process that runs it
+    # locked (drivers.realtime; needs privileges, the status says what was granted); 0: normal.
+    rt_priority: int = 0
 
     def __post_init__(self) -> None:
         n = len(self.axis_attrs)
@@ -296,8 +299,9 @@ class _RsiCore:
 
     _PROC_RING = 1 << 14
 
-    def __init__(self, cfg: RsiConfig) -> None:
+    def __init__(self, cfg: RsiConfig, lock_memory: bool = False) -> None:
         self.cfg = cfg
+        self.lock_memory = lock_memory  # mlockall with rt_priority: only in a process of its own
         self.address = f"kuka-rsi://{cfg.host}:{cfg.port}"
         self._n = len(cfg.axis_attrs)
         self._tmpl = reply_template(cfg)
@@ -343,6 +347,8 @@ class _RsiCore:
         self._last_bad = ""
         self._late_run = 0  # consecutive packets whose Delay says our previous reply was late
         self._proc = array("d", bytes(8 * self._PROC_RING))
+        self._realtime = realtime.not_requested(f"the KUKA RSI loop on {self.address}")
+        self._rt_ready = threading.Event()
 
     # ------------------------------------------------------------------ control (any thread)
     def start(self) -> int:
@@ -468,7 +474,14 @@ class _RsiCore:
             "last_bad": self._last_bad,
             "address": self.address,
             "ref_deg": list(self._ref_deg),
+            "packets": self._stats.packets,
+            "realtime": self.realtime_status(),
         }
+
+    def realtime_status(self) -> dict[str, object]:
+        """What the receive thread's real-time request got (drivers.realtime.RealtimeStatus as a dict)."""
+        self._rt_ready.wait(2.0)
+        return self._realtime.to_dict()
 
     def stats(self) -> RsiStats:
         s = replace(self._stats)
@@ -507,11 +520,9 @@ class _RsiCore:
         proc = self._proc
         mask = self._PROC_RING - 1
         handle = self._handle
-        if self.cfg.rt_priority > 0:
-            try:  # on Linux this applies to the calling thread only
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.cfg.rt_priority))
-            except (OSError, AttributeError) as e:
-                self._last_bad = f"rt_priority {self.cfg.rt_priority} not granted: {e}"
+        self._realtime = realtime.make_realtime(self.cfg.rt_priority, f"the KUKA RSI loop on {self.address}",
+                                                lock_memory=self.lock_memory)
+        self._rt_ready.set()
         while not self._closing:
             try:
                 n, peer = recv(buf)
@@ -682,7 +693,7 @@ def _serve_child(fd: int, spec: str) -> None:
 
     sys.setswitchinterval(0.0005)  # the RPC thread must never hold the GIL long against the hot path
     conn = Connection(fd)
-    core = _RsiCore(_config_from_json(spec))
+    core = _RsiCore(_config_from_json(spec), lock_memory=True)
     if core.cfg.rt_priority > 1:
         # This thread takes the GIL to answer calls: if it were preempted holding it, the real-time
         # receive thread would wait behind ordinary load (priority inversion). Run it just below.
@@ -800,6 +811,9 @@ class _CoreProcess:
     def stats(self) -> RsiStats:
         return self._call("stats")
 
+    def realtime_status(self) -> dict[str, object]:
+        return self._call("realtime_status")
+
     def close(self) -> None:
         if self._proc.poll() is None:
             try:
@@ -883,10 +897,14 @@ class KukaRsiRobot:
             if k == "backend":
                 backend = v
                 continue
+            if k == "realtime_priority":
+                k = "rt_priority"
             if k not in RsiConfig.__dataclass_fields__:
                 raise DriverError(f"unknown KUKA RSI option {k!r} in {address!r}")
             opts[k] = _coerce(v, RsiConfig.__dataclass_fields__[k].default)
         opts.update(options)
+        if "realtime_priority" in opts:  # the station's name for it (every driver takes it)
+            opts["rt_priority"] = int(opts.pop("realtime_priority"))
         if backend not in ("process", "thread"):
             raise DriverError(f"KUKA RSI backend must be 'process' or 'thread', got {backend!r} ({address!r})")
         try:
@@ -1003,6 +1021,35 @@ class KukaRsiRobot:
 
     def stats(self) -> RsiStats:
         return self._require().stats()
+
+    def realtime_status(self) -> realtime.RealtimeStatus:
+        """What the RSI loop's real-time request (``rt_priority``) got: SCHED_FIFO, memory locking."""
+        return realtime.RealtimeStatus.from_dict(self._require().realtime_status())
+
+    def preflight(self, window_s: float = 1.0) -> list[str]:
+        """What stops the station from taking the arm now (empty: it may be taken): the RSI program
+        must be running and waiting for corrections (packets arriving, answered in time, no move
+        under way). Starts listening and waits for RSI like ``connect()``; moves nothing. (Late
+        replies are not a refusal: the controller tolerates up to its ETHERNET Timeout in a row.)"""
+        try:
+            self.connect()
+        except DriverError as e:
+            return [f"{e}"]
+        core = self._require()
+        s0 = s1 = core.snapshot()
+        deadline = time.monotonic() + window_s
+        while s1["packets"] <= s0["packets"] and not s1["lost"] and time.monotonic() < deadline:
+            time.sleep(0.01)
+            s1 = core.snapshot()
+        problems = []
+        if s1["lost"] or not s1["session"]:
+            problems.append(s1["lost"] or f"no KUKA RSI session on {self.address}: start the RSI program")
+        elif s1["packets"] <= s0["packets"]:
+            problems.append(f"KUKA RSI on {self.address}: no packet from the controller for {window_s * 1000:.0f} ms; "
+                            "is the RSI program waiting at RSI_MOVECORR?")
+        if s1["moving"]:
+            problems.append(f"KUKA RSI on {self.address}: a move is under way")
+        return problems
 
     def state(self) -> RobotState:
         if self._core is None:

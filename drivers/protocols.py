@@ -36,7 +36,10 @@ class MotionHandle(Protocol):
     def progress(self) -> float:
         """Fraction of the move completed, 0..1."""
 
-    def done(self) -> bool: ...
+    def done(self) -> bool:
+        """True once the move is over (arrived, stopped or ended by a fault). A driver that learns
+        of a fault while polling (protective stop, lost link, controller not answering) may raise
+        its DriverError here at once; ``wait`` raises it too."""
 
     def wait(self, timeout_s: float) -> None:
         """Block until the move ends; raise DriverError on fault or DriverTimeoutError."""
@@ -71,7 +74,14 @@ class Robot(Protocol):
     def stop(self) -> None:
         """Decelerate to rest now. Safe to call at any time, also when not moving."""
 
-    def state(self) -> RobotState: ...
+    def state(self) -> RobotState:
+        """The controller's state now; ``connected`` is True only when it was read from the
+        controller just now (a stop is confirmed only by connected and not moving)."""
+
+    def preflight(self) -> list[str]:
+        """What stops an unattended run from taking the arm now, one sentence each (empty: it may be
+        taken): e.g. not in remote control, a protective stop, another program running, no RSI
+        program waiting. Connects read-only if needed; never moves or changes the controller."""
 
     def close(self) -> None: ...
 
@@ -85,6 +95,11 @@ class CameraSettings:
     focus: int | None = None
 
 
+# The key under which a simulated camera puts its ground truth in ``Still.meta`` (the true (4, 4)
+# T_board_camera as nested lists); the acquisition records it in the shot, reports compare to it.
+TRUTH_KEY = "sim_true_T_board_camera"
+
+
 @dataclass(frozen=True, eq=False)
 class Still:
     """One captured image. image: (H, W) or (H, W, 3) uint8 (BGR); timestamp_s: device or host time."""
@@ -93,7 +108,7 @@ class Still:
     timestamp_s: float
     settings: CameraSettings = field(default_factory=CameraSettings)
     # Extra facts the device reports with the frame (sensor temperature, frame number...). A simulated
-    # camera also puts its ground truth here (``sim_true_T_board_camera``), which the acquisition
+    # camera also puts its ground truth here (under TRUTH_KEY), which the acquisition
     # records in the shot so reports can show the error against the truth.
     meta: Mapping[str, Any] = field(default_factory=dict)
 

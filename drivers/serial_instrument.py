@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import re
 import threading
 import time
@@ -186,7 +187,9 @@ class SerialInstrument:
                     **({"exclusive": True} if self._url != "loop://" else {}),
                 )
             except (*_IO_ERRORS, ValueError) as e:
-                raise ConnectionLostError(f"instrument port {self.port} could not be opened ({self.address}): {e}") from e
+                errno = getattr(e, "errno", None) or getattr(e.__context__, "errno", None)
+                why = os.strerror(errno) if isinstance(errno, int) else str(e)
+                raise ConnectionLostError(f"instrument port {self.port} could not be opened ({self.address}): {why}") from e
             self._buf.clear()
             log.debug("opened %s at %d baud", self.port, o.baudrate)
 

@@ -7,9 +7,13 @@ dashboard_client). Implements ``drivers.protocols.Robot``; address ``ur://HOST``
 - Moves are issued asynchronously (moveJ with asynchronous=True) and followed here: the driver
   owns every timeout (ur_rtde's own are 3 s / 300 s and cannot be changed), checks the safety
   status on every poll, and stops the arm when a wait times out.
-- Every ur_rtde call that can block runs in a worker thread with a deadline (the bindings release
-  the GIL for calls, not for constructors). A command that is not acknowledged in time is aborted
-  by stopping the program from the dashboard, as an operator would.
+- ur_rtde's objects live in a process of their own (drivers.ur_rtde_host): a crash of ur_rtde
+  (its reconnect thread can segfault on a troubled link, its destructors abort on a dead one)
+  ends that process only and is reported as a lost connection; its console output goes to the
+  log (``drivers.ur.rtde``), not the operator's screen; its constructors hold that process's GIL.
+- Every ur_rtde call that can block runs in a worker thread with a deadline. A command that is
+  not acknowledged in time is aborted by stopping the program from the dashboard, as an operator
+  would.
 - Faults become ``DriverError`` subclasses naming the address and the state: protective or
   emergency stop -> ProtectiveStopError, lost connection -> ConnectionLostError (after bounded
   reconnect attempts), timeouts -> DriverTimeoutError, refusals -> DriverError.
@@ -27,11 +31,12 @@ the same numbers); ``stop()`` during a linear move is a stopL (braking along the
 from __future__ import annotations
 
 import atexit
-import ctypes
+import logging
 import threading
 import time
 import weakref
 from dataclasses import dataclass, fields, replace
+from enum import IntEnum, IntFlag
 from typing import Any, Callable
 from urllib.parse import parse_qsl, urlsplit
 
@@ -39,12 +44,16 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from calib import se3
+from drivers import realtime
 from drivers.errors import ConnectionLostError, DriverError, DriverTimeoutError, ProtectiveStopError
 from drivers.protocols import RobotState
 from drivers.registry import register
+from drivers.ur_rtde_host import HostDied, RtdeHost
 
 F64 = NDArray[np.float64]
+log = logging.getLogger("drivers.ur")
 
+_FLAG_UPLOAD_SCRIPT = 1  # ur_rtde's RTDEControlInterface.FLAG_UPLOAD_SCRIPT
 JOINT_NAMES = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
                "wrist_3_joint")
 # The controller's joint range (every UR e-Series joint): targets beyond it are refused here.
@@ -53,18 +62,87 @@ JOINT_RANGE_RAD = 2.0 * np.pi
 RECEIVE_VARIABLES = ["timestamp", "actual_q", "actual_qd", "target_q", "actual_TCP_pose", "robot_mode",
                      "safety_mode", "safety_status_bits", "robot_status_bits", "runtime_state", "speed_scaling"]
 
-ROBOT_MODES = {-1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTING", 3: "POWER_OFF",
-               4: "POWER_ON", 5: "IDLE", 6: "BACKDRIVE", 7: "RUNNING", 8: "UPDATING_FIRMWARE"}
-SAFETY_MODES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
-                6: "SYSTEM_EMERGENCY_STOP", 7: "ROBOT_EMERGENCY_STOP", 8: "VIOLATION", 9: "FAULT",
-                10: "VALIDATE_JOINT_ID", 11: "UNDEFINED_SAFETY_MODE", 12: "AUTOMATIC_MODE_SAFEGUARD_STOP",
-                13: "SYSTEM_THREE_POSITION_ENABLING_STOP"}
-RUNTIME_STATES = {0: "STOPPING", 1: "STOPPED", 2: "PLAYING", 3: "PAUSING", 4: "PAUSED", 5: "RESUMING"}
-_RUNNING = 7
-_PLAYING = 2
-# safety_status_bits
-_BIT_PROTECTIVE, _BIT_SAFEGUARD, _BIT_SYS_ESTOP, _BIT_ROBOT_ESTOP, _BIT_ESTOP = 2, 4, 5, 6, 7
-_BIT_VIOLATION, _BIT_FAULT = 8, 9
+class RobotMode(IntEnum):
+    """RTDE ``robot_mode`` (UR RTDE guide)."""
+
+    NO_CONTROLLER = -1
+    DISCONNECTED = 0
+    CONFIRM_SAFETY = 1
+    BOOTING = 2
+    POWER_OFF = 3
+    POWER_ON = 4
+    IDLE = 5
+    BACKDRIVE = 6
+    RUNNING = 7
+    UPDATING_FIRMWARE = 8
+
+
+class SafetyMode(IntEnum):
+    """RTDE ``safety_mode``."""
+
+    NORMAL = 1
+    REDUCED = 2
+    PROTECTIVE_STOP = 3
+    RECOVERY = 4
+    SAFEGUARD_STOP = 5
+    SYSTEM_EMERGENCY_STOP = 6
+    ROBOT_EMERGENCY_STOP = 7
+    VIOLATION = 8
+    FAULT = 9
+    VALIDATE_JOINT_ID = 10
+    UNDEFINED_SAFETY_MODE = 11
+    AUTOMATIC_MODE_SAFEGUARD_STOP = 12
+    SYSTEM_THREE_POSITION_ENABLING_STOP = 13
+
+
+class RuntimeState(IntEnum):
+    """RTDE ``runtime_state`` (the program's state)."""
+
+    STOPPING = 0
+    STOPPED = 1
+    PLAYING = 2
+    PAUSING = 3
+    PAUSED = 4
+    RESUMING = 5
+
+
+class SafetyStatusBit(IntFlag):
+    """RTDE ``safety_status_bits``."""
+
+    NORMAL_MODE = 1 << 0
+    REDUCED_MODE = 1 << 1
+    PROTECTIVE_STOPPED = 1 << 2
+    RECOVERY_MODE = 1 << 3
+    SAFEGUARD_STOPPED = 1 << 4
+    SYSTEM_EMERGENCY_STOPPED = 1 << 5
+    ROBOT_EMERGENCY_STOPPED = 1 << 6
+    EMERGENCY_STOPPED = 1 << 7
+    VIOLATION = 1 << 8
+    FAULT = 1 << 9
+    STOPPED_DUE_TO_SAFETY = 1 << 10
+
+
+# Safety modes in which the arm is held by a protective (not an emergency) stop.
+PROTECTIVE_STOP_MODES = frozenset({SafetyMode.PROTECTIVE_STOP, SafetyMode.SAFEGUARD_STOP,
+                                   SafetyMode.AUTOMATIC_MODE_SAFEGUARD_STOP,
+                                   SafetyMode.SYSTEM_THREE_POSITION_ENABLING_STOP})
+FAULT_MODES = frozenset({SafetyMode.VIOLATION, SafetyMode.FAULT})
+# Safety modes in which the arm may move.
+MOVABLE_MODES = frozenset({SafetyMode.NORMAL, SafetyMode.REDUCED})
+PROTECTIVE_BITS = SafetyStatusBit.PROTECTIVE_STOPPED | SafetyStatusBit.SAFEGUARD_STOPPED
+EMERGENCY_BITS = (SafetyStatusBit.SYSTEM_EMERGENCY_STOPPED | SafetyStatusBit.ROBOT_EMERGENCY_STOPPED
+                  | SafetyStatusBit.EMERGENCY_STOPPED)
+FAULT_BITS = SafetyStatusBit.VIOLATION | SafetyStatusBit.FAULT
+# The name ur_rtde gives the control script it uploads ("def rtde_control():"): the station's own.
+CONTROL_SCRIPT_NAME = "rtde_control"
+
+
+def _name(enum: type[IntEnum], value: Any) -> str:
+    """The enum name of a controller value, or the number when the controller sent an unknown one."""
+    try:
+        return enum(int(value)).name
+    except (ValueError, TypeError):
+        return str(value)
 
 
 @dataclass(frozen=True)
@@ -86,6 +164,8 @@ class URConfig:
     power_on: ``enable_motion`` powers the arm on and releases the brakes when needed (otherwise
         it refuses and says so). tcp_offset: (x, y, z, rx, ry, rz) m/rad, the TCP the controller is
         set to relative to the flange; ``enable_motion`` checks the controller agrees.
+    rt_priority: SCHED_FIFO priority ur_rtde gives its receive and control threads (0: normal);
+        ``realtime_priority`` is accepted as its name in the station's config.
     """
 
     max_joint_speed: float = 1.05
@@ -105,6 +185,7 @@ class URConfig:
     target_tol_rot_rad: float = 1e-3
     power_on: bool = False
     tcp_offset: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    rt_priority: int = 0
 
     @classmethod
     def from_options(cls, base: "URConfig | None" = None, **options: Any) -> "URConfig":
@@ -113,6 +194,8 @@ class URConfig:
         known = {f.name: f for f in fields(cls)}
         changes: dict[str, Any] = {}
         for k, v in options.items():
+            if k == "realtime_priority":  # the station's name for it (every driver takes it)
+                k = "rt_priority"
             if k not in known:
                 raise DriverError(f"unknown UR driver option {k!r} (known: {', '.join(sorted(known))})")
             default = getattr(cfg, k)
@@ -149,16 +232,6 @@ def T_to_pose(T: ArrayLike) -> F64:
     """(4, 4) -> (6,) UR pose."""
     T = np.asarray(T, dtype=np.float64)
     return np.concatenate([T[:3, 3], se3.R_to_rotvec(T[:3, :3])])
-
-
-def _import_ur_rtde() -> tuple[Any, Any, Any]:
-    try:
-        import dashboard_client
-        import rtde_control
-        import rtde_receive
-    except ImportError as e:  # pragma: no cover - ur_rtde is a declared dependency
-        raise DriverError(f"ur_rtde is not installed ({e}); pip install ur-rtde==1.6.5") from e
-    return rtde_receive, rtde_control, dashboard_client
 
 
 class _Worker:
@@ -207,6 +280,7 @@ class URMotion:
         self.t_end_ctrl: float | None = None
         self.stopped = False
         self._finished = False
+        self.link_gen = robot._link_gen
 
     @property
     def duration_s(self) -> float | None:
@@ -223,17 +297,45 @@ class URMotion:
         q = self.robot.read_joints()
         return float(np.clip((q - self.q_start) @ d / d2, 0.0, 1.0))
 
+    def running(self) -> bool:
+        """True while the controller's async move is known to be under way (never raises)."""
+        if self._finished:
+            return False
+        try:
+            st = self.robot._async_status()
+        except Exception:  # a dying link: not known to be running
+            return False
+        return st is not None and st.running and st.op_id == self.op_id
+
     def done(self) -> bool:
-        """True once the controller reports the move over (False while unknown: no control link)."""
+        """True once the controller reports the move over. Raises as soon as something ends it
+        otherwise (``URRobot.check_motion``: protective stop, link lost, controller not answering,
+        program stopped), so a caller polling this learns the cause at once, not at its timeout."""
         if self._finished:
             return True
-        st = self.robot._async_status()
-        if st is None:
+        r = self.robot
+        try:
+            r.check_motion(f"during {self._what()}")
+            if r._link_gen != self.link_gen:
+                self._link_lost()
+            st = r._async_status()
+        except DriverError:
+            self._finish()
+            raise
+        if st is None:  # the control link went between the check and now: the next poll names it
             return False
         if not st.running or st.op_id != self.op_id:
             self._finish()
             return True
         return False
+
+    def _link_lost(self) -> None:
+        """The link was reset while this move ran: what the arm does is no longer followed."""
+        r = self.robot
+        what = f"during {self._what()} ({r._link_lost}); the move was interrupted"
+        if r._link_silent:
+            raise DriverTimeoutError(f"UR {r.address}: the controller stopped answering {what}")
+        raise ConnectionLostError(f"UR {r.address}: the connection to {r.host} was lost {what}")
 
     def _finish(self) -> None:
         if not self._finished:
@@ -249,25 +351,12 @@ class URMotion:
         return f"the move to {_fmt(self.q_target)}"
 
     def wait(self, timeout_s: float) -> None:
-        """Block until the arm is at rest; ProtectiveStopError, DriverError or DriverTimeoutError."""
+        """Block until the arm is at rest; ProtectiveStopError, ConnectionLostError, DriverError or
+        DriverTimeoutError (the arm is then stopped) naming the cause."""
         r = self.robot
         what = self._what()
         deadline = time.monotonic() + timeout_s
-        while True:
-            r._raise_if_safety_stop(f"during {what}")
-            if r._ctrl is not None and not r._ctrl.isConnected():
-                self._finish()
-                r._live_ctrl()  # reconnect (restarting the program halts the arm) or ConnectionLostError
-                raise ConnectionLostError(
-                    f"UR {r.address}: the control connection dropped during {what}; "
-                    f"reconnected, the move was interrupted at progress {self.progress():.2f}")
-            if self.done():
-                break
-            if not r._program_running():
-                self._finish()
-                raise DriverError(
-                    f"UR {r.address}: the control program stopped during {what} "
-                    f"({r._state_text()})")
+        while not self.done():
             if time.monotonic() > deadline:
                 r.stop()
                 self._finish()
@@ -331,7 +420,12 @@ class URRobot:
         self._db_lock = threading.Lock()
         self._rx_lock = threading.RLock()
         self._pending: _Worker | None = None
-        self._graveyard: list[Any] = []  # dead ur_rtde objects: destroyed at close() (their destructors stall)
+        self._rtde: RtdeHost | None = None  # the process holding this robot's ur_rtde objects
+        self._link_gen = 0  # increments at every reset of the link (a move started before is void)
+        self._link_lost = ""  # why the link was last reset
+        self._link_silent = False  # ... because the controller stopped answering
+        self._crashed = ""  # why the last ur_rtde process died ("" if it never did)
+        self._motion_wanted = False  # enable_motion() was called: a lost control link is re-made
         self._last_ts: float | None = None
         self._last_ts_wall = 0.0
         self._T_flange_tcp = pose_to_T(self.config.tcp_offset)
@@ -348,59 +442,110 @@ class URRobot:
         self._connect_dashboard()
         self._reconnect_receive(first=True)
 
+    def _host(self) -> RtdeHost:
+        """The live ur_rtde process (started on first use)."""
+        if self._rtde is None:
+            try:
+                self._rtde = RtdeHost(f"ur_rtde process of {self.address}")
+            except OSError as e:
+                raise DriverError(f"UR {self.address}: cannot start the ur_rtde process: {e}") from e
+        return self._rtde
+
+    def _check_host(self) -> None:
+        """Raise ConnectionLostError once when the ur_rtde process died (all its objects with it);
+        the next call connects anew."""
+        h = self._rtde
+        if h is None or h.alive:
+            return
+        why = h.death
+        log.error("UR %s: %s", self.address, why)
+        self._rtde = None
+        had_control = self._ctrl is not None
+        self._rx = self._ctrl = self._db = None
+        self._pending = None
+        if self._motion is not None:
+            self._motion._finished = True
+            self._motion = None
+        self._crashed = why
+        h.close()
+        raise ConnectionLostError(f"UR {self.address}: the ur_rtde client crashed: {why}"
+                                  + ("; the control connection is gone" if had_control else ""))
+
     def _connect_dashboard(self) -> None:
-        _, _, dashboard_client = _import_ur_rtde()
-        db = dashboard_client.DashboardClient(self.host)
+        try:
+            db = self._host().new("dashboard_client", "DashboardClient", self.host)
+        except HostDied as e:
+            raise ConnectionLostError(f"UR {self.address}: {e}") from e
         try:
             self._call(db.connect, int(self.config.connect_timeout_s * 1000), what="dashboard connect",
                        timeout_s=self.config.connect_timeout_s + 1.0)
             self.polyscope_version = str(self._call(db.polyscopeVersion, what="PolyscopeVersion"))
         except DriverError as e:
-            self._graveyard.append(db)
             raise ConnectionLostError(f"UR {self.address}: cannot reach the dashboard server "
                                       f"({self.host}:29999): {e}") from e
         self._db = db
+        log.info("UR %s: dashboard connected (%s)", self.address, self.polyscope_version)
 
     def _reconnect_receive(self, first: bool = False) -> None:
-        """(Re)create the receive interface, bounded attempts; ConnectionLostError naming the address."""
-        rtde_receive, _, _ = _import_ur_rtde()
+        """(Re)create the receive interface, bounded attempts. ConnectionLostError naming the address
+        when it cannot be made; DriverTimeoutError when the controller accepts the connection but
+        sends no data (not answering): that is not retried, a stalled controller stays stalled."""
         with self._rx_lock:
-            old, self._rx = self._rx, None
-            if old is not None:
-                self._graveyard.append(old)
+            self._rx = None  # an old one stays in the ur_rtde process until close (never destroyed there)
             attempts = max(1, self.config.reconnect_attempts if not first else 1)
             last: Exception | None = None
+            silent = False
             for i in range(attempts):
                 if i:
                     time.sleep(self.config.reconnect_delay_s)
+                log.info("UR %s: %s the RTDE receive interface (attempt %d of %d)", self.address,
+                         "connecting" if first else "reconnecting", i + 1, attempts)
                 try:
-                    # The constructor holds the GIL while it connects and waits for the first package.
-                    rx = rtde_receive.RTDEReceiveInterface(self.host, self.config.frequency_hz, RECEIVE_VARIABLES)
+                    # The constructor connects and waits for the first package (in the ur_rtde process).
+                    rx = self._host().new("rtde_receive", "RTDEReceiveInterface", self.host, self.config.frequency_hz,
+                                          RECEIVE_VARIABLES, False, False, self.config.rt_priority)
+                except HostDied:
+                    self._check_host()
+                    raise
                 except RuntimeError as e:
                     last = e
                     continue
                 if rx.isConnected():
                     self._rx = rx
                     self._last_ts = None
+                    self._last_ts_wall = time.monotonic()
                     return
-                self._graveyard.append(rx)
                 last = RuntimeError("connected, but no data arrived")
+                silent = True
+                break
+            if silent:
+                raise DriverTimeoutError(
+                    f"UR {self.address}: the controller is not answering: it accepts RTDE connections on "
+                    f"{self.host}:30004 but sends no data")
             raise ConnectionLostError(
                 f"UR {self.address}: RTDE connection to {self.host}:30004 "
                 f"{'could not be made' if first else 'lost'} ({last}); "
                 f"{attempts} attempt{'s' if attempts > 1 else ''} failed") from last
 
     def _live_rx(self) -> Any:
-        """The receive interface with fresh data (newer than the last read), reconnecting if needed."""
+        """The receive interface with fresh data (newer than the last read), reconnecting if needed.
+
+        A link in doubt (the connection closed, or no package for stale_after_s) is never left to
+        ur_rtde's own reconnection (its control interface re-uploads its script by itself, and can
+        crash doing so): the ur_rtde process is ended and the driver connects anew (bounded
+        attempts). A move under way is then void: its handle raises (``_link_lost``)."""
+        self._check_host()
         if self._rx is None:
-            if self._db is None:
+            if self._db is None and not (self._crashed or self._link_lost):
                 raise DriverError(f"UR {self.address}: not connected; call connect() first")
-            self._reconnect_receive()
+            self._reconnect_receive()  # after a crash or a reset: connect anew (the dashboard when needed)
         with self._rx_lock:
             rx = self._rx
             # Fresh = a package newer than the last one seen, or the last one if it arrived within
             # ~2 periods. Otherwise wait for the next package up to stale_after_s.
             recent = 2.5 / self.config.frequency_hz
+            why = f"the RTDE connection to {self.host}:30004 closed"
+            silent = False
             while rx.isConnected():
                 ts = rx.getTimestamp()
                 now = time.monotonic()
@@ -410,11 +555,30 @@ class URRobot:
                 if now - self._last_ts_wall < recent:
                     return rx
                 if now - self._last_ts_wall > self.config.stale_after_s:
+                    why = f"no RTDE data from {self.host}:30004 for {now - self._last_ts_wall:.2f} s"
+                    silent = True
                     break
                 time.sleep(0.0005)
-            # Dead, or silent for stale_after_s: ur_rtde's receive thread never recovers by itself.
-            self._reconnect_receive()
+            self._reset_link(why, silent)
+            try:
+                self._reconnect_receive()
+            except DriverError as e:
+                short = str(e).removeprefix(f"UR {self.address}: ")
+                err = DriverTimeoutError if silent and isinstance(e, DriverTimeoutError) else ConnectionLostError
+                raise err(f"UR {self.address}: {why}; connecting again failed: {short}") from e
             return self._rx
+
+    def _reset_link(self, why: str, silent: bool = False) -> None:
+        """End the ur_rtde process (every connection of this robot) because its link is in doubt;
+        the next call connects anew. silent: the controller stopped answering (else: closed)."""
+        log.warning("UR %s: %s; restarting the ur_rtde client", self.address, why)
+        old, self._rtde = self._rtde, None
+        self._rx = self._ctrl = self._db = None
+        self._pending = None
+        self._link_lost, self._link_silent = why, silent
+        self._link_gen += 1
+        if old is not None:
+            old.kill()
 
     def enable_motion(self) -> None:
         """Create the control interface (uploads ur_rtde's control script). Idempotent.
@@ -424,15 +588,16 @@ class URRobot:
         TCP offset differs from config.tcp_offset.
         """
         self.connect()
+        self._motion_wanted = True
         if self._ctrl is not None and self._ctrl.isConnected() and self._program_running():
             return
         self._raise_if_safety_stop("cannot enable motion")
         rx = self._live_rx()
         mode = rx.getRobotMode()
-        if mode != _RUNNING:
+        if mode != RobotMode.RUNNING:
             if not self.config.power_on:
                 raise DriverError(
-                    f"UR {self.address}: robot mode is {ROBOT_MODES.get(mode, mode)}, not RUNNING; power it on "
+                    f"UR {self.address}: robot mode is {_name(RobotMode, mode)}, not RUNNING; power it on "
                     "and release the brakes on the pendant, or set power_on=True")
             self.power_on()
         self._open_control()
@@ -444,23 +609,39 @@ class URRobot:
                 f"for {_fmt(self.config.tcp_offset)}; set the TCP on the pendant or configure tcp_offset")
 
     def _open_control(self) -> None:
-        _, rtde_control, _ = _import_ur_rtde()
         with self._cmd_lock:
-            if self._ctrl is not None:
-                self._graveyard.append(self._ctrl)
-                self._ctrl = None
+            self._ctrl = None  # an old one stays in the ur_rtde process until close
             try:
-                # Holds the GIL while it connects, uploads the script and waits for it to run.
-                ctrl = rtde_control.RTDEControlInterface(self.host, self.config.frequency_hz)
+                # Connects, uploads the script and waits for it to run (in the ur_rtde process).
+                ctrl = self._host().new("rtde_control", "RTDEControlInterface", self.host, self.config.frequency_hz,
+                                        _FLAG_UPLOAD_SCRIPT, 50002, self.config.rt_priority)
+            except HostDied:
+                self._check_host()
+                raise
             except RuntimeError as e:
                 raise _classify(e, f"UR {self.address}: cannot enable motion") from e
             if not ctrl.isConnected() or not ctrl.isProgramRunning():
-                self._graveyard.append(ctrl)
                 raise DriverError(f"UR {self.address}: the control script does not run ({self._state_text()})")
             self._ctrl = ctrl
 
     def _live_ctrl(self) -> Any:
         """The control interface, connected with its program running (re-created when needed)."""
+        self._check_host()
+        if self._ctrl is not None and not self._ctrl.isConnected():
+            self._reset_link(f"the control connection to {self.host}:30004 closed")
+        if self._ctrl is None and self._motion_wanted and (self._crashed or self._link_lost):
+            self._live_rx()  # connects anew (or ConnectionLostError)
+            last: Exception | None = None
+            for i in range(max(1, self.config.reconnect_attempts)):
+                if i:
+                    time.sleep(self.config.reconnect_delay_s)
+                try:
+                    self._open_control()  # after a crash or a reset of ur_rtde: enable motion anew
+                    break
+                except DriverError as e:
+                    last = e
+            else:
+                raise ConnectionLostError(f"UR {self.address}: control connection lost and not restored ({last})") from last
         if self._ctrl is None:
             raise DriverError(f"UR {self.address}: motion is not enabled (connected read-only); "
                               "call enable_motion() first")
@@ -469,18 +650,6 @@ class URRobot:
                 self._pending = None
             else:
                 raise DriverError(f"UR {self.address}: a previous command has still not returned")
-        if not self._ctrl.isConnected():
-            self._live_rx()  # a lost link shows first on the receive side; reconnect or raise there
-            last: Exception | None = None
-            for i in range(max(1, self.config.reconnect_attempts)):
-                if i:
-                    time.sleep(self.config.reconnect_delay_s)
-                try:
-                    self._open_control()
-                    return self._ctrl
-                except (ConnectionLostError, DriverError) as e:
-                    last = e
-            raise ConnectionLostError(f"UR {self.address}: control connection lost and not restored ({last})") from last
         if not self._program_running():
             self._raise_if_safety_stop("the control program is not running")
             try:
@@ -527,6 +696,9 @@ class URRobot:
                                      f"{timeout_s:g} s (slow or unresponsive controller); {note}")
 
     def _dashboard(self, name: str, method: str, *args: Any, timeout_s: float = 3.0) -> Any:
+        if self._db is None and (self._crashed or self._link_lost):
+            self._check_host()
+            self._connect_dashboard()  # the link was reset: the dashboard client went with it
         if self._db is None:
             raise DriverError(f"UR {self.address}: not connected; call connect() first")
         with self._db_lock:
@@ -561,19 +733,22 @@ class URRobot:
         return float(self._live_rx().getTimestamp())
 
     def state(self) -> RobotState:
+        """The controller's state. ``connected`` only when fresh RTDE data came in; ``moving`` from
+        the reported joint speeds and the async move still running."""
         try:
             rx = self._live_rx()
         except DriverError as e:
             return RobotState(connected=False, moving=False, motion_enabled=self._ctrl is not None, detail=str(e))
-        bits = int(rx.getSafetyStatusBits())
+        bits = SafetyStatusBit(int(rx.getSafetyStatusBits()) & 0x7FF)
         qd = np.asarray(rx.getActualQd())
-        moving = bool(np.max(np.abs(qd)) > 1e-4) or (self._motion is not None and not self._motion.done())
+        m = self._motion
+        moving = bool(np.max(np.abs(qd)) > 1e-4) or (m is not None and m.running())
         return RobotState(
             connected=True,
             moving=moving,
-            protective_stop=bool(bits & ((1 << _BIT_PROTECTIVE) | (1 << _BIT_SAFEGUARD))),
-            emergency_stop=bool(bits & ((1 << _BIT_SYS_ESTOP) | (1 << _BIT_ROBOT_ESTOP) | (1 << _BIT_ESTOP))),
-            program_running=int(rx.getRuntimeState()) == _PLAYING,
+            protective_stop=bool(bits & PROTECTIVE_BITS) or int(rx.getSafetyMode()) in PROTECTIVE_STOP_MODES,
+            emergency_stop=bool(bits & EMERGENCY_BITS),
+            program_running=int(rx.getRuntimeState()) == RuntimeState.PLAYING,
             motion_enabled=self._ctrl is not None,
             detail=self._state_text(),
         )
@@ -582,28 +757,89 @@ class URRobot:
         rx = self._rx
         if rx is None or not rx.isConnected():
             return "no RTDE data"
-        return (f"robot_mode {ROBOT_MODES.get(rx.getRobotMode(), rx.getRobotMode())}, "
-                f"safety_mode {SAFETY_MODES.get(rx.getSafetyMode(), rx.getSafetyMode())}, "
-                f"runtime_state {RUNTIME_STATES.get(int(rx.getRuntimeState()), rx.getRuntimeState())}")
+        return (f"robot_mode {_name(RobotMode, rx.getRobotMode())}, "
+                f"safety_mode {_name(SafetyMode, rx.getSafetyMode())}, "
+                f"runtime_state {_name(RuntimeState, rx.getRuntimeState())}")
 
     def _program_running(self) -> bool:
-        return int(self._live_rx().getRuntimeState()) == _PLAYING
+        return int(self._live_rx().getRuntimeState()) == RuntimeState.PLAYING
 
     def _raise_if_safety_stop(self, context: str) -> None:
         rx = self._live_rx()
-        bits = int(rx.getSafetyStatusBits())
+        raw = int(rx.getSafetyStatusBits())
+        bits = SafetyStatusBit(raw & 0x7FF)
         mode = int(rx.getSafetyMode())
-        name = SAFETY_MODES.get(mode, str(mode))
-        if bits & ((1 << _BIT_SYS_ESTOP) | (1 << _BIT_ROBOT_ESTOP) | (1 << _BIT_ESTOP)):
+        name = _name(SafetyMode, mode)
+        if bits & EMERGENCY_BITS:
             raise ProtectiveStopError(f"UR {self.address}: emergency stop (safety mode {name}, "
-                                      f"safety_status_bits 0x{bits:x}) {context}")
-        if bits & ((1 << _BIT_PROTECTIVE) | (1 << _BIT_SAFEGUARD)) or mode in (3, 5, 12, 13):
+                                      f"safety_status_bits 0x{raw:x}) {context}")
+        if bits & PROTECTIVE_BITS or mode in PROTECTIVE_STOP_MODES:
             raise ProtectiveStopError(
-                f"UR {self.address}: protective stop (safety mode {name}, safety_status_bits 0x{bits:x}) {context}; "
+                f"UR {self.address}: protective stop (safety mode {name}, safety_status_bits 0x{raw:x}) {context}; "
                 "inspect the cause, then unlock_protective_stop()")
-        if bits & ((1 << _BIT_VIOLATION) | (1 << _BIT_FAULT)) or mode in (8, 9):
-            raise DriverError(f"UR {self.address}: safety {name} (safety_status_bits 0x{bits:x}) {context}; "
+        if bits & FAULT_BITS or mode in FAULT_MODES:
+            raise DriverError(f"UR {self.address}: safety {name} (safety_status_bits 0x{raw:x}) {context}; "
                               "the controller needs a safety restart")
+
+    def check_motion(self, context: str) -> None:
+        """Raise as soon as the controller reports what ends a move: a protective or emergency stop
+        (ProtectiveStopError with the safety mode), the link lost (ConnectionLostError with the
+        address), the controller not answering (DriverTimeoutError), the control program stopped
+        (DriverError). Returns when none of these is the case."""
+        self._raise_if_safety_stop(context)
+        ctrl = self._ctrl
+        if ctrl is not None and not ctrl.isConnected():
+            self._reset_link(f"the control connection to {self.host}:30004 closed")
+            raise ConnectionLostError(f"UR {self.address}: the control connection to {self.host}:30004 was lost "
+                                      f"{context}")
+        if ctrl is not None and not self._program_running():
+            self._raise_if_safety_stop(context)  # a stop the first read just missed is the cause
+            raise DriverError(f"UR {self.address}: the control program stopped {context} ({self._state_text()})")
+
+    def realtime_status(self) -> "realtime.RealtimeStatus":
+        """Whether the SCHED_FIFO priority asked for (``rt_priority``) can be given to ur_rtde's
+        receive and control threads (they run in the ur_rtde process, under this user; ur_rtde
+        sets it; memory is not locked)."""
+        return realtime.probe(self.config.rt_priority, f"UR {self.address} RTDE threads")
+
+    def preflight(self) -> list[str]:
+        """What stops the station from taking this arm now (empty: it may be taken): remote control,
+        no protective or emergency stop, powered with brakes released (unless power_on), and no
+        program running on the controller other than the station's own. Connects read-only
+        (nothing is sent that moves or changes the controller)."""
+        problems: list[str] = []
+        try:
+            self.connect()
+            rx = self._live_rx()
+        except DriverError as e:
+            return [str(e)]
+        try:
+            remote = bool(self._dashboard("is in remote control", "isInRemoteControl"))
+        except DriverError as e:
+            problems.append(f"UR {self.address}: cannot ask the dashboard whether it is in remote control ({e})")
+        else:
+            if not remote:
+                problems.append(f"UR {self.address}: the robot is in local mode; switch it to remote control on "
+                                "the pendant")
+        try:
+            self._raise_if_safety_stop("now")
+        except DriverError as e:
+            problems.append(str(e))
+        mode = int(rx.getRobotMode())
+        if mode != RobotMode.RUNNING and not self.config.power_on:
+            problems.append(f"UR {self.address}: robot mode is {_name(RobotMode, mode)}, not RUNNING; power it on and "
+                            "release the brakes")
+        if int(rx.getRuntimeState()) in (RuntimeState.PLAYING, RuntimeState.PAUSED, RuntimeState.RESUMING,
+                                         RuntimeState.PAUSING):
+            try:
+                state = str(self._dashboard("programState", "programState")).strip()
+            except DriverError as e:
+                state = f"(programState not available: {e})"
+            program = state.split(None, 1)[1] if " " in state else state
+            if CONTROL_SCRIPT_NAME not in program:
+                problems.append(f"UR {self.address}: another program is running on the controller "
+                                f"({_name(RuntimeState, rx.getRuntimeState())}: {state!r}); stop it first")
+        return problems
 
     def _async_status(self) -> _AsyncStatus | None:
         ctrl = self._ctrl
@@ -705,6 +941,14 @@ class URRobot:
         """Decelerate to rest: stopJ at config.stop_decel, or during a linear move stopL at
         config.linear_stop_decel (along the line). A no-op when read-only or not moving."""
         if self._ctrl is None:
+            if self._motion_wanted and (self._link_lost or self._crashed):
+                # The control link was reset: our program may still be running the move on the
+                # controller. Stopping the program halts the arm (the dashboard is independent).
+                try:
+                    if self._program_running():
+                        self._dashboard("stop", "stop", timeout_s=3.0)
+                except DriverError as e:
+                    log.warning("UR %s: stop through the dashboard failed: %s", self.address, e)
             return
         m = self._motion
         if m is not None:
@@ -749,12 +993,12 @@ class URRobot:
         """Power on and release the brakes (dashboard), then wait for robot mode RUNNING."""
         self.connect()
         self._raise_if_safety_stop("cannot power on")
-        if int(self._live_rx().getRobotMode()) == _RUNNING:
+        if int(self._live_rx().getRobotMode()) == RobotMode.RUNNING:
             return
         self._dashboard("power on", "powerOn")
         self._dashboard("brake release", "brakeRelease")
         deadline = time.monotonic() + timeout_s
-        while int(self._live_rx().getRobotMode()) != _RUNNING:
+        while int(self._live_rx().getRobotMode()) != RobotMode.RUNNING:
             if time.monotonic() > deadline:
                 raise DriverTimeoutError(f"UR {self.address}: not RUNNING {timeout_s:g} s after power on and brake "
                                          f"release ({self._state_text()})")
@@ -778,31 +1022,21 @@ class URRobot:
     # ------------------------------------------------------------------ teardown
 
     def close(self) -> None:
-        """Stop the control program (best effort) and disconnect everything. Idempotent."""
-        healthy: list[Any] = []
+        """Stop the control program (best effort), disconnect everything and end the ur_rtde
+        process. Idempotent."""
         rx, ctrl = self._rx, self._ctrl
-        rx_ok = rx is not None and rx.isConnected() and self._pending is None
-        if ctrl is not None and rx_ok and ctrl.isConnected():
-            try:
-                if self._program_running():
-                    self.stop_script()
-                healthy.append(ctrl)
-            except DriverError:
-                self._graveyard.append(ctrl)
-        elif ctrl is not None:
-            self._graveyard.append(ctrl)
-        if rx is not None:
-            (healthy if rx_ok else self._graveyard).append(rx)
-        self._ctrl = self._rx = None
-        if self._db is not None:
-            try:
-                self._db.disconnect()
-            except RuntimeError:
-                pass
-            self._db = None  # its destructor only resets the socket
-        _dispose(self._graveyard)
-        # Dropping healthy interfaces runs ur_rtde's destructors: each disconnects and sleeps 0.5 s.
-        healthy.clear()
+        try:
+            if (ctrl is not None and rx is not None and self._pending is None and rx.isConnected()
+                    and ctrl.isConnected() and self._program_running()):
+                self.stop_script()
+        except DriverError:
+            pass
+        self._ctrl = self._rx = self._db = None
+        self._motion_wanted = False
+        self._link_lost = self._crashed = ""
+        if self._rtde is not None:
+            self._rtde.close()  # disconnects each object (bounded), never runs ur_rtde's destructors
+            self._rtde = None
         _LIVE_ROBOTS.discard(self)
 
     def __enter__(self) -> "URRobot":
@@ -817,28 +1051,9 @@ class URRobot:
 
 
 _LIVE_ROBOTS: "weakref.WeakSet[URRobot]" = weakref.WeakSet()
-_PINNED: list[Any] = []
-
-
-def _dispose(objs: list[Any]) -> None:
-    """Disconnect ur_rtde objects that may be half-dead (after a lost connection) before they go.
-
-    ur_rtde's destructors call disconnect(), which sends an RTDE pause and reads the reply; on a
-    socket the controller has dropped that throws, and a throw in a destructor aborts the whole
-    process (std::terminate). So each object is first disconnected explicitly (a throw there is
-    a Python exception); one whose disconnect fails or hangs is pinned forever instead of destroyed.
-    """
-    workers = [(o, _Worker(o.disconnect)) for o in objs if hasattr(o, "disconnect")]
-    for o, w in workers:
-        if not w.wait(5.0) or w.error is not None:
-            ctypes.pythonapi.Py_IncRef(ctypes.py_object(o))  # never reaches its destructor
-            _PINNED.append(o)
-    objs.clear()
-
-
 @atexit.register
 def _close_live_robots() -> None:
-    """A robot left open at exit is closed first, so no ur_rtde destructor runs on a dead link."""
+    """A robot left open at exit is closed: its control program stopped, its ur_rtde process ended."""
     for r in list(_LIVE_ROBOTS):
         try:
             r.close()
@@ -852,6 +1067,8 @@ def _fmt(v: ArrayLike) -> str:
 
 def _classify(e: BaseException, prefix: str) -> DriverError:
     """An exception from ur_rtde -> the station's error for it, message kept."""
+    if isinstance(e, HostDied):
+        return ConnectionLostError(f"{prefix}: the ur_rtde client crashed: {e}")
     if isinstance(e, DriverError):
         return e
     text = str(e)

@@ -10,7 +10,11 @@ reports AIPos (true q + encoder noise, deg) and RIst (nominal forward kinematics
 A missing or late reply counts in ``Delay``; the last value is held (``HOLDON``); after
 ``max_late_packets`` late replies in a row RSI stops and the packets cease, as on the controller.
 
-Faults: send jitter, packet loss either way, a scheduled or on-demand stop (RSI_OFF).
+Faults: send jitter, packet loss either way, a scheduled or on-demand stop (RSI_OFF); ``set_faults``
+takes effect at the next cycle of a running session. ``arm_fault(kind, arg)`` arms a one-shot fault
+that fires once the arm has been moving for a few cycles (mid-move): "loss" (the next ``arg``
+packets to the driver are lost), "off" (RSI_OFF), "late" (from then on every reply reaches the
+controller after its deadline, until it stops RSI), "kill" (the controller process dies).
 ``start_kuka_simulator(...)`` runs it on a thread (default) or in its own process (``process=True``,
 for timing measurements without the GIL of the driver's process); ``serve_forever(...)`` runs it
 in the foreground for ``station sim kuka``.
@@ -178,6 +182,7 @@ class RsiFaults:
     drop_from_driver: float = 0.0  # a reply is lost on the way back
     drop_cycles: tuple[int, ...] = ()  # cycles (counted from RSI_ON, 0-based) whose packet is lost
     stop_after_s: float | None = None  # RSI_OFF this long (sim time) after RSI_ON
+    replies_late: bool = False  # every reply arrives after the cycle's deadline (counted late)
 
 
 @dataclass(frozen=True)
@@ -248,6 +253,7 @@ class KukaRsiSimulator:
         self.faults = faults or RsiFaults()
         self.target = _driver_target(driver_addr)
         self.on_state = on_state
+        self._in_child = False  # set by the child process's entry: "kill" may kill the process
         self.rng = np.random.default_rng(config.seed)
         urdf = config.urdf or (str(FIXTURE_URDF) if FIXTURE_URDF.exists() else None)
         self.chain = SerialChain.from_urdf(urdf) if urdf else SerialChain.kr6_nominal()
@@ -260,6 +266,9 @@ class KukaRsiSimulator:
         self.corrections: deque[tuple[float, ...]] = deque(maxlen=config.record)
         self._closing = False
         self._want_running = True
+        self._armed: list[tuple[str, float]] = []  # one-shot faults waiting for the arm to move
+        self._lose_next = 0  # packets to the driver still to be lost (an armed "loss")
+        self.fired: list[str] = []  # armed faults that fired, in order
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((config.bind_host, 0))
         self.address = self.sock.getsockname()
@@ -295,6 +304,32 @@ class KukaRsiSimulator:
     def start_rsi(self) -> None:
         self._want_running = True
 
+    ARMED_KINDS = ("loss", "off", "late", "kill")
+    MOVING_CYCLES = 10  # an armed fault fires after the arm has moved this many cycles
+
+    def arm_fault(self, kind: str, arg: float = 0.0) -> None:
+        """Arm a one-shot fault (ARMED_KINDS, see the module docstring) for the next move."""
+        if kind not in self.ARMED_KINDS:
+            raise ValueError(f"unknown armed fault {kind!r} (known: {', '.join(self.ARMED_KINDS)})")
+        with self._lock:
+            self._armed.append((kind, float(arg)))
+
+    def _fire(self, kind: str, arg: float) -> str | None:
+        """Fire an armed fault; returns a reason when it ends the session."""
+        self.fired.append(kind)
+        if kind == "loss":
+            self._lose_next = int(arg)
+        elif kind == "late":
+            self.faults = replace(self.faults, replies_late=True)
+        elif kind == "off":
+            return "RSI_OFF (injected fault)"
+        elif kind == "kill":
+            if self._in_child:
+                os.kill(os.getpid(), 9)  # SIGKILL: the controller process dies mid-move
+            self._closing = True
+            return "controller process killed (injected fault)"
+        return None
+
     def close(self) -> None:
         self._closing = True
 
@@ -329,7 +364,7 @@ class KukaRsiSimulator:
 
     def _session(self, sock: socket.socket, perf: Callable[[], float], wall: float) -> None:
         """RSI_ON ... until stopped (late packets, a fault, a limit or stop_rsi())."""
-        cfg, f = self.cfg, self.faults
+        cfg = self.cfg
         n = self.n
         st = self.stats
         st.sessions += 1
@@ -357,7 +392,9 @@ class KukaRsiSimulator:
         t_on = t_tick
         k = 0
         rec = self.latency
+        moving_for = 0
         while not self._closing:
+            f = self.faults  # read every cycle: set_faults takes effect in a running session
             if not self._want_running:
                 self._end(getattr(self, "_stop_reason_req", "RSI_OFF"))
                 return
@@ -376,6 +413,9 @@ class KukaRsiSimulator:
                 q_meas = q_meas + self.rng.normal(0.0, cfg.encoder_noise_deg, n)
             pkt = self._tmpl % (*self._pose_xyzabc(q), *rsol, *q_meas, *ref_deg, st.late, ipoc)
             lost = k in f.drop_cycles or (f.drop_to_driver > 0 and self.rng.random() < f.drop_to_driver)
+            if self._lose_next > 0:
+                self._lose_next -= 1
+                lost = True
             ts = perf()
             if ts - t_send > 0.25 * wall:  # the simulator itself was late: do not charge it to the driver
                 st.overruns += 1
@@ -413,6 +453,8 @@ class KukaRsiSimulator:
                 if f.drop_from_driver > 0 and self.rng.random() < f.drop_from_driver:
                     st.lost_from_driver += 1
                     continue
+                if f.replies_late:  # it arrives, but after the deadline: the controller has moved on
+                    continue
                 got = vals
                 if k < rec.size:
                     rec[k] = tr - ts
@@ -449,6 +491,16 @@ class KukaRsiSimulator:
             st.cycles += 1
             k += 1
             ipoc += ipoc_step
+            if self._armed:
+                moving_for = moving_for + 1 if bool(np.any(step != 0.0)) else 0
+                if moving_for >= self.MOVING_CYCLES:
+                    with self._lock:
+                        kind, arg = self._armed.pop(0)
+                    moving_for = 0
+                    why = self._fire(kind, arg)
+                    if why:
+                        self._end(why)
+                        return
             if bad.size:
                 i = int(bad[0])
                 self._end(f"software limit switch A{i + 1} at {q_new[i] / DEG:.3f} deg: RSI stopped")
@@ -525,7 +577,15 @@ class KukaSimHandle:
         self._sim.start_rsi()
 
     def set_faults(self, faults: RsiFaults) -> None:
+        """New faults, in effect from the next cycle (also in a running session)."""
         self._sim.faults = faults
+
+    def arm_fault(self, kind: str, arg: float = 0.0) -> None:
+        """A one-shot fault mid-move (KukaRsiSimulator.arm_fault)."""
+        self._sim.arm_fault(kind, arg)
+
+    def fired(self) -> list[str]:
+        return list(self._sim.fired)
 
     def wait_stopped(self, timeout_s: float) -> bool:
         t = time.monotonic() + timeout_s
@@ -551,6 +611,7 @@ def _child_main(fd: int, spec: str) -> None:
     conn = Connection(fd)
     kw = json.loads(spec)
     sim = KukaRsiSimulator(tuple(kw["driver"]), KukaSimConfig(**_tuplify(kw["cfg"])), RsiFaults(**_tuplify(kw["faults"])))
+    sim._in_child = True
     if sim.cfg.rt_priority > 1:  # the pipe thread shares the GIL with the cycle thread: no inversion
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(sim.cfg.rt_priority - 1))
@@ -637,6 +698,15 @@ class KukaSimProcess:
     def set_faults(self, faults: RsiFaults) -> None:
         self._call("set_faults", asdict(faults))
 
+    def arm_fault(self, kind: str, arg: float = 0.0) -> None:
+        self._call("arm_fault", kind, arg)
+
+    def fired(self) -> list[str]:
+        return self._call("fired")
+
+    def alive(self) -> bool:
+        return self._proc.poll() is None
+
     def wait_stopped(self, timeout_s: float) -> bool:
         return self._call("wait_stopped", timeout_s)
 
@@ -646,6 +716,8 @@ class KukaSimProcess:
                 self._call("close")
             except (EOFError, OSError):
                 pass
+        else:
+            self._proc.wait()
             try:
                 self._proc.wait(timeout=3.0)
             except subprocess.TimeoutExpired:

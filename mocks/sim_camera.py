@@ -6,10 +6,12 @@ at the start and the end of the exposure and renders the world's board at the mi
 If the arm moved during the exposure the image is blurred by the board centre's travel on the
 sensor (a box blur of length L has sigma L / sqrt(12)), as a real rolling/global shutter would
 smear it. The Still carries the host time of mid-exposure and, in ``meta``, the simulator's ground
-truth (``sim_true_T_board_camera``, ``sim_q_true``) for reports.
+truth (under ``drivers.protocols.TRUTH_KEY``, and ``sim_q_true``) for reports.
 
 Faults on purpose: ``occlude_next(n)`` (the next n frames show no board: someone stands in the
-way), ``fail_next(n)`` / ``fail_at_frame(k)`` (captures that raise DriverError).
+way), ``fail_next(n)`` / ``fail_at_frame(k)`` (captures that raise DriverError), ``freeze()``
+(from now on every capture returns the last frame again: a stuck camera). ``world`` may be
+replaced while it runs (e.g. by one whose board was bumped).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from numpy.typing import NDArray
 from calib import se3
 from calib.camera import CameraModel
 from drivers.errors import DriverError
-from drivers.protocols import CameraSettings, Still
+from drivers.protocols import TRUTH_KEY, CameraSettings, Still
 from mocks.motion import SimClock
 
 F64 = NDArray[np.float64]
@@ -66,6 +68,8 @@ class SimCamera:
         self._occlude = 0
         self._fail = 0
         self._fail_frames: set[int] = set()
+        self._frozen = False
+        self._last: Still | None = None
         self.frames = 0
 
     # --- protocol ---------------------------------------------------------------------------
@@ -88,6 +92,8 @@ class SimCamera:
                 self._fail = max(0, self._fail - 1)
                 self._fail_frames.discard(self.frames + 1)
                 raise DriverError(f"camera {self.address}: capture failed (simulated device fault)")
+            if self._frozen and self._last is not None:
+                return self._last  # a stuck camera: the previous frame again, as it was
             occluded = self._occlude > 0
             if occluded:
                 self._occlude -= 1
@@ -108,12 +114,14 @@ class SimCamera:
         self.clock.sleep(self.readout_s)
         meta = {
             "frame": frame,
-            "sim_true_T_board_camera": T_board_camera.tolist(),
+            TRUTH_KEY: T_board_camera.tolist(),
             "sim_q_true": q_mid.tolist(),
             "sim_motion_blur_px": float(blur),
             "sim_occluded": occluded,
         }
-        return Still(image=image, timestamp_s=0.5 * (t0_host + t1_host), settings=self.settings, meta=meta)
+        still = Still(image=image, timestamp_s=0.5 * (t0_host + t1_host), settings=self.settings, meta=meta)
+        self._last = still
+        return still
 
     def intrinsics(self) -> CameraModel | None:
         return self.world.camera
@@ -132,6 +140,12 @@ class SimCamera:
         """The next n captures raise DriverError (a USB hiccup)."""
         with self._lock:
             self._fail += int(n)
+
+    def freeze(self) -> None:
+        """From now on every capture returns the last frame taken (image, time stamp and meta), as a
+        stuck camera or driver does; before any frame was taken, the next one is taken and kept."""
+        with self._lock:
+            self._frozen = True
 
     def fail_at_frame(self, k: int) -> None:
         """The k-th capture from the camera's start (1 = first) raises DriverError."""

@@ -9,7 +9,9 @@ It behaves like a UR-style controller as far as the station can tell:
   - after each move the arm rings slightly (a damped residual vibration proportional to the
     deceleration), so "wait until settled" is real work and an early capture sees a moved arm;
   - ``stop`` brakes along the path; faults are injected on purpose: a protective stop part-way
-    through a move (``inject_protective_stop``), a lost connection (``inject_connection_loss``).
+    through a move (``inject_protective_stop``), a lost connection (``inject_connection_loss``,
+    for good), the link down for a while part-way through a move (``inject_outage``: the arm
+    goes on with its move, as a controller does when the station's connection drops).
 
 Time runs on a ``SimClock``: time_scale 20 plays a 2 s move in 0.1 s of wall time. Every time in
 this module (durations, timeouts) is simulated seconds.
@@ -85,6 +87,8 @@ class SimMove:
         r = self._robot
         if r._fault_due is not None:
             r._poll_fault()
+        if r._outage():
+            raise ConnectionLostError(f"robot {r.address}: connection lost during the move (no answer from the controller)")
         return r._seq != self.seq or not r.motion.moving()
 
     def wait(self, timeout_s: float) -> None:
@@ -161,8 +165,9 @@ class SimRobot:
         self._halt_reason = ""
         self._ring_t0 = -math.inf
         self._ring_amp = np.zeros_like(q_home)
-        self._pending_fault: tuple[float, int | None] | None = None
-        self._fault_due: tuple[int, float, str] | None = None
+        self._pending_fault: tuple[float, int | None, str, float] | None = None  # (fraction, move, kind, s)
+        self._fault_due: tuple[int, float, str, str, float] | None = None  # (move, t, reason, kind, s)
+        self._outage_until = -math.inf  # wall time (time.monotonic) the link is down until
         self._fault_timer: threading.Timer | None = None
         # Observability for tests: every move command that reached the controller.
         self.commands: list[tuple[F64, float, float]] = []
@@ -177,6 +182,8 @@ class SimRobot:
 
     def enable_motion(self) -> None:
         self._require_connected()
+        if self._outage():
+            raise ConnectionLostError(f"robot {self.address}: connection lost (no answer from the controller)")
         if self._protective_stop:
             raise ProtectiveStopError(f"robot {self.address}: in protective stop; unlock it before enabling motion")
         self._motion_enabled = True
@@ -243,11 +250,17 @@ class SimRobot:
         return SimMove(self, seq, t0, duration, q.copy())
 
     def stop(self) -> None:
-        """Brake to rest (stopj-like). Safe at any time; never raises for a lost connection."""
+        """Brake to rest (stopj-like). Safe at any time; never raises for a lost connection (while
+        the link is down the stop does not reach the controller: the arm goes on)."""
+        if self._outage():
+            return
         self.stop_count += 1
         self._halt("stopped by stop()", UR_STOP_DECEL)
 
     def state(self) -> RobotState:
+        if self._outage():
+            return RobotState(connected=False, moving=False, motion_enabled=self._motion_enabled,
+                              detail=f"no link to {self.address} (connection lost)")
         moving = self.motion.moving()
         detail = "protective stop" if self._protective_stop else ""
         if self._connection_lost:
@@ -260,6 +273,17 @@ class SimRobot:
             motion_enabled=self._motion_enabled,
             detail=detail,
         )
+
+    def preflight(self) -> list[str]:
+        """What stops a run from taking this simulated arm now (empty: it may be taken)."""
+        problems = []
+        if self._connection_lost or self._outage():
+            problems.append(f"robot {self.address}: connection lost")
+        if self._protective_stop:
+            problems.append(f"robot {self.address}: in protective stop ({self._pstop_reason}); unlock it first")
+        if self.motion.moving():
+            problems.append(f"robot {self.address}: the arm is moving")
+        return problems
 
     def close(self) -> None:
         if self.motion.moving():
@@ -293,7 +317,15 @@ class SimRobot:
         """Arm a protective stop part-way (fraction 0..1 of its duration) through the next move, or
         through the ``on_move``-th move counted from now (1 = next)."""
         with self._lock:
-            self._pending_fault = (float(at_fraction), None if on_move is None else self._seq + int(on_move))
+            self._pending_fault = (float(at_fraction), None if on_move is None else self._seq + int(on_move), "pstop", 0.0)
+
+    def inject_outage(self, duration_s: float, at_fraction: float = 0.5, on_move: int | None = 1) -> None:
+        """The link goes down part-way (fraction of its duration) through the ``on_move``-th move from
+        now (1 = next) for duration_s WALL seconds: calls raise ConnectionLostError, stop() does not
+        reach the controller and the arm finishes its move, state() reports no connection."""
+        with self._lock:
+            self._pending_fault = (float(at_fraction), None if on_move is None else self._seq + int(on_move), "outage",
+                                   float(duration_s))
 
     def inject_connection_loss(self) -> None:
         """From now on every call but stop/state/close raises ConnectionLostError."""
@@ -312,7 +344,14 @@ class SimRobot:
 
     # --- internals ----------------------------------------------------------------------------
 
+    def _outage(self) -> bool:
+        if self._fault_due is not None:
+            self._poll_fault()
+        return time.monotonic() < self._outage_until
+
     def _require_connected(self) -> None:
+        if self._outage():
+            raise ConnectionLostError(f"robot {self.address}: connection lost (no answer from the controller)")
         if self._connection_lost:
             raise ConnectionLostError(f"robot {self.address}: connection lost")
         if not self._connected:
@@ -349,13 +388,15 @@ class SimRobot:
             self._fault_timer = None
         if self._pending_fault is None or duration <= 0:
             return
-        frac, on_seq = self._pending_fault
+        frac, on_seq, kind, seconds = self._pending_fault
         if on_seq is not None and on_seq != seq:
             return
         self._pending_fault = None
         # Due at a simulated time: every state read checks it (exact when someone is polling, as a
         # waiting station always is); a timer covers the case nobody looks.
-        self._fault_due = (seq, self.clock.now() + frac * duration, f"protective stop at {frac * 100:.0f}% of move {seq}")
+        what = "protective stop" if kind == "pstop" else "connection lost"
+        self._fault_due = (seq, self.clock.now() + frac * duration, f"{what} at {frac * 100:.0f}% of move {seq}", kind,
+                           seconds)
         self._fault_timer = threading.Timer(frac * duration / self.clock.time_scale, self._poll_fault)
         self._fault_timer.daemon = True
         self._fault_timer.start()
@@ -365,11 +406,14 @@ class SimRobot:
             due = self._fault_due
             if due is None:
                 return
-            seq, t_due, reason = due
+            seq, t_due, reason, kind, seconds = due
             if self._seq != seq:
                 self._fault_due = None
                 return
             if self.clock.now() < t_due:
                 return
             self._fault_due = None
-            self.trigger_protective_stop(reason)
+            if kind == "outage":
+                self._outage_until = time.monotonic() + seconds
+            else:
+                self.trigger_protective_stop(reason)

@@ -6,7 +6,10 @@ whose robot is
   - "ur" / "kuka": the real station drivers (drivers.ur, drivers.kuka_rsi) talking over loopback
     to the UR RTDE / KUKA RSI simulators, started here in threads of this process
     (when those drivers have landed),
-and whose camera renders from the TRUE joints of whichever simulator moves the arm.
+and whose camera renders from the TRUE joints of whichever simulator moves the arm. With
+``instrument=True`` it also has the lighting / temperature instrument: a serial simulator on a
+pty (mocks.serial_instrument) behind the real serial driver (drivers.serial_instrument).
+Faults (mocks.faults) are fired on it by ``FaultInjector``.
 
 ``station_config(world, ...)`` is the config an operator would write for that world: the ROUGH
 board pose and camera mount (not the truth), a workspace box, caps and plan settings. It is a
@@ -61,6 +64,9 @@ class SimStation:
     address: str
     sim_robot: SimRobot | None = None
     instrument: Any = None
+    ur_sim: Any = None  # mocks.ur_controller.URSimHandle of a "ur" station
+    kuka_sim: Any = None  # mocks.kuka_rsi.KukaSimProcess of a "kuka" station
+    serial_sim: Any = None  # mocks.serial_instrument.SerialSimulator behind ``instrument``
     _closers: list[Callable[[], None]] = field(default_factory=list)
 
     def close(self) -> None:
@@ -162,25 +168,6 @@ def register_sim_schemes() -> None:
     """Register the sim:// robot and camera schemes with drivers.registry (idempotent)."""
     registry.register("robot", "sim", _open_sim_robot)
     registry.register("camera", "sim", _open_sim_camera)
-
-
-def inject_fault(st: SimStation, spec: str) -> None:
-    """Arm a fault on a simulated station from a short spec (for demos and end-to-end tests):
-    "pstop@K" a protective stop half-way through the K-th move (in-process robot only);
-    "camera@K" the K-th capture fails."""
-    kind, _, k = spec.partition("@")
-    try:
-        n = int(k)
-    except ValueError:
-        raise DriverError(f"bad fault spec {spec!r} (expected pstop@K or camera@K)") from None
-    if kind == "pstop":
-        if st.sim_robot is None:
-            raise DriverError(f"fault {spec!r} needs the in-process simulated robot (--robot sim)")
-        st.sim_robot.inject_protective_stop(at_fraction=0.5, on_move=n)
-    elif kind == "camera":
-        st.camera.fail_at_frame(n)
-    else:
-        raise DriverError(f"unknown fault {kind!r} in {spec!r} (known: pstop@K, camera@K)")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -289,10 +276,12 @@ def build_sim_station(
     views: int = 12,
     plan_seed: int = 0,
     host: str | None = None,
+    instrument: bool = False,
 ) -> SimStation:
     """Build a simulated station (see the module docstring). robot: "sim", "ur" or "kuka"; arm: a
     fixture robot (default ur5e, kr6_r900 for kuka); time_scale: simulated s per wall s (RSI
-    runs its 4 ms cycle time_scale times faster: keep it small, see DEFAULT_TIME_SCALE)."""
+    runs its 4 ms cycle time_scale times faster: keep it small, see DEFAULT_TIME_SCALE);
+    instrument: add the serial lighting / temperature instrument (its config read per shot)."""
     if robot not in ROBOT_KINDS:
         raise DriverError(f"unknown simulated robot kind {robot!r} (known: {', '.join(ROBOT_KINDS)})")
     arm = arm or DEFAULT_ARM[robot]
@@ -309,10 +298,35 @@ def build_sim_station(
         cfg = station_config(world, address, cam_address, views=views, plan_seed=plan_seed)
         st = SimStation("sim", world, sim, camera, clock, cfg, address, sim_robot=sim)
         st._closers.append(lambda: _LIVE.pop((arm, seed), None))
-        return st
-    if robot == "ur":
-        return _build_ur(world, arm, seed, clock, cam_address, views, plan_seed, host)
-    return _build_kuka(world, arm, seed, clock, cam_address, views, plan_seed, host)
+    elif robot == "ur":
+        st = _build_ur(world, arm, seed, clock, cam_address, views, plan_seed, host)
+    else:
+        st = _build_kuka(world, arm, seed, clock, cam_address, views, plan_seed, host)
+    if instrument:
+        try:
+            _add_instrument(st, seed)
+        except BaseException:
+            st.close()
+            raise
+    return st
+
+
+# The simulated instrument answers at once; its driver waits this long (wall s) for a reply, so a
+# silent instrument costs little time before the retry.
+SIM_INSTRUMENT_TIMEOUT_S = 0.3
+
+
+def _add_instrument(st: SimStation, seed: int) -> None:
+    """The serial instrument on a pty behind the real serial driver, read once per shot."""
+    from drivers.serial_instrument import SerialInstrument
+    from mocks.serial_instrument import start_serial_simulator
+
+    sim = start_serial_simulator(seed=seed)
+    address = f"serial://{sim.port}?timeout={SIM_INSTRUMENT_TIMEOUT_S:g}"
+    inst = SerialInstrument(address)
+    st.serial_sim, st.instrument = sim, inst
+    st.config["instrument"] = {"address": address, "temperature_query": "MEAS:TEMP?"}
+    st._closers += [sim.stop, inst.close]
 
 
 def _free_ur_host() -> str:
@@ -347,7 +361,7 @@ def _build_ur(world, arm, seed, clock, cam_address, views, plan_seed, host) -> S
     robot = URRobot(f"ur://{host}")
     camera = SimCamera(cam_address, world, lambda: shm.read()[0], clock=clock, seed=seed)
     cfg = station_config(world, robot.address, cam_address, views=views, plan_seed=plan_seed)
-    st = SimStation("ur", world, robot, camera, clock, cfg, robot.address)
+    st = SimStation("ur", world, robot, camera, clock, cfg, robot.address, ur_sim=handle)
     st._closers += [handle.stop, robot.close]
     return st
 
@@ -384,7 +398,7 @@ def _build_kuka(world, arm, seed, clock, cam_address, views, plan_seed, host) ->
         raise DriverError(f"cannot start the KUKA RSI simulator for {robot.address}: {e}") from e
     camera = SimCamera(cam_address, world, lambda: shm.read()[0], clock=clock, seed=seed)
     cfg = station_config(world, robot.address, cam_address, views=views, plan_seed=plan_seed)
-    st = SimStation("kuka", world, robot, camera, clock, cfg, robot.address)
+    st = SimStation("kuka", world, robot, camera, clock, cfg, robot.address, kuka_sim=sim)
     st._closers += [shm.unlink, shm.close, sim.close, robot.close]
     return st
 

@@ -40,6 +40,7 @@ import dataclasses
 import json
 import os
 import re
+import signal
 import socket
 import struct
 import subprocess
@@ -238,6 +239,10 @@ class URFaults:
         protective stop (safety mode PROTECTIVE_STOP, the arm brakes, the program pauses).
     drop_at_fraction: likewise, but every connection is closed and the listeners go down for
         ``down_for_s`` wall seconds (a pulled cable / rebooting controller).
+    stall_at_fraction: likewise, but the controller sends no RTDE data for ``stall_for_s`` wall
+        seconds (a frozen controller; the sockets stay open).
+    kill_at_fraction: likewise, but the controller process dies (SIGKILL) there.
+    The fraction faults fire once, on a move started after they were set.
     command_delay_s: the control program takes this long (wall) before it acts on each command
         (a slow controller: ready/done come late).
     dashboard_delay_s: every dashboard reply comes this late (wall).
@@ -251,6 +256,9 @@ class URFaults:
     protective_stop_at_fraction: float | None = None
     drop_at_fraction: float | None = None
     down_for_s: float = 0.0
+    stall_at_fraction: float | None = None
+    stall_for_s: float = 0.0
+    kill_at_fraction: float | None = None
     command_delay_s: float = 0.0
     dashboard_delay_s: float = 0.0
     package_delay_s: float = 0.0
@@ -362,6 +370,8 @@ class URController:
         self._move: tuple[F64, F64, float, float] | None = None  # (q0, q1, v, a)
         self._interrupted: tuple[F64, float, float] | None = None
         self._fault_fired: set[str] = set()
+        self._move_seq = 0  # moves started so far
+        self._faults_set_at = 0  # _move_seq when the faults were (re)set: they apply to later moves
         self.events: deque[str] = deque(maxlen=400)
         self.command_counts: Counter[str] = Counter()  # control-script commands processed, by name
         self.last_script = ""
@@ -594,7 +604,7 @@ class URController:
         }
 
     def _check_move_faults(self, q: F64) -> None:
-        if self._move is None:
+        if self._move is None or self._move_seq <= self._faults_set_at or not self.motion.moving():
             return
         q0, q1, _v, _a = self._move
         traj = self.motion._traj
@@ -611,6 +621,13 @@ class URController:
         if f.drop_at_fraction is not None and "drop" not in self._fault_fired and s >= f.drop_at_fraction:
             self._fault_fired.add("drop")
             threading.Thread(target=self.drop_connections, args=(f.down_for_s,), daemon=True).start()
+        if f.stall_at_fraction is not None and "stall" not in self._fault_fired and s >= f.stall_at_fraction:
+            self._fault_fired.add("stall")
+            self.stall(f.stall_for_s)
+        if f.kill_at_fraction is not None and "kill" not in self._fault_fired and s >= f.kill_at_fraction:
+            self._fault_fired.add("kill")
+            self._log(f"KILLED at {s:.2f} of the move (injected fault)")
+            os.kill(os.getpid(), signal.SIGKILL)
 
     def _check_watchdog(self) -> None:
         if self._watchdog is None or self.runtime_state != PLAYING:
@@ -655,6 +672,7 @@ class URController:
                 raise _ScriptError(f"movej: speed {v} and acceleration {a} must be > 0")
             cur, _ = self.motion.state()
             self._move = (cur, q.copy(), float(v), float(a))
+            self._move_seq += 1
             self._interrupted = None
             dur = self.motion.move_to(q, v, a)
             self._log(f"move to {np.round(q, 4).tolist()} v={v:g} a={a:g}: {dur:.3f} s")
@@ -805,6 +823,7 @@ class URController:
                 raise _ScriptError("movel: the arm moved while the line was planned")
             path = path.started(self.clock.now())
             self._move = (cur, path.q_grid[-1].copy(), float(v), float(a))
+            self._move_seq += 1
             self._interrupted = None
             _install(self.motion, path, None)
             dur = path.profile.duration
@@ -1195,6 +1214,7 @@ class URController:
                     fields["refuse_commands"] = tuple(fields["refuse_commands"])
                 self.faults = dataclasses.replace(self.faults, **fields)
                 self._fault_fired.clear()
+                self._faults_set_at = self._move_seq
         elif op == "set_q":
             with self._lock:
                 if self.motion.moving():
@@ -1340,6 +1360,8 @@ class _RtdeSession:
         elif kind == RTDE_CONTROL_PACKAGE_SETUP_INPUTS:
             names = [n for n in payload.decode(errors="replace").split(",") if n]
             types = ctrl.claim_inputs(self, names)
+            ctrl._log(f"RTDE input recipe: {len(names)} fields" + (f" ({sorted(set(t for t in types if t not in _TYPE_FMT))})"
+                                                                   if not all(t in _TYPE_FMT for t in types) else ""))
             rid = 0
             if names and all(t in _TYPE_FMT for t in types):
                 rid = self._next_input_id
@@ -1348,6 +1370,7 @@ class _RtdeSession:
             self.send(kind, bytes([rid]) + ",".join(types).encode())
         elif kind == RTDE_CONTROL_PACKAGE_START:
             ok = bool(self.outputs) or bool(self.inputs)
+            ctrl._log(f"RTDE start: {'ok' if ok else 'refused'}")
             if ok:
                 now = time.monotonic()
                 for rec in self.outputs:

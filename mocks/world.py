@@ -291,6 +291,15 @@ class SimWorld:
         """(4, 4) true camera pose in the board frame at q (n,) rad."""
         return se3.inv(self.T_base_board) @ self.true_T_base_camera(q)
 
+    def with_board_moved(self, dp_m: ArrayLike) -> "SimWorld":
+        """The same world with the board translated by dp_m (3,) m in the base frame (a bumped
+        board); everything else, the robot's kinematics included, is shared."""
+        from dataclasses import replace
+
+        T = self.T_base_board.copy()
+        T[:3, 3] += np.asarray(dp_m, dtype=np.float64).reshape(3)
+        return replace(self, T_base_board=T)
+
     def nominal_T_base_flange(self, q: ArrayLike) -> F64:
         """(4, 4) flange pose the controller itself computes from q (its nominal model, no offsets)."""
         with self._lock:

@@ -22,6 +22,22 @@ simply does the views that have no shot yet.
 Stopping: a stop request (Ctrl-C through ``sigint_stops``) stops the arm at once and ends the
 run after the current step with ``AcquisitionInterrupted``; a DriverError stops the arm and ends
 it with ``AcquisitionFailed``. Either way every recorded line is complete and the run resumes.
+What is said about the arm is only what the controller confirmed (``stop_and_wait``): "the arm
+is stopped" (exit code 4 for a fault) or "could not confirm the arm stopped ...; check the cell"
+(exit code 5). A driver names a fault while the arm moves (MotionHandle.done raises it), so the
+cause is known at once, not after a timeout.
+
+Retries: one policy, ``[retries]`` of the config (``Retries``): every device call that is safe to
+repeat (connecting; a capture that failed, showed no board or a stale frame; an instrument
+query) is tried 1 + N times; the retries spent are recorded in each shot ("retries"), in the run
+record and in the summary. A move is never repeated.
+
+Camera health: every capture must be a fresh frame of the arm's current pose: newer than the
+last one, and the board pose it shows must have moved since the previous view of this run as the
+nominal model says the camera moved (rotation angle and screw pitch of the motion, which do not
+depend on the camera mount), within the nominal model's error. A frozen or stale frame, or a
+camera that is not on this arm, is caught at the second view, recaptured per the policy, then
+the run stops naming the camera.
 
 Times: ``clock`` (now(), sleep(s)) is the robot's time base - a SimClock for a simulator running
 faster than life, real time otherwise. Settling, timeouts and the recorded move/settle times use
@@ -32,11 +48,13 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import logging
 import math
 import re
 import signal
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -45,15 +63,19 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from calib import se3
 from calib.camera import CameraModel
 from calib.errors import StationError
 from drivers.errors import DriverError, DriverTimeoutError, MoveRefusedError
 from drivers.protocols import Camera, Instrument, Robot, Still
-from station.config import StationConfig, parse_config
+from station.config import RetryConfig, StationConfig, parse_config
 from station.errors import ConfigError, DatasetError
+from station.exitcodes import ExitCode
 from station.safety import SafetyError, SafetyGuard, confirm_motion
 
 F64 = NDArray[np.float64]
+log = logging.getLogger("station.acquire")
+log.addHandler(logging.NullHandler())  # where it goes is the application's choice (station.log)
 
 # The arm must not move more than this (rad, any joint) between the readings around a capture.
 CAPTURE_STILL_RAD = 2e-4
@@ -61,6 +83,18 @@ CAPTURE_STILL_RAD = 2e-4
 POLL_S = 0.01
 # Corners observe() must find for a view to count as "board detected".
 MIN_CORNERS = 8
+# Camera health: how far the camera motion measured between two views (from the board poses) may
+# differ from the nominal model's (the URDF and the controller's joints). The nominal model is
+# mm and mrad off the true robot; these bounds carry a margin for that, for PnP noise and for a
+# board bumped by a few mm (the calibration's gates judge that, not the camera check).
+CAMERA_HEALTH_ROT_TOL_RAD = math.radians(1.0)
+CAMERA_HEALTH_POS_TOL_M = 0.010
+# Below this rotation between two views the screw axis is ill-defined: compare the translation
+# length instead, allowing for the lever arm of the (unknown exactly) mount.
+_HEALTH_SCREW_MIN_RAD = math.radians(5.0)
+_HEALTH_LEVER_M = 0.3
+# How long (wall s) the station keeps trying to see the arm at rest after a fault or a stop.
+STOP_CONFIRM_S = 3.0
 
 
 class Clock(Protocol):
@@ -115,7 +149,9 @@ class ViewOutcome:
 class AcquireResult:
     """One run's outcome. planned: views in the plan; shot_views: views with a shot in the
     dataset (all runs, sorted); outcomes: this run's views in order; elapsed_s: wall time;
-    interrupted: ended by a stop request; error: the fault that ended it ("" if none)."""
+    interrupted: ended by a stop request; error: the fault that ended it ("" if none);
+    retries: device calls repeated by the retry policy, by kind; stop_confirmed: after a fault or
+    a stop request, whether the controller confirmed the arm at rest (None: no stop was needed)."""
 
     folder: Path
     planned: int
@@ -127,6 +163,8 @@ class AcquireResult:
     interrupted: bool = False
     error: str = ""
     resumed: bool = False
+    retries: Mapping[str, int] = field(default_factory=dict)
+    stop_confirmed: bool | None = None
 
     @property
     def new_shots(self) -> int:
@@ -146,7 +184,10 @@ class AcquireResult:
 
 
 class AcquisitionInterrupted(StationError):
-    """The operator stopped the run (Ctrl-C). The arm is stopped and the dataset valid."""
+    """The operator stopped the run (Ctrl-C). The dataset is valid; the message says whether the
+    arm's stop was confirmed."""
+
+    exit_code = ExitCode.INTERRUPTED
 
     def __init__(self, message: str, result: AcquireResult) -> None:
         super().__init__(message)
@@ -154,11 +195,24 @@ class AcquisitionInterrupted(StationError):
 
 
 class AcquisitionFailed(StationError):
-    """A device fault ended the run. The arm is stopped (as far as it can be) and the dataset valid."""
+    """A device fault ended the run; the dataset is valid. ``exit_code``: FAULT_STOPPED when the
+    controller confirmed the arm at rest, FAULT_UNCONFIRMED otherwise (the message says which)."""
 
-    def __init__(self, message: str, result: AcquireResult) -> None:
+    def __init__(self, message: str, result: AcquireResult, stopped: bool = False) -> None:
         super().__init__(message)
         self.result = result
+        self.stopped = stopped
+        self.exit_code = ExitCode.FAULT_STOPPED if stopped else ExitCode.FAULT_UNCONFIRMED
+
+
+class PreflightRefused(StationError):
+    """An unattended run found the robot not ready to be taken (``Robot.preflight``); nothing moved."""
+
+    exit_code = ExitCode.ATTENTION
+
+    def __init__(self, message: str, problems: list[str]) -> None:
+        super().__init__(message)
+        self.problems = problems
 
 
 # ----------------------------------------------------------------------------------------------
@@ -270,20 +324,96 @@ def _safe_stop(robot: Robot) -> None:
         pass
 
 
-def stop_and_wait(robot: Robot, clock: Clock | None = None, timeout_s: float = 5.0) -> bool:
-    """Stop the arm and wait (clock seconds) until the controller reports it at rest. Best effort:
-    never raises; False when the arm could not be seen at rest in time."""
-    clock = clock or RealClock()
-    _safe_stop(robot)
-    t0 = clock.now()
-    while clock.now() - t0 < timeout_s:
+@dataclass(frozen=True)
+class StopOutcome:
+    """What the controller confirmed after a stop. text: the words for the operator."""
+
+    confirmed: bool
+    text: str
+
+    def __bool__(self) -> bool:
+        return self.confirmed
+
+
+def stop_and_wait(robot: Robot, clock: Clock | None = None, timeout_s: float = STOP_CONFIRM_S) -> StopOutcome:
+    """Stop the arm and confirm from the controller's state that it is at rest: a state read from
+    the controller (``connected``) saying it does not move. Keeps sending the stop while the arm is
+    seen moving and reading the state while the link is down, up to timeout_s WALL seconds (a
+    link that comes back in time still confirms). Never raises. clock: unused (kept for callers)."""
+    deadline = time.monotonic() + timeout_s
+    why = ""
+    last_stop = -math.inf
+    while True:
+        now = time.monotonic()
+        if now - last_stop > 0.2:
+            last_stop = now
+            try:
+                robot.stop()
+            except Exception as e:  # a refused or unsendable stop: the state read below decides
+                log.warning("stop of %s failed: %s", robot.address, e)
         try:
-            if not robot.state().moving:
-                return True
-        except Exception:  # a lost connection: nothing more to do from here
-            return False
-        clock.sleep(POLL_S)
-    return False
+            st = robot.state()
+        except Exception as e:  # a driver whose state() raises: no link either
+            st = None
+            why = str(e)
+        if st is not None:
+            if st.connected and not st.moving:
+                log.info("robot %s confirmed at rest (%s)", robot.address, st.detail)
+                return StopOutcome(True, "the arm is stopped")
+            why = "the arm is still moving" if st.connected else (st.detail or "no link")
+        if time.monotonic() > deadline:
+            break
+        time.sleep(0.02)
+    log.warning("robot %s: stop not confirmed within %.1f s: %s", robot.address, timeout_s, why)
+    if why == "the arm is still moving":
+        return StopOutcome(False, f"could not confirm the arm stopped: robot {robot.address} still reports motion "
+                                  f"{timeout_s:g} s after the stop; check the cell")
+    return StopOutcome(False, f"could not confirm the arm stopped: no link to {robot.address}; check the cell")
+
+
+class Retries:
+    """The run's one retry policy (config ``[retries]``) and what it spent.
+
+    ``attempts(kind)``: 1 + the configured extra attempts of a kind of call that is safe to
+    repeat ("connect", "capture", "instrument"); ``spent(kind, what, why)`` records one repetition
+    (logged, counted, kept for the shot and the run record); ``call(kind, what, fn)`` runs fn,
+    repeating it on DriverError until the attempts are used up (then the last error is raised)."""
+
+    KINDS = ("connect", "capture", "instrument")
+
+    def __init__(self, cfg: RetryConfig, sleep: Callable[[float], None] = time.sleep) -> None:
+        self.cfg = cfg
+        self.sleep = sleep
+        self.used: Counter[str] = Counter()
+        self.notes: list[str] = []
+
+    def attempts(self, kind: str) -> int:
+        return 1 + int(getattr(self.cfg, kind))
+
+    def spent(self, kind: str, what: str, why: str) -> None:
+        self.used[kind] += 1
+        note = f"{what}: retried after {why}"
+        self.notes.append(note)
+        log.warning("retry (%s): %s", kind, note)
+
+    def call(self, kind: str, what: str, fn: Callable[[], Any], delay_s: float = 0.0) -> Any:
+        n = self.attempts(kind)
+        first: DriverError | None = None
+        for i in range(n):
+            try:
+                return fn()
+            except DriverError as e:
+                if i == n - 1:
+                    if first is not None and str(first) != str(e):  # name what went wrong first, too
+                        err = type(e)(f"{first}; the retry failed too: {e}")
+                        err.exit_code = e.exit_code
+                        raise err from e
+                    raise
+                first = first or e
+                self.spent(kind, what, str(e))
+                if delay_s > 0:
+                    self.sleep(delay_s)
+        raise AssertionError("unreachable")
 
 
 @contextlib.contextmanager
@@ -337,21 +467,13 @@ def move_time_estimate(dq_max: float, speed: float, accel: float) -> float:
 
 
 def connect_devices(
-    cfg: StationConfig, robot: Robot, camera: Camera, clock: Clock | None = None
+    cfg: StationConfig, robot: Robot, camera: Camera, clock: Clock | None = None, retries: Retries | None = None
 ) -> CameraModel:
-    """Connect the robot read-only and open/configure the camera (retrying per config); return the
-    camera model (config intrinsics, else the device's factory intrinsics)."""
-    clock = clock or RealClock()
-    attempts = 1 + cfg.retries.connect
-    for i in range(attempts):
-        try:
-            robot.connect()
-            break
-        except DriverError:
-            if i == attempts - 1:
-                raise
-            time.sleep(0.5)
-    camera.open()
+    """Connect the robot read-only and open/configure the camera (retrying per the policy); return
+    the camera model (config intrinsics, else the device's factory intrinsics)."""
+    retries = retries or Retries(cfg.retries)
+    retries.call("connect", f"connect robot {robot.address}", robot.connect, delay_s=0.5)
+    retries.call("connect", f"open camera {camera.address}", camera.open, delay_s=0.5)
     s = cfg.camera.settings
     if s.exposure_us is not None or s.iso is not None or s.focus is not None:
         camera.configure(s)
@@ -361,6 +483,31 @@ def connect_devices(
             f"{cfg.source}: camera {camera.address} stores no factory intrinsics; give them in [camera.intrinsics]"
         )
     return model
+
+
+def preflight_check(robot: Robot) -> None:
+    """Before the first motion of an unattended run: the robot must be ready to be taken
+    (``Robot.preflight``); otherwise PreflightRefused, one line, and nothing is touched."""
+    check = getattr(robot, "preflight", None)
+    problems = list(check()) if check is not None else [f"robot {robot.address}: its driver has no preflight check"]
+    if problems:
+        log.warning("preflight of %s refused: %s", robot.address, problems)
+        more = f" (and {len(problems) - 1} more: see station.log)" if len(problems) > 1 else ""
+        raise PreflightRefused(f"refusing to start an unattended run: {problems[0]}{more}; nothing moved", problems)
+
+
+def realtime_note(cfg: StationConfig, robot: Robot) -> str | None:
+    """The plain sentence on the robot link's real-time scheduling when ``[robot] realtime_priority``
+    asks for it (None otherwise, or when the driver has no real-time loop)."""
+    if cfg.robot.realtime_priority <= 0:
+        return None
+    status = getattr(robot, "realtime_status", None)
+    if status is None:
+        return None
+    try:
+        return str(status().detail)
+    except DriverError as e:
+        return f"real-time status of {robot.address} not available: {e}"
 
 
 def plan_acquisition(
@@ -485,9 +632,14 @@ class _Run:
     instrument: Instrument | None
     writer: Any
     plan: Any
+    retries: Retries
+    run_info: Callable[[], Mapping[str, Any]] | None = None
     device: str = "robot"  # which device the current step talks to (for error messages)
     outcomes: list[ViewOutcome] = field(default_factory=list)
     skipped: dict[str, str] = field(default_factory=dict)
+    # The last accepted view of this run: (view, q rad, T_board_camera, still timestamp), for the
+    # camera health check of the next one.
+    last_view: tuple[int, F64, F64, float] | None = None
 
 
 class _Skip(Exception):
@@ -516,15 +668,20 @@ def acquire(
     progress: ProgressSink | None = None,
     stop: StopRequest | None = None,
     extra: Mapping[str, Any] | None = None,
+    preflight: bool = False,
+    run_info: Callable[[], Mapping[str, Any]] | None = None,
 ) -> AcquireResult:
     """Plan and acquire a new dataset in ``out`` (see the module docstring).
 
     The devices are given unconnected; acquire connects them (the caller closes them).
     simulated: skip the operator's confirmation (default: the robot address is sim://);
     prompt: asks the operator (None: no terminal, so --yes is required on hardware);
-    extra: more top-level dataset.json keys (e.g. how to rebuild a simulated station).
-    Raises SafetyError / ConfigError before anything moves, AcquisitionInterrupted after a stop
-    request, AcquisitionFailed after a device fault.
+    extra: more top-level dataset.json keys (e.g. how to rebuild a simulated station);
+    preflight: an unattended run: check the robot may be taken (``Robot.preflight``) before
+    anything else is done with it; run_info: called when the run ends, its items go into the
+    run's record in dataset.json (e.g. which simulated faults fired).
+    Raises PreflightRefused / SafetyError / ConfigError before anything moves,
+    AcquisitionInterrupted after a stop request, AcquisitionFailed after a device fault.
     """
     from station.dataset import RobotInfo, create_dataset
 
@@ -535,7 +692,14 @@ def acquire(
     if (out / "dataset.json").exists() or (out / "shots.jsonl").exists():
         raise DatasetError(f"{out}: already holds a dataset; continue it with `station acquire --resume {out}` or choose another --out")
     guard = SafetyGuard.from_config(cfg)
-    model = connect_devices(cfg, robot, camera, clock)
+    retries = Retries(cfg.retries)
+    if preflight:
+        preflight_check(robot)
+    model = connect_devices(cfg, robot, camera, clock, retries)
+    note = realtime_note(cfg, robot)
+    if note:
+        progress.note(note)
+        log.info("%s", note)
     q_start = np.asarray(robot.read_joints(), dtype=np.float64)
     if q_start.shape != guard.lower.shape:
         raise DriverError(
@@ -587,7 +751,7 @@ def acquire(
         raise AcquisitionInterrupted("interrupted before the first motion: nothing moved, no dataset written", nothing)
     writer = create_dataset(out, info, model, cfg.board.spec, meta, urdf_source=cfg.robot.urdf)
     try:
-        run = _Run(cfg, robot, camera, model, guard, clock, stop, progress, instrument, writer, plan)
+        run = _Run(cfg, robot, camera, model, guard, clock, stop, progress, instrument, writer, plan, retries, run_info)
         for i, reason in unsafe.items():
             run.outcomes.append(ViewOutcome(i, "skipped", reason))
             run.skipped[str(i)] = reason
@@ -609,10 +773,12 @@ def resume(
     simulated: bool | None = None,
     progress: ProgressSink | None = None,
     stop: StopRequest | None = None,
+    preflight: bool = False,
+    run_info: Callable[[], Mapping[str, Any]] | None = None,
 ) -> AcquireResult:
     """Continue an acquisition from the plan saved in its dataset: the views that have no shot yet
     are done, in plan order. cfg: default the config saved in the dataset (its URDF: the
-    dataset's copy)."""
+    dataset's copy); preflight, run_info: as for ``acquire``."""
     from calib.planning import Plan
 
     folder = Path(folder)
@@ -630,7 +796,14 @@ def resume(
         guard = SafetyGuard.from_config(cfg)
         ds = writer.dataset(check_images=False)
         done = sorted({_view_of(s) for s in ds.shots})
-        model = connect_devices(cfg, robot, camera, clock)
+        retries = Retries(cfg.retries)
+        if preflight:
+            preflight_check(robot)
+        model = connect_devices(cfg, robot, camera, clock, retries)
+        note = realtime_note(cfg, robot)
+        if note:
+            progress.note(note)
+            log.info("%s", note)
         if ds.camera is not None and (
             (ds.camera.width, ds.camera.height) != (model.width, model.height) or not np.allclose(ds.camera.K, model.K, atol=1e-6)
         ):
@@ -642,7 +815,7 @@ def resume(
         if q_now.shape != guard.lower.shape:
             raise DriverError(f"robot {robot.address}: reports {q_now.size} joints, the dataset's robot has {guard.lower.size}")
         _check_start(guard, q_now, robot)
-        run = _Run(cfg, robot, camera, model, guard, clock, stop, progress, instrument, writer, plan)
+        run = _Run(cfg, robot, camera, model, guard, clock, stop, progress, instrument, writer, plan, retries, run_info)
         run.skipped = {}
         todo = [i for i in range(len(plan.views)) if i not in set(done)]
         progress.note(f"resuming {folder}: {len(done)} of {len(plan.views)} planned views recorded, {len(todo)} to do")
@@ -662,68 +835,14 @@ def resume(
         writer.close()
 
 
-def acquire_simulated(
-    out: str | Path,
-    *,
-    robot: str = "sim",
-    arm: str | None = None,
-    seed: int = 0,
-    views: int = 12,
-    time_scale: float = 20.0,
-    progress: ProgressSink | None = None,
-    stop: StopRequest | None = None,
-    fault: str | None = None,
-) -> AcquireResult:
-    """Acquire ``views`` views on the simulated station (``station acquire --sim``; ``station demo``).
+def __getattr__(name: str) -> Any:
+    """``acquire_simulated`` / ``resume_simulated`` live in station.simulated (the one module of the
+    app that imports the simulators); they stay reachable from here."""
+    if name in ("acquire_simulated", "resume_simulated"):
+        from station import simulated
 
-    robot: "sim" (in-process controller), "ur" (ur_rtde driver + UR simulator process) or "kuka"
-    (RSI driver + RSI simulator); arm: fixture robot (default per kind); seed: the world;
-    time_scale: simulated seconds per wall second. The dataset records how to rebuild the
-    station ("sim" in dataset.json) so ``resume_simulated`` / ``--resume`` can continue it.
-    fault: a fault to inject (mocks.sim_station.inject_fault: "pstop@K", "camera@K").
-    """
-    from mocks.sim_station import build_sim_station, inject_fault  # the simulated station is the only reason to import mocks
-
-    st = build_sim_station(robot, arm, seed, time_scale, views=views)
-    try:
-        if fault:
-            inject_fault(st, fault)
-        cfg = parse_config(st.config, source=f"simulated station ({st.kind}, {st.world.robot}, seed {seed})")
-        extra = {"sim": {"robot": st.kind, "arm": st.world.robot, "seed": int(seed), "time_scale": float(time_scale), "views": int(views)}}
-        return acquire(
-            cfg, st.robot, st.camera, out, clock=st.clock, simulated=True, progress=progress, stop=stop,
-            extra=extra, instrument=st.instrument,
-        )
-    finally:
-        st.close()
-
-
-def resume_simulated(
-    folder: str | Path,
-    *,
-    time_scale: float | None = None,
-    progress: ProgressSink | None = None,
-    stop: StopRequest | None = None,
-) -> AcquireResult:
-    """Resume a dataset made by ``acquire_simulated``: rebuild the same simulated station (its
-    "sim" block in dataset.json; time_scale may differ) and continue."""
-    from mocks.sim_station import build_sim_station
-    from station.dataset import load_dataset
-
-    folder = Path(folder)
-    sim = load_dataset(folder, check_images=False).extra.get("sim")
-    if not isinstance(sim, Mapping):
-        raise DatasetError(f"{folder / 'dataset.json'}: not a simulated acquisition (no 'sim' block); resume it with its config")
-    try:
-        ts = float(time_scale or sim.get("time_scale", 20.0))
-        st = build_sim_station(str(sim["robot"]), str(sim["arm"]), int(sim["seed"]), ts, views=int(sim.get("views", 12)))
-    except (KeyError, TypeError, ValueError) as e:
-        raise DatasetError(f"{folder / 'dataset.json'}: malformed 'sim' block: {e}") from e
-    try:
-        return resume(folder, st.robot, st.camera, clock=st.clock, simulated=True, progress=progress, stop=stop,
-                      instrument=st.instrument)
-    finally:
-        st.close()
+        return getattr(simulated, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def saved_config(folder: str | Path) -> StationConfig:
@@ -780,6 +899,7 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
     status = "complete"
     error = ""
     interrupted = False
+    stopped: StopOutcome | None = None
     run.progress.start(len(todo), planned - len(todo), planned)
     try:
         if run.skipped:
@@ -808,11 +928,12 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
     except (_Stopped, KeyboardInterrupt):
         interrupted = True
         status = "interrupted"
-        stop_and_wait(run.robot, run.clock)
+        stopped = stop_and_wait(run.robot)
     except DriverError as e:
         status = "failed"
         error = _device_message(run, e)
-        stop_and_wait(run.robot, run.clock)
+        log.error("acquisition fault: %s", error)
+        stopped = stop_and_wait(run.robot)
     except BaseException:
         _safe_stop(run.robot)
         raise
@@ -832,6 +953,8 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
         interrupted=interrupted,
         error=error,
         resumed=resumed,
+        retries=dict(run.retries.used),
+        stop_confirmed=None if stopped is None else stopped.confirmed,
     )
     run_record.update(
         {
@@ -840,30 +963,42 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
             "shots": result.new_shots,
             "skipped": {str(o.view): o.reason for o in result.skipped},
             "elapsed_s": round(elapsed, 3),
+            "retries": dict(run.retries.used),
+            **({"retry_notes": list(run.retries.notes)} if run.retries.notes else {}),
             **({"error": error} if error else {}),
+            **({"stop_confirmed": stopped.confirmed, "stop": stopped.text} if stopped is not None else {}),
         }
     )
+    if run.run_info is not None:
+        with contextlib.suppress(Exception):  # extra facts for the record must never mask the outcome
+            run_record.update(dict(run.run_info()))
     acq = dict(run.writer.extra.get("acquisition", {}))
     acq["runs"] = list(acq.get("runs", [])) + [run_record]
     with contextlib.suppress(StationError, OSError):
         run.writer.update_extra("acquisition", _jsonable(acq))
     where = f"{result.folder}: {len(shot_views)} of {planned} views recorded"
     if interrupted:
-        raise AcquisitionInterrupted(
-            f"interrupted: the arm is stopped; {where}; resume with: {result.resume_hint()}", result
-        )
+        assert stopped is not None
+        raise AcquisitionInterrupted(f"interrupted: {stopped.text}; {where}; resume with: {result.resume_hint()}", result)
     if status == "failed":
-        raise AcquisitionFailed(f"{error}; the arm is stopped; {where}; resume with: {result.resume_hint()}", result)
+        assert stopped is not None
+        raise AcquisitionFailed(f"{error}; {stopped.text}; {where}; resume with: {result.resume_hint()}", result,
+                                stopped=stopped.confirmed)
     return result
 
 
 def _device_message(run: _Run, e: DriverError) -> str:
+    """The fault's message with its device named once (drivers name it by address or port)."""
     msg = str(e)
-    addr = {"robot": run.robot.address, "camera": run.camera.address}.get(run.device)
-    if run.device == "instrument" and run.instrument is not None:
-        addr = run.instrument.address
-    if addr and addr not in msg:
-        msg = f"{run.device} {addr}: {msg}"
+    dev = {"robot": run.robot, "camera": run.camera, "instrument": run.instrument}.get(run.device)
+    if dev is None:
+        return msg
+    names = [str(n) for n in (getattr(dev, "address", None), getattr(dev, "port", None)) if n]
+    inner = getattr(dev, "instrument", None)  # a facade (LabInstrument) names its port
+    if inner is not None:
+        names += [str(n) for n in (getattr(inner, "address", None), getattr(inner, "port", None)) if n]
+    if names and not any(n in msg for n in names):
+        msg = f"{run.device} {names[0]}: {msg}"
     return msg
 
 
@@ -873,11 +1008,121 @@ def _check_stop(run: _Run) -> None:
         raise _Stopped()
 
 
+def _screw(T: F64) -> tuple[float, float, float]:
+    """(rotation angle rad, translation along the rotation axis m, translation length m) of a rigid
+    motion (4, 4): the angle and the pitch do not change when the motion is seen from another
+    frame (conjugation), so a flange motion and the camera motion it causes share them."""
+    w = se3.R_to_rotvec(T[:3, :3])
+    th = float(np.linalg.norm(w))
+    t = T[:3, 3]
+    d = float(t @ (w / th)) if th > 1e-9 else 0.0
+    return th, d, float(np.linalg.norm(t))
+
+
+def camera_motion_mismatch(
+    fk: Callable[[F64], F64], q_a: F64, T_board_camera_a: F64, q_b: F64, T_board_camera_b: F64
+) -> str | None:
+    """None when the camera motion the board poses show between two views (T_board_camera (4, 4)
+    at joints q_a, q_b, rad) is the one the nominal model (fk: (n,) -> (4, 4) T_base_flange) gives
+    for the flange, within CAMERA_HEALTH_*_TOL; else what differs, in words."""
+    A = se3.inv(fk(q_a)) @ fk(q_b)  # the flange's motion, as the nominal model has it
+    B = se3.inv(T_board_camera_a) @ T_board_camera_b  # the camera's, as the images have it
+    th_a, d_a, n_a = _screw(A)
+    th_b, d_b, n_b = _screw(B)
+    what = (f"the nominal model moved the camera by {math.degrees(th_a):.1f} deg / {n_a * 1000:.0f} mm, the images "
+            f"show {math.degrees(th_b):.1f} deg / {n_b * 1000:.0f} mm")
+    if abs(th_a - th_b) > CAMERA_HEALTH_ROT_TOL_RAD:
+        return what
+    if min(th_a, th_b) >= _HEALTH_SCREW_MIN_RAD:
+        if abs(d_a - d_b) > CAMERA_HEALTH_POS_TOL_M:
+            return what + f" (pitch {d_a * 1000:.0f} mm against {d_b * 1000:.0f} mm)"
+    elif abs(n_a - n_b) > CAMERA_HEALTH_POS_TOL_M + max(th_a, th_b) * _HEALTH_LEVER_M:
+        return what
+    return None
+
+
+def _wait_move(run: _Run, handle: Any, view: int, timeout: float) -> None:
+    """Follow a move until it ends: the driver names a fault as soon as it sees one (done() raises),
+    a stop request stops the arm, and the move may not outlast timeout (clock seconds)."""
+    clock, robot = run.clock, run.robot
+    t0 = clock.now()
+    while not handle.done():
+        _check_stop(run)
+        if clock.now() - t0 > timeout:
+            _safe_stop(robot)
+            raise DriverTimeoutError(f"robot {robot.address}: move to view {view} did not finish within {timeout:.1f} s "
+                                     "(no fault reported by the controller)")
+        clock.sleep(POLL_S)
+    _check_stop(run)
+    handle.wait(max(1.0, timeout))
+
+
+def _capture(run: _Run, view: int) -> tuple[Any, Still, F64, float, float, int, list[str]]:
+    """Capture until a fresh frame of the current pose shows the board (1 + retries.capture
+    attempts): (observation, still, q at capture, t_capture, joint change, attempt, reasons).
+    Raises _Skip when the board is not seen, DriverError when the camera fails or its frames do
+    not follow the arm (a stale frame, a camera not on this arm) to the last attempt."""
+    from calib.observations import Observation, observe
+
+    cfg, robot, clock = run.cfg, run.robot, run.clock
+    reasons: list[str] = []
+    attempts = run.retries.attempts("capture")
+    cam = f"camera {run.camera.address}"
+    for attempt in range(1, attempts + 1):
+        last = attempt == attempts
+        _check_stop(run)
+        if attempt > 1:
+            run.retries.spent("capture", f"view {view}", reasons[-1])
+        run.device = "robot"
+        q_before = np.asarray(robot.read_joints(), dtype=np.float64)
+        t_capture = clock.now()
+        run.device = "camera"
+        try:
+            still: Still = run.camera.capture()
+        except DriverError as e:
+            if last:
+                raise
+            reasons.append(f"capture failed ({e})")
+            continue
+        run.device = "robot"
+        q_after = np.asarray(robot.read_joints(), dtype=np.float64)
+        moved = float(np.max(np.abs(q_after - q_before)))
+        if moved > CAPTURE_STILL_RAD:
+            reasons.append(f"the arm moved {math.degrees(moved):.3f} deg during the capture")
+            continue
+        prev = run.last_view
+        if prev is not None and float(still.timestamp_s) <= prev[3]:
+            stale = f"it returned a frame no newer than view {prev[0]}'s (a frozen or stale frame)"
+            if last:
+                run.device = "camera"
+                raise DriverError(f"{cam}: {stale}; stopped after {attempts} capture(s)")
+            reasons.append(stale)
+            continue
+        obs = observe(still.image, run.model, cfg.board.spec, str(view), min_corners=MIN_CORNERS)
+        if not isinstance(obs, Observation):
+            reasons.append(obs.reason)
+            continue
+        if prev is not None:
+            why = camera_motion_mismatch(run.guard.fk_flange, prev[1], prev[2], q_before, obs.T_board_camera)
+            if why is not None:
+                stale = (f"its frame does not follow the arm from view {prev[0]} to view {view}: {why} (a frozen or "
+                         "stale frame, or a camera not on this arm)")
+                if last:
+                    run.device = "camera"
+                    raise DriverError(f"{cam}: {stale}; stopped after {attempts} capture(s)")
+                reasons.append(stale)
+                continue
+        return obs, still, q_before, t_capture, moved, attempt, reasons
+    tried = "capture" if attempts == 1 else f"{attempts} captures"
+    raise _Skip(f"board not detected after {tried}: {reasons[-1]}")
+
+
 def _do_view(run: _Run, view: int) -> dict[str, Any]:
-    """Move to one view, settle, capture (retrying once), record. Raises _Skip for a view that
-    cannot be done, _Stopped on a stop request, DriverError on a device fault."""
+    """Move to one view, settle, capture (per the retry policy), record. Raises _Skip for a view
+    that cannot be done, _Stopped on a stop request, DriverError on a device fault."""
     cfg, robot, clock = run.cfg, run.robot, run.clock
     target = np.asarray(run.plan.views[view].q, dtype=np.float64)
+    used_before = Counter(run.retries.used)
 
     # 1. The path from where the arm is, checked before anything is sent.
     run.device = "robot"
@@ -888,7 +1133,7 @@ def _do_view(run: _Run, view: int) -> dict[str, Any]:
         raise _Skip(f"unsafe: {e}") from e
     speed, accel = run.guard.caps()
 
-    # 2. Move, watching for a stop request.
+    # 2. Move, watching for a fault and a stop request.
     t_move0 = clock.now()
     expected = move_time_estimate(float(np.max(np.abs(target - q_now))), speed, accel)
     timeout = 2.0 * expected + 5.0
@@ -896,14 +1141,7 @@ def _do_view(run: _Run, view: int) -> dict[str, Any]:
         handle = robot.move_joints_async(target, speed, accel)
     except MoveRefusedError as e:  # refused before anything moved: skip this view, go on
         raise _Skip(f"refused by the robot: {e}") from e
-    while not handle.done():
-        _check_stop(run)
-        if clock.now() - t_move0 > timeout:
-            _safe_stop(robot)
-            raise DriverTimeoutError(f"robot {robot.address}: move to view {view} did not finish within {timeout:.1f} s")
-        clock.sleep(POLL_S)
-    _check_stop(run)
-    handle.wait(max(1.0, timeout))
+    _wait_move(run, handle, view, timeout)
     move_s = clock.now() - t_move0
 
     # 3. Settle: every joint slower than the threshold for the dwell time.
@@ -930,37 +1168,16 @@ def _do_view(run: _Run, view: int) -> dict[str, Any]:
         clock.sleep(POLL_S)
     settle_s = clock.now() - t_settle0
 
-    # 4. Capture until the board is detected (1 + retries attempts), the arm still throughout.
-    from calib.observations import Observation, observe
-
-    reasons: list[str] = []
-    attempts = 1 + cfg.retries.capture
-    for attempt in range(1, attempts + 1):
-        _check_stop(run)
-        run.device = "robot"
-        q_before = np.asarray(robot.read_joints(), dtype=np.float64)
-        t_capture = clock.now()
-        run.device = "camera"
-        still: Still = run.camera.capture()
-        run.device = "robot"
-        q_after = np.asarray(robot.read_joints(), dtype=np.float64)
-        moved = float(np.max(np.abs(q_after - q_before)))
-        if moved > CAPTURE_STILL_RAD:
-            reasons.append(f"the arm moved {math.degrees(moved):.3f} deg during the capture")
-            continue
-        obs = observe(still.image, run.model, cfg.board.spec, str(view), min_corners=MIN_CORNERS)
-        if isinstance(obs, Observation):
-            break
-        reasons.append(obs.reason)
-    else:
-        tried = "capture" if attempts == 1 else f"{attempts} captures"
-        raise _Skip(f"board not detected after {tried}: {reasons[-1]}")
+    # 4. Capture a fresh frame of this pose showing the board, the arm still throughout.
+    obs, still, q_before, t_capture, moved, attempt, reasons = _capture(run, view)
 
     # 5. Record: image first, then the line (fsync'ed); then move on.
     temperature = None
     if run.instrument is not None and cfg.instrument is not None:
         run.device = "instrument"
-        temperature = _read_temperature(run.instrument, cfg.instrument.temperature_query)
+        inst, query = run.instrument, cfg.instrument.temperature_query
+        temperature = run.retries.call("instrument", f"view {view}: {query} to instrument {inst.address}",
+                                       lambda: _read_temperature(inst, query))
     extras: dict[str, Any] = {
         "view": view,
         "captured_at": _now_iso(),
@@ -973,6 +1190,11 @@ def _do_view(run: _Run, view: int) -> dict[str, Any]:
         "rms_px": round(float(obs.rms_px), 4),
         "q_change_rad": float(moved),
     }
+    spent = {k: n - used_before.get(k, 0) for k, n in run.retries.used.items() if n > used_before.get(k, 0)}
+    if spent:
+        extras["retries"] = spent
+    if reasons:
+        extras["retry_reasons"] = reasons
     if temperature is not None:
         extras["temperature_c"] = temperature
     st = still.settings
@@ -987,6 +1209,7 @@ def _do_view(run: _Run, view: int) -> dict[str, Any]:
     run.device = "dataset"
     rel = run.writer.save_image(view, still.image)
     run.writer.append(Shot(id=view, q=q_before, image=rel, extra=extras))
+    run.last_view = (view, q_before, np.asarray(obs.T_board_camera, dtype=np.float64), float(still.timestamp_s))
     return extras
 
 
@@ -1007,6 +1230,8 @@ def summary_lines(result: AcquireResult) -> list[str]:
         lines.append(f"plan: {result.plan_message}")
     for o in result.skipped:
         lines.append(f"  skipped view {o.view}: {o.reason}")
+    if result.retries:
+        lines.append("retried (policy [retries]): " + ", ".join(f"{n} {k}" for k, n in sorted(result.retries.items())))
     if result.remaining == 0:
         lines.append(f"next: station calibrate {result.folder}")
     elif not result.interrupted and not result.error:

@@ -37,6 +37,7 @@ from calib.precondition import (
     standard,
     weighted,
 )
+from drivers.protocols import TRUTH_KEY  # the shot extra a simulated camera's truth comes in
 from station import __version__
 from station.dataset import Dataset, load_dataset
 from station.errors import DatasetError, StationError
@@ -45,7 +46,6 @@ F64 = NDArray[np.float64]
 
 PRECONDITIONINGS = ("standard", "spherical", "weighted")
 NEEDS_COVARIANCE = frozenset({"weighted"})  # modes that need per-shot PnP covariances (image shots)
-TRUTH_KEY = "sim_true_T_board_camera"  # shot extra written by the simulated camera
 Progress = Callable[[str, int, int], None]
 
 

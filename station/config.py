@@ -9,7 +9,7 @@ Giving both forms of one key is an error. Relative paths are relative to the con
 Layout (see fixtures/stations/ur5e_example.toml for a commented hardware example)::
 
     [robot]       address, urdf, base_frame, flange_frame, speed|speed_deg, accel|accel_deg,
-                  joint_margin|joint_margin_deg
+                  joint_margin|joint_margin_deg, realtime_priority
     [camera]      address, exposure_us, iso, focus, [camera.intrinsics] (optional), [camera.mount]
     [instrument]  address, temperature_query                       (optional section)
     [board]       file | (squares, square_m|square_mm, marker_m|marker_mm, dictionary, legacy),
@@ -18,7 +18,7 @@ Layout (see fixtures/stations/ur5e_example.toml for a commented hardware example
                   table_z_m|table_z_mm, order
     [workspace]   min_m, max_m, margin_m                (an axis-aligned box in the base frame)
     [settle]      velocity_threshold|velocity_threshold_deg, dwell_s, timeout_s
-    [retries]     capture, connect
+    [retries]     capture, connect, instrument  (extra attempts of calls that are safe to repeat)
 
 ``[board.pose]`` (rough T_base_board) and ``[camera.mount]`` (rough T_flange_camera) take
 ``xyz_m`` (or ``xyz_mm``) and ``rpy_deg`` (or ``rpy``, rad): URDF convention, fixed-axis roll
@@ -116,7 +116,10 @@ class WorkspaceBox:
 @dataclass(frozen=True)
 class RobotConfig:
     """address: driver address; urdf: nominal URDF; speed: rad/s and accel: rad/s^2 caps for every
-    station move; joint_margin: rad kept away from the URDF's joint limits."""
+    station move; joint_margin: rad kept away from the URDF's joint limits; realtime_priority:
+    SCHED_FIFO priority (1..99) for the driver's real-time loop (KUKA RSI: its 4 ms replies), with
+    its memory locked; 0 = normal scheduling. The station says at the start whether it was granted
+    (it needs root, CAP_SYS_NICE / CAP_IPC_LOCK or rtprio / memlock limits)."""
 
     address: str
     urdf: Path
@@ -125,6 +128,7 @@ class RobotConfig:
     speed: float
     accel: float
     joint_margin: float
+    realtime_priority: int = 0
 
 
 @dataclass(frozen=True)
@@ -185,10 +189,13 @@ class SettleConfig:
 
 @dataclass(frozen=True)
 class RetryConfig:
-    """capture: extra captures when the board is not detected; connect: extra connection attempts."""
+    """The station's one retry policy: extra attempts of each kind of device call that is safe to
+    repeat. capture: a capture that failed, showed no board or a stale frame; connect: connecting
+    a device; instrument: an instrument query (garbled or missing reply). Moves are never repeated."""
 
     capture: int = 1
     connect: int = 1
+    instrument: int = 1
 
 
 @dataclass(frozen=True)
@@ -241,6 +248,7 @@ class StationConfig:
                 "speed": self.robot.speed,
                 "accel": self.robot.accel,
                 "joint_margin": self.robot.joint_margin,
+                "realtime_priority": self.robot.realtime_priority,
             },
             "camera": cam,
             "board": {
@@ -266,7 +274,8 @@ class StationConfig:
                 "dwell_s": self.settle.dwell_s,
                 "timeout_s": self.settle.timeout_s,
             },
-            "retries": {"capture": self.retries.capture, "connect": self.retries.connect},
+            "retries": {"capture": self.retries.capture, "connect": self.retries.connect,
+                        "instrument": self.retries.instrument},
         }
         if self.instrument is not None:
             d["instrument"] = {
@@ -502,7 +511,10 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
         speed=rs.quantity("speed", _RATE, default=0.5, positive=True),  # type: ignore[arg-type]
         accel=rs.quantity("accel", _RATE, default=1.0, positive=True),  # type: ignore[arg-type]
         joint_margin=rs.quantity("joint_margin", _ANGLE, default=2 * DEG, nonnegative=True),  # type: ignore[arg-type]
+        realtime_priority=rs.integer("realtime_priority", 0, minimum=0),  # type: ignore[arg-type]
     )
+    if robot.realtime_priority > 99:
+        raise ConfigError(f"{rs.where('realtime_priority')}: {robot.realtime_priority} is above SCHED_FIFO's 99")
     if robot.speed > math.pi:
         raise ConfigError(f"{rs.where('speed')}: {robot.speed:.3f} rad/s is above the station's hard cap of pi rad/s")
     if robot.accel > 10 * math.pi:
@@ -588,7 +600,11 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
 
     # [retries]
     rt = top.sub("retries") or _Section({}, source, "retries")
-    retries = RetryConfig(capture=rt.integer("capture", 1, minimum=0), connect=rt.integer("connect", 1, minimum=0))  # type: ignore[arg-type]
+    retries = RetryConfig(
+        capture=rt.integer("capture", 1, minimum=0),  # type: ignore[arg-type]
+        connect=rt.integer("connect", 1, minimum=0),  # type: ignore[arg-type]
+        instrument=rt.integer("instrument", 1, minimum=0),  # type: ignore[arg-type]
+    )
     rt.finish()
 
     top.finish()

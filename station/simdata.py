@@ -1,5 +1,6 @@
 """Datasets made straight from the simulated world (no acquisition loop): for tests, benchmarks and
-``station simulate-dataset``. The only app module besides the simulated station that imports mocks/."""
+``station simulate-dataset``. The simulated world comes through station.simulated (the one module of
+the app that imports mocks/)."""
 
 from __future__ import annotations
 
@@ -8,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mocks.world import SimWorld
-from station.calibrate import TRUTH_KEY
+from drivers.protocols import TRUTH_KEY
 from station.dataset import RobotInfo, Shot, create_dataset
+from station.simulated import SimWorld, sim_world
 
 
 def make_sim_dataset(
@@ -35,7 +36,7 @@ def make_sim_dataset(
     """
     from calib.se3 import exp6
 
-    world = SimWorld.create(robot, seed)
+    world = sim_world(robot, seed)
     rng = np.random.default_rng([seed, 7])
     q_true = world.views(n_shots, rng, standoff_m=standoff_m)
     info = RobotInfo(Path("robot.urdf"), world.base_frame, world.flange_frame, world.joint_names)

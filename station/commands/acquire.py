@@ -15,9 +15,19 @@ box first; speed and acceleration capped), wait until the arm settles, capture, 
 is detected (one retry, then the view is skipped with its reason) and record each shot to
 DATASET/shots.jsonl before moving on.
 
-On hardware the station asks before the first motion (--yes skips the question). Ctrl-C stops
-the arm at once and leaves a valid dataset; exit code 130 and a line telling how to resume.
-A device fault stops the arm too and names the device; the dataset can be resumed.
+On hardware the station asks before the first motion (--yes skips the question). Without a
+terminal (an unattended run) it first checks the robot may be taken (UR: remote control, no
+protective stop, no other program running; KUKA: the RSI program waiting) and refuses in one
+line otherwise (exit code 3), touching nothing. Ctrl-C stops the arm at once and leaves a valid
+dataset; exit code 130 and a line telling how to resume. A device fault stops the arm and names
+the device and the cause in one line; what it says about the arm is only what the controller
+confirmed: exit code 4 when it saw the arm at rest, 5 when it could not (check the cell). The
+dataset can be resumed. Device calls that are safe to repeat (captures, instrument queries,
+connecting) are retried per [retries] of the config and the retries reported.
+
+The simulated station (--sim) can rehearse failures through the real clients: --sim-fault
+KIND@VIEW[:ARG], repeatable, fires a fault as the acquisition reaches that view (the plan's view
+number, from 1); a fault that fired does not fire again on --resume.
 
 \b
 Examples:
@@ -25,13 +35,27 @@ Examples:
   station acquire --config station.toml --out runs/2024-04-04 --yes --views 30
   station acquire --sim --out /tmp/sim-ds                   # simulated station, no config needed
   station acquire --sim --robot ur --views 20 --seed 3 --out /tmp/sim-ur
+  station acquire --sim --views 6 --sim-fault pstop@4 --out /tmp/sim-pstop
+  station acquire --sim --robot ur --views 6 --sim-fault drop@3:1 --sim-fault camera@5 --out /tmp/sim-drop
+  station acquire --sim --robot kuka --views 4 --sim-fault rsi-late@2 --out /tmp/sim-rsi
   station acquire --resume runs/2024-04-04                  # continue where it stopped
   station acquire --resume runs/2024-04-04 --config new-ip.toml
 """
 
 
+def _help() -> str:
+    from station.exitcodes import EXIT_CODES_HELP
+
+    try:
+        from station.simulated import FAULT_HELP
+    except ImportError:  # the simulators are not installed: no fault list
+        FAULT_HELP = ""
+    return HELP + ("\n\b\n" + FAULT_HELP + "\n" if FAULT_HELP else "") + "\n" + EXIT_CODES_HELP
+
+
+
 def register(app: typer.Typer) -> None:
-    @app.command("acquire", help=HELP, short_help="Plan views, move the robot through them and record a dataset (--config, --sim or --resume).")
+    @app.command("acquire", help=_help(), short_help="Plan views, move the robot through them and record a dataset (--config, --sim or --resume).")
     def acquire_cmd(
         config: Optional[Path] = typer.Option(None, "--config", "-c", help="Station config (TOML)."),
         out: Optional[Path] = typer.Option(None, "--out", "-o", help="New dataset folder."),
@@ -43,7 +67,7 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed", help="With --sim: seed of the simulated world."),
         time_scale: Optional[float] = typer.Option(None, "--time-scale", help="With --sim: simulated seconds per wall second (default 20; 2 for kuka)."),
         yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before the first motion (hardware)."),
-        fault: Optional[str] = typer.Option(None, "--sim-fault", hidden=True, help="With --sim: inject pstop@K or camera@K."),
+        fault: Optional[list[str]] = typer.Option(None, "--sim-fault", help="With --sim: fire a fault KIND@VIEW[:ARG] (repeatable; kinds below)."),
     ) -> None:
         from station.errors import StationError
 
@@ -58,11 +82,16 @@ def register(app: typer.Typer) -> None:
             raise StationError(f"--views must be >= 1, got {views}")
         if time_scale is not None and not time_scale > 0:
             raise StationError(f"--time-scale must be > 0, got {time_scale}")
+        if fault and not sim:
+            raise StationError("--sim-fault needs --sim (faults are injected into the simulated station)")
         if sim:
-            from mocks.sim_station import DEFAULT_TIME_SCALE
+            from station.simulated import DEFAULT_TIME_SCALE, ROBOT_KINDS, fault_specs
 
+            if robot not in ROBOT_KINDS:
+                raise StationError(f"--robot must be one of {' | '.join(ROBOT_KINDS)}, got {robot!r}")
+            specs = fault_specs(fault or [], robot)
             ts = time_scale or DEFAULT_TIME_SCALE.get(robot, 20.0)
-            run_sim(out, robot=robot, arm=arm, views=views or 12, seed=seed, time_scale=ts, fault=fault)  # type: ignore[arg-type]
+            run_sim(out, robot=robot, arm=arm, views=views or 12, seed=seed, time_scale=ts, faults=specs)  # type: ignore[arg-type]
         elif config is not None:
             run_config(config, out, views=views, yes=yes)  # type: ignore[arg-type]
         else:
@@ -85,9 +114,22 @@ def _prompt() -> Any:
     return None
 
 
+def _unattended() -> bool:
+    """No one at a terminal to answer: the run checks the robot may be taken before anything else."""
+    return _prompt() is None
+
+
 def _finish(fn: Any, robot: Any) -> None:
-    """Run an acquisition, turning an interrupt into exit code 130 and printing the summary."""
-    from station.acquire import AcquisitionInterrupted, StopRequest, sigint_stops, summary_lines
+    """Run an acquisition, turning an interrupt into exit code 130 and a device fault into one
+    line and exit code 4 (the arm's stop confirmed) or 5 (not), and printing the summary."""
+    from station.acquire import (
+        AcquisitionFailed,
+        AcquisitionInterrupted,
+        PreflightRefused,
+        StopRequest,
+        sigint_stops,
+        summary_lines,
+    )
 
     stop = StopRequest()
     try:
@@ -96,6 +138,9 @@ def _finish(fn: Any, robot: Any) -> None:
     except AcquisitionInterrupted as e:
         typer.secho(str(e), fg=typer.colors.YELLOW, err=True)
         raise typer.Exit(130) from None
+    except (AcquisitionFailed, PreflightRefused) as e:
+        typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(int(e.exit_code)) from None
     except KeyboardInterrupt:
         from station.acquire import _safe_stop
 
@@ -106,15 +151,17 @@ def _finish(fn: Any, robot: Any) -> None:
         typer.echo(line)
 
 
-def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, time_scale: float, fault: str | None = None) -> None:
-    """`station acquire --sim`: build the simulated station and acquire into out."""
-    from station.acquire import RichProgress, acquire_simulated
+def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, time_scale: float,
+            faults: Any = ()) -> None:
+    """`station acquire --sim`: build the simulated station and acquire into out (faults: specs)."""
+    from station.acquire import RichProgress
+    from station.simulated import acquire_simulated
 
     progress = RichProgress()
 
     def go(stop: Any) -> Any:
         return acquire_simulated(out, robot=robot, arm=arm, seed=seed, views=views, time_scale=time_scale,
-                                 progress=progress, stop=stop, fault=fault)
+                                 progress=progress, stop=stop, faults=faults, preflight=_unattended())
 
     _finish(go, _ByStopRequest())
 
@@ -135,10 +182,11 @@ def open_devices(cfg: Any) -> tuple[Any, Any, Any]:
 
     addrs = [cfg.robot.address, cfg.camera.address] + ([cfg.instrument.address] if cfg.instrument else [])
     if any(urlsplit(a).scheme == "sim" for a in addrs):
-        from mocks.sim_station import register_sim_schemes
+        from station.simulated import register_sim_schemes
 
         register_sim_schemes()
-    robot = open_robot(cfg.robot.address)
+    options = {"realtime_priority": cfg.robot.realtime_priority} if cfg.robot.realtime_priority > 0 else {}
+    robot = open_robot(cfg.robot.address, **options)
     camera = open_camera(cfg.camera.address)
     instrument = open_instrument(cfg.instrument.address) if cfg.instrument else None
     return robot, camera, instrument
@@ -177,7 +225,7 @@ def run_config(config: Path, out: Path, *, views: int | None, yes: bool) -> None
         _finish(
             lambda stop: acquire(
                 cfg, robot, camera, out, instrument=instrument, clock=_clock_for(robot), yes=yes, prompt=_prompt(),
-                progress=progress, stop=stop,
+                progress=progress, stop=stop, preflight=_unattended(),
             ),
             robot,
         )
@@ -194,9 +242,10 @@ def run_resume(folder: Path, *, config: Path | None = None, yes: bool, time_scal
     ds = load_dataset(folder, check_images=False)
     progress = RichProgress()
     if isinstance(ds.extra.get("sim"), dict) and config is None:
-        from station.acquire import resume_simulated
+        from station.simulated import resume_simulated
 
-        _finish(lambda stop: resume_simulated(folder, time_scale=time_scale, progress=progress, stop=stop), _ByStopRequest())
+        _finish(lambda stop: resume_simulated(folder, time_scale=time_scale, progress=progress, stop=stop,
+                                              preflight=_unattended()), _ByStopRequest())
         return
     if config is not None:
         from station.config import load_config
@@ -209,7 +258,7 @@ def run_resume(folder: Path, *, config: Path | None = None, yes: bool, time_scal
         _finish(
             lambda stop: resume(
                 folder, robot, camera, cfg=cfg, instrument=instrument, clock=_clock_for(robot), yes=yes,
-                prompt=_prompt(), progress=progress, stop=stop,
+                prompt=_prompt(), progress=progress, stop=stop, preflight=_unattended(),
             ),
             robot,
         )

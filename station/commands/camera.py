@@ -46,7 +46,7 @@ def register(app: typer.Typer) -> None:
             address = cfg.camera.address
         assert address is not None
         if urlsplit(address).scheme == "sim":
-            from mocks.sim_station import register_sim_schemes
+            from station.simulated import register_sim_schemes
 
             register_sim_schemes()
         camera = open_camera(address)

@@ -38,7 +38,8 @@ def register(app: typer.Typer) -> None:
 
         from rich.console import Console
 
-        from station.acquire import RichProgress, acquire_simulated
+        from station.acquire import RichProgress
+        from station.simulated import DEFAULT_TIME_SCALE, acquire_simulated
         from station.calibrate import CalibrateOptions, calibrate_dataset
         from station.commands.calibrate import print_summary, stage_progress, stdout_console
 
@@ -46,8 +47,6 @@ def register(app: typer.Typer) -> None:
         root = directory or Path(tempfile.mkdtemp(prefix="station-demo-"))
         root.mkdir(parents=True, exist_ok=True)
         ds_dir, out_dir = root / "dataset", root / "calibration"
-        from mocks.sim_station import DEFAULT_TIME_SCALE
-
         t0 = time.perf_counter()
         acq = acquire_simulated(
             ds_dir, robot=robot, arm=arm, seed=seed, views=views,

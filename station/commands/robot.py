@@ -54,7 +54,7 @@ def _open_robot(address: str) -> Any:
     from drivers.registry import open_robot
 
     if urlsplit(address).scheme == "sim":
-        from mocks.sim_station import register_sim_schemes
+        from station.simulated import register_sim_schemes
 
         register_sim_schemes()
     return open_robot(address)

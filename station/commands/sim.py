@@ -54,11 +54,11 @@ def ur(
     if port is not None:
         raise StationError("a UR controller's ports are fixed (29999, 30003, 30004); choose another --host instead of --port")
     try:
-        from mocks.ur_controller import serve_forever
+        from station.simulated import serve_ur
     except ImportError as e:
         _not_available("UR controller", e)
     typer.echo(f"UR simulator on {host} (robot address ur://{host}); Ctrl-C to stop", err=True)
-    serve_forever(host, time_scale=time_scale, robot=arm, seed=seed)
+    serve_ur(host, time_scale=time_scale, robot=arm, seed=seed)
 
 
 @sim_app.command("kuka", help=KUKA_HELP, short_help="Run the KUKA RSI controller simulator.")
@@ -69,10 +69,10 @@ def kuka(
     time_scale: float = typer.Option(1.0, "--time-scale", help="Simulated seconds per wall second."),
 ) -> None:
     try:
-        from mocks.kuka_rsi import serve_forever
+        from station.simulated import serve_kuka
     except ImportError as e:
         _not_available("KUKA RSI", e)
-    serve_forever(f"kuka-rsi://{host}:{port}", seed=seed, time_scale=time_scale)
+    serve_kuka(f"kuka-rsi://{host}:{port}", seed=seed, time_scale=time_scale)
 
 
 SERIAL_HELP = """Simulate the lighting/trigger/temperature instrument on a pseudo-terminal and print its path and address (serial:///dev/pts/N) for the station's instrument setting. It answers *IDN?, LIGHT ON, LIGHT OFF, LIGHT:LEVEL <0..1>, TRIG and MEAS:TEMP?, and runs until Ctrl-C.
@@ -89,9 +89,9 @@ def serial(
     baudrate: int = typer.Option(115200, "--baudrate", help="Line speed the simulated instrument expects, bit/s."),
     seed: int = typer.Option(0, "--seed", help="Seed of the temperature drift."),
 ) -> None:
-    from mocks.serial_instrument import serve_forever
+    from station.simulated import serve_serial
 
-    serve_forever(baudrate=baudrate, seed=seed)
+    serve_serial(baudrate=baudrate, seed=seed)
 
 
 def register(app: typer.Typer) -> None:

@@ -191,8 +191,9 @@ def test_protective_stop_fails_cleanly_and_resume_completes(tmp_path):
         with pytest.raises(AcquisitionFailed) as e:
             acquire(_cfg(st), st.robot, st.camera, out, clock=st.clock)
         msg = str(e.value)
-        assert "robot sim://ur5e" in msg and "protective stop" in msg
+        assert "robot sim://ur5e" in msg and "protective stop" in msg and "; the arm is stopped; " in msg
         assert f"resume with: station acquire --resume {out}" in msg and "\n" not in msg
+        assert e.value.exit_code == 4
         assert st.sim_robot.stop_count >= 1 and not st.sim_robot.state().moving
     ds = load_dataset(out)
     assert _views(ds) == [0, 1]
@@ -203,11 +204,25 @@ def test_protective_stop_fails_cleanly_and_resume_completes(tmp_path):
     assert _views(load_dataset(out)) == list(range(VIEWS))
 
 
-def test_camera_fault_names_the_camera(tmp_path):
+def test_a_failed_capture_is_retried_per_the_policy_and_reported(tmp_path):
+    with _station(views=3) as st:
+        st.camera.fail_next(1)  # retries.capture = 1: the second try works
+        r = acquire(_cfg(st), st.robot, st.camera, tmp_path / "ds", clock=st.clock)
+    assert r.new_shots == 3 and r.retries == {"capture": 1}
+    ds = load_dataset(tmp_path / "ds")
+    first = ds.shots[0].extra
+    assert first["attempts"] == 2 and first["retries"] == {"capture": 1}
+    assert first["retry_reasons"][0].startswith("capture failed (camera sim://ur5e?seed=0: capture failed")
+    assert "retries" not in ds.shots[1].extra
+    assert ds.extra["acquisition"]["runs"][-1]["retries"] == {"capture": 1}
+
+
+def test_camera_fault_beyond_the_retries_names_the_camera_and_the_confirmed_stop(tmp_path):
     with _station() as st:
-        st.camera.fail_next(1)
-        with pytest.raises(AcquisitionFailed, match=r"camera sim://ur5e\?seed=0: capture failed"):
+        st.camera.fail_next(2)
+        with pytest.raises(AcquisitionFailed, match=r"camera sim://ur5e\?seed=0: capture failed") as e:
             acquire(_cfg(st), st.robot, st.camera, tmp_path / "ds", clock=st.clock)
+    assert "; the arm is stopped; " in str(e.value) and e.value.exit_code == 4 and e.value.stopped
     assert load_dataset(tmp_path / "ds").shots == ()
 
 
@@ -319,9 +334,10 @@ def test_command_fault_is_one_line_naming_the_robot_and_resumes(tmp_path):
     out = tmp_path / "ds"
     r = subprocess.run(STATION + ["acquire", "--sim", "--views", "4", "--time-scale", "50", "--sim-fault", "pstop@3",
                                   "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2, r.stderr
+    assert r.returncode == 4, r.stderr  # a device fault, the arm's stop confirmed
     last = r.stderr.strip().splitlines()[-1]
     assert last.startswith("error: robot sim://ur5e?seed=0&time_scale=50: protective stop at 50% of move 3;")
+    assert "; the arm is stopped; " in last
     assert last.endswith(f"resume with: station acquire --resume {out}")
     assert _views(load_dataset(out)) == [0, 1]
     r = subprocess.run(STATION + ["acquire", "--resume", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=120)

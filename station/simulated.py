@@ -1,0 +1,208 @@
+"""The simulated station, as the app sees it: the ONE module of station/ that imports mocks/.
+
+- ``acquire_simulated`` / ``resume_simulated``: an acquisition on the simulated station
+  (``station acquire --sim``, ``station demo``, simulated station folders), with faults injected
+  from specs (``--sim-fault KIND@VIEW[:ARG]``, mocks.faults);
+- ``register_sim_schemes``: ``sim://`` robot and camera addresses for drivers.registry;
+- ``fault_specs``, ``FAULT_HELP``: the fault specs, checked for a simulated robot;
+- ``serve_ur`` / ``serve_kuka`` / ``serve_serial``: one device simulator in the foreground
+  (``station sim ...``);
+- ``sim_world``: the simulated world of (robot, seed) (``station.simdata``).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from mocks import faults as _faults
+from mocks.sim_station import DEFAULT_TIME_SCALE, ROBOT_KINDS, build_sim_station, register_sim_schemes
+from mocks.world import SimWorld
+from station.acquire import AcquireResult, NullProgress, ProgressSink, StopRequest, acquire, resume
+from station.config import parse_config
+from station.errors import ConfigError, DatasetError
+
+FaultSpec = _faults.FaultSpec
+log = logging.getLogger("station.simulated")
+log.addHandler(logging.NullHandler())
+
+__all__ = [
+    "DEFAULT_TIME_SCALE",
+    "FAULT_HELP",
+    "ROBOT_KINDS",
+    "FaultSpec",
+    "SimWorld",
+    "acquire_simulated",
+    "fault_specs",
+    "register_sim_schemes",
+    "resume_simulated",
+    "serve_kuka",
+    "serve_serial",
+    "serve_ur",
+    "sim_world",
+]
+
+FAULT_HELP = "Fault kinds (KIND@VIEW[:ARG], VIEW = the plan's view number from 1; [robots]):\n" + _faults.describe()
+# The key of the run record (dataset.json "acquisition" -> "runs") listing the faults that fired.
+FIRED_KEY = "sim_faults_fired"
+
+
+def fault_specs(specs: Iterable[str | FaultSpec], robot: str | None = None) -> tuple[FaultSpec, ...]:
+    """Fault specs (text or parsed), checked to apply to the simulated robot kind when given.
+    ConfigError (a usage error, one line) for a malformed or inapplicable spec."""
+    try:
+        out = tuple(s if isinstance(s, FaultSpec) else _faults.parse_fault_spec(s) for s in specs)
+        if robot is not None:
+            _faults.check_applicable(out, robot)
+    except ValueError as e:
+        raise ConfigError(str(e)) from e
+    return out
+
+
+def sim_world(robot: str = "ur5e", seed: int = 0) -> SimWorld:
+    """The simulated world of (robot, seed): the same in every process."""
+    return SimWorld.create(robot, seed)
+
+
+class _FaultTrigger:
+    """A progress sink that fires the faults of a view as the acquisition begins it, then passes
+    every call on (views are 0-based in the plan, 1-based in fault specs)."""
+
+    def __init__(self, inner: ProgressSink, injector: Any) -> None:
+        self.inner = inner
+        self.injector = injector
+
+    def start(self, total: int, done: int, planned: int) -> None:
+        self.inner.start(total, done, planned)
+
+    def begin(self, view: int, k: int) -> None:
+        try:
+            self.injector.at_view(view + 1)
+        except Exception as e:  # a simulator that is already gone: the fault shows as what it did
+            log.warning("fault injection at view %d failed: %s", view + 1, e)
+        self.inner.begin(view, k)
+
+    def end(self, outcome: Any) -> None:
+        self.inner.end(outcome)
+
+    def note(self, text: str) -> None:
+        self.inner.note(text)
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def _sim_block(robot: str, arm: str, seed: int, time_scale: float, views: int, instrument: bool,
+               specs: tuple[FaultSpec, ...]) -> dict[str, Any]:
+    return {"robot": robot, "arm": arm, "seed": int(seed), "time_scale": float(time_scale), "views": int(views),
+            "instrument": bool(instrument), "faults": [str(s) for s in specs]}
+
+
+def acquire_simulated(
+    out: str | Path,
+    *,
+    robot: str = "sim",
+    arm: str | None = None,
+    seed: int = 0,
+    views: int = 12,
+    time_scale: float = 20.0,
+    progress: ProgressSink | None = None,
+    stop: StopRequest | None = None,
+    faults: Iterable[str | FaultSpec] = (),
+    instrument: bool = True,
+    preflight: bool = False,
+) -> AcquireResult:
+    """Acquire ``views`` views on the simulated station (``station acquire --sim``; ``station demo``).
+
+    robot: "sim" (in-process controller), "ur" (ur_rtde driver + UR simulator process) or "kuka"
+    (RSI driver + RSI simulator); arm: fixture robot (default per kind); seed: the world;
+    time_scale: simulated seconds per wall second; faults: fault specs (mocks.faults, e.g.
+    "pstop@4", "drop@6:2") fired as the acquisition reaches their view; instrument: the station
+    has the serial lighting / temperature instrument (read per shot); preflight: check the robot
+    may be taken first, as an unattended run does. The dataset records how to rebuild the station
+    and which faults fired ("sim" in dataset.json) so ``resume_simulated`` / ``--resume`` can
+    continue it without repeating them.
+    """
+    specs = fault_specs(faults, robot)
+    st = build_sim_station(robot, arm, seed, time_scale, views=views, instrument=instrument)
+    try:
+        injector = _faults.FaultInjector(st, specs)
+        cfg = parse_config(st.config, source=f"simulated station ({st.kind}, {st.world.robot}, seed {seed})")
+        extra = {"sim": _sim_block(st.kind, st.world.robot, seed, time_scale, views, instrument, specs)}
+        return acquire(
+            cfg, st.robot, st.camera, out, clock=st.clock, simulated=True,
+            progress=_FaultTrigger(progress or NullProgress(), injector), stop=stop, extra=extra,
+            instrument=st.instrument, preflight=preflight, run_info=lambda: {FIRED_KEY: [str(s) for s in injector.fired]},
+        )
+    finally:
+        st.close()
+
+
+def _fired_before(extra: Mapping[str, Any]) -> set[str]:
+    runs = (extra.get("acquisition") or {}).get("runs") or []
+    return {str(s) for r in runs if isinstance(r, Mapping) for s in (r.get(FIRED_KEY) or [])}
+
+
+def resume_simulated(
+    folder: str | Path,
+    *,
+    time_scale: float | None = None,
+    progress: ProgressSink | None = None,
+    stop: StopRequest | None = None,
+    faults: Iterable[str | FaultSpec] | None = None,
+    preflight: bool = False,
+) -> AcquireResult:
+    """Resume a dataset made by ``acquire_simulated``: rebuild the same simulated station (its
+    "sim" block in dataset.json; time_scale may differ) and continue. faults: default the
+    dataset's own; a fault that fired in an earlier run of this dataset does not fire again."""
+    from station.dataset import load_dataset
+
+    folder = Path(folder)
+    ds = load_dataset(folder, check_images=False)
+    sim = ds.extra.get("sim")
+    if not isinstance(sim, Mapping):
+        raise DatasetError(f"{folder / 'dataset.json'}: not a simulated acquisition (no 'sim' block); resume it with its config")
+    try:
+        kind = str(sim["robot"])
+        specs = fault_specs(sim.get("faults", []) if faults is None else faults, kind)
+        ts = float(time_scale or sim.get("time_scale", 20.0))
+        st = build_sim_station(kind, str(sim["arm"]), int(sim["seed"]), ts, views=int(sim.get("views", 12)),
+                               instrument=bool(sim.get("instrument", False)))
+    except (KeyError, TypeError, ValueError) as e:
+        raise DatasetError(f"{folder / 'dataset.json'}: malformed 'sim' block: {e}") from e
+    fired = _fired_before(ds.extra)
+    try:
+        injector = _faults.FaultInjector(st, [s for s in specs if str(s) not in fired])
+        return resume(folder, st.robot, st.camera, clock=st.clock, simulated=True,
+                      progress=_FaultTrigger(progress or NullProgress(), injector), stop=stop,
+                      instrument=st.instrument, preflight=preflight,
+                      run_info=lambda: {FIRED_KEY: [str(s) for s in injector.fired]})
+    finally:
+        st.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# One device simulator in the foreground (station sim ...)
+
+
+def serve_ur(host: str, *, time_scale: float = 1.0, robot: str = "ur5e", seed: int = 0) -> None:
+    """The UR e-Series controller simulator on host until Ctrl-C."""
+    from mocks.ur_controller import serve_forever
+
+    serve_forever(host, time_scale=time_scale, robot=robot, seed=seed)
+
+
+def serve_kuka(driver_address: str, *, time_scale: float = 1.0, seed: int = 0) -> None:
+    """The KUKA RSI controller simulator sending to driver_address until Ctrl-C."""
+    from mocks.kuka_rsi import serve_forever
+
+    serve_forever(driver_address, seed=seed, time_scale=time_scale)
+
+
+def serve_serial(*, baudrate: int = 115200, seed: int = 0) -> None:
+    """The serial lighting / temperature instrument on a pty until Ctrl-C."""
+    from mocks.serial_instrument import serve_forever
+
+    serve_forever(baudrate=baudrate, seed=seed)
