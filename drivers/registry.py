@@ -11,7 +11,7 @@ from collections.abc import Callable
 from typing import Any
 from urllib.parse import urlsplit
 
-from drivers.errors import DriverError
+from drivers.errors import AddressError
 
 _FACTORIES: dict[str, dict[str, Callable[..., Any]]] = {"robot": {}, "camera": {}, "instrument": {}}
 _BUILTIN_MODULES = {
@@ -29,7 +29,7 @@ def register(kind: str, scheme: str, factory: Callable[..., Any]) -> None:
 def _open(kind: str, address: str, **options: Any) -> Any:
     scheme = urlsplit(address).scheme
     if not scheme:
-        raise DriverError(f"{kind} address {address!r} has no scheme (expected e.g. 'ur://127.0.0.1')")
+        raise AddressError(f"{kind} address {address!r} has no scheme (expected e.g. 'ur://127.0.0.1')")
     if scheme not in _FACTORIES[kind] and scheme in _BUILTIN_MODULES[kind]:
         import importlib
 
@@ -38,7 +38,7 @@ def _open(kind: str, address: str, **options: Any) -> Any:
         factory = _FACTORIES[kind][scheme]
     except KeyError:
         known = ", ".join(sorted(set(_FACTORIES[kind]) | set(_BUILTIN_MODULES[kind])))
-        raise DriverError(f"unknown {kind} scheme {scheme!r} in {address!r} (known: {known})") from None
+        raise AddressError(f"unknown {kind} scheme {scheme!r} in {address!r} (known: {known})") from None
     return factory(address, **options)
 
 

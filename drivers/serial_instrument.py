@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import re
 import threading
 import time
@@ -31,7 +32,7 @@ from urllib.parse import parse_qsl, urlsplit
 
 import serial
 
-from drivers.errors import ConnectionLostError, DriverError, DriverTimeoutError
+from drivers.errors import AddressError, ConnectionLostError, DriverError, DriverTimeoutError
 from drivers.protocols import Instrument
 from drivers.registry import register
 
@@ -125,22 +126,22 @@ def parse_address(address: str) -> tuple[str, str, SerialOptions]:
     elif parts.scheme == "loop":
         port = url = "loop://"
     else:
-        raise DriverError(f"instrument address {address!r}: scheme must be 'serial' or 'loop'")
+        raise AddressError(f"instrument address {address!r}: scheme must be 'serial' or 'loop'")
     if not port:
-        raise DriverError(f"instrument address {address!r} names no port (expected e.g. 'serial:///dev/ttyUSB0')")
+        raise AddressError(f"instrument address {address!r} names no port (expected e.g. 'serial:///dev/ttyUSB0')")
     known = {f.name for f in fields(SerialOptions)}
     values: dict[str, Any] = {}
     for key, raw in parse_qsl(parts.query, keep_blank_values=True):
         if key not in known:
-            raise DriverError(f"instrument address {address!r}: unknown option {key!r} (known: {', '.join(sorted(known))})")
+            raise AddressError(f"instrument address {address!r}: unknown option {key!r} (known: {', '.join(sorted(known))})")
         try:
             values[key] = _coerce(key, raw)
         except (ValueError, KeyError) as e:
-            raise DriverError(f"instrument address {address!r}: bad value {raw!r} for {key!r}") from e
+            raise AddressError(f"instrument address {address!r}: bad value {raw!r} for {key!r}") from e
     try:
         opts = SerialOptions(**values)
     except ValueError as e:
-        raise DriverError(f"instrument address {address!r}: {e}") from e
+        raise AddressError(f"instrument address {address!r}: {e}") from e
     return port, url, opts
 
 
@@ -157,7 +158,7 @@ class SerialInstrument:
         try:
             self.options = replace(opts, **options)
         except (TypeError, ValueError) as e:
-            raise DriverError(f"instrument {address!r}: bad options {options}: {e}") from e
+            raise AddressError(f"instrument {address!r}: bad options {options}: {e}") from e
         self._ser: serial.SerialBase | None = None
         self._buf = bytearray()
         self._lock = threading.RLock()
@@ -186,7 +187,9 @@ class SerialInstrument:
                     **({"exclusive": True} if self._url != "loop://" else {}),
                 )
             except (*_IO_ERRORS, ValueError) as e:
-                raise ConnectionLostError(f"instrument port {self.port} could not be opened ({self.address}): {e}") from e
+                errno = getattr(e, "errno", None) or getattr(e.__context__, "errno", None)
+                why = os.strerror(errno) if isinstance(errno, int) else str(e)
+                raise ConnectionLostError(f"instrument port {self.port} could not be opened ({self.address}): {why}") from e
             self._buf.clear()
             log.debug("opened %s at %d baud", self.port, o.baudrate)
 

@@ -36,7 +36,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from drivers.errors import DriverError
+from drivers.errors import AddressError, DriverError
 from mocks.motion import SimClock
 from mocks.sim_camera import SimCamera
 
@@ -125,7 +125,7 @@ def parse_camera_address(address: str) -> tuple[str, str]:
     kind = u.netloc
     key = u.path.strip("/")
     if u.scheme != "simcam" or kind not in KINDS or not key:
-        raise DriverError(
+        raise AddressError(
             f"camera {address!r}: expected simcam://ur/HOST or simcam://kuka/HOST:PORT (the simulator it looks at)"
         )
     return kind, key

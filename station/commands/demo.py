@@ -46,14 +46,13 @@ def register(app: typer.Typer) -> None:
         import tempfile
         import time
 
-        from station.acquire import acquire_simulated
         from station.commands.acquire import logged_progress
+        from station.simulated import DEFAULT_TIME_SCALE, ROBOT_KINDS, acquire_simulated
         from station.calibrate import CalibrateOptions, calibrate_dataset
         from station.commands.calibrate import print_summary, stage_progress, stdout_console
         from station.plotting import Plotter
         from station.report import write_outputs
 
-        from mocks.sim_station import DEFAULT_TIME_SCALE, ROBOT_KINDS
         from station.dataset import check_new_dataset_folder
         from station.errors import StationError
         from station.log import open_log

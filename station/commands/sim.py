@@ -94,7 +94,7 @@ def _check(time_scale: float, arm: str | None = None) -> None:
     if not time_scale > 0:
         raise StationError(f"--time-scale must be > 0, got {time_scale:g}")
     if arm is not None:
-        from mocks.world import ROBOTS_DIR
+        from station.simulated import ROBOTS_DIR
 
         known = sorted(p.stem for p in ROBOTS_DIR.glob("*.urdf"))
         if arm not in known:
@@ -153,11 +153,10 @@ def ur(
     _check(time_scale, arm)
     _check_loopback(host)
     try:
-        from mocks.standalone_camera import announce, camera_address, shared_state_name, withdraw
-        from mocks.ur_controller import ports_free, serve_forever
+        from station.simulated import announce, camera_address, serve_ur, shared_state_name, ur_ports_free, withdraw
     except ImportError as e:
         _not_available("UR controller", e)
-    if not ports_free(host):
+    if not ur_ports_free(host):
         raise StationError(f"--host {host}: the UR ports (29999, 30003, 30004, 29990) are taken there, "
                            "by another simulator? stop it, or choose another --host (127.0.0.3, ...)")
     name = shared_state_name("ur", host)
@@ -171,7 +170,7 @@ def ur(
 
     try:
         with _terminate_cleanly():
-            serve_forever(host, time_scale=time_scale, robot=arm, seed=seed, shared_state_name=name,
+            serve_ur(host, time_scale=time_scale, robot=arm, seed=seed, shared_state_name=name,
                           verbose=verbose, ready=ready)
     except OSError as e:  # a port taken between the check and the bind
         raise StationError(f"--host {host}: cannot bind the UR ports: {e}") from e
@@ -199,10 +198,16 @@ def kuka(
     _check(time_scale)
     _check_loopback(host)
     try:
-        from mocks.kuka_rsi import serve_forever
-        from mocks.shared_state import SharedJointState
-        from mocks.sim_station import world_for
-        from mocks.standalone_camera import DEFAULT_ARM, announce, camera_address, shared_state_name, withdraw
+        from station.simulated import (
+            DEFAULT_ARM,
+            announce,
+            camera_address,
+            serve_kuka,
+            shared_joint_state,
+            shared_state_name,
+            withdraw,
+            world_for,
+        )
     except ImportError as e:
         _not_available("KUKA RSI", e)
     key = f"{host}:{port}"
@@ -210,7 +215,7 @@ def kuka(
     world = world_for(arm, seed)
     name = shared_state_name("kuka", key)
     # The simulator attaches to this block and publishes its true joints there for the camera.
-    shm = SharedJointState.create(name, world.n_joints, world.q_home)
+    shm = shared_joint_state(name, world.n_joints, world.q_home)
     path = announce("kuka", key, arm=arm, seed=seed, time_scale=time_scale, shared_state=name)
     log = logging.getLogger("station.sim")
     log.info("KUKA RSI simulator for the driver at %s (arm %s, seed %d, time scale %g)", key, arm, seed, time_scale)
@@ -224,7 +229,7 @@ def kuka(
 
     try:
         with _terminate_cleanly():
-            serve_forever(f"kuka-rsi://{key}", seed=seed, time_scale=time_scale, print_fn=report,
+            serve_kuka(f"kuka-rsi://{key}", seed=seed, time_scale=time_scale, print_fn=report,
                           q_start_deg=tuple(math.degrees(v) for v in world.q_home), urdf=str(world.urdf_path),
                           shared_state=name)
     finally:
@@ -254,10 +259,10 @@ def serial(
 
     if baudrate <= 0:
         raise StationError(f"--baudrate must be > 0 bit/s, got {baudrate}")
-    from mocks.serial_instrument import serve_forever
+    from station.simulated import serve_serial
 
     with _terminate_cleanly():
-        serve_forever(baudrate=baudrate, seed=seed)
+        serve_serial(baudrate=baudrate, seed=seed)
 
 
 def register(app: typer.Typer) -> None:
