@@ -39,12 +39,12 @@ machine's timing (results differ by a few micrometres).
 Examples:
   station acquire --config station.toml --out runs/2024-04-04
   station acquire --config station.toml --out runs/2024-04-04 --yes --views 30
-  station acquire --sim --out /tmp/sim-ds                   # simulated station, no config needed
-  station acquire --sim --robot ur --views 20 --seed 3 --out /tmp/sim-ur
-  station acquire --sim --views 6 --sim-fault pstop@4 --out /tmp/sim-pstop
-  station acquire --sim --robot ur --views 6 --sim-fault drop@3:1 --sim-fault camera@5 --out /tmp/sim-drop
-  station acquire --sim --robot kuka --views 4 --sim-fault rsi-late@2 --out /tmp/sim-rsi
-  station acquire --resume runs/2024-04-04                  # continue where it stopped
+  station acquire --sim --out /tmp/sim-ds        # simulated, no config
+  station acquire --sim --robot ur --seed 3 --out /tmp/sim-ur
+  station acquire --sim --sim-fault pstop@4 --out /tmp/sim-pstop
+  station acquire --sim --robot ur --sim-fault drop@3:1 --out /tmp/sim-drop
+  station acquire --sim --robot kuka --sim-fault rsi-late@2 --out /tmp/rsi
+  station acquire --resume runs/2024-04-04        # go on where it stopped
   station acquire --resume runs/2024-04-04 --config new-ip.toml
 """
 

@@ -21,11 +21,18 @@ Several --pose options are answered in order along one continuous IK branch, sta
 \b
 Examples:
   station demo --dir runs/demo
-  station correct --model runs/demo/calibration --near "0.5,-2.1,-1.4,1.9,-1.6,-2.9" --pose 0.11 0.08 -0.25 0 0 1.36
-  station correct -m runs/demo/calibration --near "0.5,-2.1,-1.4,1.9,-1.6,-2.9" --pose 0.11 0.08 -0.25 0 0 1.36 --pose 0.12 0.08 -0.24 0.1 0 1.36 --nominal
-  station correct -m runs/demo/calibration --mm --deg --near "28,-123,-77,110,-90,-164" --pose 110 80 -250 0 0 78 --json
-  station correct -m runs/demo/calibration/corrected.urdf --frame base --target tool0 --near "0.5,-2.1,-1.4,1.9,-1.6,-2.9" --pose 0.48 0.12 0.3 2.47 -1.91 -0.06
-  station correct -m runs/demo/calibration --joints "0.5,-2.1,-1.4,1.9,-1.6,-2.9" --nominal
+  station correct --model runs/demo/calibration \\
+      --near "0.5,-2.1,-1.4,1.9,-1.6,-2.9" --pose 0.11 0.08 -0.25 0 0 1.36
+  station correct -m runs/demo/calibration \\
+      --near "0.5,-2.1,-1.4,1.9,-1.6,-2.9" --pose 0.11 0.08 -0.25 0 0 1.36 \\
+      --pose 0.12 0.08 -0.24 0.1 0 1.36 --nominal
+  station correct -m runs/demo/calibration --mm --deg \\
+      --near "28,-123,-77,110,-90,-164" --pose 110 80 -250 0 0 78 --json
+  station correct -m runs/demo/calibration/corrected.urdf --frame base \\
+      --target tool0 --near "0.5,-2.1,-1.4,1.9,-1.6,-2.9" \\
+      --pose 0.48 0.12 0.3 2.47 -1.91 -0.06
+  station correct -m runs/demo/calibration \\
+      --joints "0.5,-2.1,-1.4,1.9,-1.6,-2.9" --nominal
 """
 
 CAL_FILE = "calibration.json"

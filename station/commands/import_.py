@@ -16,10 +16,16 @@ CSV: a header row, then one row per shot. Joint columns are the URDF chain's joi
 
 \b
 Examples:
-  station import fixtures/imports/ur5e_poses.csv --urdf fixtures/robots/ur5e.urdf --out runs/imported --rotation quat-xyzw --pose T_camera_board --length-unit mm
+  station import fixtures/imports/ur5e_poses.csv \\
+      --urdf fixtures/robots/ur5e.urdf --out runs/imported \\
+      --rotation quat-xyzw --pose T_camera_board --length-unit mm
   station calibrate runs/imported --out runs/imported/calib
-  station import fixtures/imports/ur5e_poses.json --urdf fixtures/robots/ur5e.urdf --base-frame base_link --flange-frame tool0 --out runs/imported-json --rotation rpy --angle-unit deg
-  station import poses.csv --urdf robot.urdf --out runs/mine --joint-columns j1,j2,j3,j4,j5,j6 --joint-unit deg --overwrite
+  station import fixtures/imports/ur5e_poses.json \\
+      --urdf fixtures/robots/ur5e.urdf --base-frame base_link \\
+      --flange-frame tool0 --out runs/imported-json \\
+      --rotation rpy --angle-unit deg
+  station import poses.csv --urdf robot.urdf --out runs/mine \\
+      --joint-columns j1,j2,j3,j4,j5,j6 --joint-unit deg --overwrite
 """
 
 

@@ -151,10 +151,16 @@ def test_every_example_parses_fits_and_the_safe_ones_run(tmp_path, capsys, monke
         done.add(tuple(run))
         rc = cli.run(run[1:])
         out, err = capsys.readouterr()
-        assert rc == 0, f"{where}: {ex!r} (run as {' '.join(run)}) failed with {rc}: {err[-1500:]}"
+        # A --sim-fault example rehearses a fault: it ends with the fault's exit code (4: the
+        # arm's stop confirmed) and one error line, and leaves a dataset that can be resumed.
+        want = 4 if "--sim-fault" in run else 0
+        assert rc == want, f"{where}: {ex!r} (run as {' '.join(run)}) exit {rc}, expected {want}: {err[-1500:]}"
+        if want:
+            assert "resume with: station acquire --resume" in err
         assert "Traceback" not in err
         ran.append(ex)
     assert {"station demo", "station acquire --sim --out /tmp/ds", "station calibrate /tmp/ds"} <= set(ran)
+    assert any("--sim-fault pstop@4" in e for e in ran)
     assert any(e.startswith("station calibrate DATASET -p weighted") for e in ran)
     assert any("robot move --config fixtures/stations/sim.toml" in e for e in ran)
     assert len(ran) >= 15, ran
