@@ -55,6 +55,7 @@ BOARD_DISTANCE_M: dict[str, float] = {"ur5e": 0.45, "kr6_r900": 0.50, "iiwa7": 0
 
 # Independent random streams (see module docstring).
 _S_JOINTS, _S_OFFSETS, _S_BOARD, _S_MOUNT, _S_ROUGH_BOARD, _S_ROUGH_MOUNT, _S_HOME = range(1, 8)
+_S_DRIFT, _S_BOARD_MOVE = 8, 9  # drift directions (with_drift, with_board_moved)
 
 
 def default_camera() -> CameraModel:
@@ -405,6 +406,54 @@ class SimWorld:
                 f"in {tries} tries (standoff {standoff_m} m, cone {cone_deg} deg)"
             )
         return np.array(out)
+
+    # ------------------------------------------------------------------ drift
+
+    def with_drift(
+        self,
+        *,
+        mount_shift_m: float = 0.0,
+        mount_tilt_rad: float = 0.0,
+        link_growth_ppm: float = 0.0,
+        joint_offset_rad: "dict[str, float] | None" = None,
+    ) -> "SimWorld":
+        """The same world after months on the shop floor: the camera mount shifted by
+        mount_shift_m (m) and tilted by mount_tilt_rad (rad), every joint origin's translation grown
+        by link_growth_ppm (1e-6), and joint_offset_rad {joint name: rad} added to those joints'
+        offsets. Magnitudes are given; the directions are drawn from the world's seed (their own
+        stream), so the same drift of the same world is the same in every process."""
+        offs = dict(joint_offset_rad or {})
+        unknown = sorted(set(offs) - set(self.joint_names))
+        if unknown:
+            raise ModelError(f"drift: unknown joint(s) {unknown} of {self.robot} (joints: {', '.join(self.joint_names)})")
+        rng = np.random.default_rng([int(self.seed), _S_DRIFT])
+        u, v = rng.normal(size=3), rng.normal(size=3)
+        xi = np.r_[float(mount_shift_m) * u / np.linalg.norm(u), float(mount_tilt_rad) * v / np.linalg.norm(v)]
+        T_fc = self.T_flange_camera @ se3.exp6(xi)
+        true = pin.Model(self.true_model)
+        scale = 1.0 + float(link_growth_ppm) * 1e-6
+        for j in range(1, true.njoints):
+            M = true.jointPlacements[j]
+            true.jointPlacements[j] = pin.SE3(M.rotation, M.translation * scale)
+        offsets = self.joint_offsets_rad.copy()
+        for i, name in enumerate(self.joint_names):
+            offsets[i] += float(offs.get(name, 0.0))
+        flange = Chain(true, self.base_frame, self.flange_frame, q_offset=offsets)
+        from dataclasses import replace
+
+        return replace(self, T_flange_camera=T_fc, true_model=true, joint_offsets_rad=offsets,
+                       _true_flange=flange, _true_camera=flange.with_tool(T_fc), _lock=threading.Lock())
+
+    def with_board_moved(self, shift_m: float, k: int = 0) -> "SimWorld":
+        """The same world with the board slid by shift_m (m) on the table, in a horizontal direction
+        drawn from the seed (k: which bump, for several)."""
+        rng = np.random.default_rng([int(self.seed), _S_BOARD_MOVE, int(k)])
+        a = rng.uniform(0.0, 2.0 * np.pi)
+        from dataclasses import replace
+
+        # the board's x-y plane is the table plane (its z points down into the table)
+        T = self.T_base_board @ se3.make_T(np.eye(3), [shift_m * np.cos(a), shift_m * np.sin(a), 0.0])
+        return replace(self, T_base_board=T, _lock=threading.Lock())
 
     # ------------------------------------------------------------------ truth for reports
 

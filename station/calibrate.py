@@ -179,6 +179,8 @@ class CalibrationRun:
     # Joint-reading noise (rad) the weighted mode used: given, or estimated from the residuals;
     # None when the weighted mode did not run.
     encoder_sigma_rad: float | None = None
+    # The do-no-harm choice among nested models (station.modelselect.Selection).
+    selection: Any = None
 
 
 # --------------------------------------------------------------------------------------------------
@@ -476,6 +478,13 @@ def calibrate_dataset(
         if mode in results:
             methods.append(results[mode])
     chosen = results[options.preconditioning]
+    # Do no harm: export the simplest nested model the held-out evidence supports (station.modelselect).
+    from station.modelselect import select_for_run
+
+    chosen, selection = select_for_run(model, ds, ident, ver, meas_w if options.preconditioning in NEEDS_COVARIANCE
+                                       else meas, he, sel.kept, options, chosen)
+    if chosen is not results[options.preconditioning]:
+        methods.append(chosen)
     timings["identify"] = time.perf_counter() - t
     if progress:
         progress("identify", 1, 1)
@@ -483,6 +492,7 @@ def calibrate_dataset(
     run = CalibrationRun(
         ds, fingerprint, options, model, tuple(used), tuple(excluded), tuple(ident_ids), tuple(ver_ids),
         sel, tuple(methods), chosen, timings, encoder_sigma_rad=encoder_sigma if "weighted" in modes else None,
+        selection=selection,
     )
     if out_dir is not None:
         from station.report import write_outputs

@@ -205,6 +205,7 @@ class StationConfig:
     retries: RetryConfig = field(default_factory=RetryConfig)
     instrument: InstrumentConfig | None = None
     workspace_margin_m: float = 0.0
+    acceptance: "AcceptanceConfig" = field(default_factory=lambda: AcceptanceConfig())
 
     @property
     def simulated(self) -> bool:
@@ -273,6 +274,7 @@ class StationConfig:
                 "address": self.instrument.address,
                 "temperature_query": self.instrument.temperature_query,
             }
+        d["acceptance"] = self.acceptance.to_dict()  # a dataset carries the thresholds of its acquisition
         return d
 
 
@@ -591,6 +593,8 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     retries = RetryConfig(capture=rt.integer("capture", 1, minimum=0), connect=rt.integer("connect", 1, minimum=0))  # type: ignore[arg-type]
     rt.finish()
 
+    acceptance = parse_acceptance(top.raw("acceptance", {}), source)
+
     top.finish()
     return StationConfig(
         source=source,
@@ -603,6 +607,7 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
         retries=retries,
         instrument=instrument,
         workspace_margin_m=float(margin or 0.0),
+        acceptance=acceptance,
     )
 
 
@@ -630,3 +635,184 @@ def replace_addresses(cfg: StationConfig, robot: str | None = None, camera: str 
     if camera is not None:
         cfg = replace(cfg, camera=replace(cfg.camera, address=camera))
     return cfg
+
+
+# ----------------------------------------------------------------------------------------------
+# [acceptance]: the one place the station's thresholds live (station check / recalibrate gates, the
+# report's verdict). A dataset carries a copy from its acquisition (StationConfig.to_dict).
+
+_ACC_LENGTH = {"_m": 1.0, "_mm": 1e-3, "_um": 1e-6}
+_ACC_ANGLE = {"_rad": 1.0, "_mrad": 1e-3, "_urad": 1e-6, "_deg": DEG}
+
+
+@dataclass(frozen=True)
+class AcceptanceConfig:
+    """Thresholds (SI) of the check's verdict and of a new model's acceptance gates.
+
+    max_position_error_m / max_rotation_error_rad: mean held-out camera position / rotation error
+    (against PnP) a cell in tolerance may show (keys ``max_position_error_mm``,
+    ``max_rotation_error_mrad``; defaults 0.2 mm, 0.5 mrad).
+    check_alpha: significance of the check's consistency test: the errors against what the current
+    model's own uncertainty plus the measurement noise predicts (chi-square; default 0.01).
+    step_alpha: significance of the step-change test on a new model's residuals in acquisition
+    order (a board or mount that moved mid-acquisition; permutation test; default 0.01).
+    compare_alpha: significance of the paired test "the new model beats the current one" over the
+    held-out shots (one-sided, per position and rotation; default 0.05).
+    sigma2_band: (low, high) band of the normalised residual variance of the fit (default 0.2, 5).
+    max_encoder_sigma_rad: the joint-reading noise the weighted fit may estimate (default 0.2 mrad;
+    more means the data are inconsistent, e.g. something moved).
+    max_change_m / max_change_rad: largest change of board->base, flange->camera or any joint
+    origin from the current model (defaults 5 mm, 10 mrad).
+    min_shots: usable identification shots required on top of calibrate's rule (0: the rule alone).
+    """
+
+    max_position_error_m: float = 0.2e-3
+    max_rotation_error_rad: float = 0.5e-3
+    check_alpha: float = 0.01
+    step_alpha: float = 0.01
+    compare_alpha: float = 0.05
+    sigma2_band: tuple[float, float] = (0.2, 5.0)
+    max_encoder_sigma_rad: float = 0.2e-3
+    max_change_m: float = 5e-3
+    max_change_rad: float = 10e-3
+    min_shots: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        """SI keys ``parse_acceptance`` reads back to an equal config."""
+        return {
+            "max_position_error_m": self.max_position_error_m,
+            "max_rotation_error_rad": self.max_rotation_error_rad,
+            "check_alpha": self.check_alpha,
+            "step_alpha": self.step_alpha,
+            "compare_alpha": self.compare_alpha,
+            "sigma2_band": list(self.sigma2_band),
+            "max_encoder_sigma_rad": self.max_encoder_sigma_rad,
+            "max_change_m": self.max_change_m,
+            "max_change_rad": self.max_change_rad,
+            "min_shots": self.min_shots,
+        }
+
+    def to_toml_dict(self) -> dict[str, Any]:
+        """The same in the units an operator writes (mm, mrad), for station.toml."""
+        return {
+            "max_position_error_mm": self.max_position_error_m * 1e3,
+            "max_rotation_error_mrad": self.max_rotation_error_rad * 1e3,
+            "check_alpha": self.check_alpha,
+            "step_alpha": self.step_alpha,
+            "compare_alpha": self.compare_alpha,
+            "sigma2_band": list(self.sigma2_band),
+            "max_encoder_sigma_mrad": self.max_encoder_sigma_rad * 1e3,
+            "max_change_mm": self.max_change_m * 1e3,
+            "max_change_mrad": self.max_change_rad * 1e3,
+            "min_shots": self.min_shots,
+        }
+
+
+def parse_acceptance(data: Any, source: str = "<config>") -> AcceptanceConfig:
+    """Validate an [acceptance] table (TOML units or ``AcceptanceConfig.to_dict`` SI keys)."""
+    sec = _Section(data if data is not None else {}, source, "acceptance")
+    d = AcceptanceConfig()
+
+    def alpha(key: str, default: float) -> float:
+        v = sec.raw(key, default)
+        v = sec.number(key, v)
+        if not 0.0 < v < 0.5:
+            raise ConfigError(f"{sec.where(key)}: a significance level must be in (0, 0.5), got {v}")
+        return v
+
+    band = sec.raw("sigma2_band", list(d.sigma2_band))
+    if (not isinstance(band, (list, tuple)) or len(band) != 2
+            or not all(isinstance(b, (int, float)) and not isinstance(b, bool) for b in band)
+            or not 0.0 <= float(band[0]) < float(band[1])):
+        raise ConfigError(f"{sec.where('sigma2_band')}: expected [low, high] with 0 <= low < high, got {band!r}")
+    out = AcceptanceConfig(
+        max_position_error_m=sec.quantity("max_position_error", _ACC_LENGTH, d.max_position_error_m, positive=True),  # type: ignore[arg-type]
+        max_rotation_error_rad=sec.quantity("max_rotation_error", _ACC_ANGLE, d.max_rotation_error_rad, positive=True),  # type: ignore[arg-type]
+        check_alpha=alpha("check_alpha", d.check_alpha),
+        step_alpha=alpha("step_alpha", d.step_alpha),
+        compare_alpha=alpha("compare_alpha", d.compare_alpha),
+        sigma2_band=(float(band[0]), float(band[1])),
+        max_encoder_sigma_rad=sec.quantity("max_encoder_sigma", _ACC_ANGLE, d.max_encoder_sigma_rad, positive=True),  # type: ignore[arg-type]
+        max_change_m=sec.quantity("max_change", _ACC_LENGTH, d.max_change_m, positive=True),  # type: ignore[arg-type]
+        max_change_rad=sec.quantity("max_change", _ACC_ANGLE, d.max_change_rad, positive=True),  # type: ignore[arg-type]
+        min_shots=sec.integer("min_shots", d.min_shots, minimum=0),  # type: ignore[arg-type]
+    )
+    sec.finish()
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# [sim], [sim.drift], [sim.fault]: a simulated station folder (station init --sim)
+
+SIM_ROBOTS = ("sim", "ur", "kuka")
+
+
+@dataclass(frozen=True)
+class SimDrift:
+    """Drift of the simulated world on top of its seed (magnitudes; directions drawn from the seed).
+    mount_shift_m: camera mount translation, m; mount_tilt_rad: its rotation, rad; link_growth_ppm:
+    every joint origin's translation scaled by 1 + ppm 1e-6; joint_offset_rad: (joint name, rad)
+    added to those joints' offsets."""
+
+    mount_shift_m: float = 0.0
+    mount_tilt_rad: float = 0.0
+    link_growth_ppm: float = 0.0
+    joint_offset_rad: tuple[tuple[str, float], ...] = ()
+
+    @property
+    def any(self) -> bool:
+        return bool(self.mount_shift_m or self.mount_tilt_rad or self.link_growth_ppm
+                    or any(v for _, v in self.joint_offset_rad))
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """A simulated station: robot "sim" | "ur" | "kuka", arm (fixture robot; None: per robot),
+    seed of the world, time_scale (None: the simulator's default), drift, and faults (specs
+    "KIND@VIEW[:ARG]" applied to every acquisition of the folder, VIEW counted from 1)."""
+
+    robot: str = "sim"
+    arm: str | None = None
+    seed: int = 0
+    time_scale: float | None = None
+    drift: SimDrift = field(default_factory=SimDrift)
+    faults: tuple[str, ...] = ()
+
+
+def parse_sim(data: Any, source: str = "<config>") -> SimConfig:
+    """Validate a [sim] table with its optional [sim.drift] and [sim.fault] sub-tables."""
+    import re
+
+    sec = _Section(data if data is not None else {}, source, "sim")
+    robot = sec.string("robot", "sim") or "sim"
+    if robot not in SIM_ROBOTS:
+        raise ConfigError(f"{sec.where('robot')}: expected one of {', '.join(SIM_ROBOTS)}, got {robot!r}")
+    arm = sec.string("arm", None)
+    seed = sec.integer("seed", 0)
+    ts = sec.quantity("time_scale", {"": 1.0}, None, positive=True)
+    drift = SimDrift()
+    ds = sec.sub("drift")
+    if ds is not None:
+        offs = ds.raw("joint_offset_mrad", {})
+        if not isinstance(offs, Mapping):
+            raise ConfigError(f"{ds.where('joint_offset_mrad')}: expected a table {{ joint = mrad }}, got {offs!r}")
+        drift = SimDrift(
+            mount_shift_m=ds.quantity("mount_shift", _ACC_LENGTH, 0.0, nonnegative=True),  # type: ignore[arg-type]
+            mount_tilt_rad=ds.quantity("mount_tilt", _ACC_ANGLE, 0.0, nonnegative=True),  # type: ignore[arg-type]
+            link_growth_ppm=ds.number("link_growth_ppm", ds.raw("link_growth_ppm", 0.0)),
+            joint_offset_rad=tuple((str(k), ds.number(f"joint_offset_mrad.{k}", v) * 1e-3) for k, v in offs.items()),
+        )
+        ds.finish()
+    faults: tuple[str, ...] = ()
+    fs = sec.sub("fault")
+    if fs is not None:
+        lst = fs.raw("faults", [])
+        if not isinstance(lst, (list, tuple)) or not all(isinstance(f, str) for f in lst):
+            raise ConfigError(f"{fs.where('faults')}: expected a list of strings \"KIND@VIEW[:ARG]\", got {lst!r}")
+        for f in lst:
+            if not re.fullmatch(r"[a-z][a-z0-9-]*@[1-9][0-9]*(:[^\s]+)?", f):
+                raise ConfigError(f"{fs.where('faults')}: {f!r} is not a fault spec KIND@VIEW[:ARG] (VIEW from 1)")
+        faults = tuple(lst)
+        fs.finish()
+    sec.finish()
+    return SimConfig(robot, arm, int(seed or 0), ts, drift, faults)
