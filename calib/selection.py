@@ -5,9 +5,9 @@ of nested models do the data support. Pure math on arrays; no I/O.
   e_i^T C_i^-1 e_i is chi-square with 6N degrees of freedom when they are.
 - ``paired_improvement``: does a candidate beat a reference on the same held-out shots by more
   than the shot-to-shot scatter? One-sided paired t-test on the per-shot differences.
-- ``step_change``: did the residuals jump somewhere in acquisition order (a board or a mount that
-  moved mid-acquisition)? The largest standardised difference of the means before and after any
-  split, its p-value from random permutations of the order (exchangeable when nothing moved).
+- ``step_change``: did something jump somewhere in acquisition order (a board or a mount that
+  moved mid-acquisition)? A likelihood-ratio (F) test of a jump of that part from some shot on,
+  over every split, on what the fit could not absorb.
 - ``kfold`` and ``choose_nested``: cross-validation folds, and the simplest of nested models that
   no richer one beats significantly on the cross-validated per-shot errors ("do no harm").
 """
@@ -102,57 +102,65 @@ def paired_improvement(reference: ArrayLike, candidate: ArrayLike, alpha: float 
 
 @dataclass(frozen=True)
 class StepChange:
-    """split: index of the first shot after the most likely step (shots [0, split) vs [split, N));
-    statistic: the standardised squared mean difference there; p_value: share of permutations of
-    the order reaching it; shift (d,): mean after minus mean before, in the residuals' units."""
+    """The most likely step in acquisition order. split: index of the first shot after it (shots
+    [0, split) vs [split, N)); what: the name of the step's parameter block (e.g. "board");
+    statistic: its F statistic; p_value: Bonferroni-corrected over every split and block tried."""
 
     split: int
+    what: str
     statistic: float
     p_value: float
-    shift: F64
 
 
-def _max_split_stat(R: F64, min_side: int) -> tuple[F64, F64]:
-    """R (P, N, d) standardised residual sequences -> (max over splits (P,), argmax split (P,))."""
-    N = R.shape[1]
-    cs = np.cumsum(R, axis=1)  # (P, N, d)
-    total = cs[:, -1:, :]
-    k = np.arange(min_side, N - min_side + 1)
-    before = cs[:, k - 1, :] / k[None, :, None]
-    after = (total - cs[:, k - 1, :]) / (N - k)[None, :, None]
-    w = (k * (N - k) / N)[None, :]
-    s = w * ((after - before) ** 2).sum(axis=2)  # (P, K)
-    j = np.argmax(s, axis=1)
-    return s[np.arange(s.shape[0]), j], k[j]
+def step_change(residuals: ArrayLike, jacobian: ArrayLike, steps: dict[str, ArrayLike], *,
+                min_side: int = 3) -> StepChange:
+    """Likelihood-ratio test for one step change in acquisition order.
 
-
-def step_change(residuals: ArrayLike, *, min_side: int = 3, n_perm: int = 1999, seed: int = 0) -> StepChange:
-    """Test residuals (N, d) in acquisition order for one step change of their mean.
-
-    Each component is standardised by its scatter about its mean; for a split k the statistic is
-    k (N - k) / N |mean(after) - mean(before)|^2 (chi-square with d dof at a fixed k without a
-    step), maximised over k in [min_side, N - min_side]. Its null distribution is taken from n_perm
-    random orders (no assumption on the noise's law). N < 2 min_side: p-value 1."""
-    R = np.asarray(residuals, dtype=np.float64)
-    if R.ndim == 1:
-        R = R[:, None]
-    N, d = R.shape
-    if N < 2 * min_side:
-        return StepChange(0, 0.0, 1.0, np.zeros(d))
-    sd = R.std(axis=0, ddof=1)
-    Z = (R - R.mean(axis=0)) / np.where(sd > 0, sd, 1.0)
-    obs, split = _max_split_stat(Z[None], min_side)
-    rng = np.random.default_rng(seed)
-    count, done, batch = 0, 0, 500
-    while done < n_perm:
-        m = min(batch, n_perm - done)
-        perm = np.argsort(rng.random((m, N)), axis=1)
-        s, _ = _max_split_stat(Z[perm], min_side)
-        count += int((s >= obs[0] - 1e-12).sum())
-        done += m
-    k = int(split[0])
-    shift = R[k:].mean(axis=0) - R[:k].mean(axis=0)
-    return StepChange(k, float(obs[0]), (1 + count) / (1 + n_perm), shift)
+    residuals (N, d) whitened residual rows of a fit, jacobian (N, d, p) their derivative w.r.t. the
+    fitted parameters; steps: per candidate cause, (N, d, s) columns of a jump that applies from
+    some shot on (e.g. a board -> base twist: the board was bumped). For every split k in
+    [min_side, N - min_side] and every cause, the jump's columns on shots >= k, made orthogonal to
+    the fitted parameters (what the fit could not absorb), explain part of the residual: the F
+    statistic of that part against the rest (Gauss-Newton at the fit, i.e. the linearised
+    likelihood ratio) is F(s, m - p - s) distributed without a step. The largest one wins; its
+    p-value is Bonferroni-corrected for the number of (split, cause) pairs tried. N < 2 min_side or
+    no degrees of freedom left: p-value 1."""
+    r = np.asarray(residuals, dtype=np.float64)
+    J = np.asarray(jacobian, dtype=np.float64)
+    N, d = r.shape
+    p = J.shape[2]
+    m = N * d
+    splits = list(range(min_side, N - min_side + 1))
+    best = StepChange(0, "", 0.0, 1.0)
+    if not splits or not steps:
+        return best
+    Q, _ = np.linalg.qr(J.reshape(m, p))
+    rv = r.reshape(m)
+    pr = rv - Q @ (Q.T @ rv)
+    rss = float(pr @ pr)
+    tries = len(splits) * len(steps)
+    for name, cols in steps.items():
+        S_all = np.asarray(cols, dtype=np.float64)
+        s = S_all.shape[2]
+        dof = m - p - s
+        if dof <= 0:
+            continue
+        for k in splits:
+            S = S_all.copy()
+            S[:k] = 0.0
+            S = S.reshape(m, s)
+            PS = S - Q @ (Q.T @ S)
+            beta, *_ = np.linalg.lstsq(PS, pr, rcond=1e-10)
+            fitted = PS @ beta
+            delta = float(fitted @ fitted)
+            rank = int(np.linalg.matrix_rank(PS, tol=1e-10 * max(1.0, float(np.abs(PS).max()))))
+            if rank == 0 or rss - delta <= 0:
+                continue
+            F = (delta / rank) / ((rss - delta) / dof)
+            pv = min(1.0, tries * float(scipy.stats.f.sf(F, rank, dof)))
+            if pv < best.p_value or (pv == best.p_value and F > best.statistic):
+                best = StepChange(k, name, float(F), pv)
+    return best
 
 
 def kfold(n: int, k: int, seed: int = 0) -> list[NDArray[np.int64]]:

@@ -289,15 +289,18 @@ def build_sim_station(
     views: int = 12,
     plan_seed: int = 0,
     host: str | None = None,
+    world: SimWorld | None = None,
 ) -> SimStation:
     """Build a simulated station (see the module docstring). robot: "sim", "ur" or "kuka"; arm: a
     fixture robot (default ur5e, kr6_r900 for kuka); time_scale: simulated s per wall s (RSI
-    runs its 4 ms cycle time_scale times faster: keep it small, see DEFAULT_TIME_SCALE)."""
+    runs its 4 ms cycle time_scale times faster: keep it small, see DEFAULT_TIME_SCALE).
+    world: the world the camera sees (default ``world_for(arm, seed)``), e.g. a drifted one
+    (``SimWorld.with_drift``); the controllers only use its nominal kinematics and limits."""
     if robot not in ROBOT_KINDS:
         raise DriverError(f"unknown simulated robot kind {robot!r} (known: {', '.join(ROBOT_KINDS)})")
     arm = arm or DEFAULT_ARM[robot]
     register_sim_schemes()
-    world = world_for(arm, seed)
+    world = world if world is not None else world_for(arm, seed)
     clock = SimClock(time_scale)
     cam_address = f"sim://{arm}?seed={int(seed)}"
     if robot == "sim":

@@ -48,6 +48,18 @@ _acquire_cmd.register(app)
 _robot_cmd.register(app)
 _camera_cmd.register(app)
 
+from station.commands import init as _init_cmd  # noqa: E402
+from station.commands import check as _check_cmd  # noqa: E402
+from station.commands import recalibrate as _recalibrate_cmd  # noqa: E402
+from station.commands import models as _models_cmd  # noqa: E402
+from station.commands import schedule as _schedule_cmd  # noqa: E402
+
+_init_cmd.register(app)
+_check_cmd.register(app)
+_recalibrate_cmd.register(app)
+_models_cmd.register(app)
+_schedule_cmd.register(app)
+
 
 def main() -> None:
     """Console-script entry point: run the app, turning StationErrors into one line on stderr."""

@@ -1,0 +1,706 @@
+"""Keeping a cell calibrated: ``station init``, ``station check``, ``station recalibrate``.
+
+check: a short acquisition (fresh views, a new plan seed each time) scored against the current
+model; in tolerance only when the mean position and rotation errors are within [acceptance] AND
+the errors are what the model's own uncertainty (its parameter covariance) plus the measurement
+noise (PnP covariance, the joint-reading noise its fit estimated) predicts — a chi-square test — so
+a model that was never as good as it claims is not called in tolerance.
+
+recalibrate: the check (skipped when there is no model yet); if drifted, forced or first, a full
+acquisition and a calibration (with the do-no-harm model choice), then the acceptance gates:
+solver converged and full rank; enough usable shots; normalised residual variance within its band;
+the joint-reading noise the fit needs within bound; no step change of the residuals in acquisition
+order; parameter changes from the current model within bounds; and, decisively, the new model beats
+the current one on held-out shots neither was identified on (the check's shots and the new
+verification shots; paired test), or the current one is out of tolerance and the new one within. A
+first model must beat hand-eye-world on nominal kinematics instead. Accepted: published to models/
+and ``current`` switched atomically; rejected: published as rejected with the failing gate,
+``current`` unchanged. Every run lives in runs/<id>/ with its datasets and verdict.json.
+"""
+
+from __future__ import annotations
+
+import secrets
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib.errors import CalibrationError
+from calib.selection import Consistency, consistency, paired_improvement, step_change
+from station.calibadapter import RunFacts, Shot, calibrate_into, facts, min_identification_shots, observe
+from station.config import AcceptanceConfig, SimConfig, StationConfig, parse_acceptance, parse_config, parse_sim
+from station.errors import ConfigError, StationError
+from station.exitcodes import ExitCode
+from station.history import (
+    ModelKinematics,
+    StoredModel,
+    current_model,
+    model_record,
+    new_model_id,
+    part_changes,
+    publish_model,
+)
+from station.stationdir import RunFolder, StationDir, init_station, iso, localise_config, write_json
+
+F64 = NDArray[np.float64]
+
+CHECK_VIEWS = 8
+FULL_VIEWS = 20
+MIN_CHECK_SHOTS = 3
+SIM_TABLES = ("sim", "acceptance", "plan")
+
+
+# ----------------------------------------------------------------------------------------------
+# The folder's setup
+
+
+@dataclass(frozen=True)
+class StationSetup:
+    """A station folder's config: a real station (config) or a simulated one (sim, with the
+    folder's [plan] overrides); the [acceptance] thresholds either way."""
+
+    dir: StationDir
+    acceptance: AcceptanceConfig
+    config: StationConfig | None = None
+    sim: SimConfig | None = None
+    plan: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def source(self) -> str:
+        return str(self.dir.toml)
+
+
+def load_setup(sd: StationDir) -> StationSetup:
+    data = sd.raw_config()
+    src = str(sd.toml)
+    if "sim" in data:
+        unknown = sorted(set(data) - set(SIM_TABLES))
+        if unknown:
+            raise ConfigError(f"{src}: [{unknown[0]}] has no meaning in a simulated station folder (tables: "
+                              f"{', '.join(SIM_TABLES)})")
+        plan = data.get("plan", {})
+        if not isinstance(plan, Mapping):
+            raise ConfigError(f"{src}: [plan] must be a table")
+        return StationSetup(sd, parse_acceptance(data.get("acceptance", {}), src), sim=parse_sim(data["sim"], src),
+                            plan=dict(plan))
+    cfg = parse_config(data, source=src, base_dir=sd.root)
+    return StationSetup(sd, cfg.acceptance, config=cfg)
+
+
+def init_folder(root: Path, *, config: Path | None = None, sim: SimConfig | None = None) -> StationDir:
+    """``station init``: a station folder from a config file (its URDF and board file copied in)
+    or for the simulated station."""
+    import tomllib
+
+    import tomli_w
+
+    from station.config import load_config
+
+    root = Path(root)
+    acc = AcceptanceConfig()
+    if config is not None:
+        cfg = load_config(config)  # validates everything before anything is written
+        with open(config, "rb") as f:
+            data = tomllib.load(f)
+        data.setdefault("acceptance", cfg.acceptance.to_toml_dict())
+        header = f"# Station folder made by `station init` from {Path(config).resolve()}.\n"
+        if (root / "station.toml").exists():
+            raise StationError(f"{root}: already a station folder (station.toml exists)")
+        text = header + _ACCEPTANCE_NOTE + tomli_w.dumps(localise_config(data, Path(config), root))
+        sd = init_station(root, text)
+        load_setup(sd)  # the copy must read back
+        return sd
+    if sim is None:
+        raise StationError("give --config FILE or --sim (see station init --help)")
+    from station.simfolder import default_arm
+
+    d: dict[str, Any] = {"sim": {"robot": sim.robot, "arm": sim.arm or default_arm(sim.robot), "seed": sim.seed}}
+    if sim.time_scale is not None:
+        d["sim"]["time_scale"] = sim.time_scale
+    d["acceptance"] = acc.to_toml_dict()
+    text = (
+        "# Simulated station folder (station init --sim). Every command on it starts its simulator.\n"
+        "# [sim.drift] (mount_shift_mm, mount_tilt_mrad, link_growth_ppm, joint_offset_mrad = { joint = v })\n"
+        "# moves the simulated world on top of the seed; [sim.fault] faults = [\"KIND@VIEW[:ARG]\", ...]\n"
+        "# (e.g. \"board-bump@10:1\") fires in every acquisition, VIEW counted from 1.\n"
+        + _ACCEPTANCE_NOTE + tomli_w.dumps(d)
+    )
+    sd = init_station(root, text)
+    load_setup(sd)
+    return sd
+
+
+_ACCEPTANCE_NOTE = (
+    "# [acceptance]: the thresholds of `station check` and of a new model's gates (the one place they live;\n"
+    "# defaults written out). max_position_error_mm / max_rotation_error_mrad: mean held-out camera error of a\n"
+    "# cell in tolerance; check_alpha / step_alpha / compare_alpha: significance of the consistency, step-change\n"
+    "# and paired tests; sigma2_band: normalised residual variance; max_encoder_sigma_mrad; max_change_mm /\n"
+    "# max_change_mrad: largest part change from the current model; min_shots: extra usable shots required.\n"
+)
+
+
+# ----------------------------------------------------------------------------------------------
+# Acquisition on the folder's station
+
+
+class PreflightRefused(StationError):
+    """The robot may not be taken now (remote control, protective stop, another program...)."""
+
+
+class _Preflighted:
+    """A robot whose connect() also runs the driver's preflight() (when it has one) before anything
+    can move: an unattended run refuses with one line and touches nothing."""
+
+    def __init__(self, robot: Any) -> None:
+        self._robot = robot
+
+    def connect(self) -> None:
+        self._robot.connect()
+        check = getattr(self._robot, "preflight", None)
+        problems = list(check()) if callable(check) else []
+        if problems:
+            raise PreflightRefused(f"robot {self._robot.address}: cannot be taken now: {'; '.join(problems)}; nothing moved")
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._robot, name)
+
+
+def acquire_views(setup: StationSetup, out: Path, views: int, *, plan_seed: int, yes: bool = False,
+                  prompt: Callable[[str], bool] | None = None, progress: Any = None, stop: Any = None,
+                  purpose: str = "") -> Any:
+    """Acquire ``views`` fresh views (plan seed ``plan_seed``) on the folder's station into ``out``."""
+    from station.acquire import acquire
+
+    extra = {"station_folder": {"root": str(setup.dir.root), "purpose": purpose, "plan_seed": int(plan_seed)}}
+    if setup.sim is not None:
+        from station.simfolder import arm_faults, open_sim_station
+
+        sim = setup.sim
+        with open_sim_station(sim, views=views, plan_seed=plan_seed, source=setup.source) as st:
+            d = dict(st.config)
+            d["plan"] = {**d["plan"], **dict(setup.plan), "views": int(views), "seed": int(plan_seed)}
+            d["acceptance"] = setup.acceptance.to_dict()
+            cfg = parse_config(d, source=f"{setup.source} (simulated {st.kind}, {st.world.robot}, seed {sim.seed})")
+            prog = arm_faults(st, sim.faults, progress)
+            extra["sim"] = {"robot": st.kind, "arm": st.world.robot, "seed": int(sim.seed),
+                            "time_scale": float(st.clock.time_scale), "views": int(views),
+                            "drift": {k: v for k, v in sim.drift.__dict__.items()}, "faults": list(sim.faults)}
+            return acquire(cfg, _Preflighted(st.robot), st.camera, out, clock=st.clock, simulated=True, progress=prog,
+                           stop=stop, extra=extra, instrument=st.instrument)
+    from station.commands.acquire import _clock_for, _close, open_devices
+
+    assert setup.config is not None
+    cfg = setup.config
+    cfg = replace(cfg, plan=replace(cfg.plan, views=int(views), seed=int(plan_seed)))
+    robot, camera, instrument = open_devices(cfg)
+    try:
+        return acquire(cfg, _Preflighted(robot), camera, out, instrument=instrument, clock=_clock_for(robot), yes=yes,
+                       prompt=prompt, progress=progress, stop=stop, extra=extra)
+    finally:
+        _close(instrument, camera, robot)
+
+
+# ----------------------------------------------------------------------------------------------
+# Scoring a model on shots
+
+
+def _rotvec(R: F64) -> F64:
+    from calib.se3 import R_to_rotvec
+
+    return np.stack([R_to_rotvec(r) for r in R])
+
+
+@dataclass(frozen=True, eq=False)
+class Score:
+    """A model against shots. ids (N,); position_m, rotation_rad, reprojection_px (N,) per shot;
+    e (N, 6) board-frame pose errors (dP m, rotation vector rad); cov (N, 6, 6) what the model's
+    uncertainty plus the measurement noise predicts for them (None: no covariances);
+    consistency: the chi-square test of e against cov."""
+
+    ids: tuple[int, ...]
+    position_m: F64
+    rotation_rad: F64
+    reprojection_px: F64
+    e: F64
+    cov: F64 | None
+    consistency: Consistency | None
+
+    @property
+    def mean_position_m(self) -> float:
+        return float(np.mean(self.position_m))
+
+    @property
+    def mean_rotation_rad(self) -> float:
+        return float(np.mean(self.rotation_rad))
+
+    @property
+    def mean_reprojection_px(self) -> float:
+        v = self.reprojection_px[np.isfinite(self.reprojection_px)]
+        return float(np.sqrt(np.mean(v**2))) if v.size else float("nan")
+
+    def predicted_sigma(self) -> tuple[float, float]:
+        """Mean predicted 1-sigma position (m) and rotation (rad) error norms."""
+        if self.cov is None:
+            return float("nan"), float("nan")
+        tp = np.sqrt(np.trace(self.cov[:, :3, :3], axis1=1, axis2=2))
+        tr = np.sqrt(np.trace(self.cov[:, 3:, 3:], axis1=1, axis2=2))
+        return float(tp.mean()), float(tr.mean())
+
+
+def score(T_pred: F64, shots: Sequence[Shot], ds: Any, kin: ModelKinematics | None = None,
+          noise_floor: tuple[float, float] | None = None) -> Score:
+    """Errors of predicted poses T_pred (N, 4, 4) against the measured shots; with ``kin`` (the
+    model that predicted them) also the predicted error covariance and the consistency test."""
+    from calib.metrics import pose_metrics
+    from calib.precondition import Measurements, Weighted
+    from station.modelselect import pose_errors
+
+    T_meas = np.stack([s.T_board_camera for s in shots])
+    dp, dr = pose_errors(T_pred, T_meas)
+    with_corners = ds is not None and ds.camera is not None and ds.board is not None and all(s.corners is not None for s in shots)
+    if with_corners:
+        pm = pose_metrics(T_pred, T_meas, corners=[s.corners for s in shots], camera=ds.camera,
+                          board_points=ds.board.corners_board())
+        rep = np.asarray(pm.reprojection_rms_per_shot_px, dtype=np.float64)
+    else:
+        rep = np.full(len(shots), np.nan)
+    e = np.empty((len(shots), 6))
+    e[:, :3] = T_pred[:, :3, 3] - T_meas[:, :3, 3]
+    e[:, 3:] = _rotvec(T_pred[:, :3, :3] @ np.swapaxes(T_meas[:, :3, :3], 1, 2))
+    cov = cons = None
+    if kin is not None and all(s.cov is not None for s in shots):
+        q = np.stack([s.q for s in shots])
+        fm, fr = noise_floor or (kin.sigma_floor_m, kin.sigma_floor_rad)
+        C = Weighted(fm, fr).covariance(Measurements(T_meas, np.stack([s.cov for s in shots])))
+        cov = C + kin.encoder_cov(q) + kin.prediction_cov(q)
+        cons = consistency(e, cov)
+    return Score(tuple(s.id for s in shots), dp, dr, rep, e, cov, cons)
+
+
+def _gate(name: str, passed: bool, value: Any, threshold: Any, detail: str, **more: Any) -> dict[str, Any]:
+    return {"name": name, "passed": bool(passed), "value": value, "threshold": threshold, "detail": detail, **more}
+
+
+def tolerance_tests(sc: Score, acc: AcceptanceConfig) -> list[dict[str, Any]]:
+    """The check's tests: mean position and rotation error within [acceptance], and (when the
+    covariances are known) the errors consistent with what the model and the noise predict."""
+    tests = [
+        _gate("position", sc.mean_position_m <= acc.max_position_error_m, sc.mean_position_m, acc.max_position_error_m,
+              f"mean camera position error {sc.mean_position_m * 1e3:.4f} mm (tolerance {acc.max_position_error_m * 1e3:g} mm)",
+              unit="m"),
+        _gate("rotation", sc.mean_rotation_rad <= acc.max_rotation_error_rad, sc.mean_rotation_rad,
+              acc.max_rotation_error_rad,
+              f"mean camera rotation error {sc.mean_rotation_rad * 1e3:.4f} mrad (tolerance {acc.max_rotation_error_rad * 1e3:g} mrad)",
+              unit="rad"),
+    ]
+    c = sc.consistency
+    if c is not None:
+        import scipy.stats
+
+        crit = float(scipy.stats.chi2.isf(acc.check_alpha, c.dof)) / c.dof
+        tests.append(_gate(
+            "consistency", c.p_value >= acc.check_alpha, c.ratio, crit,
+            f"errors {c.ratio:.2f}x the variance the model's uncertainty and the measurement noise predict "
+            f"(chi-square {c.statistic:.1f} on {c.dof} dof, p = {c.p_value:.3g}; more than {crit:.2f}x is "
+            f"significant at {acc.check_alpha:g})",
+            p_value=c.p_value, alpha=acc.check_alpha, unit="ratio"))
+    return tests
+
+
+# ----------------------------------------------------------------------------------------------
+# check
+
+
+@dataclass(frozen=True, eq=False)
+class CheckResult:
+    """in_tolerance; tests (every test with value and threshold); score of the current model on
+    the check shots; shots; dataset; folder; excluded (id, reason)."""
+
+    in_tolerance: bool
+    tests: list[dict[str, Any]]
+    score: Score
+    shots: list[Shot]
+    dataset: Any
+    folder: Path
+    excluded: list[tuple[int, str]]
+    seconds: float
+    plan_seed: int
+
+    def reasons(self) -> list[str]:
+        return [t["detail"] for t in self.tests if not t["passed"]]
+
+    def to_dict(self) -> dict[str, Any]:
+        sc = self.score
+        sp, sr = sc.predicted_sigma()
+        return {
+            "verdict": "in_tolerance" if self.in_tolerance else "drifted",
+            "dataset": str(self.folder),
+            "plan_seed": self.plan_seed,
+            "shots": len(self.shots),
+            "excluded": [{"id": i, "reason": r} for i, r in self.excluded],
+            "errors": {
+                "mean_position_m": sc.mean_position_m,
+                "mean_rotation_rad": sc.mean_rotation_rad,
+                "reprojection_rms_px": sc.mean_reprojection_px,
+                "predicted_sigma_position_m": sp,
+                "predicted_sigma_rotation_rad": sr,
+                "per_shot": [
+                    {"id": i, "position_m": float(p), "rotation_rad": float(r), "reprojection_px": float(x),
+                     **({"chi2": float(c)} if sc.consistency is not None else {})}
+                    for i, p, r, x, c in zip(sc.ids, sc.position_m, sc.rotation_rad, sc.reprojection_px,
+                                             sc.consistency.per_shot if sc.consistency is not None else sc.position_m)
+                ],
+            },
+            "tests": self.tests,
+            "reasons": self.reasons(),
+            "seconds": round(self.seconds, 2),
+        }
+
+
+def check_model(setup: StationSetup, model: StoredModel, out: Path, views: int, *, plan_seed: int | None = None,
+                yes: bool = False, prompt: Any = None, progress: Any = None, stop: Any = None) -> CheckResult:
+    """Acquire ``views`` fresh views into ``out`` and score ``model`` on them."""
+    t0 = time.monotonic()
+    seed = secrets.randbits(31) if plan_seed is None else int(plan_seed)
+    acquire_views(setup, out, views, plan_seed=seed, yes=yes, prompt=prompt, progress=progress, stop=stop,
+                  purpose="check")
+    ds, shots, excluded = observe(out)
+    if len(shots) < MIN_CHECK_SHOTS:
+        raise CheckFailed(f"{out}: only {len(shots)} usable check shot(s) of {len(ds.shots)} (need at least "
+                          f"{MIN_CHECK_SHOTS}): {'; '.join(f'shot {i}: {r}' for i, r in excluded[:3])}")
+    kin = model.kinematics()
+    q = np.stack([s.q for s in shots])
+    sc = score(kin.predict(q), shots, ds, kin)
+    tests = tolerance_tests(sc, setup.acceptance)
+    return CheckResult(all(t["passed"] for t in tests), tests, sc, shots, ds, out, excluded, time.monotonic() - t0, seed)
+
+
+class CheckFailed(StationError):
+    """The check could not be made (too few usable shots)."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Gates
+
+
+def _step_inputs(f: RunFacts, shots: Sequence[Shot], encoder_sigma: float) -> tuple[F64, F64, dict[str, F64]]:
+    """The new model's residuals (N, 6) on ``shots``, their Jacobian (N, 6, p) w.r.t. its
+    parameters and the columns (N, 6, 6) of a board -> base and of a flange -> camera jump, all
+    whitened by the noise model (PnP covariance, floors, joint noise ``encoder_sigma``) when the
+    shots carry covariances."""
+    from calib.precondition import Measurements, Weighted
+
+    q = np.stack([s.q for s in shots])
+    n_c = f.model.n_candidates
+    cols = list(f.params) + list(range(6)) + list(range(n_c - 6, n_c))
+    T, Jall = f.model.jacobian(q, f.x, f.T0_board_base, f.T0_flange_camera, cols=cols)
+    p = len(f.params)
+    J, Jb, Jc = Jall[:, :, :p], Jall[:, :, p:p + 6], Jall[:, :, p + 6:]
+    T_meas = np.stack([s.T_board_camera for s in shots])
+    e = np.empty((len(shots), 6))
+    e[:, :3] = T[:, :3, 3] - T_meas[:, :3, 3]
+    e[:, 3:] = _rotvec(T[:, :3, :3] @ np.swapaxes(T_meas[:, :3, :3], 1, 2))
+    if all(s.cov is not None for s in shots):
+        C = Weighted(f.sigma_floor_m, f.sigma_floor_rad).covariance(Measurements(T_meas, np.stack([s.cov for s in shots])))
+        if encoder_sigma > 0:
+            offsets = [c for c, pp in enumerate(f.model.candidates) if pp.kind == "offset"]
+            _, Jq = f.model.jacobian(q, f.x, f.T0_board_base, f.T0_flange_camera, cols=offsets)
+            C = C + encoder_sigma**2 * (Jq @ np.swapaxes(Jq, 1, 2))
+        W = np.linalg.inv(np.linalg.cholesky(C))
+    else:  # measured poses: position in m, rotation weighed by the lever (as the standard delta)
+        W = np.broadcast_to(np.diag([1, 1, 1, f.L / 4, f.L / 4, f.L / 4]), (len(shots), 6, 6))
+    return (W @ e[:, :, None])[:, :, 0], W @ J, {"board": W @ Jb, "camera mount": W @ Jc}
+
+
+def kinematics_of(f: RunFacts) -> ModelKinematics:
+    return ModelKinematics(f.model, f.x, f.params, f.cov, f.T0_board_base, f.T0_flange_camera,
+                           float(f.encoder_sigma_rad or 0.0), f.sigma_floor_m, f.sigma_floor_rad, f.L)
+
+
+def evaluate_gates(f: RunFacts, acc: AcceptanceConfig, current: StoredModel | None,
+                   check: CheckResult | None) -> list[dict[str, Any]]:
+    """Every acceptance gate of a new model (see the module docstring), in order."""
+    gates: list[dict[str, Any]] = []
+    ok = f.success and not f.rank_deficient
+    gates.append(_gate("solver", ok, f.solver_message, "converged, full rank", f"solver: {f.solver_message}"))
+    n_id = len(f.identification_ids)
+    need = max(min_identification_shots(len(f.params)), acc.min_shots)
+    gates.append(_gate("usable_shots", n_id >= need, n_id, need,
+                       f"{n_id} usable identification shots for {len(f.params)} parameters (need at least {need})"))
+    lo, hi = acc.sigma2_band
+    gates.append(_gate("residual_variance", lo <= f.sigma2 <= hi, f.sigma2, [lo, hi],
+                       f"normalised residual variance {f.sigma2:.3g} (band [{lo:g}, {hi:g}])"))
+    if f.encoder_sigma_rad is not None:
+        gates.append(_gate("joint_noise", f.encoder_sigma_rad <= acc.max_encoder_sigma_rad, f.encoder_sigma_rad,
+                           acc.max_encoder_sigma_rad,
+                           f"the fit needs {f.encoder_sigma_rad * 1e3:.4f} mrad of joint-reading noise to explain its "
+                           f"residuals (at most {acc.max_encoder_sigma_rad * 1e3:g} mrad)", unit="rad"))
+    # Residuals in acquisition order (shot ids are the plan's views, done in order); the joint
+    # noise is the station's established one (the current model's) when there is one: a fit that
+    # inflates it to explain a jump would otherwise hide the jump.
+    order = sorted(f.shots, key=lambda s: s.id)
+    enc = float(current.data.get("encoder_sigma_rad") or 0.0) if current is not None else float(f.encoder_sigma_rad or 0.0)
+    if current is not None and f.encoder_sigma_rad is not None:
+        enc = min(enc, float(f.encoder_sigma_rad)) if enc > 0 else float(f.encoder_sigma_rad)
+    r, J, jumps = _step_inputs(f, order, min(enc, acc.max_encoder_sigma_rad))
+    st = step_change(r, J, jumps)
+    if st.p_value < acc.step_alpha:
+        k = st.split
+        detail = (f"step change in the residuals between shot {order[k - 1].id} and shot {order[k].id} (views {k} and "
+                  f"{k + 1} of the acquisition): a jump of the "
+                  f"{st.what} explains them (F = {st.statistic:.1f}, p = {st.p_value:.2g}); the {st.what} probably "
+                  "moved during the acquisition")
+    else:
+        detail = f"no step change in the residuals in acquisition order (p = {st.p_value:.2g})"
+    gates.append(_gate("step_change", st.p_value >= acc.step_alpha, st.p_value, acc.step_alpha, detail,
+                       split_after_shot=order[st.split - 1].id if st.split else None, cause=st.what or None,
+                       unit="p"))
+    new_kin = kinematics_of(f)
+    if current is not None:
+        ch = part_changes(current.kinematics(), new_kin)
+        worst_t = max(ch, key=lambda c: c["translation_m"])
+        worst_r = max(ch, key=lambda c: c["rotation_rad"])
+        passed = worst_t["translation_m"] <= acc.max_change_m and worst_r["rotation_rad"] <= acc.max_change_rad
+        gates.append(_gate(
+            "parameter_change", passed, {"translation_m": worst_t["translation_m"], "rotation_rad": worst_r["rotation_rad"]},
+            {"translation_m": acc.max_change_m, "rotation_rad": acc.max_change_rad},
+            f"largest change from model {current.id}: {worst_t['part']} {worst_t['translation_m'] * 1e3:.3f} mm, "
+            f"{worst_r['part']} {worst_r['rotation_rad'] * 1e3:.3f} mrad (bounds {acc.max_change_m * 1e3:g} mm, "
+            f"{acc.max_change_rad * 1e3:g} mrad)", parts=ch))
+    gates.append(_held_out_gate(f, acc, current, check, new_kin))
+    return gates
+
+
+def _held_out_gate(f: RunFacts, acc: AcceptanceConfig, current: StoredModel | None, check: CheckResult | None,
+                   new_kin: ModelKinematics) -> dict[str, Any]:
+    """The decisive gate: the new model against the current one (or hand-eye-world for a first
+    model) on held-out shots neither was identified on."""
+    held = f.split(f.verification_ids)
+    ds = f.dataset
+    if current is not None and check is not None:
+        held_sets = [(held, ds), (check.shots, check.dataset)]
+        ref_name = f"current model {current.id}"
+        ref_kin = current.kinematics()
+
+        def ref_pred(shots: Sequence[Shot]) -> F64:
+            return ref_kin.predict(np.stack([s.q for s in shots]))
+    else:
+        held_sets = [(held, ds)]
+        ref_name = "hand-eye-world on nominal kinematics"
+
+        def ref_pred(shots: Sequence[Shot]) -> F64:
+            return f.model.predict(np.stack([s.q for s in shots]), f.model.zeros(), f.T0_board_base, f.T0_flange_camera)
+    ref_p, ref_r, new_p, new_r = [], [], [], []
+    for shots, d in held_sets:
+        if not shots:
+            continue
+        a = score(ref_pred(shots), shots, d)
+        b = score(new_kin.predict(np.stack([s.q for s in shots])), shots, d)
+        ref_p.append(a.position_m), ref_r.append(a.rotation_rad), new_p.append(b.position_m), new_r.append(b.rotation_rad)
+    if not ref_p:
+        return _gate("held_out", False, None, None, "no held-out shots to compare the models on")
+    rp, rr, np_, nr = (np.concatenate(v) for v in (ref_p, ref_r, new_p, new_r))
+    tp = paired_improvement(rp, np_, acc.compare_alpha)
+    tr = paired_improvement(rr, nr, acc.compare_alpha)
+    ref_in = rp.mean() <= acc.max_position_error_m and rr.mean() <= acc.max_rotation_error_rad
+    new_in = np_.mean() <= acc.max_position_error_m and nr.mean() <= acc.max_rotation_error_rad
+    better = tp.significant and tr.significant
+    rescue = current is not None and not ref_in and new_in
+    passed = better or rescue
+    value = {"n": int(rp.size), "reference_position_m": float(rp.mean()), "new_position_m": float(np_.mean()),
+             "reference_rotation_rad": float(rr.mean()), "new_rotation_rad": float(nr.mean()),
+             "p_position": tp.p_value, "p_rotation": tr.p_value}
+    what = (f"on {rp.size} held-out shots the new model has {np_.mean() * 1e3:.4f} mm / {nr.mean() * 1e3:.4f} mrad "
+            f"against {rp.mean() * 1e3:.4f} mm / {rr.mean() * 1e3:.4f} mrad for the {ref_name} "
+            f"(paired test p = {tp.p_value:.2g} position, {tr.p_value:.2g} rotation)")
+    if better:
+        detail = f"beats the {ref_name}: {what}"
+    elif rescue:
+        detail = f"the {ref_name} is out of tolerance and the new model within: {what}"
+    else:
+        detail = f"does not beat the {ref_name} by more than the shot-to-shot noise: {what}"
+    return _gate("held_out", passed, value, {"alpha": acc.compare_alpha, "reference": ref_name}, detail,
+                 new_in_tolerance=bool(new_in))
+
+
+# ----------------------------------------------------------------------------------------------
+# Outcomes
+
+
+@dataclass
+class Outcome:
+    """What a check or recalibration ended with; ``to_json`` is the one object --json prints."""
+
+    verdict: str  # in_tolerance | drifted | recalibrated | rejected | failed
+    current: str | None
+    run: str | None = None
+    model: str | None = None  # the new model (accepted or rejected)
+    previous: str | None = None
+    reason: str = ""
+    check: dict[str, Any] | None = None
+    gates: list[dict[str, Any]] = field(default_factory=list)
+    errors: dict[str, Any] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    exit_code: int = int(ExitCode.OK)
+    seconds: float = 0.0
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "verdict": self.verdict, "current": self.current, "model": self.model, "previous": self.previous,
+            "reason": self.reason, "run": self.run, "errors": self.errors, "check": self.check, "gates": self.gates,
+            "notes": self.notes, "exit_code": self.exit_code, "seconds": round(self.seconds, 2),
+        }
+
+
+def _begin(sd: StationDir, lock: Any) -> list[str]:
+    notes = []
+    msg = lock.stale_message()
+    if msg:
+        notes.append(msg)
+    for rid in sd.mark_abandoned_runs():
+        notes.append(f"run {rid} did not finish (killed?): marked incomplete, not resumed")
+    return notes
+
+
+def run_check(sd: StationDir, *, views: int = CHECK_VIEWS, yes: bool = False, prompt: Any = None,
+              progress: Any = None, stop: Any = None, note: Callable[[str], None] | None = None) -> Outcome:
+    """``station check``: the lock, a run folder, the check, its verdict.json."""
+    t0 = time.monotonic()
+    with sd.lock("station check") as lock:
+        notes = _begin(sd, lock)
+        for n in notes:
+            note and note(n)
+        setup = load_setup(sd)
+        cur = current_model(sd)
+        if cur is None:
+            raise StationError(f"{sd.root}: no model yet; make the first one with `station recalibrate --station {sd.root}`")
+        run = sd.new_run("check")
+        try:
+            res = check_model(setup, cur, run.path / "check", views, yes=yes, prompt=prompt, progress=progress, stop=stop)
+        except BaseException as e:
+            run.update(status="failed", ended=iso(), error=str(e) or type(e).__name__)
+            raise
+        d = res.to_dict()
+        out = Outcome(d["verdict"], cur.id, run=str(run.path), reason="; ".join(res.reasons()) or "every test passed",
+                      check=d, errors=d["errors"], notes=notes,
+                      exit_code=int(ExitCode.OK if res.in_tolerance else ExitCode.ATTENTION))
+        out.seconds = time.monotonic() - t0
+        write_json(run.path / "verdict.json", _jsonable(out.to_json()))
+        run.update(status="complete", ended=iso(), verdict=out.verdict, model=cur.id)
+        return out
+
+
+def run_recalibrate(sd: StationDir, *, views: int = FULL_VIEWS, check_views: int = CHECK_VIEWS, force: bool = False,
+                    yes: bool = False, prompt: Any = None, progress: Any = None, stop: Any = None,
+                    calib_progress: Any = None, note: Callable[[str], None] | None = None) -> Outcome:
+    """``station recalibrate`` (see the module docstring)."""
+    t0 = time.monotonic()
+    say = note or (lambda s: None)
+    with sd.lock("station recalibrate") as lock:
+        notes = _begin(sd, lock)
+        for n in notes:
+            say(n)
+        setup = load_setup(sd)
+        cur = current_model(sd)
+        run = sd.new_run("recalibrate")
+        try:
+            out = _recalibrate(sd, setup, cur, run, views, check_views, force, yes, prompt, progress, stop,
+                               calib_progress, say)
+        except BaseException as e:
+            run.update(status="failed", ended=iso(), error=str(e) or type(e).__name__)
+            raise
+        out.notes = notes + out.notes
+        out.seconds = time.monotonic() - t0
+        write_json(run.path / "verdict.json", _jsonable(out.to_json()))
+        run.update(status="complete", ended=iso(), verdict=out.verdict, model=out.model, current=out.current)
+        return out
+
+
+def _recalibrate(sd: StationDir, setup: StationSetup, cur: StoredModel | None, run: RunFolder, views: int,
+                 check_views: int, force: bool, yes: bool, prompt: Any, progress: Any, stop: Any, calib_progress: Any,
+                 say: Callable[[str], None]) -> Outcome:
+    acc = setup.acceptance
+    check = None
+    check_d = None
+    if cur is not None:
+        say(f"checking the current model {cur.id} on {check_views} fresh views")
+        check = check_model(setup, cur, run.path / "check", check_views, yes=yes, prompt=prompt, progress=progress,
+                            stop=stop)
+        check_d = check.to_dict()
+        if check.in_tolerance and not force:
+            return Outcome("in_tolerance", cur.id, run=str(run.path), reason="the check passed: " + "; ".join(
+                t["detail"] for t in check.tests), check=check_d, errors=check_d["errors"])
+        say(("drift: " + "; ".join(check.reasons())) if not check.in_tolerance else "in tolerance, recalibrating anyway (--force)")
+    else:
+        say("no model yet: acquiring and calibrating the first one")
+    acq = run.path / "acquisition"
+    seed = secrets.randbits(31)
+    run.update(plan_seed=seed)
+    acquire_views(setup, acq, views, plan_seed=seed, yes=yes, prompt=prompt, progress=progress, stop=stop,
+                  purpose="recalibration")
+    calib_dir = run.path / "calibration"
+    try:
+        cal = calibrate_into(acq, calib_dir, progress=calib_progress)
+    except CalibrationError as e:
+        return Outcome("failed", cur.id if cur else None, run=str(run.path), reason=f"calibration failed: {e}",
+                       check=check_d, exit_code=int(ExitCode.ATTENTION))
+    f = facts(cal)
+    gates = evaluate_gates(f, acc, cur, check)
+    failed = [g for g in gates if not g["passed"]]
+    accepted = not failed
+    mid = new_model_id(sd)
+    rel_run = str(run.path.relative_to(sd.root))
+    record = model_record(f, mid, rel_run, str(acq.relative_to(sd.root)))
+    held = next(g for g in gates if g["name"] == "held_out")
+    if accepted:
+        reason = held["detail"]
+    else:
+        # the step change says most about what happened; else the first failing gate
+        first = next((g for g in failed if g["name"] == "step_change"), failed[0])
+        reason = f"rejected by the {first['name']} gate: {first['detail']}"
+    verdict = {"verdict": "accepted" if accepted else "rejected", "reason": reason,
+               "failed_gates": [g["name"] for g in failed], "gates": gates, "compared_with": cur.id if cur else None,
+               "run": rel_run, "created": iso(), "check": check_d}
+    outputs = [p for p in f.files.values()]
+    publish_model(sd, mid, record, _jsonable(verdict), f.dataset.urdf_text(), outputs)
+    errors = {"held_out": held["value"], **({"truth": record["truth"]} if "truth" in record else {})}
+    if accepted:
+        sd.set_current(mid, f"recalibration {run.id}: {reason}", previous=cur.id if cur else None)
+        in_tol = bool(held.get("new_in_tolerance", True))
+        return Outcome("recalibrated", mid, run=str(run.path), model=mid, previous=cur.id if cur else None, reason=reason,
+                       check=check_d, gates=gates, errors=errors,
+                       exit_code=int(ExitCode.OK if in_tol else ExitCode.ATTENTION),
+                       notes=[] if in_tol else ["the new model is better but still outside the [acceptance] tolerance"])
+    return Outcome("rejected", cur.id if cur else None, run=str(run.path), model=mid, previous=cur.id if cur else None,
+                   reason=reason, check=check_d, gates=gates, errors=errors, exit_code=int(ExitCode.ATTENTION))
+
+
+def _jsonable(v: Any) -> Any:
+    from station.calibrate import to_jsonable
+
+    return to_jsonable(v)
+
+
+__all__ = [
+    "CHECK_VIEWS",
+    "FULL_VIEWS",
+    "CheckResult",
+    "Outcome",
+    "PreflightRefused",
+    "Score",
+    "StationSetup",
+    "acquire_views",
+    "check_model",
+    "evaluate_gates",
+    "init_folder",
+    "load_setup",
+    "run_check",
+    "run_recalibrate",
+    "score",
+    "tolerance_tests",
+]
