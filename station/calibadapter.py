@@ -76,17 +76,22 @@ def min_identification_shots(n_params: int, equations_per_shot: int = 6) -> int:
     return n_params // equations_per_shot + 1
 
 
-def calibrate_into(dataset: Path, out_dir: Path | None, *, seed: int = 0, progress: Any = None) -> Any:
+def calibrate_into(dataset: Path, out_dir: Path | None, *, seed: int = 0, progress: Any = None) -> tuple[Any, dict[str, Path]]:
     """Calibrate ``dataset`` with the station's defaults (the do-no-harm choice included) and
-    write the outputs to out_dir (when given). Returns the calibration run (``facts`` reads it)."""
-    from station.calibrate import CalibrateOptions, calibrate_dataset
+    write the outputs to out_dir (when given). Returns (the calibration run, the files written);
+    ``facts`` reads them."""
+    from station.calibrate import calibrate_dataset
+    from station.report import write_outputs
+    from station.results import CalibrateOptions
 
-    return calibrate_dataset(dataset, out_dir, CalibrateOptions(seed=seed), progress)
+    run = calibrate_dataset(dataset, CalibrateOptions(seed=seed), progress)
+    files = write_outputs(run, Path(out_dir)) if out_dir is not None else {}
+    return run, dict(files)
 
 
-def facts(run: Any) -> RunFacts:
-    """The facts of a ``station.calibrate`` run."""
-    from calib.identify import STATUS_RANK_DEFICIENT
+def facts(run: Any, files: dict[str, Path] | None = None) -> RunFacts:
+    """The facts of a ``station.calibrate`` run (files: what ``calibrate_into`` wrote)."""
+    from calib.identify import SolverStatus
     from calib.precondition import DEFAULT_SIGMA_FLOOR_M, DEFAULT_SIGMA_FLOOR_RAD
 
     shah = run.methods[0]
@@ -110,7 +115,7 @@ def facts(run: Any) -> RunFacts:
         identification_ids=tuple(run.identification_ids), verification_ids=tuple(run.verification_ids),
         T0_board_base=np.asarray(shah.T_board_base), T0_flange_camera=np.asarray(shah.T_flange_camera),
         name=ch.name, x=np.asarray(ch.x, np.float64), params=params, std=np.asarray(r.std, np.float64), cov=cov,
-        success=bool(r.success), rank_deficient=int(r.status) == STATUS_RANK_DEFICIENT, solver_message=str(r.message),
+        success=bool(r.success), rank_deficient=int(r.status) == int(SolverStatus.RANK_DEFICIENT), solver_message=str(r.message),
         sigma2=float(r.sigma2), preconditioning=str(o.preconditioning),
         encoder_sigma_rad=run.encoder_sigma_rad,
         sigma_floor_m=DEFAULT_SIGMA_FLOOR_M if o.sigma_floor_m is None else float(o.sigma_floor_m),
@@ -118,13 +123,14 @@ def facts(run: Any) -> RunFacts:
         L=float(o.L), selection=sel,
         truth_position_m=ch.truth.position_m if ch.truth is not None else None,
         truth_rotation_rad=ch.truth.rotation_rad if ch.truth is not None else None,
-        files=dict(run.files),
+        files=dict(files or {}),
     )
 
 
 def observe(dataset: Path | Any) -> tuple[Any, list[Shot], list[tuple[int, str]]]:
     """(dataset, usable shots, excluded (id, reason)) of a dataset's images, as calibrate sees them."""
-    from station.calibrate import CalibrateOptions, observe_dataset
+    from station.calibrate import observe_dataset
+    from station.results import CalibrateOptions
     from station.dataset import Dataset, load_dataset
 
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset, check_images=False)

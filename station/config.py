@@ -816,3 +816,13 @@ def parse_sim(data: Any, source: str = "<config>") -> SimConfig:
         fs.finish()
     sec.finish()
     return SimConfig(robot, arm, int(seed or 0), ts, drift, faults)
+
+
+def dataset_acceptance(extra: Mapping[str, Any], source: str = "dataset.json") -> tuple[AcceptanceConfig, str]:
+    """The [acceptance] thresholds a dataset carries from its acquisition (its saved
+    station_config), or the defaults; and which ("acquisition" | "defaults")."""
+    sc = extra.get("station_config") if isinstance(extra, Mapping) else None
+    acc = sc.get("acceptance") if isinstance(sc, Mapping) else None
+    if isinstance(acc, Mapping):
+        return parse_acceptance(acc, f"{source} [station_config]"), "acquisition"
+    return AcceptanceConfig(), "defaults"

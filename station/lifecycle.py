@@ -645,11 +645,11 @@ def _recalibrate(sd: StationDir, setup: StationSetup, cur: StoredModel | None, r
                   purpose="recalibration")
     calib_dir = run.path / "calibration"
     try:
-        cal = calibrate_into(acq, calib_dir, progress=calib_progress)
+        cal, files = calibrate_into(acq, calib_dir, progress=calib_progress)
     except CalibrationError as e:
         return Outcome("failed", cur.id if cur else None, run=str(run.path), reason=f"calibration failed: {e}",
                        check=check_d, exit_code=int(ExitCode.ATTENTION))
-    f = facts(cal)
+    f = facts(cal, files)
     gates = evaluate_gates(f, acc, cur, check)
     failed = [g for g in gates if not g["passed"]]
     accepted = not failed
@@ -681,7 +681,7 @@ def _recalibrate(sd: StationDir, setup: StationSetup, cur: StoredModel | None, r
 
 
 def _jsonable(v: Any) -> Any:
-    from station.calibrate import to_jsonable
+    from station.report import to_jsonable
 
     return to_jsonable(v)
 

@@ -41,7 +41,7 @@ def exit_code_for(e: BaseException) -> int:
 
 def emit_json(obj: Any) -> None:
     """The one JSON object of --json, on stdout."""
-    from station.calibrate import to_jsonable
+    from station.report import to_jsonable
 
     sys.stdout.write(json.dumps(to_jsonable(obj), indent=2) + "\n")
     sys.stdout.flush()

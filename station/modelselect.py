@@ -215,7 +215,8 @@ def select_for_run(model: KinematicModel, ds: Any, ident: Sequence[Any], ver: Se
     verification ShotObservations, meas the identification measurements the exported mode fits
     (with its noise model), he Shah's guess, options the CalibrateOptions, full the full model's
     MethodResult."""
-    from station.calibrate import MethodResult, split_metrics
+    from station.calibrate import split_metrics
+    from station.results import MethodResult
 
     mode = options.preconditioning
     pre = options.preconditioner(mode)

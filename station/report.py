@@ -1,18 +1,22 @@
-"""What ``station calibrate`` writes: corrected.urdf, calibration.json, report.md, and the summary
-table the CLI prints. Units are converted here (µm, µrad, px, mm, deg) and nowhere else."""
+"""What ``station calibrate`` writes: corrected.urdf, calibration.json, report.md, errors.png, and
+the summary table the CLI prints. Units are converted here (µm, µrad, px, mm, deg) and nowhere else.
+
+Works on a ``station.results.CalibrationRun``; never imports the pipeline (``station.calibrate``)."""
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from calib.export import T_to_urdf_origin
-from station.calibrate import CalibrationRun, MethodResult, SplitMetrics, corrected_urdf_text, dumps
+from calib.export import T_to_urdf_origin, corrected_urdf
 from station.errors import StationError
+from station.results import CalibrationRun, MethodResult, SplitMetrics
 
 ROWS = (
     ("Fitness score (m²)", "fitness", 1.0, ".3e"),
@@ -33,6 +37,53 @@ def _atomic_write_text(path: Path, text: str) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def to_jsonable(v: Any) -> Any:
+    """numpy -> plain JSON types (NaN -> None)."""
+    if isinstance(v, np.ndarray):
+        return [to_jsonable(x) for x in v.tolist()] if v.ndim else to_jsonable(v.item())
+    if isinstance(v, (np.floating, float)):
+        f = float(v)
+        return f if np.isfinite(f) else None
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (list, tuple)):
+        return [to_jsonable(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): to_jsonable(x) for k, x in v.items()}
+    return v
+
+
+def dumps(obj: Any) -> str:
+    return json.dumps(to_jsonable(obj), indent=2)
+
+
+def corrected_urdf_text(run: CalibrationRun) -> str:
+    """The nominal URDF with the chosen calibration folded in (see ``calib.export``)."""
+    ds = run.dataset
+    return corrected_urdf(
+        ds.urdf_text(),
+        base_frame=ds.robot.base_frame,
+        flange_frame=ds.robot.flange_frame,
+        T_board_base=run.chosen.T_board_base,
+        T_flange_camera=run.chosen.T_flange_camera,
+        origin_corrections=run.model.origin_corrections(run.chosen.x),
+    )
+
+
+def _preload() -> None:
+    try:
+        import matplotlib.backends.backend_agg  # noqa: F401
+        import matplotlib.figure  # noqa: F401
+    except Exception:  # the plot will say so itself
+        pass
+
+
+def preload_plotting() -> None:
+    """Start importing matplotlib (~0.5 s) in a daemon thread, so that it overlaps the image
+    detection (OpenCV releases the GIL) of a run whose outputs ``write_outputs`` will write."""
+    threading.Thread(target=_preload, name="preload-matplotlib", daemon=True).start()
 
 
 def _fmt(m: SplitMetrics | None, attr: str, scale: float, spec: str) -> str:
@@ -62,7 +113,11 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
 
     res = run.chosen.result
     kept = set(int(i) for i in run.identifiability.kept)
-    dropped = {int(i): why for i, why in run.identifiability.dropped}
+    dropped = {d.index: d.message for d in run.identifiability.dropped}
+    if res is not None and set(res.params) != kept:  # the do-no-harm choice fitted a nested subset
+        for i in kept - set(res.params):
+            dropped[i] = "not exported: the held-out evidence does not support it (model_selection)"
+        kept = set(int(i) for i in res.params)
     params = []
     for i, p in enumerate(run.model.candidates):
         unit = "rad" if p.kind.startswith("r") or (p.kind == "offset" and run.model.joint_types[run.model.joint_names.index(p.joint)] == "revolute") else "m"
@@ -94,7 +149,7 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
             r = m.result
             d["solver"] = {
                 "success": r.success,
-                "status": r.status,
+                "status": int(r.status),
                 "message": r.message,
                 "iterations": r.n_iter,
                 "cost": r.cost,
@@ -131,8 +186,21 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
             "excluded": [{"id": i, "reason": r} for i, r in run.excluded],
         },
         "methods": [method(m) for m in run.methods],
+        "model_selection": run.selection.to_dict() if run.selection is not None else None,
+        "acceptance": _acceptance(run),
         "timings_s": run.timings_s,
     }
+
+
+def _acceptance(run: CalibrationRun) -> dict[str, Any]:
+    """The [acceptance] thresholds (the dataset's copy or the defaults) and the exported model's
+    held-out errors against them."""
+    from station.config import dataset_acceptance
+
+    acc, where = dataset_acceptance(run.dataset.extra, str(run.dataset.folder / "dataset.json"))
+    v = run.chosen.verification
+    within = None if v is None else bool(v.position_m <= acc.max_position_error_m and v.rotation_rad <= acc.max_rotation_error_rad)
+    return {"thresholds": acc.to_dict(), "from": where, "held_out_within_tolerance": within}
 
 
 def report_markdown(run: CalibrationRun) -> str:
@@ -180,7 +248,7 @@ def report_markdown(run: CalibrationRun) -> str:
         )
     out += ["", "## Parameters", "", "| parameter | identified | std | status |", "|---|---|---|---|"]
     kept = set(int(i) for i in run.identifiability.kept)
-    dropped = {int(i): why for i, why in run.identifiability.dropped}
+    dropped = {d.index: d.message for d in run.identifiability.dropped}
     for i, p in enumerate(run.model.candidates):
         if i in kept:
             scale, unit = (1e6, "µrad") if p.kind.startswith("r") or p.kind == "offset" else (1e6, "µm")
@@ -190,6 +258,19 @@ def report_markdown(run: CalibrationRun) -> str:
             out.append(f"| {p.name} | {run.chosen.x[i] * scale:.2f} {unit} | {std:.2f} {unit} | identified |")
         else:
             out.append(f"| {p.name} | — | — | dropped: {dropped.get(i, '')} |")
+    if run.selection is not None:  # do no harm: every nested candidate's held-out errors
+        sel = run.selection
+        out += ["", "## Model choice (do no harm)", "", f"Exported: **{sel.chosen_name}**. "
+                f"{sel.folds}-fold cross-validation over the identification shots, then never worse than "
+                "hand-eye-world on the verification shots.", "",
+                "| candidate | parameters | CV position (µm) | CV rotation (µrad) | verification position (µm) | verification rotation (µrad) |",
+                "|---|---|---|---|---|---|"]
+        for c in sel.candidates:
+            def f(v: float | None) -> str:
+                return "—" if v is None else f"{v * 1e6:.2f}"
+            out.append(f"| {c.name} | {len(c.params)} | {f(c.cv_position_m)} | {f(c.cv_rotation_rad)} | "
+                       f"{f(c.verification_position_m)} | {f(c.verification_rotation_rad)} |")
+        out += [f"- {s}" for s in sel.steps]
     if run.excluded:
         out += ["", "## Excluded shots", "", "| shot | reason |", "|---|---|"]
         out += [f"| {i} | {why} |" for i, why in run.excluded]
