@@ -116,7 +116,7 @@ def service_text(sd: StationDir) -> str:
         "\n"
         "[Service]\n"
         "Type=oneshot\n"
-        f"WorkingDirectory={_quote(str(sd.root))}\n"
+        f"WorkingDirectory={sd.root}\n"  # a plain path: quotes would be part of it
         f"ExecStart={cmd}\n"
         f"StandardOutput=append:{sd.root / LOG}\n"
         "StandardError=journal\n"
