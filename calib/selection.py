@@ -28,21 +28,33 @@ F64 = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class Consistency:
-    """statistic = sum_i e_i^T C_i^-1 e_i; dof = 6N; p_value = P(chi2_dof >= statistic);
-    per_shot (N,) the terms; ratio = statistic / dof (1 on average when consistent)."""
+    """statistic = sum_i e_i^T C_i^-1 e_i; dof = 6N; p_value = P(chi2_dof >= statistic) (or of
+    F(dof, scale_dof) >= statistic / dof); per_shot (N,) the terms; ratio = statistic / dof (1 on
+    average when consistent)."""
 
     statistic: float
     dof: int
     p_value: float
     per_shot: F64
+    scale_dof: int | None = None
+
+    def critical_ratio(self, alpha: float) -> float:
+        """statistic / dof beyond which the test rejects at alpha."""
+        if self.scale_dof:
+            return float(scipy.stats.f.isf(alpha, self.dof, self.scale_dof))
+        return float(scipy.stats.chi2.isf(alpha, self.dof)) / self.dof
 
     @property
     def ratio(self) -> float:
         return self.statistic / self.dof if self.dof else float("nan")
 
 
-def consistency(errors: ArrayLike, covs: ArrayLike) -> Consistency:
-    """errors (N, d), covs (N, d, d) positive definite (same units). Raises CalibrationError."""
+def consistency(errors: ArrayLike, covs: ArrayLike, scale_dof: int | None = None) -> Consistency:
+    """errors (N, d), covs (N, d, d) positive definite (same units). scale_dof: when the
+    covariances' scale was itself estimated from residuals with that many degrees of freedom (a
+    fit's sigma^2), statistic / dof is F(dof, scale_dof) distributed rather than chi-square / dof,
+    and the p-value says so (a noise level estimated from 60 residual dof is uncertain by ~20 %).
+    Raises CalibrationError."""
     e = np.asarray(errors, dtype=np.float64)
     C = np.asarray(covs, dtype=np.float64)
     if e.ndim != 2 or C.shape != (e.shape[0], e.shape[1], e.shape[1]):
@@ -55,6 +67,8 @@ def consistency(errors: ArrayLike, covs: ArrayLike) -> Consistency:
     per = (z * z).sum(axis=1)
     stat = float(per.sum())
     dof = int(e.size)
+    if scale_dof is not None and scale_dof > 0:
+        return Consistency(stat, dof, float(scipy.stats.f.sf(stat / dof, dof, scale_dof)), per, int(scale_dof))
     return Consistency(stat, dof, float(scipy.stats.chi2.sf(stat, dof)), per)
 
 

@@ -52,6 +52,7 @@ class RunFacts:
     rank_deficient: bool
     solver_message: str
     sigma2: float
+    residual_dof: int  # equations - parameters of the fit: how well its noise level is known
     preconditioning: str
     encoder_sigma_rad: float | None
     sigma_floor_m: float
@@ -116,7 +117,7 @@ def facts(run: Any, files: dict[str, Path] | None = None) -> RunFacts:
         T0_board_base=np.asarray(shah.T_board_base), T0_flange_camera=np.asarray(shah.T_flange_camera),
         name=ch.name, x=np.asarray(ch.x, np.float64), params=params, std=np.asarray(r.std, np.float64), cov=cov,
         success=bool(r.success), rank_deficient=int(r.status) == int(SolverStatus.RANK_DEFICIENT), solver_message=str(r.message),
-        sigma2=float(r.sigma2), preconditioning=str(o.preconditioning),
+        sigma2=float(r.sigma2), residual_dof=int(r.n_equations) - len(params), preconditioning=str(o.preconditioning),
         encoder_sigma_rad=run.encoder_sigma_rad,
         sigma_floor_m=DEFAULT_SIGMA_FLOOR_M if o.sigma_floor_m is None else float(o.sigma_floor_m),
         sigma_floor_rad=DEFAULT_SIGMA_FLOOR_RAD if o.sigma_floor_rad is None else float(o.sigma_floor_rad),

@@ -73,6 +73,7 @@ class ModelKinematics:
     sigma_floor_m: float
     sigma_floor_rad: float
     L: float
+    residual_dof: int | None = None  # of the fit: how well its noise level (sigma^2, joint noise) is known
 
     def predict(self, q: F64) -> F64:
         """T_board_camera (N, 4, 4) at joint readings q (N, n) rad."""
@@ -153,6 +154,7 @@ class StoredModel:
             model, x, params, cov, _arr(d, "T0_board_base", (4, 4), where), _arr(d, "T0_flange_camera", (4, 4), where),
             float(d.get("encoder_sigma_rad") or 0.0), float(d.get("sigma_floor_m", 1e-6)),
             float(d.get("sigma_floor_rad", 5e-6)), float(d.get("L_m", 0.8)),
+            int(d["residual_dof"]) if isinstance(d.get("residual_dof"), int) else None,
         )
 
     def summary(self, current: str | None) -> dict[str, Any]:
@@ -285,6 +287,7 @@ def model_record(facts: Any, model_id: str, run_rel: str, dataset_rel: str) -> d
         "T_board_base": f.model.T_board_base(f.x, f.T0_board_base),
         "T_flange_camera": f.model.T_flange_camera(f.x, f.T0_flange_camera),
         "sigma2": f.sigma2,
+        "residual_dof": f.residual_dof,
         "held_out": held,
         "selection": f.selection,
     }

@@ -278,7 +278,7 @@ def score(T_pred: F64, shots: Sequence[Shot], ds: Any, kin: ModelKinematics | No
         fm, fr = noise_floor or (kin.sigma_floor_m, kin.sigma_floor_rad)
         C = Weighted(fm, fr).covariance(Measurements(T_meas, np.stack([s.cov for s in shots])))
         cov = C + kin.encoder_cov(q) + kin.prediction_cov(q)
-        cons = consistency(e, cov)
+        cons = consistency(e, cov, kin.residual_dof)
     return Score(tuple(s.id for s in shots), dp, dr, rep, e, cov, cons)
 
 
@@ -300,14 +300,12 @@ def tolerance_tests(sc: Score, acc: AcceptanceConfig) -> list[dict[str, Any]]:
     ]
     c = sc.consistency
     if c is not None:
-        import scipy.stats
-
-        crit = float(scipy.stats.chi2.isf(acc.check_alpha, c.dof)) / c.dof
+        crit = c.critical_ratio(acc.check_alpha)
+        law = f"F({c.dof}, {c.scale_dof}): the noise level is known from {c.scale_dof} residual dof" if c.scale_dof else f"chi-square on {c.dof} dof"
         tests.append(_gate(
             "consistency", c.p_value >= acc.check_alpha, c.ratio, crit,
             f"errors {c.ratio:.2f}x the variance the model's uncertainty and the measurement noise predict "
-            f"(chi-square {c.statistic:.1f} on {c.dof} dof, p = {c.p_value:.3g}; more than {crit:.2f}x is "
-            f"significant at {acc.check_alpha:g})",
+            f"({law}; p = {c.p_value:.3g}; more than {crit:.2f}x is significant at {acc.check_alpha:g})",
             p_value=c.p_value, alpha=acc.check_alpha, unit="ratio"))
     return tests
 
@@ -419,7 +417,7 @@ def _step_inputs(f: RunFacts, shots: Sequence[Shot], encoder_sigma: float) -> tu
 
 def kinematics_of(f: RunFacts) -> ModelKinematics:
     return ModelKinematics(f.model, f.x, f.params, f.cov, f.T0_board_base, f.T0_flange_camera,
-                           float(f.encoder_sigma_rad or 0.0), f.sigma_floor_m, f.sigma_floor_rad, f.L)
+                           float(f.encoder_sigma_rad or 0.0), f.sigma_floor_m, f.sigma_floor_rad, f.L, f.residual_dof)
 
 
 def evaluate_gates(f: RunFacts, acc: AcceptanceConfig, current: StoredModel | None,

@@ -84,7 +84,7 @@ def main() -> None:
         shutil.rmtree(tmp, ignore_errors=True)
     n = max(1, len(t_recal))
     print()
-    print(f"| what | measured | target | baseline / ratio |")
+    print("| what | measured | target | baseline / ratio |")
     print("|---|---|---|---|")
     print(f"| `station check` ({a.views} views, in process) | {np.median(t_check):.1f} s median, {np.max(t_check):.1f} s max "
           f"| <= 30 s | — |")
@@ -93,11 +93,11 @@ def main() -> None:
     print(f"| false alarms (undrifted checks) | {false_alarms}/{n_null} = {100 * false_alarms / max(1, n_null):.1f} % "
           f"| <= 5 % | consistency p-values: {np.mean(np.array(pvals) < 0.05) * 100:.0f} % below 0.05 |")
     print()
-    print(f"| mount shift (mm) | " + " | ".join(f"{s:g}" for s in SHIFTS_MM) + " |")
+    print("| mount shift (mm) | " + " | ".join(f"{s:g}" for s in SHIFTS_MM) + " |")
     print("|---" * (len(SHIFTS_MM) + 1) + "|")
     print("| detected | " + " | ".join(f"{detect_shift[s]}/{n}" for s in SHIFTS_MM) + " |")
     print()
-    print(f"| mount tilt (mrad) | " + " | ".join(f"{s:g}" for s in TILTS_MRAD) + " |")
+    print("| mount tilt (mrad) | " + " | ".join(f"{s:g}" for s in TILTS_MRAD) + " |")
     print("|---" * (len(TILTS_MRAD) + 1) + "|")
     print("| detected | " + " | ".join(f"{detect_tilt[s]}/{n}" for s in TILTS_MRAD) + " |")
 
