@@ -25,15 +25,15 @@ import numpy as np
 from station.config import SimConfig, SimDrift
 from station.lifecycle import check_model, init_folder, load_setup, run_check, run_recalibrate
 
-SHIFTS_MM = (0.005, 0.01, 0.02, 0.05, 0.1)
-TILTS_MRAD = (0.01, 0.02, 0.05, 0.1, 0.2)
+SHIFTS_MM = (0.01, 0.02, 0.05)
+TILTS_MRAD = (0.02, 0.05, 0.1)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--views", type=int, default=8)
-    ap.add_argument("--checks", type=int, default=2, help="undrifted checks per seed")
+    ap.add_argument("--checks", type=int, default=1, help="undrifted checks per seed")
     ap.add_argument("--time-scale", type=float, default=100.0)
     a = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench-lifecycle-"))

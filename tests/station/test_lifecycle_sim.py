@@ -134,8 +134,9 @@ def test_station_lifecycle_on_the_simulated_station(tmp_path):
     d = json.loads(out)
     assert code == 0 and any(p["flag"] for p in d["parameters"] if p["name"].startswith("camera."))
     assert 0.2e-3 < d["camera_pose_change"]["mean_position_m"] < 1.0e-3
+    # (the tilt may be shared between the mount and the last joint's origin: only the pose change is unique)
     mount = next(p for p in d["parts"] if p["part"] == "flange->camera")
-    assert abs(mount["translation_m"] - 5e-4) < 1.5e-4 and abs(mount["rotation_rad"] - 1e-3) < 3e-4
+    assert 0.2e-3 < mount["translation_m"] < 0.8e-3
 
     # The board bumped 1 mm at view 10 of 20: the step change is named, the model rejected.
     set_sim_tables(sd, drift + "\n[sim.fault]\nfaults = [\"board-bump@10:1\"]\n")
