@@ -36,6 +36,9 @@ from calib.board import BoardSpec
 from calib.camera import VALID_DIST_LENGTHS, CameraModel
 from calib.se3 import is_rigid
 from station.errors import DatasetError
+from station.fileio import atomic_write_bytes as _atomic_write
+from station.fileio import dumps
+from station.fileio import fsync_dir as _fsync_dir
 
 F64 = NDArray[np.float64]
 
@@ -586,24 +589,9 @@ def load_dataset(folder: Path | str, *, check_images: bool = True) -> Dataset:
 # Writing
 
 
-def _to_json(v: Any) -> Any:
-    """json ``default``: numpy arrays and scalars become lists and numbers; Paths become strings."""
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, np.integer):
-        return int(v)
-    if isinstance(v, np.floating):
-        return float(v)
-    if isinstance(v, np.bool_):
-        return bool(v)
-    if isinstance(v, Path):
-        return PurePosixPath(v).as_posix()
-    raise TypeError(f"{type(v).__name__} is not JSON-serialisable")
-
-
 def _dumps(obj: Any, what: str, **kw: Any) -> str:
     try:
-        return json.dumps(obj, allow_nan=False, default=_to_json, **kw)
+        return dumps(obj, indent=None, strict=True, **kw)  # NaN and unknown objects refused
     except (TypeError, ValueError) as e:
         raise DatasetError(f"{what}: cannot be written as JSON: {e}") from e
 
@@ -633,34 +621,6 @@ def _pretty(v: Any, level: int = 0) -> str:
 def _dumps_pretty(obj: Any, what: str) -> str:
     plain = json.loads(_dumps(obj, what))  # numpy -> plain types, NaN refused
     return _pretty(plain) + "\n"
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return  # platforms without directory fds
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write to a temp file in the same folder, fsync, rename over path, fsync the folder."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
 
 
 def _camera_block(c: CameraModel) -> dict:
@@ -822,6 +782,32 @@ class DatasetWriter:
             pass
 
 
+def check_new_dataset_folder(folder: Path | str) -> None:
+    """Raise DatasetError unless ``folder`` can become a new dataset: it does not exist yet and its
+    nearest existing parent is a writable folder, or it is an empty writable folder. Creates
+    nothing: callers check before planning or moving anything."""
+    folder = Path(folder)
+    if folder.exists() or folder.is_symlink():
+        if not folder.is_dir():
+            raise DatasetError(f"{folder}: exists and is not a folder; choose a new folder for the dataset")
+        if (folder / META_FILE).exists() or (folder / SHOTS_FILE).exists():
+            raise DatasetError(
+                f"{folder}: already holds a dataset; continue it with `station acquire --resume {folder}` "
+                "or choose another folder"
+            )
+        if any(folder.iterdir()):
+            raise DatasetError(f"{folder}: folder is not empty; a new dataset needs a new or empty folder")
+        parent = folder
+    else:
+        parent = folder.absolute().parent
+        while not parent.exists() and parent != parent.parent:
+            parent = parent.parent
+        if not parent.is_dir():
+            raise DatasetError(f"{folder}: cannot be created: {parent} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise DatasetError(f"{folder}: cannot be created: {parent} is not writable")
+
+
 def create_dataset(
     folder: Path | str,
     robot: RobotInfo,
@@ -873,8 +859,11 @@ def create_dataset(
         shots_path.unlink(missing_ok=True)
         meta_path.unlink(missing_ok=True)
         shutil.rmtree(folder / IMAGES_DIR, ignore_errors=True)
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / urdf_rel).parent.mkdir(parents=True, exist_ok=True)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / urdf_rel).parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:  # a file in the way, no permission
+        raise DatasetError(f"{folder}: cannot create the dataset folder: {e.strerror or e}") from e
     _atomic_write(folder / urdf_rel, urdf_bytes)
     _atomic_write(meta_path, text.encode())
     fd = os.open(shots_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)

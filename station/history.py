@@ -251,7 +251,7 @@ def new_model_id(sd: StationDir) -> str:
 def model_record(facts: Any, model_id: str, run_rel: str, dataset_rel: str) -> dict[str, Any]:
     """model.json for the exported model of a calibration (``station.calibadapter.RunFacts``)."""
     from station import __version__
-    from station.report import to_jsonable
+    from station.fileio import to_jsonable
 
     f = facts
     ver = f.split(f.verification_ids)
@@ -389,7 +389,7 @@ def diff_models(a: StoredModel, b: StoredModel, q_views: F64 | None = None) -> d
 
 
 def dumps(obj: Any) -> str:
-    from station.report import to_jsonable
+    from station.fileio import to_jsonable
 
     return json.dumps(to_jsonable(obj), indent=2)
 

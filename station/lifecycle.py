@@ -679,7 +679,7 @@ def _recalibrate(sd: StationDir, setup: StationSetup, cur: StoredModel | None, r
 
 
 def _jsonable(v: Any) -> Any:
-    from station.report import to_jsonable
+    from station.fileio import to_jsonable
 
     return to_jsonable(v)
 

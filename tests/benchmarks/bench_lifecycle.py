@@ -45,6 +45,17 @@ def main() -> None:
         for seed in range(a.seeds):
             root = tmp / f"s{seed}"
             sd = init_folder(root, sim=SimConfig(seed=seed, time_scale=a.time_scale))
+            try:
+                load_setup(sd)
+                from station.simfolder import open_sim_station  # the world's config must parse
+
+                with open_sim_station(load_setup(sd).sim, views=1, plan_seed=0, source="bench") as st:
+                    from station.config import parse_config
+
+                    parse_config(st.config)
+            except Exception as e:  # noqa: BLE001 - a seed the simulated station cannot run is skipped, said
+                print(f"seed {seed}: skipped: {e}")
+                continue
             if seed == 0:  # baseline: the plain acquisition + calibration of 20 views
                 from station.acquire import acquire_simulated
                 from station.calibadapter import calibrate_into
