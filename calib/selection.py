@@ -14,7 +14,7 @@ of nested models do the data support. Pure math on arrays; no I/O.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -126,7 +126,7 @@ class StepChange:
     p_value: float
 
 
-def step_change(residuals: ArrayLike, jacobian: ArrayLike, steps: dict[str, ArrayLike], *,
+def step_change(residuals: ArrayLike, jacobian: ArrayLike, steps: Mapping[str, ArrayLike], *,
                 min_side: int = 3) -> StepChange:
     """Likelihood-ratio test for one step change in acquisition order.
 
@@ -215,8 +215,10 @@ def choose_nested(
         if position_errors[j] is None or rotation_errors[j] is None:
             steps.append(f"{names[j]}: not supported by the data (cannot be fitted on every fold)")
             continue
-        tp = paired_improvement(position_errors[cur], position_errors[j], alpha)
-        tr = paired_improvement(rotation_errors[cur], rotation_errors[j], alpha)
+        pc, pj, rc, rj = position_errors[cur], position_errors[j], rotation_errors[cur], rotation_errors[j]
+        assert pc is not None and pj is not None and rc is not None and rj is not None  # checked above
+        tp = paired_improvement(pc, pj, alpha)
+        tr = paired_improvement(rc, rj, alpha)
         if (tp.significant or tr.significant) and tp.mean_diff >= 0 and tr.mean_diff >= 0:
             steps.append(f"{names[j]}: better than {names[cur]} (position p = {tp.p_value:.2g}, rotation p = {tr.p_value:.2g})")
             cur = j

@@ -14,21 +14,21 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import CalibrationError
 from calib.handeye import shah
-from calib.identify import SolverOptions, identify, select_identifiable
+from calib.identify import Identifiability, SolverOptions, identify, select_identifiable
 from calib.metrics import error_against_truth, pose_metrics
 from calib.model import KinematicModel
 from calib.precondition import Measurements, Preconditioner
 from calib.sanity import check_identification_shots, check_motion_consistency, structural_parameter_count
-from station.dataset import Dataset, load_dataset
+from station.dataset import Dataset, Shot, load_dataset
 from station.errors import DatasetError, StationError
 from station.results import (
     NEEDS_COVARIANCE,
@@ -90,7 +90,7 @@ def observe_dataset(
     return [used[i] for i in order], excluded
 
 
-def _truth_of(shot: Any, ds: Dataset) -> F64 | None:
+def _truth_of(shot: Shot, ds: Dataset) -> F64 | None:
     v = shot.extra.get(TRUTH_KEY)
     if v is None:
         return None
@@ -122,16 +122,30 @@ def split_shots(
 # Metrics
 
 
+def _covariances(shots: Sequence[ShotObservation]) -> F64 | None:
+    """The shots' PnP covariances (N, 6, 6), or None unless every shot has one."""
+    covs = [s.cov for s in shots if s.cov is not None]
+    return np.stack(covs) if covs and len(covs) == len(shots) else None
+
+
+def _corners(shots: Sequence[ShotObservation]) -> tuple[tuple[NDArray[np.int64], F64], ...] | None:
+    """Per shot (corner ids (M,), px (M, 2)), or None unless every shot has detected corners."""
+    out = []
+    for s in shots:
+        if s.corner_ids is None or s.corners_px is None:
+            return None
+        out.append((s.corner_ids, s.corners_px))
+    return tuple(out)
+
+
 def _measurements(shots: Sequence[ShotObservation], ds: Dataset) -> Measurements:
-    T = np.stack([s.T_board_camera for s in shots])
-    with_corners = all(s.corner_ids is not None for s in shots)
-    covs = [s.cov for s in shots]
+    corners = _corners(shots) if ds.board is not None else None
     return Measurements(
-        T,
-        cov=np.stack(covs) if all(c is not None for c in covs) else None,
-        corners=tuple((s.corner_ids, s.corners_px) for s in shots) if with_corners else None,
-        camera=ds.camera if with_corners else None,
-        board_points=ds.board.corners_board() if with_corners and ds.board is not None else None,
+        np.stack([s.T_board_camera for s in shots]),
+        cov=_covariances(shots),
+        corners=corners,
+        camera=ds.camera if corners is not None else None,
+        board_points=ds.board.corners_board() if corners is not None and ds.board is not None else None,
     )
 
 
@@ -145,13 +159,16 @@ def encoder_covariance(model: KinematicModel, q: F64, T0_board_base: F64, T0_fla
 
 
 def with_encoder_noise(meas: Measurements, JJt: F64, sigma_q: float) -> Measurements:
-    """``meas`` with sigma_q^2 J_q J_q^T (``encoder_covariance``) added to every shot's covariance."""
+    """``meas`` with sigma_q^2 J_q J_q^T (``encoder_covariance``) added to every shot's covariance.
+    Raises CalibrationError when the measurements carry no covariances (pose-only shots)."""
+    if meas.cov is None:
+        raise CalibrationError("encoder noise can only be added to PnP pose covariances; these shots have none")
     return Measurements(meas.T_board_camera, meas.cov + sigma_q**2 * JJt, meas.corners, meas.camera,
                         meas.board_points)
 
 
 def estimate_encoder_sigma(model: KinematicModel, q: F64, meas: Measurements, T0_board_base: F64,
-                           T0_flange_camera: F64, pre: Preconditioner, params: Any,
+                           T0_flange_camera: F64, pre: Preconditioner, params: Identifiability | Sequence[int] | None,
                            lo: float = 1e-7, hi: float = 1e-3, steps: int = 12) -> float:
     """The joint-reading noise (rad, 1 sigma) that the residuals call for: bisection (in log sigma)
     for normalised residual variance sigma^2_hat = 1 of the weighted fit with sigma^2 J_q J_q^T added to
@@ -195,9 +212,10 @@ def split_metrics(
     if not shots:
         return None
     if against_truth:
-        if any(s.T_true is None for s in shots):
+        truth = [s.T_true for s in shots if s.T_true is not None]
+        if len(truth) != len(shots):
             return None
-        ref = np.stack([s.T_true for s in shots])
+        ref = np.stack(truth)
     else:
         ref = np.stack([s.T_board_camera for s in shots])
     q = np.stack([s.q for s in shots])
@@ -205,14 +223,14 @@ def split_metrics(
     if against_truth:
         pm = error_against_truth(T_pred, ref, L=L)
     else:
-        with_corners = ds.camera is not None and ds.board is not None and all(s.corner_ids is not None for s in shots)
+        corners = _corners(shots) if ds.camera is not None and ds.board is not None else None
         pm = pose_metrics(
             T_pred,
             ref,
             L=L,
-            corners=[(s.corner_ids, s.corners_px) for s in shots] if with_corners else None,
-            camera=ds.camera if with_corners else None,
-            board_points=ds.board.corners_board() if with_corners else None,
+            corners=corners,
+            camera=ds.camera if corners is not None else None,
+            board_points=ds.board.corners_board() if corners is not None and ds.board is not None else None,
         )
     return SplitMetrics(
         len(shots),
@@ -250,13 +268,20 @@ def calibrate_dataset(
     # Images are decoded once, by the (parallel) detection, which reports unreadable or wrong-size
     # ones as dataset errors; the loader only checks that they exist.
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset, check_images=False)
-    fingerprint = ds.fingerprint()
     timings["load"] = time.perf_counter() - t0
-    model = KinematicModel.from_urdf(ds.urdf_text(), ds.robot.base_frame, ds.robot.flange_frame, ds.robot.joints)
 
+    # The fingerprint (hashing every image) and the model (importing pinocchio, ~0.3 s) are made
+    # in two side threads while the images are detected: hashing and the detection release the
+    # GIL, so all three overlap.
     t = time.perf_counter()
-    used, excluded = observe_dataset(ds, options, progress)
-    timings["observe"] = time.perf_counter() - t
+    with ThreadPoolExecutor(2, "calibrate-side") as side:
+        fingerprint_f = side.submit(ds.fingerprint)
+        model_f = side.submit(KinematicModel.from_urdf, ds.urdf_text(), ds.robot.base_frame, ds.robot.flange_frame,
+                              ds.robot.joints)
+        used, excluded = observe_dataset(ds, options, progress)
+        timings["observe"] = time.perf_counter() - t
+        model = model_f.result()
+        fingerprint = fingerprint_f.result()
     if len(used) < 4:
         raise CalibrationError(
             f"{ds.folder}: only {len(used)} usable shot(s) of {len(ds.shots)} (need at least 4; "

@@ -33,9 +33,9 @@ HELP = f"""Robot-camera calibration station: acquire ChArUco views, calibrate on
 
 \b
 Examples:
-  station demo                                   # the whole simulated station, ~30 s
-  station acquire --sim --out /tmp/ds            # a simulated dataset (20 views)
-  station calibrate /tmp/ds                      # -> /tmp/ds/calibration
+  station demo                          # the simulated station, end to end
+  station acquire --sim --out /tmp/ds   # a simulated dataset (20 views)
+  station calibrate /tmp/ds             # writes /tmp/ds/calibration
   station acquire --config station.toml --out runs/cell-1 --yes
   station robot status --config station.toml
   station sim ur --help
@@ -197,8 +197,8 @@ def _run(argv: list[str]) -> int:
         if isinstance(e, BrokenPipeError):  # `station ... | head`: the reader left
             return int(ExitCode.OK)
         where = _where(e)
-        path = log.log_exception(f"internal error: {type(e).__name__}: {e} at {where}")
-        tail = f"the full traceback is in {path}" if path else "no log file could be written"
+        log_file = log.log_exception(f"internal error: {type(e).__name__}: {e} at {where}")
+        tail = f"the full traceback is in {log_file}" if log_file else "no log file could be written"
         _error(f"internal error (a defect of the station, please report it): {type(e).__name__}: {e} "
                f"at {where}; {tail}")
         return int(ExitCode.INTERNAL)

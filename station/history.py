@@ -209,7 +209,7 @@ def model_ids(sd: StationDir) -> list[str]:
 def list_models(sd: StationDir) -> list[tuple[str, StoredModel | None, str]]:
     """(id, model or None, error) for every model folder: a corrupted one is listed with its error
     and does not stop the others from being listed."""
-    out = []
+    out: list[tuple[str, StoredModel | None, str]] = []
     for mid in model_ids(sd):
         try:
             out.append((mid, load_model(sd, mid), ""))

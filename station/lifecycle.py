@@ -117,7 +117,7 @@ def init_folder(root: Path, *, config: Path | None = None, sim: SimConfig | None
         return sd
     if sim is None:
         raise StationError("give --config FILE or --sim (see station init --help)")
-    from station.simfolder import default_arm
+    from station.simulated import default_arm
 
     d: dict[str, Any] = {"sim": {"robot": sim.robot, "arm": sim.arm or default_arm(sim.robot), "seed": sim.seed}}
     if sim.time_scale is not None:
@@ -178,15 +178,15 @@ def acquire_views(setup: StationSetup, out: Path, views: int, *, plan_seed: int,
 
     extra = {"station_folder": {"root": str(setup.dir.root), "purpose": purpose, "plan_seed": int(plan_seed)}}
     if setup.sim is not None:
-        from station.simfolder import arm_faults, open_sim_station
+        from station.simulated import arm_folder_faults, open_folder_station
 
         sim = setup.sim
-        with open_sim_station(sim, views=views, plan_seed=plan_seed, source=setup.source) as st:
+        with open_folder_station(sim, views=views, plan_seed=plan_seed, source=setup.source) as st:
             d = dict(st.config)
             d["plan"] = {**d["plan"], **dict(setup.plan), "views": int(views), "seed": int(plan_seed)}
             d["acceptance"] = setup.acceptance.to_dict()
             cfg = parse_config(d, source=f"{setup.source} (simulated {st.kind}, {st.world.robot}, seed {sim.seed})")
-            prog = arm_faults(st, sim.faults, progress)
+            prog = arm_folder_faults(st, sim.faults, progress)
             extra["sim"] = {"robot": st.kind, "arm": st.world.robot, "seed": int(sim.seed),
                             "time_scale": float(st.clock.time_scale), "views": int(views),
                             "drift": {k: v for k, v in sim.drift.__dict__.items()}, "faults": list(sim.faults)}
@@ -264,7 +264,7 @@ def score(T_pred: F64, shots: Sequence[Shot], ds: Any, kin: ModelKinematics | No
     dp, dr = pose_errors(T_pred, T_meas)
     with_corners = ds is not None and ds.camera is not None and ds.board is not None and all(s.corners is not None for s in shots)
     if with_corners:
-        pm = pose_metrics(T_pred, T_meas, corners=[s.corners for s in shots], camera=ds.camera,
+        pm = pose_metrics(T_pred, T_meas, corners=[s.corners for s in shots if s.corners is not None], camera=ds.camera,
                           board_points=ds.board.corners_board())
         rep = np.asarray(pm.reprojection_rms_per_shot_px, dtype=np.float64)
     else:
@@ -276,7 +276,7 @@ def score(T_pred: F64, shots: Sequence[Shot], ds: Any, kin: ModelKinematics | No
     if kin is not None and all(s.cov is not None for s in shots):
         q = np.stack([s.q for s in shots])
         fm, fr = noise_floor or (kin.sigma_floor_m, kin.sigma_floor_rad)
-        C = Weighted(fm, fr).covariance(Measurements(T_meas, np.stack([s.cov for s in shots])))
+        C = Weighted(fm, fr).covariance(Measurements(T_meas, np.stack([s.cov for s in shots if s.cov is not None])))
         cov = C + kin.encoder_cov(q) + kin.prediction_cov(q)
         cons = consistency(e, cov, kin.residual_dof)
     return Score(tuple(s.id for s in shots), dp, dr, rep, e, cov, cons)
@@ -404,7 +404,7 @@ def _step_inputs(f: RunFacts, shots: Sequence[Shot], encoder_sigma: float) -> tu
     e[:, :3] = T[:, :3, 3] - T_meas[:, :3, 3]
     e[:, 3:] = _rotvec(T[:, :3, :3] @ np.swapaxes(T_meas[:, :3, :3], 1, 2))
     if all(s.cov is not None for s in shots):
-        C = Weighted(f.sigma_floor_m, f.sigma_floor_rad).covariance(Measurements(T_meas, np.stack([s.cov for s in shots])))
+        C = Weighted(f.sigma_floor_m, f.sigma_floor_rad).covariance(Measurements(T_meas, np.stack([s.cov for s in shots if s.cov is not None])))
         if encoder_sigma > 0:
             offsets = [c for c, pp in enumerate(f.model.candidates) if pp.kind == "offset"]
             _, Jq = f.model.jacobian(q, f.x, f.T0_board_base, f.T0_flange_camera, cols=offsets)
@@ -499,7 +499,10 @@ def _held_out_gate(f: RunFacts, acc: AcceptanceConfig, current: StoredModel | No
             continue
         a = score(ref_pred(shots), shots, d)
         b = score(new_kin.predict(np.stack([s.q for s in shots])), shots, d)
-        ref_p.append(a.position_m), ref_r.append(a.rotation_rad), new_p.append(b.position_m), new_r.append(b.rotation_rad)
+        ref_p.append(a.position_m)
+        ref_r.append(a.rotation_rad)
+        new_p.append(b.position_m)
+        new_r.append(b.rotation_rad)
     if not ref_p:
         return _gate("held_out", False, None, None, "no held-out shots to compare the models on")
     rp, rr, np_, nr = (np.concatenate(v) for v in (ref_p, ref_r, new_p, new_r))

@@ -164,8 +164,7 @@ def choose_model(
     if cv[0] is None:
         # Too few shots to cross-validate even hand-eye-world: no evidence for anything richer than
         # what the fit itself did; keep the full model (the acceptance gates judge it).
-        cands = tuple(Candidate(nm, cols, None, None) for nm, cols in sets)
-        return full, Selection(cands, len(sets) - 1, ("too few identification shots to cross-validate",), k)
+        return full, Selection(tuple(Candidate(nm, cols, None, None) for nm, cols in sets), len(sets) - 1, ("too few identification shots to cross-validate",), k)
     choice = choose_nested(names, [c[0] if c else None for c in cv], [c[1] if c else None for c in cv], ALPHA)
     fitted: dict[int, Any] = {len(sets) - 1: full}
 
@@ -191,17 +190,18 @@ def choose_model(
     chosen = result(j)
     if chosen is None:  # the simplest cannot be fitted on all shots: keep what calibrate did
         j, chosen = len(sets) - 1, full
-    cands = []
+    cands: list[Candidate] = []
     for i, (nm, cols) in enumerate(sets):
+        cvi = cv[i]
         m = result(i)  # every candidate's verification errors are reported
         ver = m.verification if m is not None else None
         cands.append(Candidate(
             nm, cols,
-            float(np.mean(cv[i][0])) if cv[i] is not None else None,
-            float(np.mean(cv[i][1])) if cv[i] is not None else None,
+            float(np.mean(cvi[0])) if cvi is not None else None,
+            float(np.mean(cvi[1])) if cvi is not None else None,
             ver.position_m if ver is not None else None,
             ver.rotation_rad if ver is not None else None,
-            "" if cv[i] is not None else "not supported: cannot be fitted on every fold",
+            "" if cvi is not None else "not supported: cannot be fitted on every fold",
         ))
     return chosen, Selection(tuple(cands), j, tuple(steps), k)
 

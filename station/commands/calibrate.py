@@ -19,10 +19,11 @@ on held-out shots and writes corrected.urdf, calibration.json, report.md and err
 \b
 Examples:
   station calibrate runs/2026-12-14
-  station calibrate runs/2026-12-14 --out runs/2026-12-14/calib-spherical -p spherical
+  station calibrate runs/2026-12-14 -p spherical --out /tmp/spherical
   station calibrate DATASET -p weighted --encoder-sigma-rad 1e-5
   station calibrate DATASET --verify-fraction 0.3 --seed 7
-  station calibrate DATASET --verify-ids 3,8,12
+  station calibrate DATASET --verify-ids 2,7
+  station calibrate DATASET --report md     # text report only, no plot
 """
 
 # What a run writes into OUT; a re-run says which of these it replaced.
@@ -65,6 +66,11 @@ def register(app: typer.Typer) -> None:
         lever_m: Optional[float] = typer.Option(None, "--lever-m", help="L of the rotation term, m (default 0.8)."),
         workers: Optional[int] = typer.Option(None, "--workers", help="Detection processes (default: one per core)."),
         compare: bool = typer.Option(True, "--compare/--no-compare", help="Also run the other preconditionings."),
+        report: str = typer.Option(
+            "all", "--report",
+            help="md (report.md alone: text, no plot; fastest) | html (report.html: not produced yet, the HTML "
+            "report is still to come) | all (every report: report.md + errors.png).",
+        ),
         encoder_sigma_rad: Optional[float] = typer.Option(
             None, "--encoder-sigma-rad", help="Weighted mode: the robot's joint-reading noise (rad, 1 sigma) added to each shot's covariance (default: estimated from the residuals)."
         ),
@@ -76,8 +82,11 @@ def register(app: typer.Typer) -> None:
         from station.dataset import load_dataset
         from station.errors import StationError
         from station.log import open_log
-        from station.report import preload_plotting, write_outputs
+        from station.plotting import Plotter
+        from station.report import REPORTS, write_outputs
 
+        if report not in REPORTS:
+            raise StationError(f"--report must be one of {', '.join(REPORTS)}, got {report!r}")
         ids = None
         if verify_ids:
             try:
@@ -106,10 +115,11 @@ def register(app: typer.Typer) -> None:
             logging.getLogger("station.calibrate").warning("%s", w)
             typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
         before = {n for n in OUTPUT_NAMES if (out / n).exists()}
-        preload_plotting()  # the plot's imports overlap the detection
-        with stage_progress() as progress:
-            run = calibrate_dataset(ds, opts, progress)
-        files = write_outputs(run, out)
+        # The plot's process starts first: its matplotlib import overlaps the detection.
+        with Plotter() if report == "all" else contextlib.nullcontext() as plotter:
+            with stage_progress() as progress:
+                run = calibrate_dataset(ds, opts, progress)
+            files = write_outputs(run, out, report, plotter)
         print_summary(run, files=files, elapsed_s=time.perf_counter() - t0)
         replaced = sorted(n for n in before if any(Path(f).name == n for f in files.values()))
         if replaced:
@@ -125,14 +135,14 @@ def stage_progress() -> Iterator[Callable[[str, int, int], None]]:
     """A transient rich progress bar on stderr, one task per pipeline stage; yields the
     ``progress(stage, done, total)`` callback that ``station.calibrate`` takes."""
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeRemainingColumn
 
     console = Console(stderr=True)
     with Progress(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
         console=console, transient=True, disable=not console.is_terminal,  # no bar (nor blank line) in logs
     ) as bar:
-        tasks: dict[str, int] = {}
+        tasks: dict[str, TaskID] = {}
 
         def progress(stage: str, done: int, total: int) -> None:
             if stage not in tasks:
@@ -180,7 +190,8 @@ def print_summary(run, console=None, files=None, elapsed_s=None) -> None:  # noq
         f"({len(run.identification_ids)} identification, {len(run.verification_ids)} verification, "
         f"{len(run.excluded)} excluded); {len(run.identifiability.kept)} parameters identified; "
         f"solver: {r.message} in {r.n_iter} iterations; "
-        f"{run.timings_s.get('total', 0) if elapsed_s is None else elapsed_s:.2f} s"
+        f"{run.timings_s.get('total', 0) if elapsed_s is None else elapsed_s:.2f} s",
+        soft_wrap=True,
     )
     for f in (files or {}).values():
         console.print(f"wrote {f}")

@@ -47,9 +47,9 @@ def main() -> None:
             sd = init_folder(root, sim=SimConfig(seed=seed, time_scale=a.time_scale))
             try:
                 load_setup(sd)
-                from station.simfolder import open_sim_station  # the world's config must parse
+                from station.simulated import open_folder_station  # the world's config must parse
 
-                with open_sim_station(load_setup(sd).sim, views=1, plan_seed=0, source="bench") as st:
+                with open_folder_station(load_setup(sd).sim, views=1, plan_seed=0, source="bench") as st:
                     from station.config import parse_config
 
                     parse_config(st.config)

@@ -101,6 +101,8 @@ CASES = [
     ("acquire-config-rpy-in-radians", ["acquire", "--config", f"{P}/rpy.toml", "--out", f"{P}/new"], 2, "looks like radians"),
     ("acquire-config-speed-in-deg", ["acquire", "--config", f"{P}/speed.toml", "--out", f"{P}/new"], 2, "speed_deg = 60"),
     ("acquire-config-out-is-a-file", ["acquire", "--config", str(SIM_TOML), "--out", f"{P}/afile"], 2, "not a folder"),
+    ("acquire-config-with-sim-options", ["acquire", "--config", str(SIM_TOML), "--seed", "3", "--out", f"{P}/new"], 2,
+     "apply to --sim only"),
     ("acquire-resume-not-found", ["acquire", "--resume", f"{P}/nope"], 2, "not found"),
     ("acquire-resume-with-out", ["acquire", "--resume", f"{P}/ds", "--out", f"{P}/new"], 2, "drop --out"),
     ("acquire-resume-not-acquired", ["acquire", "--resume", f"{P}/ds"], 2, "no saved station_config"),
@@ -259,12 +261,20 @@ def test_interrupt_and_unknown_errors_map_to_their_codes(tmp_path, capsys, monke
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
-@pytest.mark.parametrize("attr, code", [(None, ExitCode.USAGE), (4, ExitCode.FAULT_STOPPED), (5, ExitCode.FAULT_UNCONFIRMED)])
-def test_station_errors_carry_their_exit_code(tmp_path, capsys, monkeypatch, attr, code):
+@pytest.mark.parametrize("kind, attr, code", [
+    ("station", None, ExitCode.USAGE),  # a StationError without a code is a usage/input error
+    ("address", None, ExitCode.USAGE),  # a malformed address: nothing was contacted
+    ("driver", None, ExitCode.FAULT_UNCONFIRMED),  # a device fault nobody confirmed the arm's stop after
+    ("driver", 4, ExitCode.FAULT_STOPPED),
+    ("driver", 5, ExitCode.FAULT_UNCONFIRMED),
+])
+def test_station_errors_carry_their_exit_code(tmp_path, capsys, monkeypatch, kind, attr, code):
     import station.calibrate
-    from drivers.errors import DriverError
+    from drivers.errors import AddressError, DriverError
+    from station.errors import StationError
 
-    e = DriverError("robot ur://127.0.0.9: protective stop")
+    cls = {"station": StationError, "address": AddressError, "driver": DriverError}[kind]
+    e = cls("robot ur://127.0.0.9: protective stop")
     if attr is not None:
         e.exit_code = attr
     make_sim_dataset(tmp_path / "ds", seed=1, n_shots=6, images=False)
