@@ -94,6 +94,11 @@ _COMMANDS = (
     "station.commands.sim",
     "station.commands.correct",
     "station.commands.import_",
+    "station.commands.init",
+    "station.commands.check",
+    "station.commands.recalibrate",
+    "station.commands.models",
+    "station.commands.schedule",
 )
 for _name in _COMMANDS:
     import_module(_name).register(app)

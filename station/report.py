@@ -66,6 +66,10 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
     res = run.chosen.result
     kept = set(int(i) for i in run.identifiability.kept)
     dropped = {d.index: d.message for d in run.identifiability.dropped}
+    if res is not None and set(res.params) != kept:  # the do-no-harm choice fitted a nested subset
+        for i in kept - set(res.params):
+            dropped[i] = "not exported: the held-out evidence does not support it (model_selection)"
+        kept = set(int(i) for i in res.params)
     params = []
     for i, p in enumerate(run.model.candidates):
         unit = "rad" if run.model.angular[i] else "m"  # rotations and revolute offsets
@@ -134,8 +138,21 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
             "excluded": [{"id": i, "reason": r} for i, r in run.excluded],
         },
         "methods": [method(m) for m in run.methods],
+        "model_selection": run.selection.to_dict() if run.selection is not None else None,
+        "acceptance": _acceptance(run),
         "timings_s": run.timings_s,
     }
+
+
+def _acceptance(run: CalibrationRun) -> dict[str, Any]:
+    """The [acceptance] thresholds (the dataset's copy or the defaults) and the exported model's
+    held-out errors against them."""
+    from station.config import dataset_acceptance
+
+    acc, where = dataset_acceptance(run.dataset.extra, str(run.dataset.folder / "dataset.json"))
+    v = run.chosen.verification
+    within = None if v is None else bool(v.position_m <= acc.max_position_error_m and v.rotation_rad <= acc.max_rotation_error_rad)
+    return {"thresholds": acc.to_dict(), "from": where, "held_out_within_tolerance": within}
 
 
 def report_markdown(run: CalibrationRun, plot: bool = True) -> str:
@@ -195,6 +212,19 @@ def report_markdown(run: CalibrationRun, plot: bool = True) -> str:
             out.append(f"| {p.name} | {run.chosen.x[i] * scale:.2f} {unit} | {std:.2f} {unit} | identified |")
         else:
             out.append(f"| {p.name} | — | — | dropped: {dropped.get(i, '')} |")
+    if run.selection is not None:  # do no harm: every nested candidate's held-out errors
+        sel = run.selection
+        out += ["", "## Model choice (do no harm)", "", f"Exported: **{sel.chosen_name}**. "
+                f"{sel.folds}-fold cross-validation over the identification shots, then never worse than "
+                "hand-eye-world on the verification shots.", "",
+                "| candidate | parameters | CV position (µm) | CV rotation (µrad) | verification position (µm) | verification rotation (µrad) |",
+                "|---|---|---|---|---|---|"]
+        for c in sel.candidates:
+            def f(v: float | None) -> str:
+                return "—" if v is None else f"{v * 1e6:.2f}"
+            out.append(f"| {c.name} | {len(c.params)} | {f(c.cv_position_m)} | {f(c.cv_rotation_rad)} | "
+                       f"{f(c.verification_position_m)} | {f(c.verification_rotation_rad)} |")
+        out += [f"- {s}" for s in sel.steps]
     if run.excluded:
         out += ["", "## Excluded shots", "", "| shot | reason |", "|---|---|"]
         out += [f"| {i} | {why} |" for i, why in run.excluded]

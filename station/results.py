@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -167,6 +168,8 @@ class CalibrationRun:
     # Joint-reading noise (rad) the weighted mode used: given, or estimated from the residuals;
     # None when the weighted mode did not run.
     encoder_sigma_rad: float | None = None
+    # The do-no-harm choice among nested models (station.modelselect.Selection); None if not made.
+    selection: Any = None
 
 
 __all__ = [

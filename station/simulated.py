@@ -12,8 +12,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +23,7 @@ from mocks.sim_station import DEFAULT_ARM, DEFAULT_TIME_SCALE, ROBOT_KINDS, buil
 from mocks.standalone_camera import announce, camera_address, shared_state_name, withdraw
 from mocks.world import ROBOTS_DIR, SimWorld
 from station.acquire import AcquireResult, NullProgress, ProgressSink, StopRequest, acquire, resume
-from station.config import parse_config
+from station.config import SimConfig, parse_config
 from station.errors import ConfigError, DatasetError
 
 FaultSpec = _faults.FaultSpec
@@ -38,6 +39,11 @@ __all__ = [
     "FaultSpec",
     "SimWorld",
     "acquire_simulated",
+    "arm_folder_faults",
+    "default_arm",
+    "default_time_scale",
+    "folder_world",
+    "open_folder_station",
     "announce",
     "camera_address",
     "fault_specs",
@@ -233,3 +239,56 @@ def shared_joint_state(name: str, n_joints: int, q_home: Any) -> Any:
     from mocks.shared_state import SharedJointState
 
     return SharedJointState.create(name, n_joints, q_home)
+
+
+# ----------------------------------------------------------------------------------------------
+# The simulated station of a station folder ([sim] in station.toml, issue "Keeping a cell calibrated")
+
+
+def default_time_scale(robot: str) -> float:
+    """Simulated seconds per wall second of a simulated robot kind (RSI's cycle is real time)."""
+    return float(DEFAULT_TIME_SCALE.get(robot, 20.0))
+
+
+def default_arm(robot: str) -> str:
+    """The fixture robot a simulated robot kind uses when [sim] names none."""
+    return str(DEFAULT_ARM.get(robot, "ur5e"))
+
+
+def folder_world(sim: SimConfig, source: str) -> SimWorld:
+    """The folder's world: its seed's world with [sim.drift] applied (magnitudes from the config,
+    directions from the seed). ConfigError naming source for a drift the world cannot take."""
+    world = world_for(sim.arm or default_arm(sim.robot), sim.seed)
+    d = sim.drift
+    if d.any:
+        try:
+            world = world.with_drift(mount_shift_m=d.mount_shift_m, mount_tilt_rad=d.mount_tilt_rad,
+                                     link_growth_ppm=d.link_growth_ppm, joint_offset_rad=dict(d.joint_offset_rad))
+        except Exception as e:  # unknown joint names: the folder's config is wrong
+            raise ConfigError(f"{source}: [sim.drift] {e}") from e
+    return world
+
+
+@contextlib.contextmanager
+def open_folder_station(sim: SimConfig, *, views: int, plan_seed: int, source: str) -> Iterator[Any]:
+    """The running simulated station (mocks.sim_station.SimStation) of a folder; closed on exit."""
+    st = build_sim_station(sim.robot, sim.arm, sim.seed, sim.time_scale or default_time_scale(sim.robot),
+                           views=views, plan_seed=plan_seed, world=folder_world(sim, source))
+    try:
+        yield st
+    finally:
+        st.close()
+
+
+def arm_folder_faults(st: Any, faults: Iterable[str], progress: ProgressSink) -> ProgressSink:
+    """The progress sink that fires the folder's [sim.fault] specs on a freshly built station as
+    each acquisition reaches their view (counted from 1; a folder's acquisitions are never resumed).
+    ConfigError for a malformed or inapplicable spec."""
+    specs = fault_specs(faults, st.kind)
+    if not specs:
+        return progress
+    try:
+        injector = _faults.FaultInjector(st, specs)
+    except ValueError as e:
+        raise ConfigError(f"[sim.fault] {e}") from e
+    return _FaultTrigger(progress, injector)
