@@ -20,7 +20,7 @@ A killed run is not resumed: the next run starts afresh and marks it incomplete.
 \b
 Examples:
   station recalibrate --station cells/ur5e-1
-  station recalibrate --station cells/ur5e-1 --yes --json      # unattended (station schedule)
+  station recalibrate --station cells/ur5e-1 --yes --json   # unattended
   station recalibrate --station /tmp/simcell --force --views 30
 
 {EXIT_CODES_HELP}
