@@ -76,7 +76,12 @@ class StationSetup:
 
 
 def load_setup(sd: StationDir) -> StationSetup:
-    data = sd.raw_config()
+    return _setup_from(sd, sd.raw_config())
+
+
+def _setup_from(sd: StationDir, data: Mapping[str, Any]) -> StationSetup:
+    """The setup of a folder's config document (ConfigError naming station.toml). A simulated
+    folder's world, drift and faults are checked here too, before any run folder is made."""
     src = str(sd.toml)
     if "sim" in data:
         unknown = sorted(set(data) - set(SIM_TABLES))
@@ -86,10 +91,30 @@ def load_setup(sd: StationDir) -> StationSetup:
         plan = data.get("plan", {})
         if not isinstance(plan, Mapping):
             raise ConfigError(f"{src}: [plan] must be a table")
-        return StationSetup(sd, parse_acceptance(data.get("acceptance", {}), src), sim=parse_sim(data["sim"], src),
-                            plan=dict(plan))
+        sim = parse_sim(data["sim"], src)
+        _check_sim(sim, src)
+        return StationSetup(sd, parse_acceptance(data.get("acceptance", {}), src), sim=sim, plan=dict(plan))
     cfg = parse_config(data, source=src, base_dir=sd.root)
     return StationSetup(sd, cfg.acceptance, config=cfg)
+
+
+def _check_sim(sim: SimConfig, src: str) -> None:
+    """ConfigError (one line, naming src) for a simulated station that cannot run: an unknown arm or
+    a bad seed, a drift of joints the arm does not have, a fault spec that is malformed or does not
+    apply to the robot. (The world is built once per process and cached: this costs nothing later.)"""
+    from drivers.errors import AddressError
+    from station.simulated import fault_specs, folder_world
+
+    if sim.seed < 0:
+        raise ConfigError(f"{src}: [sim] seed must be >= 0, got {sim.seed}")
+    try:
+        folder_world(sim, src)
+    except AddressError as e:
+        raise ConfigError(f"{src}: [sim] {e}") from e
+    try:
+        fault_specs(sim.faults, sim.robot)
+    except ConfigError as e:
+        raise ConfigError(f"{src}: [sim.fault] {e}") from e
 
 
 def init_folder(root: Path, *, config: Path | None = None, sim: SimConfig | None = None) -> StationDir:
@@ -130,6 +155,9 @@ def init_folder(root: Path, *, config: Path | None = None, sim: SimConfig | None
         "# (e.g. \"board-bump@10:1\") fires in every acquisition, VIEW counted from 1.\n"
         + _ACCEPTANCE_NOTE + tomli_w.dumps(d)
     )
+    if (root / "station.toml").exists():
+        raise StationError(f"{root}: already a station folder (station.toml exists)")
+    _setup_from(StationDir(root), tomllib.loads(text))  # refused before anything is written
     sd = init_station(root, text)
     load_setup(sd)
     return sd
