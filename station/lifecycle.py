@@ -52,6 +52,7 @@ F64 = NDArray[np.float64]
 CHECK_VIEWS = 8
 FULL_VIEWS = 20
 MIN_CHECK_SHOTS = 3
+STEP_MIN_SIDE = 4  # shots on either side of a step change, at least
 SIM_TABLES = ("sim", "acceptance", "plan")
 
 
@@ -474,7 +475,12 @@ def evaluate_gates(f: RunFacts, acc: AcceptanceConfig, current: StoredModel | No
     if current is not None and f.encoder_sigma_rad is not None:
         enc = min(enc, float(f.encoder_sigma_rad)) if enc > 0 else float(f.encoder_sigma_rad)
     r, J, jumps = _step_inputs(f, order, min(enc, acc.max_encoder_sigma_rad))
-    st = step_change(r, J, jumps)
+    # A jump must be borne by at least a fifth of the shots (4 or more) on either side: the tour is
+    # ordered, so its last or first 3 views are neighbours in pose space, and 6 free jump parameters
+    # on 3 shots fit a local mis-fit of that corner of the workspace as well as a jump (a false
+    # "the board moved" on an undisturbed cell, seen on the simulator); the variance and held-out
+    # gates judge such shots.
+    st = step_change(r, J, jumps, min_side=max(STEP_MIN_SIDE, len(order) // 5))
     if st.p_value < acc.step_alpha:
         k = st.split
         detail = (f"step change in the residuals between shot {order[k - 1].id} and shot {order[k].id} (views {k} and "
