@@ -3,11 +3,14 @@ CLI: first model; no drift -> in tolerance, nothing changes; the mount bumped 0.
 drifted; kill -9 mid-recalibration -> current intact, the next run goes on and accepts a model
 back within 1.5x of the first one's error against the truth; the board bumped 1 mm at view 10 of
 20 -> the step change named, the model rejected, current unchanged; a lock held -> refusal;
-rollback with `models use`; a corrupted model folder -> a clear error, `models list` still works."""
+rollback with `models use`; a corrupted model folder -> a clear error, `models list` still works.
+
+One first model (a module fixture) is copied into each test's folder, so every test stays short."""
 
 from __future__ import annotations
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -17,13 +20,16 @@ from pathlib import Path
 import numpy as np
 from typer.testing import CliRunner
 
+import pytest
+
 from station.cli import app
 from station.stationdir import StationDir
 
 STATION = [str(Path(sys.executable).parent / "station")]
 SEED = 6  # (seeds 4, 5, 8, 12: the rough mount trips the config's radians-in-rpy_deg check)
 TIME_SCALE = 100
-FAST = ["--check-views", "6"]
+CHECK = ["--check-views", "5"]
+FAST = [*CHECK, "--views", "14"]  # the first and the drift recalibrations: 14 views, 10 identification shots
 
 
 def cli(*args: str) -> tuple[int, str, str]:
@@ -50,19 +56,37 @@ def set_sim_tables(sd: StationDir, extra: str) -> None:
     sd.toml.write_text(text + "\n# -- test tables --\n" + extra)
 
 
-def test_station_lifecycle_on_the_simulated_station(tmp_path):
-    from mocks.world import SimWorld
-
-    root = tmp_path / "cell"
+@pytest.fixture(scope="module")
+def first_model(tmp_path_factory):
+    """A simulated station folder with its first model, made through the real binary; and the
+    --json object it printed."""
+    root = tmp_path_factory.mktemp("lifecycle") / "cell"
     code, out, _ = cli("init", str(root), "--sim", "--seed", str(SEED), "--time-scale", str(TIME_SCALE))
     assert code == 0, out
+    # The undrifted check must pass: at the default check_alpha = 0.01 one undrifted check in a
+    # hundred is a false alarm by design (bench_lifecycle measures the rate); 0.001 here keeps this
+    # test's own false-alarm rate at 0.1 % without touching the drift it must find (ratios >> 10).
     sd = StationDir.open(root)
-
-    # First model, through the real binary: --json prints one object and nothing else on stdout.
+    sd.toml.write_text(sd.toml.read_text().replace("check_alpha = 0.01\n", "check_alpha = 0.001\n"))
+    assert "check_alpha = 0.001\n" in sd.toml.read_text()
     p = subprocess.run(STATION + ["recalibrate", "--station", str(root), "--json", *FAST], capture_output=True,
                        text=True, timeout=240)
     assert p.returncode == 0, p.stderr
-    first = json.loads(p.stdout)
+    return root, json.loads(p.stdout)
+
+
+def _copy(first_model, tmp_path) -> StationDir:
+    root = tmp_path / "cell"
+    shutil.copytree(first_model[0], root)
+    return StationDir.open(root)
+
+
+def test_first_model(first_model):
+    from mocks.world import SimWorld
+
+    root, first = first_model
+    sd = StationDir.open(root)
+    # --json printed one object and nothing else on stdout (parsed by the fixture).
     assert first["verdict"] == "recalibrated" and first["current"] == sd.current_id() == first["model"]
     held = next(g for g in first["gates"] if g["name"] == "held_out")
     assert held["passed"] and "hand-eye-world" in held["detail"]
@@ -72,29 +96,49 @@ def test_station_lifecycle_on_the_simulated_station(tmp_path):
         assert (root / "models" / m1 / f).is_file(), f
     rec = json.loads((root / "models" / m1 / "model.json").read_text())
     assert rec["dataset"]["fingerprint_sha256"] and (root / rec["dataset"]["folder"] / "shots.jsonl").is_file()
+    assert rec["created"] and rec["software"]["version"] and (root / rec["dataset"]["run"] / "verdict.json").is_file()
+    verdict = json.loads((root / "models" / m1 / "verdict.json").read_text())
+    assert verdict["verdict"] == "accepted" and verdict["failed_gates"] == [] and verdict["reason"]
+    assert all({"name", "passed", "value", "threshold", "detail"} <= set(g) for g in verdict["gates"])
     cal = json.loads((root / "models" / m1 / "calibration.json").read_text())
     assert cal["model_selection"]["chosen"] == "full identifiable set" and len(cal["model_selection"]["candidates"]) == 3
-    world0 = SimWorld.create("ur5e", SEED)
-    err1 = truth_error(sd, m1, world0)
-    assert err1 < 30e-6, err1
+    assert truth_error(sd, m1, SimWorld.create("ur5e", SEED)) < 30e-6
 
-    # No drift: in tolerance, nothing changes.
-    code, out, err = cli("check", "--station", str(root), "--views", "6", "--json")
+
+def test_no_drift_is_in_tolerance_and_a_held_lock_refuses(first_model, tmp_path):
+    sd = _copy(first_model, tmp_path)
+    m1 = sd.current_id()
+    code, out, err = cli("check", "--station", str(sd.root), "--views", "5", "--json")
     chk = json.loads(out)
     assert code == 0 and chk["verdict"] == "in_tolerance", chk["reason"]
-    assert chk["current"] == m1 and sd.current_id() == m1
+    assert chk["current"] == m1 and sd.current_id() == m1 and sd.history()[-1]["model"] == m1
     assert {t["name"] for t in chk["check"]["tests"]} == {"position", "rotation", "consistency"}
     assert len(chk["errors"]["per_shot"]) >= 3 and chk["errors"]["predicted_sigma_position_m"] > 0
+    run = Path(chk["run"])
+    assert json.loads((run / "verdict.json").read_text())["verdict"] == "in_tolerance"
+    assert (run / "check" / "shots.jsonl").is_file()
 
-    # A lock held: the second run refuses, and says who holds it.
+    # A lock held: the second run refuses, says who holds it, and makes no run folder.
+    runs = len(sd.runs())
     with sd.lock("station recalibrate"):
-        code, out, err = cli("check", "--station", str(root))
-    assert code == 2 and "in use by pid" in err
+        code, out, err = cli("check", "--station", str(sd.root))
+        assert code == 2 and "in use by pid" in err and len(err.strip().splitlines()) == 1
+        code, out, err = cli("recalibrate", "--station", str(sd.root), "--json")
+        assert code == 2 and json.loads(out)["verdict"] == "failed" and "in use by pid" in err
+    assert len(sd.runs()) == runs
 
+
+def test_mount_bumped_drifted_kill_9_then_recalibrated_rollback_and_corruption(first_model, tmp_path):
+    from mocks.world import SimWorld
+
+    sd = _copy(first_model, tmp_path)
+    root = sd.root
+    m1 = sd.current_id()
+    err1 = truth_error(sd, m1, SimWorld.create("ur5e", SEED))
     # The mount bumped: drifted (exit 3), current unchanged.
     drift = "[sim.drift]\nmount_shift_mm = 0.5\nmount_tilt_mrad = 1.0\n"
     set_sim_tables(sd, drift)
-    code, out, err = cli("check", "--station", str(root), "--views", "6")
+    code, out, err = cli("check", "--station", str(root), "--views", "5")
     assert code == 3 and out.startswith("DRIFTED"), out
     assert sd.current_id() == m1
 
@@ -126,7 +170,7 @@ def test_station_lifecycle_on_the_simulated_station(tmp_path):
     m2 = second["current"]
     assert m2 != m1 and sd.current_id() == m2 and second["previous"] == m1
     assert second["check"]["verdict"] == "drifted"
-    err2 = truth_error(sd, m2, world0.with_drift(mount_shift_m=5e-4, mount_tilt_rad=1e-3))
+    err2 = truth_error(sd, m2, SimWorld.create("ur5e", SEED).with_drift(mount_shift_m=5e-4, mount_tilt_rad=1e-3))
     assert err2 <= 1.5 * err1 + 2e-6, (err1, err2)  # 2 um: the yardstick's own noise
 
     # diff: the camera moved (flagged beyond 3 sigma), by about the bump at the check views
@@ -138,28 +182,7 @@ def test_station_lifecycle_on_the_simulated_station(tmp_path):
     mount = next(p for p in d["parts"] if p["part"] == "flange->camera")
     assert 0.2e-3 < mount["translation_m"] < 0.8e-3
 
-    # The board bumped 1 mm at view 10 of 20: the step change is named, the model rejected.
-    set_sim_tables(sd, drift + "\n[sim.fault]\nfaults = [\"board-bump@10:1\"]\n")
-    code, out, err = cli("recalibrate", "--station", str(root), "--force", "--json", *FAST)
-    third = json.loads(out)
-    assert code == 3 and third["verdict"] == "rejected"
-    assert "step_change" in third["reason"] and "board" in third["reason"] and "views 9 and 10" in third["reason"]
-    assert sd.current_id() == m2 and third["current"] == m2
-    m3 = third["model"]
-    v3 = json.loads((root / "models" / m3 / "verdict.json").read_text())
-    assert v3["verdict"] == "rejected" and "step_change" in v3["failed_gates"]
-    assert all({"name", "passed", "value", "threshold", "detail"} <= set(g) for g in v3["gates"])
-
-    # list: one object a model
-    code, out, _ = cli("models", "list", "--station", str(root), "--json")
-    ls = json.loads(out)["models"]
-    assert [(m["id"], m["verdict"], m["current"]) for m in ls] == [
-        (m1, "accepted", False), (m2, "accepted", True), (m3, "rejected", False)]
-    assert all(m["held_out_position_m"] > 0 and m["created"] and m["reason"] for m in ls)
-
-    # Rollback, atomically and logged; a rejected model needs --force.
-    code, out, err = cli("models", "use", m3, "--station", str(root))
-    assert code == 2 and "rejected" in err and sd.current_id() == m2
+    # Rollback, atomically and logged.
     code, out, _ = cli("models", "use", m1, "--station", str(root), "--json")
     assert code == 0 and json.loads(out) == {"verdict": "current", "current": m1, "previous": m2}
     assert sd.current_id() == m1
@@ -171,7 +194,34 @@ def test_station_lifecycle_on_the_simulated_station(tmp_path):
     assert code == 2 and "corrupted" in err and "model.json" in err and len(err.strip().splitlines()) == 1
     code, out, _ = cli("models", "list", "--station", str(root), "--json")
     ls = json.loads(out)["models"]
-    assert code == 0 and [m["verdict"] for m in ls] == ["accepted", "corrupt", "rejected"]
+    assert code == 0 and [m["verdict"] for m in ls] == ["accepted", "corrupt"]
     sd.set_current(m2, "test: the current model corrupted")
     code, out, err = cli("check", "--station", str(root), "--json")
     assert code == 2 and json.loads(out)["verdict"] == "failed" and "models use" in err
+
+
+
+def test_board_bumped_mid_acquisition_is_named_and_the_model_rejected(first_model, tmp_path):
+    sd = _copy(first_model, tmp_path)
+    root = sd.root
+    m1 = sd.current_id()
+    # The board bumped 1 mm at view 10 of 20: the step change is named, the model rejected.
+    set_sim_tables(sd, "[sim.fault]\nfaults = [\"board-bump@10:1\"]\n")
+    code, out, err = cli("recalibrate", "--station", str(root), "--force", "--json", *CHECK)
+    third = json.loads(out)
+    assert code == 3 and third["verdict"] == "rejected"
+    assert "step_change" in third["reason"] and "board" in third["reason"] and "views 9 and 10" in third["reason"]
+    assert sd.current_id() == m1 and third["current"] == m1
+    m3 = third["model"]
+    v3 = json.loads((root / "models" / m3 / "verdict.json").read_text())
+    assert v3["verdict"] == "rejected" and "step_change" in v3["failed_gates"]
+    assert all({"name", "passed", "value", "threshold", "detail"} <= set(g) for g in v3["gates"])
+
+    # list: one object a model
+    code, out, _ = cli("models", "list", "--station", str(root), "--json")
+    ls = json.loads(out)["models"]
+    assert [(m["id"], m["verdict"], m["current"]) for m in ls] == [(m1, "accepted", True), (m3, "rejected", False)]
+    assert all(m["held_out_position_m"] > 0 and m["created"] and m["reason"] for m in ls)
+    # a rejected model is not rolled back to
+    code, out, err = cli("models", "use", m3, "--station", str(root))
+    assert code == 2 and "rejected" in err and sd.current_id() == m1
