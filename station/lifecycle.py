@@ -202,7 +202,27 @@ class _Preflighted:
 def acquire_views(setup: StationSetup, out: Path, views: int, *, plan_seed: int, yes: bool = False,
                   prompt: Callable[[str], bool] | None = None, progress: Any = None, stop: Any = None,
                   purpose: str = "") -> Any:
-    """Acquire ``views`` fresh views (plan seed ``plan_seed``) on the folder's station into ``out``."""
+    """Acquire ``views`` fresh views (plan seed ``plan_seed``) on the folder's station into ``out``.
+    An interrupted or failed acquisition raises as ``station.acquire`` does, but its message says
+    the run is not resumed (the next run starts afresh) instead of how to resume the dataset."""
+    from station.acquire import AcquisitionFailed, AcquisitionInterrupted
+
+    try:
+        return _acquire_views(setup, out, views, plan_seed=plan_seed, yes=yes, prompt=prompt, progress=progress,
+                              stop=stop, purpose=purpose)
+    except AcquisitionInterrupted as e:
+        raise AcquisitionInterrupted(_not_resumed(str(e)), e.result) from e
+    except AcquisitionFailed as e:
+        raise AcquisitionFailed(_not_resumed(str(e)), e.result, stopped=e.stopped) from e
+
+
+def _not_resumed(message: str) -> str:
+    head = message.split("; resume with: ")[0]
+    return f"{head}; the run is not resumed: the next station check or recalibrate starts afresh"
+
+
+def _acquire_views(setup: StationSetup, out: Path, views: int, *, plan_seed: int, yes: bool,
+                   prompt: Callable[[str], bool] | None, progress: Any, stop: Any, purpose: str) -> Any:
     from station.acquire import acquire
 
     extra = {"station_folder": {"root": str(setup.dir.root), "purpose": purpose, "plan_seed": int(plan_seed)}}

@@ -32,13 +32,13 @@ def register(app: typer.Typer) -> None:
         yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before the first motion (hardware)."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout, nothing else."),
     ) -> None:
-        from station.acquire import RichProgress
-        from station.lifecycle import run_check
         from station.lifecycle_cli import emit_json, note_fn, outcome_handling, print_outcome, prompt_or_none
-        from station.stationdir import StationDir
 
         sd = None
-        with outcome_handling(as_json, None):
+        with outcome_handling(as_json, None):  # Ctrl-C while loading: one line, and the --json object
+            from station.acquire import RichProgress
+            from station.lifecycle import run_check
+            from station.stationdir import StationDir
             sd = StationDir.open(station)
         with outcome_handling(as_json, sd):
             o = run_check(sd, views=views, yes=yes, prompt=prompt_or_none(), progress=RichProgress(),

@@ -37,14 +37,14 @@ def register(app: typer.Typer) -> None:
         yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before the first motion (hardware; needed without a terminal)."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout, nothing else."),
     ) -> None:
-        from station.acquire import RichProgress
-        from station.commands.calibrate import stage_progress
-        from station.lifecycle import run_recalibrate
         from station.lifecycle_cli import emit_json, note_fn, outcome_handling, print_outcome, prompt_or_none
-        from station.stationdir import StationDir
 
         sd = None
-        with outcome_handling(as_json, None):
+        with outcome_handling(as_json, None):  # Ctrl-C while loading: one line, and the --json object
+            from station.acquire import RichProgress
+            from station.commands.calibrate import stage_progress
+            from station.lifecycle import run_recalibrate
+            from station.stationdir import StationDir
             sd = StationDir.open(station)
         with outcome_handling(as_json, sd), stage_progress() as calib_progress:
             o = run_recalibrate(sd, views=views, check_views=check_views, force=force, yes=yes, prompt=prompt_or_none(),

@@ -29,7 +29,9 @@ STATION = [str(Path(sys.executable).parent / "station")]
 SEED = 6  # (seeds 4, 5, 8, 12: the rough mount trips the config's radians-in-rpy_deg check)
 TIME_SCALE = 100
 CHECK = ["--check-views", "5"]
-FAST = [*CHECK, "--views", "14"]  # the first and the drift recalibrations: 14 views, 10 identification shots
+# Recalibrations acquire the default 20 views: a first model must beat hand-eye-world on its 5
+# held-out shots (a paired test; with 4 it failed now and then), the drift one is held to 1.5x it.
+FAST = CHECK
 
 
 def cli(*args: str) -> tuple[int, str, str]:
@@ -75,6 +77,18 @@ def first_model(tmp_path_factory):
     return root, json.loads(p.stdout)
 
 
+def _wait_for_shots(sd: StationDir, runs_before: set, sub: str, n: int, timeout_s: float = 180):  # noqa: ANN201
+    """The new run folder once its dataset ``sub`` holds n shots."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for r in sd.runs():
+            shots = r.path / sub / "shots.jsonl"
+            if r.id not in runs_before and shots.exists() and len(shots.read_text().splitlines()) >= n:
+                return r
+        time.sleep(0.05)
+    raise AssertionError(f"no new run reached {n} shot(s) of {sub}")
+
+
 def _copy(first_model, tmp_path) -> StationDir:
     root = tmp_path / "cell"
     shutil.copytree(first_model[0], root)
@@ -117,6 +131,20 @@ def test_no_drift_is_in_tolerance_and_a_held_lock_refuses(first_model, tmp_path)
     run = Path(chk["run"])
     assert json.loads((run / "verdict.json").read_text())["verdict"] == "in_tolerance"
     assert (run / "check" / "shots.jsonl").is_file()
+
+    # Ctrl-C mid-check: exit 130, the --json object, the arm stopped, the run failed and not resumed.
+    runs_before = {r.id for r in sd.runs()}
+    proc = subprocess.Popen(STATION + ["check", "--station", str(sd.root), "--views", "5", "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    run = _wait_for_shots(sd, runs_before, "check", 1)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err[-2000:]
+    o = json.loads(out)
+    assert o["verdict"] == "failed" and o["exit_code"] == 130 and o["current"] == m1
+    assert o["reason"].startswith("interrupted: the arm is stopped") and "station acquire --resume" not in o["reason"]
+    assert o["reason"].endswith("the run is not resumed: the next station check or recalibrate starts afresh")
+    assert run.info()["status"] == "failed" and sd.current_id() == m1
 
     # A lock held: the second run refuses, says who holds it, and makes no run folder.
     runs = len(sd.runs())
