@@ -80,7 +80,13 @@ def list_cmd(station: Path = StationOpt, as_json: bool = JsonOpt) -> None:
     console = Console()
     console = console if console.is_terminal else Console(width=160)
     console.print(t)
-    console.print(f"current: {cur or 'none'} (* above)")
+    if cur is None:
+        console.print("current: none")
+    elif any(r["current"] for r in rows):
+        console.print(f"current: {cur} (* above)")
+    else:  # a hand-edited or damaged pointer: say so, and how to mend it
+        console.print(f"current: {cur}, which is not a model of this folder; set one with "
+                      f"`station models use ID --station {station}`")
 
 
 @models_app.command("show", help=f"""One model: its record (model.json) and verdict (verdict.json).
