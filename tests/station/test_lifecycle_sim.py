@@ -134,8 +134,9 @@ def test_no_drift_is_in_tolerance_and_a_held_lock_refuses(first_model, tmp_path)
 
     # Ctrl-C mid-check: exit 130, the --json object, the arm stopped, the run failed and not resumed.
     runs_before = {r.id for r in sd.runs()}
-    proc = subprocess.Popen(STATION + ["check", "--station", str(sd.root), "--views", "5", "--json"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(STATION + ["check", "--station", str(sd.root), "--views", "8", "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as at a terminal
     run = _wait_for_shots(sd, runs_before, "check", 1)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
