@@ -102,11 +102,7 @@ def test_sim_ur_then_status_acquire_calibrate(tmp_path):
 
         r = station("calibrate", str(ds))  # the `next:` hint, as printed
         cal = json.loads((ds / "calibration" / "calibration.json").read_text())
-        # 30 identifiable parameters; with 6 identification shots the do-no-harm choice may export a
-        # simpler nested model (calibration.json "model_selection")
-        ms = cal["model_selection"]
-        assert cal["shots"]["used"] == 8 and ms["candidates"][-1]["n_params"] == 30
-        assert cal["n_identified"] == next(c["n_params"] for c in ms["candidates"] if c["name"] == ms["chosen"])
+        assert cal["shots"]["used"] == 8 and cal["n_identified"] == 30
         # The camera saw the arm's motion (not a frozen frame): the combined model beats Shah against the
         # simulator's truth, through the real ur_rtde driver and the controller's noisy encoders.
         shah, combined = cal["methods"][0]["truth"], next(m for m in cal["methods"] if m["name"].startswith("combined"))["truth"]
