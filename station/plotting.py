@@ -5,10 +5,14 @@ the images of a 20-shot dataset. ``Plotter`` starts ``python -m station.plotting
 process at the beginning of a run: it imports matplotlib on the other core while the main
 process detects and identifies, then draws the plot from a plain-JSON request and writes the
 file while the main process writes the others. Without a plotter (or if it fails) the same
-``render_errors`` runs in-process.
+renderers run in-process.
 
-A request is one JSON line on the worker's stdin: {"kind": "errors", "path": ..., "spec": ...};
-the worker answers with one line on stdout, "ok" or "error: <why>", and exits.
+Requests are JSON lines on the worker's stdin: {"kind": "errors" | "html", "path": ..., "spec":
+...}; the worker answers each with one line on stdout, "ok" or "error: <why>", and exits at the end
+of its input. "errors" draws errors.png; "html" draws the figures of report.html (a 3D view of
+the cameras, a heat map of corner errors, per-shot residuals, parameter deltas, the station's
+history) and writes the page with each figure embedded as a base64 PNG (``station.html_report``
+builds the page and the figures' data).
 """
 
 from __future__ import annotations
@@ -24,16 +28,27 @@ from station.errors import StationError
 from station.fileio import atomic_write_bytes
 
 
-def render_errors(spec: dict[str, Any], path: Path) -> None:
-    """errors.png from ``spec`` (``station.report.error_plot_spec``): per-shot position and rotation
-    error (log scale) of each series, verification shots as open squares. Written atomically."""
+def _figure(w_in: float, h_in: float) -> Any:
     # The object API with the Agg canvas: no pyplot (faster to import, no display needed). Fixed
     # margins instead of tight_layout, which alone took ~0.7 s.
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(9, 5.5))
+    fig = Figure(figsize=(w_in, h_in))
     FigureCanvasAgg(fig)
+    return fig
+
+
+def _png(fig: Any, dpi: int = 110) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    return buf.getvalue()
+
+
+def render_errors(spec: dict[str, Any], path: Path) -> None:
+    """errors.png from ``spec`` (``station.report.error_plot_spec``): per-shot position and rotation
+    error (log scale) of each series, verification shots as open squares. Written atomically."""
+    fig = _figure(9, 5.5)
     axes = fig.subplots(2, 1, sharex=True)
     fig.subplots_adjust(left=0.09, right=0.98, top=0.93, bottom=0.16, hspace=0.08)
     for s in spec["series"]:
@@ -57,20 +72,194 @@ def render_errors(spec: dict[str, Any], path: Path) -> None:
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, fontsize=7, ncol=4, loc="lower center", frameon=False)
     fig.suptitle(spec["title"])
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, _png(fig))
 
 
-RENDERERS = {"errors": render_errors}
+# ----------------------------------------------------------------------------------------------
+# report.html's figures: each takes plain-JSON data (``station.html_report`` makes it) and returns PNG bytes
+
+IDENT_COLOUR, VER_COLOUR, SHAH_COLOUR = "#2f6db5", "#e07b00", "#8c8c8c"
+
+
+def fig_residuals(d: dict[str, Any]) -> bytes:
+    """Per-shot position (µm), rotation (µrad) and reprojection (px) error of the exported model,
+    bars coloured by split, Shah's guess as grey ticks."""
+    panels = [("position_um", "position (µm)"), ("rotation_urad", "rotation (µrad)")]
+    if any(v is not None for v in d["reprojection_px"]):
+        panels.append(("reprojection_px", "reprojection (px)"))
+    fig = _figure(9, 1.0 + 1.7 * len(panels))
+    axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
+    fig.subplots_adjust(left=0.09, right=0.985, top=0.93, bottom=0.1 + 0.05 * (3 - len(panels)), hspace=0.12)
+    x = list(range(len(d["ids"])))
+    colours = [VER_COLOUR if v else IDENT_COLOUR for v in d["verification"]]
+    for ax, (key, label) in zip(axes, panels, strict=True):
+        vals = [float("nan") if v is None else v for v in d[key]]
+        ax.bar(x, vals, color=colours, width=0.7)
+        shah = d.get("shah_" + key)
+        if shah is not None:
+            ax.plot(x, [float("nan") if v is None else v for v in shah], "_", color=SHAH_COLOUR, ms=14, mew=2)
+        ax.set_ylabel(label)
+        ax.set_yscale("log")
+        ax.grid(True, axis="y", which="major", alpha=0.3)
+    axes[-1].set_xticks(x, [str(i) for i in d["ids"]], fontsize=7)
+    axes[-1].set_xlabel("shot id")
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles = [Patch(color=IDENT_COLOUR, label="identification shot"), Patch(color=VER_COLOUR, label="verification shot (held out)"),
+               Line2D([], [], color=SHAH_COLOUR, marker="_", ms=14, mew=2, ls="none", label="Shah HEW (nominal kinematics)")]
+    fig.legend(handles=handles, loc="upper center", ncol=3, fontsize=8, frameon=False)
+    return _png(fig)
+
+
+def fig_parameters(d: dict[str, Any]) -> bytes:
+    """Identified parameter deltas with ±2σ bars: lengths (µm) and angles (µrad) in two panels."""
+    groups = [(k, lab) for k, lab in (("length", "length parameters (µm)"), ("angle", "angle parameters (µrad)"))
+              if d[k]["names"]]
+    n = max(len(d[k]["names"]) for k, _ in groups)
+    fig = _figure(9, 0.8 + 0.2 * n)
+    axes = fig.subplots(1, len(groups), squeeze=False)[0]
+    fig.subplots_adjust(left=0.16, right=0.985, top=0.93, bottom=0.45 / (0.8 + 0.2 * n) + 0.03, wspace=0.55)
+    for ax, (key, label) in zip(axes, groups, strict=True):
+        g = d[key]
+        y = list(range(len(g["names"])))[::-1]
+        err = [2 * s if s is not None else 0.0 for s in g["std"]]
+        colours = ["#c0392b" if f else IDENT_COLOUR for f in g["flagged"]]
+        ax.errorbar(g["values"], y, xerr=err, fmt="none", ecolor="#444", elinewidth=1, capsize=2)
+        ax.scatter(g["values"], y, c=colours, s=14, zorder=3)
+        ax.axvline(0, color="#999", lw=0.8)
+        ax.set_yticks(y, g["names"], fontsize=7)
+        ax.set_ylim(-0.7, len(y) - 0.3)
+        ax.set_title(label, fontsize=9)
+        ax.grid(True, axis="x", alpha=0.3)
+        ax.tick_params(axis="x", labelsize=7)
+    return _png(fig)
+
+
+def fig_cameras(d: dict[str, Any]) -> bytes:
+    """3D view in the board frame: the board, the robot base origin, every shot's camera with its
+    optical axis, coloured by split."""
+    fig = _figure(7.5, 6.2)
+    ax = fig.add_subplot(projection="3d")
+    fig.subplots_adjust(left=0.0, right=1.0, top=1.0, bottom=0.0)
+    w, h = d["board_size_m"]
+    ax.plot_trisurf([0, w, w, 0], [0, 0, h, h], [0, 0, 0, 0], color="#bbbbbb", alpha=0.6)
+    ax.plot([0, w, w, 0, 0], [0, 0, h, h, 0], [0, 0, 0, 0, 0], color="#333", lw=1.2)
+    pts = [d["board_origin_m"]]
+    for c in d["cameras"]:
+        p, a = c["position_m"], c["axis"]
+        col = VER_COLOUR if c["verification"] else IDENT_COLOUR
+        ax.scatter(*[[v] for v in p], color=col, s=18, depthshade=False)
+        L = d["axis_length_m"]
+        ax.plot([p[0], p[0] + L * a[0]], [p[1], p[1] + L * a[1]], [p[2], p[2] + L * a[2]], color=col, lw=0.9, alpha=0.8)
+        ax.text(p[0], p[1], p[2], f" {c['id']}", fontsize=6, color="#333")
+        pts.append(p)
+    base = d.get("base_m")
+    if base is not None:
+        ax.scatter([base[0]], [base[1]], [base[2]], color="#2e8b57", marker="^", s=50, depthshade=False)
+        ax.text(base[0], base[1], base[2], "  robot base", fontsize=7, color="#2e8b57")
+        pts.append(base)
+    import numpy as np
+
+    P = np.array(pts + [[w, h, 0.0]], dtype=float)
+    lo, hi = P.min(axis=0), P.max(axis=0)
+    mid, half = (lo + hi) / 2, max(float((hi - lo).max()) / 2, 1e-3) * 1.05
+    ax.set_xlim(mid[0] - half, mid[0] + half)
+    ax.set_ylim(mid[1] - half, mid[1] + half)
+    ax.set_zlim(mid[2] - half, mid[2] + half)
+    ax.set_box_aspect((1, 1, 1))
+    ax.set_xlabel("board x (m)", fontsize=8)
+    ax.set_ylabel("board y (m)", fontsize=8)
+    ax.set_zlabel("board z (m)", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.view_init(elev=d.get("elev", 25), azim=d.get("azim", -60))
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=IDENT_COLOUR, marker="o", ls="-", label="camera, identification shot"),
+               Line2D([], [], color=VER_COLOUR, marker="o", ls="-", label="camera, verification shot"),
+               Line2D([], [], color="#2e8b57", marker="^", ls="none", label="robot base origin")]
+    ax.legend(handles=handles, loc="upper left", fontsize=7, frameon=False)
+    return _png(fig)
+
+
+def fig_heatmap(d: dict[str, Any]) -> bytes:
+    """Mean corner reprojection error (px) per image cell over every used shot; empty cells blank."""
+    import numpy as np
+
+    grid = np.array([[np.nan if v is None else v for v in row] for row in d["mean_px"]], dtype=float)
+    W, H = d["width"], d["height"]
+    fig = _figure(9, 9 * H / W * 0.92 + 0.6)
+    ax = fig.subplots()
+    fig.subplots_adjust(left=0.07, right=0.9, top=0.93, bottom=0.09)
+    im = ax.imshow(grid, extent=(0, W, H, 0), cmap="viridis", interpolation="nearest", vmin=0,
+                   vmax=float(np.nanmax(grid)) if np.isfinite(grid).any() else 1.0)
+    ax.set_xlim(0, W)
+    ax.set_ylim(H, 0)
+    ax.set_facecolor("#f2f2f2")
+    ax.set_xlabel("u (px)", fontsize=8)
+    ax.set_ylabel("v (px)", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.set_title(f"{d['n_corners']} corners of {d['n_shots']} shots, {d['cell_px']} px cells", fontsize=9)
+    cax = fig.add_axes((0.915, 0.09, 0.02, 0.84))
+    cb = fig.colorbar(im, cax=cax)
+    cb.set_label("mean reprojection error (px)", fontsize=8)
+    cb.ax.tick_params(labelsize=7)
+    return _png(fig)
+
+
+def fig_history(d: dict[str, Any]) -> bytes:
+    """Held-out position (µm) and rotation (µrad) error of every model of a station folder, in
+    order, accepted ones filled, with the acceptance thresholds as dashed lines."""
+    fig = _figure(9, 3.4)
+    axes = fig.subplots(1, 2)
+    fig.subplots_adjust(left=0.08, right=0.985, top=0.9, bottom=0.3, wspace=0.25)
+    x = list(range(len(d["labels"])))
+    for ax, key, thr, label in ((axes[0], "position_um", d["max_position_um"], "held-out position (µm)"),
+                                (axes[1], "rotation_urad", d["max_rotation_urad"], "held-out rotation (µrad)")):
+        vals = [float("nan") if v is None else v for v in d[key]]
+        ax.plot(x, vals, "-", color="#999", lw=1)
+        for xi, v, acc, this in zip(x, vals, d["accepted"], d["this"], strict=True):
+            ax.plot([xi], [v], "D" if this else "o", ms=8 if this else 6, color=IDENT_COLOUR if acc else "#c0392b",
+                    mfc=(IDENT_COLOUR if acc else "white"), mew=1.5)
+        ax.axhline(thr, color="#c0392b", ls="--", lw=1)
+        ax.set_ylabel(label, fontsize=8)
+        ax.set_yscale("log")
+        ax.set_xticks(x, d["labels"], rotation=30, ha="right", fontsize=7)
+        ax.grid(True, axis="y", alpha=0.3)
+        ax.tick_params(axis="y", labelsize=7)
+    return _png(fig)
+
+
+FIGURES = {"residuals": fig_residuals, "parameters": fig_parameters, "cameras": fig_cameras,
+           "heatmap": fig_heatmap, "history": fig_history}
+
+
+def render_html(spec: dict[str, Any], path: Path) -> None:
+    """report.html from ``spec`` = {"html": page text, "figures": {name: {"kind", "data", "alt"}}}: each
+    figure drawn and put where the page says ``@@FIGURE:name@@``, as an <img> with a base64 PNG
+    data: URI (the page stays one offline file). Written atomically."""
+    import base64
+    import html as _html
+
+    page = spec["html"]
+    for name, fig in spec["figures"].items():
+        png = FIGURES[fig["kind"]](fig["data"])
+        tag = (f'<img src="data:image/png;base64,{base64.b64encode(png).decode("ascii")}" '
+               f'alt="{_html.escape(fig.get("alt", name))}">')
+        page = page.replace(f"@@FIGURE:{name}@@", tag)
+    atomic_write_bytes(path, page.encode("utf-8"))
+
+
+RENDERERS = {"errors": render_errors, "html": render_html}
 
 
 class Plotter:
     """A plotting process, started at once (it imports matplotlib while the caller works).
 
-    ``plot(kind, spec, path)`` sends one request; ``wait()`` returns when the file is written and
-    raises StationError if the worker failed. One request per plotter. Use as a context manager:
-    leaving it ends the worker (killed if it was never asked or did not finish)."""
+    ``plot(kind, spec, path)`` sends a request (several may be sent); ``wait()`` returns when every
+    requested file is written, and re-renders in this process whatever the worker could not do
+    (an error of that rendering propagates). Use as a context manager: leaving it ends the worker
+    (killed if it was never asked or did not finish)."""
 
     def __init__(self) -> None:
         self._proc: subprocess.Popen[str] | None = subprocess.Popen(
@@ -78,36 +267,42 @@ class Plotter:
             # stderr is not kept: on any failure the parent renders in-process, which says why
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
         )
-        self._pending: tuple[str, dict[str, Any], Path] | None = None
+        self._pending: list[tuple[str, dict[str, Any], Path]] = []
 
     def plot(self, kind: str, spec: dict[str, Any], path: Path) -> None:
         """Ask for plot ``kind`` (a key of RENDERERS) of ``spec`` into ``path``; returns at once."""
         if kind not in RENDERERS:
             raise StationError(f"unknown plot {kind!r}")
-        self._pending = (kind, spec, Path(path))
+        self._pending.append((kind, spec, Path(path)))
         proc = self._proc
         if proc is None or proc.stdin is None:
             return
         try:
             proc.stdin.write(json.dumps({"kind": kind, "path": str(path), "spec": spec}) + "\n")
-            proc.stdin.close()
+            proc.stdin.flush()
         except OSError:  # the worker is gone: wait() renders in-process
             self._stop()
 
     def wait(self) -> None:
-        """Block until the requested plot is written: by the worker, or in this process when the
-        worker could not do it (then an error of the in-process rendering propagates)."""
-        if self._pending is None:
+        """Block until every requested plot is written: by the worker, or in this process for
+        those the worker could not do."""
+        pending, self._pending = self._pending, []
+        if not pending:
             return
-        kind, spec, path = self._pending
-        self._pending = None
+        answers: list[str] = []
         proc, self._proc = self._proc, None
-        if proc is not None and proc.stdout is not None:
-            out = proc.stdout.read()  # one line, then EOF when the worker exits
+        if proc is not None and proc.stdin is not None and proc.stdout is not None:
+            try:
+                proc.stdin.close()  # end of requests: the worker exits after the last one
+            except OSError:
+                pass
+            answers = proc.stdout.read().splitlines()  # one line per request, then EOF
             proc.stdout.close()
-            if proc.wait() == 0 and out.strip() == "ok":
-                return
-        RENDERERS[kind](spec, path)
+            proc.wait()
+        for k, (kind, spec, path) in enumerate(pending):
+            if k < len(answers) and answers[k].strip() == "ok":
+                continue
+            RENDERERS[kind](spec, path)
 
     def _stop(self) -> None:
         proc, self._proc = self._proc, None
@@ -118,7 +313,10 @@ class Plotter:
         proc.wait()
         for f in (proc.stdin, proc.stdout):
             if f is not None and not f.closed:
-                f.close()
+                try:
+                    f.close()
+                except OSError:
+                    pass
 
     def __enter__(self) -> Plotter:
         return self
@@ -128,24 +326,27 @@ class Plotter:
 
 
 def _worker() -> int:
-    """The plotting process: import the plotting library first, then serve one request."""
+    """The plotting process: import the plotting library first, then serve the requests, one
+    answer line each, until the end of the input."""
     try:
         import matplotlib.backends.backend_agg  # noqa: F401  (the import is the point: done before the request)
         import matplotlib.figure  # noqa: F401
     except Exception as e:  # the parent renders in-process and reports the error itself
         print(f"error: {e}", flush=True)
         return 1
-    line = sys.stdin.readline()
-    if not line.strip():  # the parent did not need a plot after all
-        return 0
-    try:
-        req = json.loads(line)
-        RENDERERS[req["kind"]](req["spec"], Path(req["path"]))
-    except Exception as e:  # one line for the parent, which retries in-process
-        print(f"error: {type(e).__name__}: {e}", flush=True)
-        return 1
-    print("ok", flush=True)
-    return 0
+    status = 0
+    for line in sys.stdin:
+        if not line.strip():
+            continue
+        try:
+            req = json.loads(line)
+            RENDERERS[req["kind"]](req["spec"], Path(req["path"]))
+        except Exception as e:  # one line for the parent, which retries in-process
+            print(f"error: {type(e).__name__}: {e}", flush=True)
+            status = 1
+            continue
+        print("ok", flush=True)
+    return status
 
 
 if __name__ == "__main__":

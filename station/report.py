@@ -1,5 +1,5 @@
-"""What ``station calibrate`` writes: corrected.urdf, calibration.json, report.md, errors.png, and
-the summary table the CLI prints. Units are converted here (µm, µrad, px, mm, deg) and nowhere else.
+"""What ``station calibrate`` writes: corrected.urdf, calibration.json, report.md, errors.png,
+report.html (``station.html_report``), and the summary table the CLI prints. Units are converted here (µm, µrad, px, mm, deg) and nowhere else.
 
 Works on a ``station.results.CalibrationRun``; never imports the pipeline (``station.calibrate``)."""
 
@@ -12,8 +12,10 @@ import numpy as np
 
 from calib.export import T_to_urdf_origin, corrected_urdf
 from station.errors import StationError
-from station.fileio import atomic_write_text, dumps
-from station.plotting import Plotter, render_errors
+from station.fileio import atomic_write_text, dumps, to_jsonable
+from station.html_report import POSE_CONVENTION, board_pose_text, html_spec, mount_text, verdict
+from station.plotting import Plotter, render_errors, render_html
+from station.residuals import residuals_json
 from station.results import CalibrationRun, MethodResult, SplitMetrics
 
 ROWS = (
@@ -96,6 +98,7 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
             "truth": m.truth.__dict__ if m.truth else None,
             "T_board_base": _pose_dict(m.T_board_base),
             "T_flange_camera": _pose_dict(m.T_flange_camera),
+            "x": m.x,  # the candidate vector, relative to Shah's guess (methods[0]'s transforms)
         }
         if m.result is not None:
             r = m.result
@@ -110,6 +113,7 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
                 # mode's covariances are right
                 "sigma2": r.sigma2,
                 "preconditioner": r.preconditioner,
+                "n_equations": r.n_equations,
             }
         return d
 
@@ -138,10 +142,24 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
             "excluded": [{"id": i, "reason": r} for i, r in run.excluded],
         },
         "methods": [method(m) for m in run.methods],
+        "exported_method": run.chosen.name,
+        # per-shot errors (m, rad, px) of the exported model and of Shah's guess, by shot id
+        "residuals": residuals_json(run),
+        "options": _options(run),
         "model_selection": run.selection.to_dict() if run.selection is not None else None,
         "acceptance": _acceptance(run),
         "timings_s": run.timings_s,
     }
+
+
+def _options(run: CalibrationRun) -> dict[str, Any]:
+    """The run's options as given (``station report`` rebuilds the run from them)."""
+    o = run.options
+    return {"verify_fraction": o.verify_fraction, "seed": o.seed,
+            "verify_ids": None if o.verify_ids is None else list(o.verify_ids), "L_m": o.L_m,
+            "min_corners": o.min_corners, "outlier_factor": o.outlier_factor, "compare": o.compare,
+            "sigma_floor_m": o.sigma_floor_m, "sigma_floor_rad": o.sigma_floor_rad,
+            "encoder_sigma_rad": o.encoder_sigma_rad}
 
 
 def _acceptance(run: CalibrationRun) -> dict[str, Any]:
@@ -153,6 +171,17 @@ def _acceptance(run: CalibrationRun) -> dict[str, Any]:
     v = run.chosen.verification
     within = None if v is None else bool(v.position_m <= acc.max_position_error_m and v.rotation_rad <= acc.max_rotation_error_rad)
     return {"thresholds": acc.to_dict(), "from": where, "held_out_within_tolerance": within}
+
+
+def calibration_json_light(run: CalibrationRun) -> dict[str, Any]:
+    """What ``station.html_report.verdict`` reads of calibration.json: methods' metrics, the
+    exported method and the acceptance, without the per-shot work."""
+    def split(m: SplitMetrics | None) -> dict[str, Any] | None:
+        return None if m is None else dict(m.__dict__)
+
+    return {"methods": [{"name": m.name, "identification": split(m.identification),
+                         "verification": split(m.verification), "truth": split(m.truth)} for m in run.methods],
+            "exported_method": run.chosen.name, "acceptance": _acceptance(run)}
 
 
 def report_markdown(run: CalibrationRun, plot: bool = True) -> str:
@@ -171,6 +200,9 @@ def report_markdown(run: CalibrationRun, plot: bool = True) -> str:
         f"(L = {run.options.L:g} m) → `corrected.urdf`",
         f"- Parameters: {len(run.identifiability.kept)} identified of {run.model.n_candidates} candidates",
     ]
+    status, sentence = verdict(calibration_json_light(run))
+    out.insert(2, f"**{sentence}**")
+    out.insert(3, "")
     r = run.chosen.result
     if r is not None:
         out.append(f"- Solver: {r.message} ({r.n_iter} iterations, condition number {r.cond:.3g})")
@@ -193,13 +225,12 @@ def report_markdown(run: CalibrationRun, plot: bool = True) -> str:
         out += ["| " + " | ".join(row) + " |" for row in rows]
     if plot:
         out += ["", "![Per-shot errors](errors.png)"]
-    out += ["", "## Identified transforms", ""]
-    for name, T in (("board → base", run.chosen.T_board_base), ("flange → camera", run.chosen.T_flange_camera)):
-        xyz, rpy = T_to_urdf_origin(T)
-        out.append(
-            f"- {name}: xyz = ({', '.join(f'{v * 1e3:.4f}' for v in xyz)}) mm, "
-            f"rpy = ({', '.join(f'{np.rad2deg(v):.5f}' for v in rpy)}) deg"
-        )
+    out += ["", "## Board pose and camera mount", ""]
+    for name, (xyz, rpy) in (("board in base, T_base_board ([board.pose])", board_pose_text(run.chosen.T_board_base)),
+                             ("camera in flange, T_flange_camera ([camera.mount])", mount_text(run.chosen.T_flange_camera))):
+        out.append(f"- {name}: xyz = ({', '.join(f'{v:.4f}' for v in xyz)}) mm, "
+                   f"rpy = ({', '.join(f'{v:.5f}' for v in rpy)}) deg")
+    out += ["", POSE_CONVENTION]
     out += ["", "## Parameters", "", "| parameter | identified | std | status |", "|---|---|---|---|"]
     kept = set(int(i) for i in run.identifiability.kept)
     dropped = {d.index: d.message for d in run.identifiability.dropped}
@@ -275,10 +306,9 @@ def plot_errors(run: CalibrationRun, path: Path) -> None:
 
 
 REPORTS = ("md", "html", "all")
-"""``write_outputs``'s report choices: "md" report.md alone (text, no plot: the fast choice);
-"html" report.html with its plots (not produced yet: the HTML report is still to come, so this
-writes only the model files); "all" (default) every report: report.md with errors.png (and
-report.html once it exists)."""
+"""``write_outputs``'s report choices: "md" report.md alone (text, no plot, no HTML: the fast
+choice); "html" report.html alone (with its figures embedded); "all" (default) every report:
+report.md with errors.png, and report.html."""
 
 
 def write_outputs(run: CalibrationRun, out_dir: Path | str, report: str = "all",
@@ -296,21 +326,29 @@ def write_outputs(run: CalibrationRun, out_dir: Path | str, report: str = "all",
     except OSError as e:
         raise StationError(f"cannot create output folder {out_dir}: {e}") from e
     plot = report == "all"
+    html = report in ("html", "all")
     files = {"urdf": out_dir / "corrected.urdf", "json": out_dir / "calibration.json"}
+    cj = calibration_json(run)
+    requests: list[tuple[str, dict[str, Any], Path]] = []  # drawn by the plotter while we write the rest
     if plot:
         files["plot"] = out_dir / "errors.png"
-        if plotter is not None:
-            plotter.plot("errors", error_plot_spec(run), files["plot"])  # drawn while we write the rest
+        requests.append(("errors", error_plot_spec(run), files["plot"]))
+    if html:
+        files["html"] = out_dir / "report.html"
+        requests.append(("html", html_spec(run, to_jsonable(cj)), files["html"]))
+    if plotter is not None:
+        for kind, spec, path in requests:
+            plotter.plot(kind, spec, path)
     atomic_write_text(files["urdf"], corrected_urdf_text(run))
-    atomic_write_text(files["json"], dumps(calibration_json(run)) + "\n")
+    atomic_write_text(files["json"], dumps(cj) + "\n")
     if report in ("md", "all"):
         files["report"] = out_dir / "report.md"
         atomic_write_text(files["report"], report_markdown(run, plot=plot))
-    if plot:
-        if plotter is not None:
-            plotter.wait()
-        else:
-            plot_errors(run, files["plot"])
+    if plotter is not None:
+        plotter.wait()
+    else:
+        for kind, spec, path in requests:
+            (render_errors if kind == "errors" else render_html)(spec, path)
     from station.exports import write_exports  # ROS exports next to corrected.urdf (issue 11)
 
     files.update(write_exports(run, out_dir))

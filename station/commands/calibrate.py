@@ -13,8 +13,11 @@ HELP = """Calibrate a dataset and export the corrected model.
 
 Detects the ChArUco board in every shot (in parallel), identifies ONE combined model (board->base,
 the robot's geometric errors, flange->camera) starting from Shah's hand-eye-world guess, verifies it
-on held-out shots and writes corrected.urdf, calibration.json, report.md and errors.png into OUT
-(default DATASET/calibration; files of an earlier run there are replaced, and said so).
+on held-out shots and writes corrected.urdf, calibration.json, report.md, errors.png and
+report.html into OUT (default DATASET/calibration; files of an earlier run there are replaced, and
+said so). report.html opens offline in any browser: the verdict against the [acceptance]
+thresholds, per-shot residuals, parameters, warnings, the cameras in 3D and a heat map of corner
+errors (`station report OUT` writes it again).
 
 \b
 Examples:
@@ -24,6 +27,7 @@ Examples:
   station calibrate DATASET --verify-fraction 0.3 --seed 7
   station calibrate DATASET --verify-ids 2,7
   station calibrate DATASET --report md     # text report only, no plot
+  station calibrate DATASET --report html   # report.html, no report.md
 """
 
 # What a run writes into OUT; a re-run says which of these it replaced.
@@ -68,8 +72,8 @@ def register(app: typer.Typer) -> None:
         compare: bool = typer.Option(True, "--compare/--no-compare", help="Also run the other preconditionings."),
         report: str = typer.Option(
             "all", "--report",
-            help="md (report.md alone: text, no plot; fastest) | html (report.html: not produced yet, the HTML "
-            "report is still to come) | all (every report: report.md + errors.png).",
+            help="md (report.md alone: text, no plot, no HTML; fastest) | html (report.html alone, figures "
+            "embedded) | all (report.md + errors.png + report.html).",
         ),
         encoder_sigma_rad: Optional[float] = typer.Option(
             None, "--encoder-sigma-rad", help="Weighted mode: the robot's joint-reading noise (rad, 1 sigma) added to each shot's covariance (default: estimated from the residuals)."
@@ -116,7 +120,7 @@ def register(app: typer.Typer) -> None:
             typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
         before = {n for n in OUTPUT_NAMES if (out / n).exists()}
         # The plot's process starts first: its matplotlib import overlaps the detection.
-        with Plotter() if report == "all" else contextlib.nullcontext() as plotter:
+        with Plotter() if report in ("html", "all") else contextlib.nullcontext() as plotter:
             with stage_progress() as progress:
                 run = calibrate_dataset(ds, opts, progress)
             files = write_outputs(run, out, report, plotter)
