@@ -89,6 +89,7 @@ _COMMANDS = (
     "station.commands.demo",
     "station.commands.acquire",
     "station.commands.calibrate",
+    "station.commands.report",
     "station.commands.robot",
     "station.commands.camera",
     "station.commands.sim",

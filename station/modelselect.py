@@ -51,6 +51,7 @@ class Candidate:
         return {
             "name": self.name,
             "n_params": len(self.params),
+            "params": list(self.params),
             "cv_position_m": self.cv_position_m,
             "cv_rotation_rad": self.cv_rotation_rad,
             "verification_position_m": self.verification_position_m,
@@ -79,6 +80,7 @@ class Selection:
                     f"{self.folds}-fold cross-validation over the identification shots (paired test, "
                     f"alpha {ALPHA}); never worse than hand-eye-world on the verification shots",
             "chosen": self.chosen_name,
+            "folds": self.folds,
             "candidates": [c.to_dict() for c in self.candidates],
             "steps": list(self.steps),
         }

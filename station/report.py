@@ -312,9 +312,10 @@ report.md with errors.png, and report.html."""
 
 
 def write_outputs(run: CalibrationRun, out_dir: Path | str, report: str = "all",
-                  plotter: Plotter | None = None) -> dict[str, Path]:
+                  plotter: Plotter | None = None, *, models: bool = True) -> dict[str, Path]:
     """Write corrected.urdf and calibration.json, and the reports chosen by ``report`` (see
-    REPORTS), into out_dir, each file atomically. The plot is drawn by ``plotter`` (a
+    REPORTS), into out_dir, each file atomically; models=False: the reports alone (``station
+    report`` rewriting them beside an existing calibration). The plot is drawn by ``plotter`` (a
     ``station.plotting.Plotter`` started at the beginning of the run, so matplotlib's import
     overlapped the detection) while the other files are written, else in this process. Returns
     {kind: path} of what was written."""
@@ -327,7 +328,7 @@ def write_outputs(run: CalibrationRun, out_dir: Path | str, report: str = "all",
         raise StationError(f"cannot create output folder {out_dir}: {e}") from e
     plot = report == "all"
     html = report in ("html", "all")
-    files = {"urdf": out_dir / "corrected.urdf", "json": out_dir / "calibration.json"}
+    files = {"urdf": out_dir / "corrected.urdf", "json": out_dir / "calibration.json"} if models else {}
     cj = calibration_json(run)
     requests: list[tuple[str, dict[str, Any], Path]] = []  # drawn by the plotter while we write the rest
     if plot:
@@ -339,8 +340,9 @@ def write_outputs(run: CalibrationRun, out_dir: Path | str, report: str = "all",
     if plotter is not None:
         for kind, spec, path in requests:
             plotter.plot(kind, spec, path)
-    atomic_write_text(files["urdf"], corrected_urdf_text(run))
-    atomic_write_text(files["json"], dumps(cj) + "\n")
+    if models:
+        atomic_write_text(files["urdf"], corrected_urdf_text(run))
+        atomic_write_text(files["json"], dumps(cj) + "\n")
     if report in ("md", "all"):
         files["report"] = out_dir / "report.md"
         atomic_write_text(files["report"], report_markdown(run, plot=plot))
@@ -349,7 +351,8 @@ def write_outputs(run: CalibrationRun, out_dir: Path | str, report: str = "all",
     else:
         for kind, spec, path in requests:
             (render_errors if kind == "errors" else render_html)(spec, path)
-    from station.exports import write_exports  # ROS exports next to corrected.urdf (issue 11)
+    if models:
+        from station.exports import write_exports  # ROS exports next to corrected.urdf (issue 11)
 
-    files.update(write_exports(run, out_dir))
+        files.update(write_exports(run, out_dir))
     return files

@@ -1,0 +1,165 @@
+"""A calibration run rebuilt from its output folder, for ``station report`` (no re-identification).
+
+calibration.json holds every number the identification produced (each method's candidate vector
+x, transforms, metrics and solver record, the exported parameters with their std and
+correlations, the split, the exclusions, the do-no-harm choice, the options). What it does not
+hold are the measured camera poses and detected corners of the shots: those are detected again
+from the dataset's images (the same deterministic detection, in parallel), after checking that
+the dataset is byte-for-byte the one calibrated (its sha256 fingerprint). The result is a
+``CalibrationRun`` equal to the original for every report, built without any solve.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from station.errors import DatasetError, StationError
+from station.results import CalibrateOptions, CalibrationRun, MethodResult, Progress, SplitMetrics
+
+
+class OutputFolderError(StationError):
+    """An output folder that ``station report`` cannot rebuild a run from. Names the file."""
+
+
+def read_calibration_json(out_dir: Path) -> dict[str, Any]:
+    """OUT/calibration.json, checked to be a station calibration recent enough to rebuild."""
+    path = Path(out_dir) / "calibration.json"
+    try:
+        cj = json.loads(path.read_text())
+    except FileNotFoundError as e:
+        raise OutputFolderError(f"{path}: no such file (not a `station calibrate` output folder)") from e
+    except (OSError, ValueError) as e:
+        raise OutputFolderError(f"{path}: cannot read: {e}") from e
+    if not isinstance(cj, dict) or cj.get("format") != "station.calibration/1":
+        raise OutputFolderError(f"{path}: not a station calibration (format {cj.get('format') if isinstance(cj, dict) else None!r})")
+    missing = [k for k in ("options", "exported_method", "residuals") if k not in cj]
+    if missing or not all("x" in m for m in cj.get("methods", [])):
+        raise OutputFolderError(f"{path}: written by an older station (no {', '.join(missing) or 'methods[].x'}); "
+                                "run `station calibrate` again to get a report")
+    return cj
+
+
+def dataset_folder_of(out_dir: Path, cj: dict[str, Any]) -> Path:
+    """The dataset a calibration was made from: the folder calibration.json names, else OUT's
+    parent (the default OUT is DATASET/calibration)."""
+    named = Path(str(cj.get("dataset", {}).get("folder", "")))
+    for cand in (named, Path(out_dir).resolve().parent):
+        if str(cand) and (cand / "dataset.json").is_file():
+            return cand
+    raise OutputFolderError(f"{Path(out_dir) / 'calibration.json'}: its dataset {str(named)!r} is not there (nor is "
+                            f"{Path(out_dir).resolve().parent} a dataset); give it with --dataset")
+
+
+def _split(d: dict[str, Any] | None) -> SplitMetrics | None:
+    if not d:
+        return None
+
+    def f(k: str) -> float:
+        v = d.get(k)
+        return float("nan") if v is None else float(v)
+
+    return SplitMetrics(int(d["n_shots"]), f("fitness"), f("position_m"), f("rotation_rad"), f("z_rotation_rad"),
+                        f("reprojection_px"))
+
+
+def _T(d: dict[str, Any]) -> np.ndarray:
+    return np.asarray(d["T"], dtype=np.float64)
+
+
+def rebuild_run(out_dir: Path, dataset: Path | None = None, progress: Progress | None = None) -> CalibrationRun:
+    """The ``CalibrationRun`` behind OUT (see the module docstring). Raises OutputFolderError for
+    a missing or old calibration.json, DatasetError when the dataset changed since."""
+    from calib.identify import DropKind, DroppedParameter, Identifiability, IdentificationResult, SolverStatus
+    from calib.model import KinematicModel
+    from station.calibrate import observe_dataset
+    from station.dataset import load_dataset
+    from station.modelselect import Candidate, Selection
+
+    out_dir = Path(out_dir)
+    cj = read_calibration_json(out_dir)
+    folder = Path(dataset) if dataset is not None else dataset_folder_of(out_dir, cj)
+    ds = load_dataset(folder, check_images=False)
+    fp = ds.fingerprint()
+    if fp != cj["dataset"]["fingerprint_sha256"]:
+        raise DatasetError(f"{folder}: the dataset changed since {out_dir / 'calibration.json'} was written (sha256 "
+                           f"{fp[:12]}…, calibrated {str(cj['dataset']['fingerprint_sha256'])[:12]}…); run "
+                           "`station calibrate` again")
+    o = dict(cj["options"])
+    options = CalibrateOptions(
+        preconditioning=str(cj["preconditioning"]), verify_fraction=float(o["verify_fraction"]), seed=int(o["seed"]),
+        verify_ids=None if o.get("verify_ids") is None else tuple(int(i) for i in o["verify_ids"]), L_m=o.get("L_m"),
+        min_corners=int(o["min_corners"]), outlier_factor=float(o["outlier_factor"]), compare=bool(o["compare"]),
+        sigma_floor_m=o.get("sigma_floor_m"), sigma_floor_rad=o.get("sigma_floor_rad"),
+        encoder_sigma_rad=o.get("encoder_sigma_rad"),
+    )
+    model = KinematicModel.from_urdf(ds.urdf_text(), ds.robot.base_frame, ds.robot.flange_frame, ds.robot.joints)
+    observed, _ = observe_dataset(ds, options, progress)
+    by_id = {s.id: s for s in observed}
+    shots = cj["shots"]
+    ident_ids = tuple(int(i) for i in shots["identification_ids"])
+    ver_ids = tuple(int(i) for i in shots["verification_ids"])
+    wanted = set(ident_ids) | set(ver_ids)
+    lost = sorted(wanted - set(by_id))
+    if lost:
+        raise DatasetError(f"{folder}: shot(s) {lost} that the calibration used are not usable now")
+    used = tuple(s for s in observed if s.id in wanted)
+
+    params = cj["parameters"]
+    if len(params) != model.n_candidates:
+        raise OutputFolderError(f"{out_dir / 'calibration.json'}: {len(params)} parameters, but the dataset's URDF "
+                                f"gives {model.n_candidates} candidates")
+    exported = tuple(i for i, p in enumerate(params) if p["status"] == "identified")
+    kept = tuple(i for i, p in enumerate(params) if p["status"] == "identified" or "model_selection" in str(p.get("reason")))
+    dropped = tuple(DroppedParameter(i, p["name"], DropKind.REDUNDANT if "redundant" in str(p.get("reason"))
+                                     else DropKind.UNOBSERVABLE, (), str(p.get("reason") or ""))
+                    for i, p in enumerate(params) if i not in kept)
+    ident = Identifiability(kept, dropped, len(kept), np.zeros(0), 0.0, tuple(params[i]["name"] for i in kept))
+    std = np.array([np.nan if p["std"] is None else float(p["std"]) for p in params])
+    corr = np.asarray(cj["correlation"] if cj.get("correlation") is not None else np.zeros((0, 0)), dtype=np.float64)
+
+    methods = []
+    chosen = None
+    for m in cj["methods"]:
+        x = np.asarray(m["x"], dtype=np.float64)
+        Tbb, Tfc = _T(m["T_board_base"]), _T(m["T_flange_camera"])
+        res = None
+        sv = m.get("solver")
+        if sv is not None:
+            is_chosen = m["name"] == cj["exported_method"]
+            ps = exported if is_chosen else kept
+            res = IdentificationResult(
+                x, ps, tuple(params[i]["name"] for i in ps), bool(sv["success"]), SolverStatus(int(sv["status"])),
+                str(sv["message"]), int(sv["iterations"]), float(sv["cost"]), (),
+                std if is_chosen else np.full(len(params), np.nan),
+                corr if is_chosen else np.full((len(ps), len(ps)), np.nan),
+                float(sv["condition_number"]) if sv.get("condition_number") is not None else float("nan"), Tbb, Tfc,
+                str(sv.get("preconditioner") or ""), int(sv.get("n_equations") or 0),
+                float("nan") if sv.get("sigma2") is None else float(sv["sigma2"]))
+        mr = MethodResult(m["name"], _split(m.get("identification")), _split(m.get("verification")),
+                          _split(m.get("truth")), Tbb, Tfc, x, res)
+        methods.append(mr)
+        if m["name"] == cj["exported_method"]:
+            chosen = mr
+    if chosen is None:
+        raise OutputFolderError(f"{out_dir / 'calibration.json'}: exported method {cj['exported_method']!r} not among its methods")
+
+    selection = None
+    sel = cj.get("model_selection")
+    if sel:
+        cands = tuple(Candidate(c["name"], tuple(int(i) for i in c.get("params", range(int(c["n_params"])))),
+                                c.get("cv_position_m"), c.get("cv_rotation_rad"), c.get("verification_position_m"),
+                                c.get("verification_rotation_rad"), str(c.get("note") or "")) for c in sel["candidates"])
+        names = [c.name for c in cands]
+        selection = Selection(cands, names.index(sel["chosen"]) if sel["chosen"] in names else len(cands) - 1,
+                              tuple(sel.get("steps", ())), int(sel.get("folds") or 0))
+    excluded = tuple((int(e["id"]), str(e["reason"])) for e in shots.get("excluded", []))
+    return CalibrationRun(ds, fp, options, model, used, excluded, ident_ids, ver_ids, ident, tuple(methods), chosen,
+                          dict(cj.get("timings_s") or {}), encoder_sigma_rad=cj.get("encoder_sigma_rad"),
+                          selection=selection)
+
+
+__all__ = ["OutputFolderError", "dataset_folder_of", "read_calibration_json", "rebuild_run"]
