@@ -85,8 +85,13 @@ def calibrate_into(dataset: Path, out_dir: Path | None, *, seed: int = 0, progre
     from station.report import write_outputs
     from station.results import CalibrateOptions
 
-    run = calibrate_dataset(dataset, CalibrateOptions(seed=seed), progress)
-    files = write_outputs(run, Path(out_dir)) if out_dir is not None else {}
+    if out_dir is None:
+        return calibrate_dataset(dataset, CalibrateOptions(seed=seed), progress), {}
+    from station.plotting import Plotter
+
+    with Plotter() as plotter:  # the reports' figures in a second process, its import overlapping the detection
+        run = calibrate_dataset(dataset, CalibrateOptions(seed=seed), progress)
+        files = write_outputs(run, Path(out_dir), plotter=plotter)
     return run, dict(files)
 
 

@@ -6,7 +6,7 @@ DIR/models/<id>/ holds
                      noise model), the dataset fingerprint, the run folder holding the dataset,
                      creation time, software version; ``ModelKinematics`` predicts from it
     nominal.urdf     the nominal URDF the model corrects (so the folder stands alone)
-    corrected.urdf, calibration.json, report.md, errors.png   as ``station calibrate`` writes them
+    corrected.urdf, calibration.json, report.md, errors.png, report.html   as ``station calibrate`` writes them
     verdict.json     accepted or rejected, every gate with its value and threshold, the reason
 
 A model folder is written under models/.incoming-<id>-<pid>/ and renamed into place when complete,
@@ -35,7 +35,7 @@ MODEL_JSON = "model.json"
 VERDICT_JSON = "verdict.json"
 NOMINAL_URDF = "nominal.urdf"
 MODEL_FORMAT = "station.model/1"
-COPIED_OUTPUTS = ("corrected.urdf", "calibration.json", "report.md", "errors.png")
+COPIED_OUTPUTS = ("corrected.urdf", "calibration.json", "report.md", "errors.png", "report.html")
 
 
 class ModelStoreError(StationDirError):

@@ -328,7 +328,7 @@ h1 { font-size:26px; margin:0 0 4px; }
 h2 { font-size:19px; margin:34px 0 8px; padding-bottom:4px; border-bottom:2px solid var(--line); }
 h3 { font-size:15px; margin:18px 0 6px; }
 p, li { max-width:78ch; }
-.sub { color:var(--muted); margin:0 0 18px; font-size:13px; word-break:break-all; }
+.sub { color:var(--muted); margin:0 0 18px; font-size:13px; overflow-wrap:anywhere; }
 .verdict { border-radius:8px; padding:16px 20px; margin:16px 0 10px; font-size:18px; border:2px solid; }
 .verdict b { display:block; font-size:24px; margin-bottom:4px; }
 .pass { background:#e9f6ee; border-color:#2e8b57; color:#17512f; }

@@ -72,7 +72,11 @@ def register(app: typer.Typer) -> None:
                                "(no dataset.json)")
         dest = out if out is not None else out_dir
         check_output_folder(dest)
-        open_log(dataset if dataset is not None else out_dir)
+        if dataset is None:  # the dataset calibration.json names: the log goes there, as calibrate's does
+            from station.reload import dataset_folder_of, read_calibration_json
+
+            dataset = dataset_folder_of(out_dir, read_calibration_json(out_dir))
+        open_log(dataset)
         log = logging.getLogger("station.report")
         with Plotter() if report_kind in ("html", "all") else contextlib.nullcontext() as plotter:
             with stage_progress() as progress:

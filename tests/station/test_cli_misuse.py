@@ -199,8 +199,8 @@ def test_rerun_says_what_it_replaces_and_keeps_the_umask(tmp_path, capsys):
     finally:
         os.umask(old)
     assert "replaced" not in first
-    assert "replaced the previous run's calibration.json, corrected.urdf, errors.png, report.md" in second
-    for f in ("calibration.json", "corrected.urdf", "report.md", "errors.png"):
+    assert "replaced the previous run's calibration.json, corrected.urdf, errors.png, report.html, report.md" in second
+    for f in ("calibration.json", "corrected.urdf", "report.md", "errors.png", "report.html", "transforms.yaml"):
         assert (tmp_path / "ds" / "calibration" / f).stat().st_mode & 0o777 == 0o644, f
 
 
