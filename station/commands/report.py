@@ -23,10 +23,10 @@ The reports go to --out (default: the output folder itself).
 \b
 Examples:
   station report runs/2026-12-14/calibration
-  station report runs/2026-12-14               # uses runs/2026-12-14/calibration
-  station report OUT --out /tmp/report         # reports elsewhere
-  station report OUT --report html             # report.html only
-  station report OUT --dataset /data/moved-ds  # the dataset was moved
+  station report runs/2026-12-14         # its calibration/ (or calibrates it)
+  station report OUT --out /tmp/report   # the reports elsewhere
+  station report OUT --report html       # report.html only
+  station report OUT --dataset /data/ds  # a dataset that was moved
 """
 
 

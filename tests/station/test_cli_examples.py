@@ -125,6 +125,8 @@ def test_every_example_parses_fits_and_the_safe_ones_run(tmp_path, capsys, monke
             return sub + ["--views", "8", "--time-scale", "50"]
         if words[:1] == ["calibrate"] and sub[2] in (str(ds), f"{tmp_path}/ds"):
             return sub + ["--no-compare"]  # the example's own options; only the comparison skipped
+        if words[:1] == ["report"] and sub[2] == str(ds):
+            return sub  # the demo's dataset: its calibration/ rebuilt, or made
         if words[:1] in (["robot"], ["camera"]) and any("fixtures/stations/sim.toml" in a or a.startswith("sim://") for a in sub):
             return [f"{tmp_path}/{a}" if a.endswith(".png") else a for a in sub]
         return None
@@ -162,5 +164,6 @@ def test_every_example_parses_fits_and_the_safe_ones_run(tmp_path, capsys, monke
     assert {"station demo", "station acquire --sim --out /tmp/ds", "station calibrate /tmp/ds"} <= set(ran)
     assert any("--sim-fault pstop@4" in e for e in ran)
     assert any(e.startswith("station calibrate DATASET -p weighted") for e in ran)
+    assert "station report runs/2026-12-14" in ran
     assert any("robot move --config fixtures/stations/sim.toml" in e for e in ran)
     assert len(ran) >= 15, ran
