@@ -239,7 +239,7 @@ def frame_to_image(frame: "dai.ImgFrame") -> NDArray[np.uint8]:
         uv = _plane(data, stride * plane_h, h // 2, stride, w)
         yuv = np.concatenate([y, uv], axis=0)
         code = cv2.COLOR_YUV2BGR_NV12 if kind == T.NV12 else cv2.COLOR_YUV2BGR_NV21
-        return cv2.cvtColor(yuv, code)
+        return np.asarray(cv2.cvtColor(yuv, code), dtype=np.uint8)
     if kind == T.YUV420p:
         if w % 2 or h % 2:
             raise DriverError(f"YUV420p frame size {w}x{h} must be even")
@@ -253,7 +253,7 @@ def frame_to_image(frame: "dai.ImgFrame") -> NDArray[np.uint8]:
         ]
         # OpenCV wants I420 as one (3H/2, W) block: Y, then U and V packed flat.
         i420 = np.concatenate([np.ascontiguousarray(p).reshape(-1) for p in planes]).reshape(h * 3 // 2, w)
-        return cv2.cvtColor(i420, cv2.COLOR_YUV2BGR_I420)
+        return np.asarray(cv2.cvtColor(i420, cv2.COLOR_YUV2BGR_I420), dtype=np.uint8)
     raise DriverError(f"unsupported OAK frame type {kind.name} ({w}x{h}); request NV12, BGR888i or GRAY8")
 
 
@@ -567,7 +567,8 @@ class OakCamera:
     def _wait_frame(self, want: CameraSettings, timeout_s: float) -> "dai.ImgFrame":
         """The first frame exposed after now whose metadata matches ``want``; bounded by timeout_s."""
         link = self._require()
-        t_request = dai.Clock.now().total_seconds()
+        # (a static method; depthai's stub declares it as an instance method)
+        t_request = dai.Clock.now().total_seconds()  # type: ignore[call-arg]
         deadline = time.monotonic() + timeout_s
         with contextlib.suppress(*_LINK_ERRORS):
             link.frames.tryGetAll()  # leftovers from before this request

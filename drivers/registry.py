@@ -8,47 +8,71 @@ Schemes are registered by the modules that implement them; simulators register t
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal, TypeVar, overload
 from urllib.parse import urlsplit
 
 from drivers.errors import AddressError
+from drivers.protocols import Camera, Instrument, Robot
 
-_FACTORIES: dict[str, dict[str, Callable[..., Any]]] = {"robot": {}, "camera": {}, "instrument": {}}
-_BUILTIN_MODULES = {
+Kind = Literal["robot", "camera", "instrument"]
+D = TypeVar("D", Robot, Camera, Instrument)
+
+# One table per device kind, so each opener returns its Protocol: factory(address, **options).
+_ROBOTS: dict[str, Callable[..., Robot]] = {}
+_CAMERAS: dict[str, Callable[..., Camera]] = {}
+_INSTRUMENTS: dict[str, Callable[..., Instrument]] = {}
+_BUILTIN_MODULES: dict[Kind, dict[str, str]] = {
     "robot": {"ur": "drivers.ur", "kuka-rsi": "drivers.kuka_rsi"},
     "camera": {"oak": "drivers.oak", "replay": "drivers.replay"},
     "instrument": {"serial": "drivers.serial_instrument", "loop": "drivers.serial_instrument"},
 }
 
 
-def register(kind: str, scheme: str, factory: Callable[..., Any]) -> None:
+@overload
+def register(kind: Literal["robot"], scheme: str, factory: Callable[..., Robot]) -> None: ...
+@overload
+def register(kind: Literal["camera"], scheme: str, factory: Callable[..., Camera]) -> None: ...
+@overload
+def register(kind: Literal["instrument"], scheme: str, factory: Callable[..., Instrument]) -> None: ...
+def register(kind: Kind, scheme: str, factory: Callable[..., Any]) -> None:
     """Register ``factory(address, **options)`` for addresses ``scheme://...`` of a device kind."""
-    _FACTORIES[kind][scheme] = factory
+    if kind == "robot":
+        _ROBOTS[scheme] = factory
+    elif kind == "camera":
+        _CAMERAS[scheme] = factory
+    elif kind == "instrument":
+        _INSTRUMENTS[scheme] = factory
+    else:
+        raise ValueError(f"unknown device kind {kind!r} (robot, camera or instrument)")
 
 
-def _open(kind: str, address: str, **options: Any) -> Any:
+def _open(kind: Kind, factories: dict[str, Callable[..., D]], address: str, **options: Any) -> D:
     scheme = urlsplit(address).scheme
     if not scheme:
         raise AddressError(f"{kind} address {address!r} has no scheme (expected e.g. 'ur://127.0.0.1')")
-    if scheme not in _FACTORIES[kind] and scheme in _BUILTIN_MODULES[kind]:
+    builtin = _BUILTIN_MODULES[kind]
+    if scheme not in factories and scheme in builtin:
         import importlib
 
-        importlib.import_module(_BUILTIN_MODULES[kind][scheme])  # registers itself on import
+        importlib.import_module(builtin[scheme])  # registers itself on import
     try:
-        factory = _FACTORIES[kind][scheme]
+        factory = factories[scheme]
     except KeyError:
-        known = ", ".join(sorted(set(_FACTORIES[kind]) | set(_BUILTIN_MODULES[kind])))
+        known = ", ".join(sorted(set(factories) | set(builtin)))
         raise AddressError(f"unknown {kind} scheme {scheme!r} in {address!r} (known: {known})") from None
     return factory(address, **options)
 
 
-def open_robot(address: str, **options: Any) -> Any:
-    return _open("robot", address, **options)
+def open_robot(address: str, **options: Any) -> Robot:
+    """The robot at ``address`` (not yet connected); AddressError for an unknown scheme."""
+    return _open("robot", _ROBOTS, address, **options)
 
 
-def open_camera(address: str, **options: Any) -> Any:
-    return _open("camera", address, **options)
+def open_camera(address: str, **options: Any) -> Camera:
+    """The camera at ``address`` (not yet opened); AddressError for an unknown scheme."""
+    return _open("camera", _CAMERAS, address, **options)
 
 
-def open_instrument(address: str, **options: Any) -> Any:
-    return _open("instrument", address, **options)
+def open_instrument(address: str, **options: Any) -> Instrument:
+    """The instrument at ``address`` (not yet connected); AddressError for an unknown scheme."""
+    return _open("instrument", _INSTRUMENTS, address, **options)

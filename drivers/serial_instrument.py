@@ -44,6 +44,8 @@ try:  # a vanished pty or USB adapter also surfaces as termios.error (no OSError
     _IO_ERRORS: tuple[type[BaseException], ...] = (serial.SerialException, OSError, termios.error)
 except ImportError:  # Windows
     _IO_ERRORS = (serial.SerialException, OSError)
+# Opening a port: pyserial also raises ValueError for a bad setting.
+_OPEN_ERRORS: tuple[type[BaseException], ...] = (*_IO_ERRORS, ValueError)
 
 # Longest reply line accepted; a stream of garbage with no terminator is cut off here.
 MAX_LINE_BYTES = 4096
@@ -186,7 +188,7 @@ class SerialInstrument:
                     # A second process on the same tty would steal reply bytes: lock it.
                     **({"exclusive": True} if self._url != "loop://" else {}),
                 )
-            except (*_IO_ERRORS, ValueError) as e:
+            except _OPEN_ERRORS as e:
                 errno = getattr(e, "errno", None) or getattr(e.__context__, "errno", None)
                 why = os.strerror(errno) if isinstance(errno, int) else str(e)
                 raise ConnectionLostError(f"instrument port {self.port} could not be opened ({self.address}): {why}") from e

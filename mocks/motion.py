@@ -130,7 +130,7 @@ class JointMotion:
                 t_stop = v / decel
                 # Constant deceleration: q_end = q + qd * t_stop / 2, as a symmetric triangle's tail.
                 q_end = q + qd * t_stop / 2.0
-                self._traj = _Braking(q, q_end, t, t_stop, qd)
+                self._traj = _Braking(q, q_end, t, 0.0, t_stop, qd)
             self.halted_reason = reason
 
     def wait_until_stopped(self, timeout_s: float) -> bool:
@@ -143,16 +143,11 @@ class JointMotion:
         return True
 
 
+@dataclass(frozen=True)
 class _Braking(Trapezoid):
-    """Linear velocity ramp from qd0 to zero over t_total."""
+    """Linear velocity ramp from qd0 (n,) rad/s to zero over t_total (t_acc unused: 0)."""
 
-    def __init__(self, q0: F64, q1: F64, t0: float, t_total: float, qd0: F64) -> None:
-        object.__setattr__(self, "q0", q0)
-        object.__setattr__(self, "q1", q1)
-        object.__setattr__(self, "t0", t0)
-        object.__setattr__(self, "t_acc", 0.0)
-        object.__setattr__(self, "t_total", t_total)
-        object.__setattr__(self, "qd0", qd0)
+    qd0: F64
 
     def sample(self, t: float) -> tuple[F64, F64]:
         tau = min(max(t - self.t0, 0.0), self.t_total)

@@ -75,7 +75,7 @@ class _Texture:
     is a 2^k box-averaged copy, so its coordinates are ``(c0 + 0.5) / 2^k - 0.5``.
     """
 
-    image: NDArray[np.float32]
+    image: NDArray[np.uint16]
     px_per_m: float
     margin_px: int
 
@@ -171,7 +171,7 @@ def _undistort(camera: CameraModel, pts_px: NDArray[np.float64]) -> NDArray[np.f
     """(N, 2) pixel coordinates -> (N, 2) normalised undistorted coordinates, iterated to 1e-12 px."""
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
     out = cv2.undistortPoints(pts_px.reshape(-1, 1, 2), camera.K, camera.dist, None, None, criteria=crit)
-    return out.reshape(-1, 2)
+    return np.asarray(out, dtype=np.float64).reshape(-1, 2)
 
 
 def _rays(camera: CameraModel) -> _Rays:
@@ -219,7 +219,8 @@ def _subsamples(camera: CameraModel, rays: _Rays, n: int) -> list:
     if n == 1:
         out = [(0.0, 0.0, rays.xy)]
     else:
-        xy = rays.xy.reshape(camera.height, camera.width, 2)
+        # (annotated without a fixed rank: numpy's stub of gradient(3-D, axis=k) says a tuple)
+        xy: NDArray[np.float32] = rays.xy.reshape(camera.height, camera.width, 2)
         d_du = np.gradient(xy, axis=1)
         d_dv = np.gradient(xy, axis=0)
         out = [
@@ -267,7 +268,8 @@ def render_board(
     # Homography board (x, y, 1) -> ray (x, y, 1) up to scale s > 0: H = [r1 r2 t].
     Hb = np.column_stack([R[:, 0], R[:, 1], t])
     if cam_in_board[2] >= 0 or abs(np.linalg.det(Hb)) < 1e-12 or gain <= 0:
-        img, scale = _blank(camera, bg), 1.0
+        img: NDArray[np.float32] | NDArray[np.uint16] = _blank(camera, bg)
+        scale = 1.0
         n = 1
     else:
         Hinv = np.linalg.inv(Hb)
@@ -304,7 +306,7 @@ def render_board(
         # background exactly. Interpolation is linear in it, so if it does not fit in uint16
         # (very dim board) two samplings, with borders 0 and 1, give the uncovered fraction.
         border = bg / gain * _TEX_SCALE
-        img = None
+        acc: NDArray[np.float32] | NDArray[np.uint16] | None = None
         for dx, dy, xy in _subsamples(camera, rays, n):
             if border <= 65535.0:
                 sub = _sample(camera, level, M, xy, dx, dy, border)
@@ -313,20 +315,23 @@ def render_board(
                 missed = _sample(camera, np.zeros_like(level), M, xy, dx, dy, 1.0)
                 sub = covered + np.float32(border) * missed.astype(np.float32)
             # (n = 1, the usual case, keeps the uint16 sample: no extra pass over the image)
-            img = sub if img is None else img.astype(np.float32, copy=False) + sub
+            acc = sub if acc is None else acc.astype(np.float32, copy=False) + sub
+        assert acc is not None  # _subsamples yields n * n >= 1 offsets
+        img = acc
         if horizon:
             img[_behind_mask(camera, rays, Hinv)] = border * (n * n)
         scale = gain / _TEX_SCALE / (n * n)
     if noise_std > 0:
         rng = np.random.default_rng() if rng is None else rng
-        noise = np.empty(img.shape, np.float32)
+        noise: NDArray[np.float32] | NDArray[np.uint16] = np.empty(img.shape, np.float32)
         # cv2.randn is ~5x faster than numpy for 2 Mpx; seeding it from rng keeps determinism.
         cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
-        cv2.randn(noise, 0.0, float(noise_std))
+        cv2.randn(noise, np.zeros(1), np.full(1, float(noise_std)))  # (mean, std as 1-vectors)
     else:
         noise = img
     # One pass: scale * img + noise, rounded and saturated to uint8.
-    return cv2.addWeighted(img, scale, noise, 1.0 if noise_std > 0 else 0.0, 0.0, dtype=cv2.CV_8U)
+    out = cv2.addWeighted(img, scale, noise, 1.0 if noise_std > 0 else 0.0, 0.0, dtype=cv2.CV_8U)
+    return np.asarray(out, dtype=np.uint8)
 
 
 def _sample(camera: CameraModel, level, M, xy, dx: float, dy: float, border: float) -> NDArray:

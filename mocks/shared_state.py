@@ -24,6 +24,7 @@ import mmap
 import os
 import struct
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing import shared_memory
 
@@ -54,6 +55,13 @@ def block_size(n: int) -> int:
     return HEADER_SIZE + 16 * n
 
 
+def _mapped(shm: shared_memory.SharedMemory) -> memoryview:
+    """The block's buffer (None only once the block is closed)."""
+    if shm.buf is None:
+        raise ValueError(f"shared block {shm.name!r} is closed")
+    return shm.buf
+
+
 @dataclass(frozen=True)
 class JointSample:
     """One consistent read: q (n,) rad, qd (n,) rad/s, seq (even), t_sim s, flags bits."""
@@ -68,11 +76,19 @@ class JointSample:
 class SharedJointState:
     """Named shared joint state. ``create`` (owner, unlinks) or ``attach`` (reader or writer)."""
 
-    def __init__(self, name: str, n: int, buf: memoryview, closer, owner: bool, shm=None) -> None:
+    def __init__(
+        self,
+        name: str,
+        n: int,
+        buf: memoryview,
+        closer: Callable[[], None],
+        owner: bool,
+        shm: shared_memory.SharedMemory | None = None,
+    ) -> None:
         self.name = name
         self.n = n
         self._buf = buf
-        self._closer = closer
+        self._closer: Callable[[], None] | None = closer  # None once closed
         self._owner = owner
         self._shm = shm
         self._q = np.ndarray((n,), np.float64, buffer=buf, offset=HEADER_SIZE)
@@ -86,7 +102,7 @@ class SharedJointState:
         if n <= 0:
             raise ValueError(f"n must be > 0, got {n}")
         shm = shared_memory.SharedMemory(name=name, create=True, size=block_size(n))
-        buf = shm.buf
+        buf = _mapped(shm)
         HEADER.pack_into(buf, 0, MAGIC, n, 0, 0.0, 0)
         self = cls(name, n, buf, shm.close, True, shm)
         if q0 is not None:
@@ -112,7 +128,7 @@ class SharedJointState:
                 time.sleep(0.01)
         if fd is None:  # pragma: no cover - non-POSIX fallback (tracker caveat applies)
             shm = shared_memory.SharedMemory(name=name)
-            buf, closer = shm.buf, shm.close
+            buf, closer = _mapped(shm), shm.close
         else:
             try:
                 size = os.fstat(fd).st_size

@@ -177,5 +177,5 @@ class SimCamera:
     def _occluded_frame(self) -> NDArray[np.uint8]:
         cam = self.world.camera
         img = np.full((cam.height, cam.width), 60, np.float32)
-        img += self.rng.normal(0.0, max(self.noise_std, 1.0), img.shape).astype(np.float32)
+        img += np.asarray(self.rng.normal(0.0, max(self.noise_std, 1.0), img.shape), dtype=np.float32)
         return np.clip(img, 0, 255).astype(np.uint8)

@@ -185,11 +185,12 @@ class SimWorld:
             nominal = pin.buildModelFromUrdf(str(urdf_path))
         except Exception as e:
             raise ModelError(f"cannot build a pinocchio model from {urdf_path}: {e}") from e
-        base_frame, flange_frame = ROBOT_FRAMES.get(robot, (None, None))
-        if base_frame is None:
+        frames = ROBOT_FRAMES.get(robot)
+        if frames is None:
             from calib.ik import default_frames
 
-            base_frame, flange_frame = default_frames(nominal)
+            frames = default_frames(nominal)
+        base_frame, flange_frame = frames
         n = nominal.nq
         camera = default_camera() if camera is None else camera
         board = default_board() if board is None else board

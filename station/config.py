@@ -31,9 +31,9 @@ import json
 import math
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal, overload
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -45,7 +45,11 @@ from calib.se3 import R_to_rpy, make_T, rpy_to_R  # rpy: one home, re-exported h
 from drivers.protocols import CameraSettings
 from station.errors import ConfigError
 
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
 F64 = NDArray[np.float64]
+Vec3 = tuple[float, float, float]
 
 DEG = math.pi / 180.0
 
@@ -69,7 +73,8 @@ class Pose:
     @staticmethod
     def from_T(T: F64) -> "Pose":
         T = np.asarray(T, dtype=np.float64)
-        return Pose(tuple(float(v) for v in T[:3, 3]), R_to_rpy(T[:3, :3]))  # type: ignore[arg-type]
+        x, y, z = (float(v) for v in T[:3, 3])
+        return Pose((x, y, z), R_to_rpy(T[:3, :3]))
 
     def to_dict(self) -> dict[str, Any]:
         return {"xyz_m": list(self.xyz_m), "rpy_deg": [v / DEG for v in self.rpy]}
@@ -272,9 +277,9 @@ class StationConfig:
 # Parsing
 
 
-def _default(cls: type, name: str) -> Any:
+def _default(cls: type[DataclassInstance], name: str) -> Any:
     """The dataclass default of cls.name: every config default is written once, on its dataclass."""
-    f = cls.__dataclass_fields__[name]  # type: ignore[attr-defined]
+    (f,) = [f for f in fields(cls) if f.name == name]
     return f.default
 
 
@@ -311,6 +316,14 @@ class _Section:
             return None
         return _Section(v, self.source, f"{self.name}.{key}" if self.name else key)
 
+    # The typed accessors: with a default, or required, the value is there (else ConfigError), so
+    # the overloads say it is not None; only an optional key without a default may be None.
+    @overload
+    def string(self, key: str, default: str, required: bool = False) -> str: ...
+    @overload
+    def string(self, key: str, default: None = None, *, required: Literal[True]) -> str: ...
+    @overload
+    def string(self, key: str, default: None = None, required: bool = False) -> str | None: ...
     def string(self, key: str, default: str | None = None, required: bool = False) -> str | None:
         v = self.raw(key, default, required)
         if v is not None and not isinstance(v, str):
@@ -324,6 +337,14 @@ class _Section:
             raise ConfigError(f"{self.where(key)}: expected a finite number, got {v!r}")
         return float(v)
 
+    @overload
+    def integer(self, key: str, default: int, required: bool = False, minimum: int | None = None) -> int: ...
+    @overload
+    def integer(self, key: str, default: None = None, *, required: Literal[True], minimum: int | None = None) -> int: ...
+    @overload
+    def integer(
+        self, key: str, default: None = None, required: bool = False, minimum: int | None = None
+    ) -> int | None: ...
     def integer(self, key: str, default: int | None = None, required: bool = False, minimum: int | None = None) -> int | None:
         v = self.raw(key, default, required)
         if v is None:
@@ -356,6 +377,21 @@ class _Section:
             return None
         return given[0]
 
+    @overload
+    def quantity(
+        self, key: str, units: Mapping[str, float], default: float, required: bool = False,
+        positive: bool = False, nonnegative: bool = False,
+    ) -> float: ...
+    @overload
+    def quantity(
+        self, key: str, units: Mapping[str, float], default: None = None, *, required: Literal[True],
+        positive: bool = False, nonnegative: bool = False,
+    ) -> float: ...
+    @overload
+    def quantity(
+        self, key: str, units: Mapping[str, float], default: None = None, required: bool = False,
+        positive: bool = False, nonnegative: bool = False,
+    ) -> float | None: ...
     def quantity(
         self,
         key: str,
@@ -377,15 +413,27 @@ class _Section:
             raise ConfigError(f"{self.where(k)}: must be >= 0, got {self.data[k]!r}")
         return v
 
-    def vector(self, key: str, units: Mapping[str, float], n: int, default: tuple | None = None, required: bool = False) -> tuple[float, ...] | None:
+    @overload
+    def vector3(self, key: str, units: Mapping[str, float], default: Vec3, required: bool = False) -> Vec3: ...
+    @overload
+    def vector3(self, key: str, units: Mapping[str, float], default: None = None, *, required: Literal[True]) -> Vec3: ...
+    @overload
+    def vector3(
+        self, key: str, units: Mapping[str, float], default: None = None, required: bool = False
+    ) -> Vec3 | None: ...
+    def vector3(
+        self, key: str, units: Mapping[str, float], default: Vec3 | None = None, required: bool = False
+    ) -> Vec3 | None:
+        """A list of 3 numbers under ``key`` or one suffixed key of ``units``, in SI."""
         picked = self._pick(key, units, required)
         if picked is None:
             return default
         k, factor = picked
         v = self.data[k]
-        if not isinstance(v, (list, tuple)) or len(v) != n:
-            raise ConfigError(f"{self.where(k)}: expected a list of {n} numbers, got {v!r}")
-        return tuple(self.number(k, x) * factor for x in v)
+        if not isinstance(v, (list, tuple)) or len(v) != 3:
+            raise ConfigError(f"{self.where(k)}: expected a list of 3 numbers, got {v!r}")
+        x, y, z = (self.number(k, c) * factor for c in v)
+        return (x, y, z)
 
     def finish(self) -> None:
         unknown = sorted(set(self.data) - self.known)
@@ -506,6 +554,10 @@ def _address(sec: _Section, key: str = "address") -> str:
     return a
 
 
+@overload
+def _path(sec: _Section, key: str, base_dir: Path, required: Literal[True] = True) -> Path: ...
+@overload
+def _path(sec: _Section, key: str, base_dir: Path, required: bool) -> Path | None: ...
 def _path(sec: _Section, key: str, base_dir: Path, required: bool = True) -> Path | None:
     s = sec.string(key, required=required)
     if s is None:
@@ -522,13 +574,12 @@ def _pose(sec: _Section | None, source: str, name: str, reach_m: float) -> Pose:
     """A rough pose; reach_m: the largest plausible distance of its origin (m)."""
     if sec is None:
         raise ConfigError(f"{source}: [{name}] missing (required: xyz_m and rpy_deg)")
-    xyz = sec.vector("xyz", _LENGTH, 3, required=True)
-    rpy = sec.vector("rpy", _ANGLE, 3, default=(0.0, 0.0, 0.0))
+    xyz = sec.vector3("xyz", _LENGTH, required=True)
+    rpy = sec.vector3("rpy", _ANGLE, default=(0.0, 0.0, 0.0))
     sec.finish()
-    assert xyz is not None and rpy is not None
     _suspect_length(sec, "xyz", _LENGTH, max(abs(v) for v in xyz), 0.0, reach_m, "offset")
     _suspect_rpy(sec, rpy)
-    return Pose(xyz, rpy)  # type: ignore[arg-type]
+    return Pose(xyz, rpy)
 
 
 def _board_fields(sec: _Section) -> BoardSpec:
@@ -546,7 +597,7 @@ def _board_fields(sec: _Section) -> BoardSpec:
     dictionary = sec.string("dictionary", required=True)
     legacy = sec.boolean("legacy", False)
     try:
-        return BoardSpec((int(squares[0]), int(squares[1])), float(square), float(marker), str(dictionary), legacy)  # type: ignore[arg-type]
+        return BoardSpec((int(squares[0]), int(squares[1])), square, marker, dictionary, legacy)
     except ValueError as e:
         raise ConfigError(f"{sec.source}: [{sec.name}] {e}") from e
 
@@ -579,7 +630,7 @@ def _intrinsics(sec: _Section) -> CameraModel:
     sec.finish()
     K = np.array([[vals["fx"], skew, vals["cx"]], [0.0, vals["fy"], vals["cy"]], [0.0, 0.0, 1.0]])
     try:
-        return CameraModel(int(w), int(h), K, np.array(d))  # type: ignore[arg-type]
+        return CameraModel(w, h, K, np.array(d))
     except ValueError as e:
         raise ConfigError(f"{sec.source}: [{sec.name}] {e}") from e
 
@@ -597,13 +648,13 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     assert rs is not None
     robot = RobotConfig(
         address=_address(rs),
-        urdf=_path(rs, "urdf", base_dir),  # type: ignore[arg-type]
+        urdf=_path(rs, "urdf", base_dir),
         base_frame=rs.string("base_frame", _default(RobotConfig, "base_frame")) or _default(RobotConfig, "base_frame"),
         flange_frame=rs.string("flange_frame", _default(RobotConfig, "flange_frame")) or _default(RobotConfig, "flange_frame"),
-        speed=rs.quantity("speed", _RATE, default=_default(RobotConfig, "speed"), positive=True),  # type: ignore[arg-type]
-        accel=rs.quantity("accel", _RATE, default=_default(RobotConfig, "accel"), positive=True),  # type: ignore[arg-type]
-        joint_margin=rs.quantity("joint_margin", _ANGLE, default=_default(RobotConfig, "joint_margin"), nonnegative=True),  # type: ignore[arg-type]
-        realtime_priority=rs.integer("realtime_priority", 0, minimum=0),  # type: ignore[arg-type]
+        speed=rs.quantity("speed", _RATE, default=_default(RobotConfig, "speed"), positive=True),
+        accel=rs.quantity("accel", _RATE, default=_default(RobotConfig, "accel"), positive=True),
+        joint_margin=rs.quantity("joint_margin", _ANGLE, default=_default(RobotConfig, "joint_margin"), nonnegative=True),
+        realtime_priority=rs.integer("realtime_priority", 0, minimum=0),
     )
     if robot.realtime_priority > 99:
         raise ConfigError(f"{rs.where('realtime_priority')}: {robot.realtime_priority} is above SCHED_FIFO's 99")
@@ -660,12 +711,12 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     # [plan]
     ps = top.sub("plan") or _Section({}, source, "plan")
     plan = PlanConfig(
-        views=ps.integer("views", _default(PlanConfig, "views"), minimum=1),  # type: ignore[arg-type]
-        standoff_m=ps.quantity("standoff", _LENGTH_BARE, default=_default(PlanConfig, "standoff_m"), positive=True),  # type: ignore[arg-type]
-        cone=ps.quantity("cone", _ANGLE, default=_default(PlanConfig, "cone"), positive=True),  # type: ignore[arg-type]
-        seed=ps.integer("seed", _default(PlanConfig, "seed")),  # type: ignore[arg-type]
-        min_corners=ps.integer("min_corners", _default(PlanConfig, "min_corners"), minimum=4),  # type: ignore[arg-type]
-        table_z_m=ps.quantity("table_z", _LENGTH, default=_default(PlanConfig, "table_z_m")),  # type: ignore[arg-type]
+        views=ps.integer("views", _default(PlanConfig, "views"), minimum=1),
+        standoff_m=ps.quantity("standoff", _LENGTH_BARE, default=_default(PlanConfig, "standoff_m"), positive=True),
+        cone=ps.quantity("cone", _ANGLE, default=_default(PlanConfig, "cone"), positive=True),
+        seed=ps.integer("seed", _default(PlanConfig, "seed")),
+        min_corners=ps.integer("min_corners", _default(PlanConfig, "min_corners"), minimum=4),
+        table_z_m=ps.quantity("table_z", _LENGTH, default=_default(PlanConfig, "table_z_m")),
         order=ps.boolean("order", _default(PlanConfig, "order")),
     )
     _suspect_length(ps, "standoff", _LENGTH_BARE, plan.standoff_m, 0.02, 5.0, "camera-board distance")
@@ -679,34 +730,33 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     # [workspace]
     ws = top.sub("workspace", required=True)
     assert ws is not None
-    lo = ws.vector("min", _LENGTH, 3, required=True)
-    hi = ws.vector("max", _LENGTH, 3, required=True)
+    lo = ws.vector3("min", _LENGTH, required=True)
+    hi = ws.vector3("max", _LENGTH, required=True)
     margin = ws.quantity("margin", _LENGTH, default=_default(StationConfig, "workspace_margin_m"), nonnegative=True)
     ws.finish()
     for key, v in (("min", lo), ("max", hi)):
-        _suspect_length(ws, key, _LENGTH, max(abs(x) for x in v), 0.0, 10.0, "workspace corner (base frame)")  # type: ignore[union-attr]
+        _suspect_length(ws, key, _LENGTH, max(abs(x) for x in v), 0.0, 10.0, "workspace corner (base frame)")
     _suspect_length(ws, "margin", _LENGTH, float(margin or 0.0), 0.0, 1.0, "workspace margin")
-    assert lo is not None and hi is not None
-    for ax, a, b in zip("xyz", lo, hi):
+    for ax, a, b in zip("xyz", lo, hi, strict=True):
         if not a < b:
             raise ConfigError(f"{source}: [workspace] min_m.{ax} = {a} must be below max_m.{ax} = {b}")
-    workspace = WorkspaceBox(lo, hi)  # type: ignore[arg-type]
+    workspace = WorkspaceBox(lo, hi)
 
     # [settle]
     ss = top.sub("settle") or _Section({}, source, "settle")
     settle = SettleConfig(
-        velocity_threshold=ss.quantity("velocity_threshold", _RATE, default=_default(SettleConfig, "velocity_threshold"), positive=True),  # type: ignore[arg-type]
-        dwell_s=ss.quantity("dwell", {"_s": 1.0, "_ms": 1e-3}, default=_default(SettleConfig, "dwell_s"), nonnegative=True),  # type: ignore[arg-type]
-        timeout_s=ss.quantity("timeout", {"_s": 1.0}, default=_default(SettleConfig, "timeout_s"), positive=True),  # type: ignore[arg-type]
+        velocity_threshold=ss.quantity("velocity_threshold", _RATE, default=_default(SettleConfig, "velocity_threshold"), positive=True),
+        dwell_s=ss.quantity("dwell", {"_s": 1.0, "_ms": 1e-3}, default=_default(SettleConfig, "dwell_s"), nonnegative=True),
+        timeout_s=ss.quantity("timeout", {"_s": 1.0}, default=_default(SettleConfig, "timeout_s"), positive=True),
     )
     ss.finish()
 
     # [retries]
     rt = top.sub("retries") or _Section({}, source, "retries")
     retries = RetryConfig(
-        capture=rt.integer("capture", _default(RetryConfig, "capture"), minimum=0),  # type: ignore[arg-type]
-        connect=rt.integer("connect", _default(RetryConfig, "connect"), minimum=0),  # type: ignore[arg-type]
-        instrument=rt.integer("instrument", _default(RetryConfig, "instrument"), minimum=0),  # type: ignore[arg-type]
+        capture=rt.integer("capture", _default(RetryConfig, "capture"), minimum=0),
+        connect=rt.integer("connect", _default(RetryConfig, "connect"), minimum=0),
+        instrument=rt.integer("instrument", _default(RetryConfig, "instrument"), minimum=0),
     )
     rt.finish()
 
@@ -843,16 +893,16 @@ def parse_acceptance(data: Any, source: str = "<config>") -> AcceptanceConfig:
             or not 0.0 <= float(band[0]) < float(band[1])):
         raise ConfigError(f"{sec.where('sigma2_band')}: expected [low, high] with 0 <= low < high, got {band!r}")
     out = AcceptanceConfig(
-        max_position_error_m=sec.quantity("max_position_error", _ACC_LENGTH, d.max_position_error_m, positive=True),  # type: ignore[arg-type]
-        max_rotation_error_rad=sec.quantity("max_rotation_error", _ACC_ANGLE, d.max_rotation_error_rad, positive=True),  # type: ignore[arg-type]
+        max_position_error_m=sec.quantity("max_position_error", _ACC_LENGTH, d.max_position_error_m, positive=True),
+        max_rotation_error_rad=sec.quantity("max_rotation_error", _ACC_ANGLE, d.max_rotation_error_rad, positive=True),
         check_alpha=alpha("check_alpha", d.check_alpha),
         step_alpha=alpha("step_alpha", d.step_alpha),
         compare_alpha=alpha("compare_alpha", d.compare_alpha),
         sigma2_band=(float(band[0]), float(band[1])),
-        max_encoder_sigma_rad=sec.quantity("max_encoder_sigma", _ACC_ANGLE, d.max_encoder_sigma_rad, positive=True),  # type: ignore[arg-type]
-        max_change_m=sec.quantity("max_change", _ACC_LENGTH, d.max_change_m, positive=True),  # type: ignore[arg-type]
-        max_change_rad=sec.quantity("max_change", _ACC_ANGLE, d.max_change_rad, positive=True),  # type: ignore[arg-type]
-        min_shots=sec.integer("min_shots", d.min_shots, minimum=0),  # type: ignore[arg-type]
+        max_encoder_sigma_rad=sec.quantity("max_encoder_sigma", _ACC_ANGLE, d.max_encoder_sigma_rad, positive=True),
+        max_change_m=sec.quantity("max_change", _ACC_LENGTH, d.max_change_m, positive=True),
+        max_change_rad=sec.quantity("max_change", _ACC_ANGLE, d.max_change_rad, positive=True),
+        min_shots=sec.integer("min_shots", d.min_shots, minimum=0),
     )
     sec.finish()
     return out
@@ -914,8 +964,8 @@ def parse_sim(data: Any, source: str = "<config>") -> SimConfig:
         if not isinstance(offs, Mapping):
             raise ConfigError(f"{ds.where('joint_offset_mrad')}: expected a table {{ joint = mrad }}, got {offs!r}")
         drift = SimDrift(
-            mount_shift_m=ds.quantity("mount_shift", _ACC_LENGTH, 0.0, nonnegative=True),  # type: ignore[arg-type]
-            mount_tilt_rad=ds.quantity("mount_tilt", _ACC_ANGLE, 0.0, nonnegative=True),  # type: ignore[arg-type]
+            mount_shift_m=ds.quantity("mount_shift", _ACC_LENGTH, 0.0, nonnegative=True),
+            mount_tilt_rad=ds.quantity("mount_tilt", _ACC_ANGLE, 0.0, nonnegative=True),
             link_growth_ppm=ds.number("link_growth_ppm", ds.raw("link_growth_ppm", 0.0)),
             joint_offset_rad=tuple((str(k), ds.number(f"joint_offset_mrad.{k}", v) * 1e-3) for k, v in offs.items()),
         )
