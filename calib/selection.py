@@ -17,13 +17,76 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
-import scipy.stats
 from numpy.typing import ArrayLike, NDArray
 
 from calib.errors import CalibrationError
 
 F64 = NDArray[np.float64]
+
+
+# Distribution tails. scipy.special is imported where a chi-square or F tail is needed (its import
+# costs ~0.4 s, scipy.stats' ~1 s), and the paired t-test, which `station calibrate`'s model choice
+# runs, needs no scipy at all: Student's t with an integer number of degrees of freedom has a
+# closed form. The calls are the ones scipy.stats' chi2 and f distributions make.
+
+
+def _chi2_sf(x: float, dof: float) -> float:
+    from scipy.special import chdtrc
+
+    return float(chdtrc(dof, x))
+
+
+def _chi2_isf(alpha: float, dof: float) -> float:
+    from scipy.special import chdtri
+
+    return float(chdtri(dof, alpha))
+
+
+def _f_sf(x: float, dfn: float, dfd: float) -> float:
+    from scipy.special import fdtrc
+
+    return float(fdtrc(dfn, dfd, x))
+
+
+def _f_isf(alpha: float, dfn: float, dfd: float) -> float:
+    from scipy.special import fdtri
+
+    return float(fdtri(dfn, dfd, 1.0 - alpha))
+
+
+def t_sf(t: float, dof: int) -> float:
+    """P(T >= t) for Student's t with an integer ``dof`` >= 1 degrees of freedom (no scipy).
+
+    The finite series of Abramowitz & Stegun 26.7.3-4 for A = P(|T| <= |t|), theta = atan(|t| /
+    sqrt(dof)): dof odd, A = (2 theta + 2 sin(theta) sum_k c_k cos^(2k+1)(theta)) / pi with c_0 = 1,
+    c_k = c_(k-1) 2k / (2k + 1), k < (dof - 1) / 2; dof even, A = sin(theta) sum_k c_k
+    cos^(2k)(theta) with c_0 = 1, c_k = c_(k-1) (2k - 1) / (2k), k < dof / 2. Accurate to ~1e-16
+    absolute (a tail below that is 0)."""
+    if dof < 1 or int(dof) != dof:
+        raise CalibrationError(f"t_sf: dof must be a positive integer, got {dof}")
+    if math.isnan(t):
+        return float("nan")
+    if math.isinf(t):
+        return 0.0 if t > 0 else 1.0
+    theta = math.atan(abs(t) / math.sqrt(dof))
+    s, c2 = math.sin(theta), math.cos(theta) ** 2
+    if dof % 2:
+        term, total = math.cos(theta), 0.0
+        for k in range(1, (dof - 1) // 2 + 1):
+            total += term
+            term *= c2 * (2 * k) / (2 * k + 1)
+        a = 2.0 * (theta + s * total) / math.pi
+    else:
+        term, total = 1.0, 0.0
+        for k in range(1, dof // 2 + 1):
+            total += term
+            term *= c2 * (2 * k - 1) / (2 * k)
+        a = s * total
+    a = min(max(a, 0.0), 1.0)
+    return 0.5 * (1.0 - a) if t >= 0 else 0.5 * (1.0 + a)
 
 
 @dataclass(frozen=True)
@@ -41,8 +104,8 @@ class Consistency:
     def critical_ratio(self, alpha: float) -> float:
         """statistic / dof beyond which the test rejects at alpha."""
         if self.scale_dof:
-            return float(scipy.stats.f.isf(alpha, self.dof, self.scale_dof))
-        return float(scipy.stats.chi2.isf(alpha, self.dof)) / self.dof
+            return _f_isf(alpha, self.dof, self.scale_dof)
+        return _chi2_isf(alpha, self.dof) / self.dof
 
     @property
     def ratio(self) -> float:
@@ -68,8 +131,8 @@ def consistency(errors: ArrayLike, covs: ArrayLike, scale_dof: int | None = None
     stat = float(per.sum())
     dof = int(e.size)
     if scale_dof is not None and scale_dof > 0:
-        return Consistency(stat, dof, float(scipy.stats.f.sf(stat / dof, dof, scale_dof)), per, int(scale_dof))
-    return Consistency(stat, dof, float(scipy.stats.chi2.sf(stat, dof)), per)
+        return Consistency(stat, dof, _f_sf(stat / dof, dof, scale_dof), per, int(scale_dof))
+    return Consistency(stat, dof, _chi2_sf(stat, dof), per)
 
 
 @dataclass(frozen=True)
@@ -110,7 +173,7 @@ def paired_improvement(reference: ArrayLike, candidate: ArrayLike, alpha: float 
         p = 0.0 if md > 0 else 1.0
     else:
         t = md / (sd / np.sqrt(n))
-        p = float(scipy.stats.t.sf(t, n - 1))
+        p = t_sf(float(t), n - 1)
     return PairedTest(n, float(a.mean()), float(b.mean()), md, sd, float(t), p, alpha)
 
 
@@ -171,7 +234,7 @@ def step_change(residuals: ArrayLike, jacobian: ArrayLike, steps: Mapping[str, A
             if rank == 0 or rss - delta <= 0:
                 continue
             F = (delta / rank) / ((rss - delta) / dof)
-            pv = min(1.0, tries * float(scipy.stats.f.sf(F, rank, dof)))
+            pv = min(1.0, tries * _f_sf(F, rank, dof))
             if pv < best.p_value or (pv == best.p_value and F > best.statistic):
                 best = StepChange(k, name, float(F), pv)
     return best
@@ -238,4 +301,5 @@ __all__ = [
     "kfold",
     "paired_improvement",
     "step_change",
+    "t_sf",
 ]

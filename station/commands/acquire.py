@@ -8,6 +8,7 @@ from typing import Any, Optional
 from urllib.parse import urlsplit
 
 import typer
+from typer.core import TyperCommand
 
 HELP = """Acquire a calibration dataset: plan views of the ChArUco board on the nominal model,
 move the robot through them (every target checked against the joint limits and the workspace
@@ -60,8 +61,17 @@ def _help() -> str:
 
 
 
+class _LazyHelp(TyperCommand):
+    """Builds its help text when it is shown: the fault list comes from the simulators, whose import
+    (pinocchio, the simulated world) would otherwise weigh on every start-up of ``station``."""
+
+    def format_help(self, ctx: Any, formatter: Any) -> None:
+        self.help = _help()
+        super().format_help(ctx, formatter)
+
+
 def register(app: typer.Typer) -> None:
-    @app.command("acquire", help=_help(), short_help="Plan views, move the robot through them and record a dataset (--config, --sim or --resume).")
+    @app.command("acquire", cls=_LazyHelp, help=HELP, short_help="Plan views, move the robot through them and record a dataset (--config, --sim or --resume).")
     def acquire_cmd(
         config: Optional[Path] = typer.Option(None, "--config", "-c", help="Station config (TOML)."),
         out: Optional[Path] = typer.Option(None, "--out", "-o", help="New dataset folder."),

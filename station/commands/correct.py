@@ -6,11 +6,13 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, List, Optional, Tuple
+from typing import TYPE_CHECKING, Any, List, Optional, Tuple
 
-import numpy as np
 import typer
 from typer.core import TyperCommand
+
+if TYPE_CHECKING:  # numpy is imported where it is used: `station --help` does not need it
+    import numpy as np
 
 HELP = """Command the robot through the corrected model: print the joint values that put the camera, or any frame of the corrected URDF, at a pose, to send to a controller that runs its own nominal kinematics. With --joints, the other way: the pose the corrected model predicts.
 
@@ -51,6 +53,8 @@ class Models:
 def load_models(path: Path, *, need_nominal: bool = False) -> Models:
     """Read a calibration output folder or a corrected.urdf (with calibration.json beside it, when
     present). Raises StationError naming the file at fault."""
+    import numpy as np
+
     from calib.correct import CommandModel, nominal_from_corrected
     from station.errors import StationError
 
@@ -100,6 +104,8 @@ def load_models(path: Path, *, need_nominal: bool = False) -> Models:
 
 def pose_to_T(values: Tuple[float, ...], mm: bool, deg: bool) -> np.ndarray:
     """(x, y, z, rx, ry, rz) in m|mm and rad|deg (rotation vector) -> (4, 4)."""
+    import numpy as np
+
     from calib.se3 import make_T, rotvec_to_R
 
     v = np.asarray(values, dtype=np.float64)
@@ -123,6 +129,8 @@ def _solve(model: Any, poses: np.ndarray, q_start: np.ndarray | None, frame: str
            path: bool, q_each: np.ndarray | None = None) -> np.ndarray:
     """(N, n) joint values: one continuous branch through the poses (path), or each pose on its own
     nearest q_start (q_each[i] when given)."""
+    import numpy as np
+
     from calib.correct import UnreachablePoseError
     from station.errors import StationError
 
@@ -177,6 +185,8 @@ def _is_number(s: str) -> bool:
 
 
 def _parse_pose(text: str) -> tuple[float, ...]:
+    import numpy as np
+
     from station.errors import StationError
 
     parts = text.replace(",", " ").split()
@@ -209,6 +219,8 @@ def register(app: typer.Typer) -> None:
         as_json: bool = typer.Option(False, "--json", help="Print JSON (always SI: m, rad)."),
     ) -> None:
         from calib.correct import FRAMES
+        import numpy as np
+
         from station.commands.robot import parse_joints
         from station.errors import StationError
 
