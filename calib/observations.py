@@ -330,7 +330,6 @@ def refine_corners(
     half = int(min(_MAX_HALF_PX, np.ceil(np.max(np.maximum(np.abs(ex), np.abs(ey))))))
     if half < 3:
         return pts
-    gx_img, gy_img = cv2.spatialGradient(gray)  # Sobel 3x3, int16
     Himg, Wimg = gray.shape
     off = np.arange(-half, half + 1, dtype=np.float32)
     ox, oy = np.meshgrid(off, off)
@@ -340,9 +339,7 @@ def refine_corners(
     px = c[:, 0:1] + ox.astype(np.int64)[None, :]  # (M, P)
     py = c[:, 1:2] + oy.astype(np.int64)[None, :]
     inside = (px >= 1) & (px < Wimg - 1) & (py >= 1) & (py < Himg - 1)
-    flat = np.clip(py, 0, Himg - 1) * Wimg + np.clip(px, 0, Wimg - 1)
-    Gx = gx_img.reshape(-1)[flat].astype(np.float32)
-    Gy = gy_img.reshape(-1)[flat].astype(np.float32)
+    Gx, Gy = _window_gradients(gray, c, half, ox, oy)
     if dcam is not None:
         # Ideal coordinates relative to the ideal image of the window centre: a cubic model per
         # corner, rel = basis(o) @ coef. The masks only need ~1 px, so they use its affine part;
@@ -407,6 +404,34 @@ def refine_corners(
     out = pts.copy()
     out[ok] = q[ok]
     return out
+
+
+def _window_gradients(
+    gray: NDArray[np.uint8], c: NDArray[np.int64], half: int, ox: NDArray[np.float32], oy: NDArray[np.float32]
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """The 3x3 Sobel gradients (cv2.spatialGradient's) at the pixels c[m] + (ox, oy) of every window:
+    (M, P) each. Only the windows are differentiated, not the whole image (the windows of ~50
+    corners are a sixth of a 1080p frame): their patches, one pixel wider on each side, are
+    stacked into one tall image for one spatialGradient call; a patch's first and last rows,
+    which the stacking mixes with its neighbours, lie outside the disc of offsets. Inside the
+    image the values equal the whole image's; pixels outside it (edge-replicated here) are the
+    ones the caller masks out."""
+    r = half + 1
+    S = 2 * r + 1
+    H, W = gray.shape
+    # Padding: r, and more for a window centre off the image (then its patch is still exact).
+    left, top = r + max(0, -int(c[:, 0].min())), r + max(0, -int(c[:, 1].min()))
+    right, bottom = r + max(0, int(c[:, 0].max()) - (W - 1)), r + max(0, int(c[:, 1].max()) - (H - 1))
+    padded = cv2.copyMakeBorder(gray, top, bottom, left, right, cv2.BORDER_REPLICATE)
+    # image rows c_y - r .. c_y + r are padded rows c_y - r + top ..
+    x0, y0 = c[:, 0] - r + left, c[:, 1] - r + top
+    tall = np.concatenate([padded[y : y + S, x : x + S] for x, y in zip(x0.tolist(), y0.tolist(), strict=True)])
+    gx, gy = cv2.spatialGradient(tall)
+    idx = (oy.astype(np.int64) + r) * S + (ox.astype(np.int64) + r)  # (P,) pixel index in a patch
+    M = len(c)
+    Gx = gx.reshape(M, S * S)[:, idx].astype(np.float32)
+    Gy = gy.reshape(M, S * S)[:, idx].astype(np.float32)
+    return Gx, Gy
 
 
 def _cubic_basis(x: F64, y: F64) -> F64:

@@ -306,3 +306,27 @@ def test_covariance_consistent_with_errors_on_rendered_images(camera, cam_dist, 
         e = _twist_error(obs.T_board_camera, se3.inv(T))
         d2.append(float(e @ np.linalg.solve(obs.cov, e)))
     assert 2.0 < np.mean(d2) < 14.0, d2
+
+
+def test_window_gradients_equal_the_whole_images_inside_it():
+    """The refinement differentiates only its windows: the same Sobel values as the whole image's
+    cv2.spatialGradient at every window pixel inside the image, also for windows that cross the
+    image's edges or are centred off it."""
+    from calib.observations import _window_gradients
+
+    rng = np.random.default_rng(5)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (120, 160), dtype=np.uint8), (5, 5), 1.5)
+    gx_full, gy_full = cv2.spatialGradient(img)
+    half = 9
+    off = np.arange(-half, half + 1, dtype=np.float32)
+    ox, oy = np.meshgrid(off, off)
+    disk = (ox * ox + oy * oy) <= half * half
+    ox, oy = ox[disk], oy[disk]
+    c = np.array([[80, 60], [2, 3], [159, 119], [0, 119], [-4, 50], [163, 70]], dtype=np.int64)
+    Gx, Gy = _window_gradients(img, c, half, ox, oy)
+    px = c[:, 0:1] + ox.astype(np.int64)[None, :]
+    py = c[:, 1:2] + oy.astype(np.int64)[None, :]
+    inside = (px >= 1) & (px < 159) & (py >= 1) & (py < 119)
+    assert inside.sum() > 0.3 * inside.size  # (edge windows are mostly outside)
+    assert np.array_equal(Gx[inside], gx_full[py[inside], px[inside]].astype(np.float32))
+    assert np.array_equal(Gy[inside], gy_full[py[inside], px[inside]].astype(np.float32))
