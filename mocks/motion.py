@@ -34,6 +34,39 @@ class SimClock:
         time.sleep(max(0.0, sim_seconds) / self.time_scale)
 
 
+class CycleClock(SimClock):
+    """A controller's clock: simulated time advances by exactly one control period per cycle.
+
+    A real controller stamps its data with the count of its cycles (a UR e-Series' RTDE
+    ``timestamp`` steps by exactly 2 ms), not with a reading of a wall clock; this clock does the
+    same for a simulator whose cycle loop calls ``tick()``. period_s: the control period in wall
+    seconds at time_scale 1 (0.002 at 500 Hz); one cycle is ``period_s * time_scale`` simulated
+    seconds. When the loop falls behind the wall clock, simulated time falls behind with it (as
+    if the time scale dipped) instead of jumping. ``now()`` between two ticks is the last tick's
+    time: everything the controller does in one cycle shares one time.
+    """
+
+    def __init__(self, time_scale: float, period_s: float) -> None:
+        super().__init__(time_scale)
+        if not period_s > 0:
+            raise ValueError(f"period_s must be > 0, got {period_s}")
+        self.cycle_s = float(period_s) * self.time_scale  # simulated seconds per cycle
+        self._cycles = 0
+
+    @property
+    def cycles(self) -> int:
+        """Cycles ticked so far."""
+        return self._cycles
+
+    def tick(self) -> None:
+        """One control cycle (called by the cycle loop only)."""
+        self._cycles += 1
+
+    def now(self) -> float:
+        """Simulated seconds: cycles x cycle_s (exact multiples, as a controller counts)."""
+        return self._cycles * self.cycle_s
+
+
 @dataclass(frozen=True)
 class Trapezoid:
     """One synchronised move from q0 to q1 starting at t0: every joint shares the same phase times.

@@ -55,7 +55,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib import se3
-from mocks.motion import JointMotion, SimClock, Trapezoid
+from mocks.motion import CycleClock, JointMotion, Trapezoid
 
 F64 = NDArray[np.float64]
 _PROJECT_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -328,7 +328,8 @@ class URController:
         self.faults = config.faults
         self.world = SimWorld.create(config.robot, config.seed)
         self.n = self.world.n_joints
-        self.clock = SimClock(config.time_scale)
+        # RTDE timestamps count cycles, as a real controller's do: exactly one period apart.
+        self.clock = CycleClock(config.time_scale, 1.0 / config.frequency_hz)
         q0 = np.asarray(config.q0 if config.q0 is not None else self.world.q_home, float)
         self.motion = JointMotion(q0, self.clock)
         self._rng = np.random.default_rng([config.seed, 100])
@@ -514,6 +515,7 @@ class URController:
             next_t += period
             if time.perf_counter() - next_t > 10 * period:  # fell far behind: skip, do not burst
                 next_t = time.perf_counter() + period
+            self.clock.tick()
             try:
                 snap = self._step()
             except Exception as e:  # keep the controller alive; report what went wrong
@@ -522,7 +524,7 @@ class URController:
             wall = time.monotonic()
             if wall >= self._stall_until:
                 for sess in list(self._rtde_sessions):
-                    sess.on_cycle(snap, wall)
+                    sess.on_cycle(snap, wall, self.clock.cycles)
             else:
                 for sess in list(self._rtde_sessions):
                     sess.flush(wall)
@@ -1249,8 +1251,8 @@ class _OutputRecipe:
     names: list[str]
     types: list[str]
     fmt: struct.Struct
-    period: float
-    next_due: float = 0.0
+    every: int  # send on every this many controller cycles (500 Hz / the recipe's frequency)
+    next_cycle: int = 0
 
 
 class _RtdeSession:
@@ -1307,11 +1309,11 @@ class _RtdeSession:
                 self.closed = True
                 _hard_close(self.conn)
 
-    def on_cycle(self, snap: dict[str, Any], wall: float) -> None:
+    def on_cycle(self, snap: dict[str, Any], wall: float, cycle: int) -> None:
         if self.started and not self.closed:
             for rec in self.outputs:
-                if wall + 1e-4 >= rec.next_due:
-                    rec.next_due = max(rec.next_due + rec.period, wall)
+                if cycle >= rec.next_cycle:  # by cycle count: timestamps exactly `every` periods apart
+                    rec.next_cycle = cycle + rec.every
                     payload = rec.fmt.pack(rec.rid, *_flatten(snap, rec.names))
                     with self._lock:
                         self._queue.append((wall + self.ctrl.faults.package_delay_s, frame(RTDE_DATA_PACKAGE, payload)))
@@ -1352,7 +1354,8 @@ class _RtdeSession:
             if valid:
                 rid = self._next_output_id
                 self._next_output_id += 1
-                self.outputs.append(_OutputRecipe(rid, names, types, recipe_struct(types), 1.0 / freq))
+                every = max(1, round(ctrl.config.frequency_hz / freq))
+                self.outputs.append(_OutputRecipe(rid, names, types, recipe_struct(types), every))
             ctrl._log(f"RTDE output recipe {rid} at {freq:g} Hz: {len(names)} fields"
                       + ("" if valid else f" (invalid: {[n for n, t in zip(names, types) if t not in _TYPE_FMT]})"))
             body = ",".join(types).encode()
@@ -1372,9 +1375,8 @@ class _RtdeSession:
             ok = bool(self.outputs) or bool(self.inputs)
             ctrl._log(f"RTDE start: {'ok' if ok else 'refused'}")
             if ok:
-                now = time.monotonic()
                 for rec in self.outputs:
-                    rec.next_due = now
+                    rec.next_cycle = 0  # from the next cycle on
                 self.started = True
             self.send(kind, bytes([1 if ok else 0]))
         elif kind == RTDE_CONTROL_PACKAGE_PAUSE:

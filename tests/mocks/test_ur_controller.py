@@ -127,9 +127,8 @@ def test_output_recipe_types_not_found_and_data_packages(sim):
         assert all(r[0] == 1 for r in rows)
         assert 40 <= len(rows) <= 60  # 100 Hz
         ts = np.array([r[1] for r in rows])
-        dt = np.diff(ts)  # controller clock, scaled: 10 ms wall apart
-        assert np.all(dt > 0) and np.median(dt) == pytest.approx(0.01 * TIME_SCALE, abs=0.001 * TIME_SCALE)
-        assert np.mean(dt) == pytest.approx(0.01 * TIME_SCALE, rel=0.1)
+        dt = np.diff(ts)  # controller clock, scaled: 5 cycles of 2 ms apart, exactly (a cycle count)
+        assert np.max(np.abs(dt - 0.01 * TIME_SCALE)) < 1e-9
         q = np.array(rows[-1][2:8])
         truth = np.asarray(sim.control.status()["q"])
         assert np.max(np.abs(q - truth)) < 1e-4  # encoder noise only
