@@ -9,12 +9,19 @@ One dataset of 20 rendered 1920x1080 PNG views (``station.simdata.make_sim_datas
   md       `station calibrate DS --out OUT --report md` (no plot, no HTML);
   help     `station --help` (start-up and imports alone).
 
+Then, each --slow-reps times (default 3) in a fresh process, with the floor's ratio taken against
+the floor's median above: `station demo --dir D` (acquire 20 simulated views -> calibrate ->
+report) and, on a simulated station folder (`station init F --sim`, `station recalibrate
+--station F` once, untimed), `station check --station F` (8 fresh views, checked against the
+model). Both are dominated by the simulated acquisition (rendering and the simulated arm's
+motion), not by the calibration.
+
 Prints the median wall time of each, the median of the per-repetition ratios to the floor
 (targets: default <= 2x, md <= 1.5x) and, for the precision the refinement must keep, the
 camera-pose error of the station's own detection against the renderer's truth next to the
 floor's (OpenCV cornerSubPix) on the same images, as tests/benchmarks/bench_detection.py does.
 
-Run: .venv/bin/python tests/benchmarks/bench_calibrate_cli.py [--reps 5] [--n 20]
+Run: .venv/bin/python tests/benchmarks/bench_calibrate_cli.py [--reps 5] [--n 20] [--slow-reps 3]
 Exit status 0 (a table), also when a target is missed (the table says so).
 """
 
@@ -94,6 +101,7 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--reps", type=int, default=5, help="alternating repetitions (>= 5)")
     ap.add_argument("--n", type=int, default=20, help="images")
+    ap.add_argument("--slow-reps", type=int, default=3, help="runs of station demo and station check (0: skip)")
     args = ap.parse_args()
     from calib import se3
     from station.simdata import make_sim_dataset
@@ -120,6 +128,15 @@ def main() -> int:
             for k, c in cmds.items():
                 t[k].append(run(c))
         load1 = os.getloadavg()[0]
+        # demo and check: slow (simulated acquisition), fewer runs, after the alternating pairs
+        slow: dict[str, list[float]] = {"demo": [], "check": []}
+        if args.slow_reps > 0:
+            cell = tmp / "cell"
+            run([*station, "init", str(cell), "--sim"])
+            run([*station, "recalibrate", "--station", str(cell)])
+            for i in range(args.slow_reps):
+                slow["demo"].append(run([*station, "demo", "--dir", str(tmp / f"demo{i}")]))
+                slow["check"].append(run([*station, "check", "--station", str(cell)]))
 
         # Precision: the station's refinement vs the floor's cornerSubPix, same images, same truth.
         run([py, str(floor_py), str(ds), str(tmp / "floor.json")])
@@ -154,6 +171,11 @@ def main() -> int:
         r = "1.00" if k == "floor" else f"{ratio[k]:.2f}"
         tg = "" if target is None else f"<= {target:g}"
         print(f"{label[:40]:40s} {med(t[k]):9.3f} {min(t[k]):7.3f} {max(t[k]):7.3f} {r:>27s} {tg:>7s}")
+    for label, k in (("station demo (20 views, sim)", "demo"), ("station check --station (8 views, sim)", "check")):
+        if slow[k]:
+            v = slow[k]
+            print(f"{label[:40]:40s} {med(v):9.3f} {min(v):7.3f} {max(v):7.3f} {med(v) / med(t['floor']):>27.2f} "
+                  f"{'(' + str(len(v)) + ' runs)':>7s}")
     print(f"default outputs: {', '.join(files)}; --report md: {', '.join(files_md)}")
     print(f"identified {cal['n_identified']} parameters; timings inside the run (s): "
           + ", ".join(f"{k} {v:.3f}" for k, v in cal["timings_s"].items()))
