@@ -34,6 +34,39 @@ class SimClock:
         time.sleep(max(0.0, sim_seconds) / self.time_scale)
 
 
+class CycleClock(SimClock):
+    """A controller's clock: simulated time advances by exactly one control period per cycle.
+
+    A real controller stamps its data with the count of its cycles (a UR e-Series' RTDE
+    ``timestamp`` steps by exactly 2 ms), not with a reading of a wall clock; this clock does the
+    same for a simulator whose cycle loop calls ``tick()``. period_s: the control period in wall
+    seconds at time_scale 1 (0.002 at 500 Hz); one cycle is ``period_s * time_scale`` simulated
+    seconds. When the loop falls behind the wall clock, simulated time falls behind with it (as
+    if the time scale dipped) instead of jumping. ``now()`` between two ticks is the last tick's
+    time: everything the controller does in one cycle shares one time.
+    """
+
+    def __init__(self, time_scale: float, period_s: float) -> None:
+        super().__init__(time_scale)
+        if not period_s > 0:
+            raise ValueError(f"period_s must be > 0, got {period_s}")
+        self.cycle_s = float(period_s) * self.time_scale  # simulated seconds per cycle
+        self._cycles = 0
+
+    @property
+    def cycles(self) -> int:
+        """Cycles ticked so far."""
+        return self._cycles
+
+    def tick(self) -> None:
+        """One control cycle (called by the cycle loop only)."""
+        self._cycles += 1
+
+    def now(self) -> float:
+        """Simulated seconds: cycles x cycle_s (exact multiples, as a controller counts)."""
+        return self._cycles * self.cycle_s
+
+
 @dataclass(frozen=True)
 class Trapezoid:
     """One synchronised move from q0 to q1 starting at t0: every joint shares the same phase times.
@@ -130,7 +163,7 @@ class JointMotion:
                 t_stop = v / decel
                 # Constant deceleration: q_end = q + qd * t_stop / 2, as a symmetric triangle's tail.
                 q_end = q + qd * t_stop / 2.0
-                self._traj = _Braking(q, q_end, t, t_stop, qd)
+                self._traj = _Braking(q, q_end, t, 0.0, t_stop, qd)
             self.halted_reason = reason
 
     def wait_until_stopped(self, timeout_s: float) -> bool:
@@ -143,16 +176,11 @@ class JointMotion:
         return True
 
 
+@dataclass(frozen=True)
 class _Braking(Trapezoid):
-    """Linear velocity ramp from qd0 to zero over t_total."""
+    """Linear velocity ramp from qd0 (n,) rad/s to zero over t_total (t_acc unused: 0)."""
 
-    def __init__(self, q0: F64, q1: F64, t0: float, t_total: float, qd0: F64) -> None:
-        object.__setattr__(self, "q0", q0)
-        object.__setattr__(self, "q1", q1)
-        object.__setattr__(self, "t0", t0)
-        object.__setattr__(self, "t_acc", 0.0)
-        object.__setattr__(self, "t_total", t_total)
-        object.__setattr__(self, "qd0", qd0)
+    qd0: F64
 
     def sample(self, t: float) -> tuple[F64, F64]:
         tau = min(max(t - self.t0, 0.0), self.t_total)
