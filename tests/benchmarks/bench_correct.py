@@ -29,6 +29,7 @@ def main() -> int:
     from station.calibrate import CalibrateOptions, calibrate_dataset
     from station.commands.correct import load_models
     from station.errors import DatasetError
+    from station.report import write_outputs
     from station.simdata import make_sim_dataset
 
     ap = argparse.ArgumentParser()
@@ -50,7 +51,7 @@ def main() -> int:
                 except DatasetError as e:  # a simulator quirk, not what is measured here: say so, take the next seed
                     print(f"{robot:<10}{seed:>5}  skipped: the simulated dataset is invalid: {e}", flush=True)
                     continue
-                calibrate_dataset(Path(d) / "ds", Path(d) / "cal", CalibrateOptions())
+                write_outputs(calibrate_dataset(Path(d) / "ds", CalibrateOptions()), Path(d) / "cal")
                 models = load_models(Path(d) / "cal", need_nominal=True)
             done += 1
             rng = np.random.default_rng([seed, 1011])

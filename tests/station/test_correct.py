@@ -15,6 +15,7 @@ from typer.testing import CliRunner
 from calib.correct import pose_errors
 from station.calibrate import CalibrateOptions, calibrate_dataset
 from station.commands.correct import load_models
+from station.report import write_outputs
 from station.simdata import make_sim_dataset
 
 STATION = [sys.executable, "-m", "station.cli"]
@@ -25,7 +26,7 @@ def calibrated(tmp_path_factory):
     root = tmp_path_factory.mktemp("correct")
     # Measured poses (no images, for speed) with PnP-like noise: 5 µm, 20 µrad per axis.
     world = make_sim_dataset(root / "ds", robot="ur5e", seed=3, n_shots=30, images=False, pose_noise=(5e-6, 20e-6))
-    calibrate_dataset(root / "ds", root / "cal", CalibrateOptions())
+    write_outputs(calibrate_dataset(root / "ds", CalibrateOptions()), root / "cal")
     return root, world
 
 

@@ -13,20 +13,22 @@ import yaml
 
 from station.calibrate import CalibrateOptions, calibrate_dataset
 from station.exports import FILES
+from station.report import write_outputs
 from station.simdata import make_sim_dataset
 from tests.calib.test_export_ros import UR_JOINTS, _fk, _ur_macro_urdf
 
 
 def _calibrate(tmp_path, robot):
     make_sim_dataset(tmp_path / "ds", robot=robot, seed=2, n_shots=16, images=False, pose_noise=(5e-6, 2e-5))
-    return calibrate_dataset(tmp_path / "ds", tmp_path / "cal", CalibrateOptions(compare=False))
+    run = calibrate_dataset(tmp_path / "ds", CalibrateOptions(compare=False))
+    return write_outputs(run, tmp_path / "cal")
 
 
 def test_ur_arm_gets_every_export_and_they_match_the_corrected_urdf(tmp_path):
-    run = _calibrate(tmp_path, "ur5e")
+    files = _calibrate(tmp_path, "ur5e")
     out = tmp_path / "cal"
     for key, name in FILES.items():
-        assert run.files[key] == out / name and (out / name).is_file()
+        assert files[key] == out / name and (out / name).is_file()
     corrected = (out / "corrected.urdf").read_text()
     kin = yaml.safe_load((out / FILES["ur_kinematics"]).read_text())["kinematics"]
     built = _ur_macro_urdf(kin)
@@ -49,8 +51,8 @@ def test_ur_arm_gets_every_export_and_they_match_the_corrected_urdf(tmp_path):
 
 
 def test_other_arms_get_no_ur_yaml(tmp_path):
-    run = _calibrate(tmp_path, "kr6_r900")
-    assert "ur_kinematics" not in run.files and not (tmp_path / "cal" / FILES["ur_kinematics"]).exists()
+    files = _calibrate(tmp_path, "kr6_r900")
+    assert "ur_kinematics" not in files and not (tmp_path / "cal" / FILES["ur_kinematics"]).exists()
     assert (tmp_path / "cal" / FILES["joint_origins"]).is_file() and (tmp_path / "cal" / FILES["transforms"]).is_file()
 
 

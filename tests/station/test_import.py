@@ -108,8 +108,8 @@ def test_imported_poses_calibrate_to_the_same_result(original, tmp_path, rotatio
                                                           length_unit="mm" if mm else "m", angle_unit="deg" if mm else "rad"),
                  base_frame=ds.robot.base_frame, flange_frame=ds.robot.flange_frame)
     opts = CalibrateOptions(compare=False)
-    ref = calibrate_dataset(ds, None, opts)
-    got = calibrate_dataset(tmp_path / "imp", None, opts)
+    ref = calibrate_dataset(ds, opts)
+    got = calibrate_dataset(tmp_path / "imp", opts)
     np.testing.assert_allclose(got.chosen.x, ref.chosen.x, atol=1e-9, rtol=0)
     np.testing.assert_allclose(got.chosen.T_board_base, ref.chosen.T_board_base, atol=1e-9, rtol=0)
     np.testing.assert_allclose(got.chosen.T_flange_camera, ref.chosen.T_flange_camera, atol=1e-9, rtol=0)
