@@ -114,7 +114,8 @@ _cache = threading.local()
 
 
 def _board_key(board: BoardSpec) -> tuple:
-    return (tuple(board.squares), board.square_m, board.marker_m, board.dictionary, board.legacy)
+    return (tuple(board.squares), board.square_m, board.marker_m, board.dictionary, board.legacy, board.kind,
+            board.detection)
 
 
 def make_detector(board: BoardSpec) -> "cv2.aruco.CharucoDetector":
@@ -123,6 +124,7 @@ def make_detector(board: BoardSpec) -> "cv2.aruco.CharucoDetector":
     # Marker corners only seed the ChArUco interpolation and the chessboard corners are refined
     # afterwards, so the (costly) marker contour refinement is not needed.
     dp.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+    board.apply_detector_parameters(dp)  # the board's own detection parameters win
     return cv2.aruco.CharucoDetector(board.cv_board(), cv2.aruco.CharucoParameters(), dp)
 
 
@@ -134,6 +136,7 @@ def _detectors(board: BoardSpec) -> _Detectors:
         fp = cv2.aruco.DetectorParameters()
         fp.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
         fp.adaptiveThreshWinSizeMin = fp.adaptiveThreshWinSizeMax = 13  # one pass (half-res px)
+        board.apply_detector_parameters(fp)
         d = _Detectors(key, cv2.aruco.ArucoDetector(cb.getDictionary(), fp), make_detector(board))
         _cache.d = d
     return d
@@ -191,6 +194,15 @@ def detect(
     coordinates, where the lines are straight. Returns an empty Detection when nothing is found.
     """
     gray = _to_gray(image)
+    if board.is_chessboard:
+        pts = _chessboard(gray, board)
+        if pts is None:
+            return Detection(np.zeros(0, np.int32), np.zeros((0, 2)), 0)
+        ids = np.arange(len(pts), dtype=np.int32)
+        if refine:
+            with _SingleThreadBLAS():
+                pts = refine_corners(gray, board, ids, pts, camera)
+        return Detection(ids, pts, 0)
     cc, ci, n_markers = _charuco(gray, board, detector)
     if ci is None or len(ci) == 0:
         return Detection(np.zeros(0, np.int32), np.zeros((0, 2)), n_markers)
@@ -202,6 +214,70 @@ def detect(
         with _SingleThreadBLAS():
             pts = refine_corners(gray, board, ids, pts, camera)
     return Detection(ids, pts, n_markers)
+
+
+def _chessboard(gray: NDArray[np.uint8], board: BoardSpec) -> F64 | None:
+    """All inner corners (N, 2) px of a plain chessboard in the board's id order, or None.
+
+    cv2.findChessboardCornersSB returns the corners row by row in an order of its own: possibly
+    mirrored (rows read right to left) and, the pattern being symmetric in shape, possibly turned
+    by half a turn. The mirror shows in the handedness of the corner grid in the image (a camera
+    in front of the printed face sees the board's x then y counter-clockwise... i.e. with a
+    positive image-plane cross product, y pointing down); the half turn in the colours: the
+    interior squares the order says are black must be darker than those it says are white.
+    """
+    cols, rows = board.squares
+    nx, ny = cols - 1, rows - 1
+    opts = board.chessboard_options()
+    half = opts["half_resolution"] and gray.shape[1] >= _HALF_RES_MIN_WIDTH
+    small = cv2.resize(gray, (gray.shape[1] // 2, gray.shape[0] // 2), interpolation=cv2.INTER_AREA) if half else gray
+    corners = None
+    try:
+        found, c = (False, None) if opts["sb"] else cv2.findChessboardCorners(small, (nx, ny), flags=board.chessboard_flags())
+        if not found and (opts["sb"] or opts["sb_fallback"]):
+            found, c = cv2.findChessboardCornersSB(small, (nx, ny), flags=0)
+        if found and c is not None and len(c) == nx * ny:
+            corners = c.reshape(-1, 2).astype(np.float64)
+    except cv2.error:
+        return None
+    if corners is None:
+        return None
+    if half:  # half-res pixel i covers full-res pixels 2i and 2i+1: its centre is at 2i + 0.5
+        corners = corners * 2.0 + 0.5
+    # OpenCV leaves a corner near the image border unrefined now and then (seen: 9 px off): corners
+    # far off the grid's homography restart from its prediction, then one sub-pixel pass at full
+    # resolution brings all of them within the line fit's reach.
+    j, i = np.mgrid[0:ny, 0:nx]
+    grid = np.column_stack([i.ravel(), j.ravel()]).astype(np.float64)
+    Hm, _ = cv2.findHomography(grid, corners, cv2.RANSAC, 2.0)
+    if Hm is not None:
+        pred = _apply_h(Hm, grid)
+        off = np.linalg.norm(pred - corners, axis=1) > 3.0
+        corners[off] = pred[off]
+    spacing = float(np.min(np.linalg.norm(np.diff(corners.reshape(ny, nx, 2), axis=1), axis=2)))
+    win = int(np.clip(0.2 * spacing, 2, 12))
+    corners = cv2.cornerSubPix(gray, corners.astype(np.float32).reshape(-1, 1, 2), (win, win), (-1, -1),
+                               (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.01)).reshape(-1, 2).astype(np.float64)
+    pts = corners.reshape(ny, nx, 2)
+    ex = pts[:, -1].mean(axis=0) - pts[:, 0].mean(axis=0)  # along the rows (board x)
+    ey = pts[-1].mean(axis=0) - pts[0].mean(axis=0)  # across the rows (board y)
+    if ex[0] * ey[1] - ex[1] * ey[0] < 0:
+        pts = pts[:, ::-1]
+    pts = pts.reshape(-1, 2)
+    # Interior squares (i, j), 1 <= i <= cols - 2, 1 <= j <= rows - 2, lie between four inner corners:
+    # their centres are always in the image. Black when i + j is even.
+    k = lambda i, j: (j - 1) * nx + (i - 1)  # noqa: E731 - corner (i, j) of the square grid
+    dark, light = [], []
+    h, w = gray.shape
+    for j in range(1, rows - 1):
+        for i in range(1, cols - 1):
+            c = 0.25 * (pts[k(i, j)] + pts[k(i + 1, j)] + pts[k(i, j + 1)] + pts[k(i + 1, j + 1)])
+            x, y = int(round(c[0])), int(round(c[1]))
+            if 1 <= x < w - 1 and 1 <= y < h - 1:
+                (dark if (i + j) % 2 == 0 else light).append(float(gray[y - 1:y + 2, x - 1:x + 2].mean()))
+    if dark and light and np.mean(dark) > np.mean(light):
+        pts = pts[::-1].copy()  # half a turn: corner n -> N - 1 - n
+    return pts
 
 
 def _to_ideal_px(pts: F64, camera: CameraModel) -> F64:
@@ -609,6 +685,8 @@ def observe(
         )
     det = detect(img, board, camera=camera)
     n = len(det.ids)
+    if board.is_chessboard and n == 0:
+        return Rejection(shot_id, f"chessboard not found (all {len(board.corners_board())} inner corners must be in view)")
     if n < min_corners:
         return Rejection(shot_id, f"only {n} ChArUco corners detected (need {min_corners})")
     try:

@@ -653,6 +653,11 @@ def _plan(scene: PlanningScene, o: PlanOptions, q_start: F64 | None) -> Plan:
     corners = scene.corners
     need = max(int(o.min_corners), int(np.ceil(o.min_visible_fraction * len(corners))))
     lo_xy, hi_xy = corners[:, :2].min(axis=0), corners[:, :2].max(axis=0)
+    if scene.board.is_chessboard:
+        # A plain chessboard is detected only whole: every corner in view, so aim near its centre.
+        need = len(corners)
+        mid, span = 0.5 * (lo_xy + hi_xy), 0.25 * (hi_xy - lo_xy)
+        lo_xy, hi_xy = mid - span / 2, mid + span / 2
     cos_sep = np.cos(np.deg2rad(o.min_separation_deg))
     rejected = {r: 0 for r in REASONS}
     accepted: list[PlannedView] = []

@@ -100,7 +100,7 @@ def _lru_put(cache: OrderedDict, key: Any, val: Any, cap: int) -> None:
 
 
 def _board_key(board: BoardSpec) -> tuple:
-    return (tuple(board.squares), board.square_m, board.marker_m, board.dictionary, board.legacy)
+    return (tuple(board.squares), board.square_m, board.marker_m, board.dictionary, board.legacy, board.kind)
 
 
 def _texture(board: BoardSpec) -> _Texture:
@@ -114,7 +114,11 @@ def _texture(board: BoardSpec) -> _Texture:
     px_per_m = min(TEXTURE_PX_PER_M, MAX_TEXTURE_PX / ((max(cols, rows) + 2 * BORDER_SQUARES) * board.square_m))
     pps = max(8, int(round(px_per_m * board.square_m)))
     px_per_m = pps / board.square_m
-    pattern = board.cv_board().generateImage((cols * pps, rows * pps), marginSize=0, borderBits=1)
+    if board.is_chessboard:  # square (0, 0) black, as calib.board states
+        checker = (np.add.outer(np.arange(rows), np.arange(cols)) % 2 * 255).astype(np.uint8)
+        pattern = np.repeat(np.repeat(checker, pps, axis=0), pps, axis=1)
+    else:
+        pattern = board.cv_board().generateImage((cols * pps, rows * pps), marginSize=0, borderBits=1)
     margin = int(round(BORDER_SQUARES * pps))
     # Pad right/bottom so every box-filter mip level halves exactly (up to 2^6).
     h, w = rows * pps + 2 * margin, cols * pps + 2 * margin

@@ -367,6 +367,10 @@ class SimWorld:
         corners = self.board.corners_board()
         lo_xy = corners[:, :2].min(axis=0)
         hi_xy = corners[:, :2].max(axis=0)
+        if self.board.is_chessboard:  # seen only whole: every corner in view, aim near the centre
+            min_corners = len(corners)
+            mid, span = 0.5 * (lo_xy + hi_xy), 0.25 * (hi_xy - lo_xy)
+            lo_xy, hi_xy = mid - span / 2, mid + span / 2
         out: list[F64] = []
         q_prev = self.q_home.copy()
         tries = 0
@@ -447,13 +451,7 @@ class SimWorld:
             "table_z_m": self.table_z_m,
             "encoder_noise_rad": self.encoder_noise_rad,
             "camera": {"width": cam.width, "height": cam.height, "K": cam.K.tolist(), "dist": cam.dist.tolist()},
-            "board": {
-                "squares": list(self.board.squares),
-                "square_m": self.board.square_m,
-                "marker_m": self.board.marker_m,
-                "dictionary": self.board.dictionary,
-                "legacy": self.board.legacy,
-            },
+            "board": self.board.to_dict(),
             "truth": {
                 "T_base_board": self.T_base_board.tolist(),
                 "T_flange_camera": self.T_flange_camera.tolist(),

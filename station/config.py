@@ -12,8 +12,8 @@ Layout (see fixtures/stations/ur5e_example.toml for a commented hardware example
                   joint_margin|joint_margin_deg
     [camera]      address, exposure_us, iso, focus, [camera.intrinsics] (optional), [camera.mount]
     [instrument]  address, temperature_query                       (optional section)
-    [board]       file | (squares, square_m|square_mm, marker_m|marker_mm, dictionary, legacy),
-                  [board.pose]
+    [board]       file | (kind = "charuco" | "chessboard", squares, square_m|square_mm,
+                  marker_m|marker_mm, dictionary, legacy: ChArUco only), [board.detection], [board.pose]
     [plan]        views, standoff_m|standoff_mm, cone|cone_deg, seed, min_corners,
                   table_z_m|table_z_mm, order
     [workspace]   min_m, max_m, margin_m                (an axis-aligned box in the base frame)
@@ -244,7 +244,7 @@ class StationConfig:
             },
             "camera": cam,
             "board": {
-                **{k: v for k, v in b.to_dict().items() if k != "kind"},
+                **{k: v for k, v in b.to_dict().items() if not (k == "kind" and v == "charuco")},
                 **({"pose": self.board.pose.to_dict()} if self.board.pose is not None else {}),
             },
             "plan": {
@@ -433,6 +433,11 @@ def _pose(sec: _Section | None, source: str, name: str) -> Pose:
 
 
 def _board_fields(sec: _Section) -> BoardSpec:
+    kind = sec.string("kind", "charuco")
+    if kind not in ("charuco", "chessboard"):
+        raise ConfigError(f"{sec.where('kind')}: unknown board kind {kind!r} (charuco or chessboard)")
+    det = sec.sub("detection")
+    detection = dict(det.data) if det is not None else {}
     squares = sec.raw("squares", required=True)
     if (
         not isinstance(squares, (list, tuple))
@@ -441,13 +446,20 @@ def _board_fields(sec: _Section) -> BoardSpec:
     ):
         raise ConfigError(f"{sec.where('squares')}: expected [columns, rows] integers, got {squares!r}")
     square = sec.quantity("square", _LENGTH, required=True, positive=True)
+    where = f"{sec.source}: [{sec.name}.detection]" if det is not None else f"{sec.source}: [{sec.name}]"
+    if kind == "chessboard":
+        try:
+            return BoardSpec.chessboard((int(squares[0]), int(squares[1])), float(square), detection)  # type: ignore[arg-type]
+        except ValueError as e:
+            raise ConfigError(f"{where if 'detection' in str(e) else f'{sec.source}: [{sec.name}]'} {e}") from e
     marker = sec.quantity("marker", _LENGTH, required=True, positive=True)
     dictionary = sec.string("dictionary", required=True)
     legacy = sec.boolean("legacy", False)
     try:
-        return BoardSpec((int(squares[0]), int(squares[1])), float(square), float(marker), str(dictionary), legacy)  # type: ignore[arg-type]
+        return BoardSpec((int(squares[0]), int(squares[1])), float(square), float(marker), str(dictionary), legacy,  # type: ignore[arg-type]
+                         detection=tuple(detection.items()))
     except ValueError as e:
-        raise ConfigError(f"{sec.source}: [{sec.name}] {e}") from e
+        raise ConfigError(f"{where if 'detection' in str(e) else f'{sec.source}: [{sec.name}]'} {e}") from e
 
 
 def _board_file(path: Path, where: str) -> BoardSpec:

@@ -397,14 +397,24 @@ def _parse_camera(b: Mapping, file: Path) -> CameraModel:
 
 def _parse_board(b: Mapping, file: Path) -> BoardSpec:
     kind = _req(b, "kind", file, "board")
-    if kind != "charuco":
-        raise _err(file, "board.kind", f"unknown board kind {json.dumps(kind)} (supported: \"charuco\")")
+    if kind not in ("charuco", "chessboard"):
+        raise _err(file, "board.kind", f"unknown board kind {json.dumps(kind)} (supported: \"charuco\", \"chessboard\")")
     sq = _req(b, "squares", file, "board")
     if not isinstance(sq, list) or len(sq) != 2:
         raise _err(file, "board.squares", f"expected [columns, rows], got {json.dumps(sq)}")
     cols = _int(sq[0], file, "board.squares[0]", minimum=2)
     rows = _int(sq[1], file, "board.squares[1]", minimum=2)
     square = _number(_req(b, "square_m", file, "board"), file, "board.square_m")
+    detection = b.get("detection", {})
+    if not isinstance(detection, Mapping):
+        raise _err(file, "board.detection", f"expected an object of detection parameters, got {json.dumps(detection)}")
+    if kind == "chessboard":
+        if not 0 < square < 1.0:
+            raise _err(file, "board.square_m", f"{square!r} m is not a plausible square size (metres expected, 0 < square_m < 1)")
+        try:
+            return BoardSpec.chessboard((cols, rows), square, detection)
+        except ValueError as e:
+            raise _err(file, "board.detection" if "detection" in str(e) else "board", str(e)) from e
     marker = _number(_req(b, "marker_m", file, "board"), file, "board.marker_m")
     if not 0 < square < 1.0:
         raise _err(file, "board.square_m", f"{square!r} m is not a plausible square size (metres expected, 0 < square_m < 1)")
@@ -417,9 +427,9 @@ def _parse_board(b: Mapping, file: Path) -> BoardSpec:
     if not isinstance(legacy, bool):
         raise _err(file, "board.legacy", f"expected true or false, got {json.dumps(legacy)}")
     try:
-        return BoardSpec((cols, rows), square, marker, dictionary, legacy)
+        return BoardSpec((cols, rows), square, marker, dictionary, legacy, detection=tuple(detection.items()))
     except ValueError as e:
-        raise _err(file, "board", str(e)) from e
+        raise _err(file, "board.detection" if "detection" in str(e) else "board", str(e)) from e
 
 
 def _read_json_file(path: Path) -> tuple[dict, bytes]:

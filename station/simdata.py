@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from calib.board import BoardSpec
 from mocks.world import SimWorld
 from station.dataset import RobotInfo, Shot, create_dataset
 from station.results import TRUTH_KEY
@@ -25,17 +26,20 @@ def make_sim_dataset(
     standoff_m: float = 0.2,
     overwrite: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    board: BoardSpec | None = None,
 ) -> SimWorld:
     """Write a station.dataset/1 folder of n_shots views of the simulated world (robot, seed).
 
     images: render each view (blur + noise) and store a PNG; otherwise store the true camera pose
     as a measured T_board_camera, perturbed by pose_noise = (sigma_m, sigma_rad) per axis.
     encoder_noise: q is the controller's noisy reading (else the true joint position).
-    Each shot carries its true camera pose under ``sim_true_T_board_camera``. Returns the world.
+    Each shot carries its true camera pose under ``sim_true_T_board_camera``. board: the world's
+    board (default ``mocks.world.default_board()``; a plain chessboard is viewed whole: raise
+    standoff_m to ~0.35 m for the A4 size). Returns the world.
     """
     from calib.se3 import exp6
 
-    world = SimWorld.create(robot, seed)
+    world = SimWorld.create(robot, seed, board=board)
     rng = np.random.default_rng([seed, 7])
     q_true = world.views(n_shots, rng, standoff_m=standoff_m)
     info = RobotInfo(Path("robot.urdf"), world.base_frame, world.flange_frame, world.joint_names)

@@ -221,7 +221,7 @@ def _mutate_meta(tmp_path, fn) -> Path:
         (lambda m: m["camera"].update(width=0), ["field camera.width: must be >= 1"]),
         (lambda m: m["camera"].update(height=48.5), ["field camera.height: expected an integer"]),
         (lambda m: m["board"].update(dictionary="DICT_5X5_1001"), ["field board.dictionary", "unknown OpenCV ArUco dictionary", "DICT_5X5_1001"]),
-        (lambda m: m["board"].update(kind="chessboard"), ["field board.kind"]),
+        (lambda m: m["board"].update(kind="circles"), ["field board.kind", "circles"]),
         (lambda m: m["board"].update(square_m=20.0), ["field board.square_m", "metres expected"]),
         (lambda m: m["board"].update(marker_m=0.02), ["field board.marker_m", "smaller than square_m"]),
         (lambda m: m["board"].update(squares=[11]), ["field board.squares", "[columns, rows]"]),
