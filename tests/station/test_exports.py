@@ -20,8 +20,7 @@ from tests.calib.test_export_ros import UR_JOINTS, _fk, _ur_macro_urdf
 
 def _calibrate(tmp_path, robot):
     make_sim_dataset(tmp_path / "ds", robot=robot, seed=2, n_shots=16, images=False, pose_noise=(5e-6, 2e-5))
-    run = calibrate_dataset(tmp_path / "ds", CalibrateOptions(compare=False))
-    return write_outputs(run, tmp_path / "cal")
+    return write_outputs(calibrate_dataset(tmp_path / "ds", CalibrateOptions(compare=False)), tmp_path / "cal")
 
 
 def test_ur_arm_gets_every_export_and_they_match_the_corrected_urdf(tmp_path):
