@@ -13,14 +13,13 @@ the run's values and writes the files (atomically).
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 from calib.export import corrected_urdf, joint_origins_yaml, static_transform_commands, tf_yaml
 from calib.ur_kinematics import is_ur_chain, ur_kinematics, ur_kinematics_yaml
 from station.errors import StationError
+from station.fileio import atomic_write_text
 
 BOARD_LINK = "board"
 CAMERA_LINK = "camera_optical"
@@ -30,17 +29,6 @@ FILES = {
     "transforms": "transforms.yaml",
     "static_transforms": "static_transforms.sh",
 }
-
-
-def _write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def export_texts(run: Any) -> dict[str, str]:
@@ -88,8 +76,9 @@ def write_exports(run: Any, out_dir: Path) -> dict[str, Path]:
     for key, text in export_texts(run).items():
         path = out_dir / FILES[key]
         try:
-            _write(path, text)
-            path.chmod(0o755 if path.suffix == ".sh" else 0o644)  # mkstemp makes 0600
+            atomic_write_text(path, text)
+            if path.suffix == ".sh":
+                path.chmod(path.stat().st_mode | 0o111)  # a script: executable
         except OSError as e:
             raise StationError(f"cannot write {path}: {e.strerror or e}") from e
         written[key] = path

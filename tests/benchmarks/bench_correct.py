@@ -30,7 +30,6 @@ def main() -> int:
     from station.report import write_outputs
     from station.commands.correct import load_models
     from station.errors import DatasetError
-    from station.report import write_outputs
     from station.simdata import make_sim_dataset
 
     ap = argparse.ArgumentParser()
