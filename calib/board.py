@@ -67,7 +67,8 @@ class BoardSpec:
     def chessboard(cls, squares: tuple[int, int], square_m: float,
                    detection: Mapping[str, Any] | None = None) -> "BoardSpec":
         """A plain chessboard of squares (columns, rows), square_m m each."""
-        return cls(tuple(squares), square_m, 0.0, "", False, "chessboard", tuple((detection or {}).items()))
+        return cls((int(squares[0]), int(squares[1])), square_m, 0.0, "", False, "chessboard",
+                   tuple((detection or {}).items()))
 
     def __post_init__(self) -> None:
         cols, rows = self.squares
@@ -111,10 +112,10 @@ class BoardSpec:
     def is_chessboard(self) -> bool:
         return self.kind == "chessboard"
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         """The dataset's ``board`` block (also the board files in fixtures/boards/), plain JSON types."""
         if self.is_chessboard:
-            d: dict = {"kind": "chessboard", "squares": [int(self.squares[0]), int(self.squares[1])],
+            d: dict[str, Any] = {"kind": "chessboard", "squares": [int(self.squares[0]), int(self.squares[1])],
                        "square_m": float(self.square_m)}
         else:
             d = {

@@ -316,6 +316,7 @@ class CommandModel:
                     q_ref = np.zeros(self.nq)
                 else:
                     q_ref = q_prev
+                    assert T_prev is not None  # set with q_prev
                     r, subs[i] = self._track(chain, T_prev, T_goal, q_prev, max_step_m, max_step_rad)
             except UnreachablePoseError as e:
                 raise UnreachablePoseError(e.reason, index=i) from e
@@ -366,12 +367,12 @@ def _links_and_joints(urdf_text: str) -> list[tuple[str, str, str]]:
         robot = ET.fromstring(urdf_text)
     except ET.ParseError as e:
         raise ModelError(f"URDF is not well-formed XML: {e}") from e
-    out = []
+    out: list[tuple[str, str, str]] = []
     for j in robot.findall("joint"):
         p, c = j.find("parent"), j.find("child")
         if p is None or c is None:
             raise ModelError(f"URDF joint {j.get('name')!r} lacks a <parent> or <child>")
-        out.append((j.get("name"), p.get("link"), c.get("link")))
+        out.append((j.get("name", ""), p.get("link", ""), c.get("link", "")))
     return out
 
 

@@ -46,7 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.camera import VALID_DIST_LENGTHS, CameraModel
-from drivers.errors import ConnectionLostError, DriverError, DriverTimeoutError
+from drivers.errors import AddressError, ConnectionLostError, DriverError, DriverTimeoutError
 from drivers.protocols import CameraSettings, Still
 from drivers.registry import register
 
@@ -120,13 +120,13 @@ def parse_address(address: str) -> tuple[str | None, OakOptions]:
     """Split ``oak://[id-or-ip][?options]`` into (device id / IP or None for the first, options)."""
     parts = urlsplit(address)
     if parts.scheme != "oak":
-        raise DriverError(f"camera address {address!r}: scheme must be 'oak'")
+        raise AddressError(f"camera address {address!r}: scheme must be 'oak'")
     target = (parts.netloc + parts.path).strip("/") or None
     types = {f.name: f.type for f in fields(OakOptions)}
     values: dict[str, Any] = {}
     for key, raw in parse_qsl(parts.query, keep_blank_values=True):
         if key not in types:
-            raise DriverError(f"camera address {address!r}: unknown option {key!r} (known: {', '.join(types)})")
+            raise AddressError(f"camera address {address!r}: unknown option {key!r} (known: {', '.join(types)})")
         try:
             if key == "fps":
                 values[key] = None if raw.lower() in ("", "none", "auto") else float(raw)
@@ -139,15 +139,15 @@ def parse_address(address: str) -> tuple[str | None, OakOptions]:
             else:
                 values[key] = float(raw)
         except ValueError as e:
-            raise DriverError(f"camera address {address!r}: bad value {raw!r} for {key!r}") from e
+            raise AddressError(f"camera address {address!r}: bad value {raw!r} for {key!r}") from e
     if values.get("protocol", "auto") == "auto":
         values["protocol"] = "tcpip" if target is not None and _IPV4.match(target) else "usb"
     try:
         opts = OakOptions(**values)
     except ValueError as e:
-        raise DriverError(f"camera address {address!r}: {e}") from e
+        raise AddressError(f"camera address {address!r}: {e}") from e
     if target is not None and _IPV4.match(target) and opts.protocol == "usb":
-        raise DriverError(f"camera address {address!r}: an IP address cannot be reached with protocol=usb")
+        raise AddressError(f"camera address {address!r}: an IP address cannot be reached with protocol=usb")
     return target, opts
 
 
@@ -429,7 +429,7 @@ class OakCamera:
         try:
             self.options = replace(opts, **options)
         except (TypeError, ValueError) as e:
-            raise DriverError(f"camera {address!r}: bad options {options}: {e}") from e
+            raise AddressError(f"camera {address!r}: bad options {options}: {e}") from e
         self._link: OakLink | None = None
         self._want = CameraSettings()
         self._size: tuple[int, int] | None = None

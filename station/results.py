@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.identify import IdentificationResult, Identifiability
+from calib.identify import Identifiability, IdentificationResult
+from drivers.protocols import TRUTH_KEY  # the shot extra a simulated camera puts its truth in
 from calib.model import KinematicModel
 from calib.precondition import (
     DEFAULT_L,
@@ -30,7 +31,6 @@ F64 = NDArray[np.float64]
 
 PRECONDITIONINGS = ("standard", "spherical", "weighted")
 NEEDS_COVARIANCE = frozenset({"weighted"})  # modes that need per-shot PnP covariances (image shots)
-TRUTH_KEY = "sim_true_T_board_camera"  # shot extra written by the simulated camera
 
 Progress = Callable[[str, int, int], None]
 """progress(stage, done, total): stage "detect" | "identify"."""

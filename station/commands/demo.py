@@ -24,13 +24,16 @@ machine's timing (results differ by a few micrometres).
 Examples:
   station demo
   station demo --views 30 --seed 4 --dir runs/demo
-  station demo --robot ur                     # through ur_rtde and the UR simulator
-  station demo --robot kuka --preconditioning spherical
+  station demo --robot ur        # through ur_rtde and the UR simulator
+  station demo --robot kuka -p spherical
 """
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("demo", help=HELP)
+    from station.exitcodes import EXIT_CODES_HELP
+
+    @app.command("demo", help=HELP, epilog=EXIT_CODES_HELP,
+                 short_help="The whole simulated station: acquire, calibrate, report, with the error against the truth.")
     def demo(
         directory: Optional[Path] = typer.Option(None, "--dir", help="Where to put the dataset and results (default: a temporary folder)."),
         views: int = typer.Option(20, "--views", "-n", help="Number of views to acquire."),
@@ -43,13 +46,13 @@ def register(app: typer.Typer) -> None:
         import tempfile
         import time
 
-        from station.acquire import acquire_simulated
         from station.commands.acquire import logged_progress
+        from station.simulated import DEFAULT_TIME_SCALE, ROBOT_KINDS, acquire_simulated
         from station.calibrate import CalibrateOptions, calibrate_dataset
         from station.commands.calibrate import print_summary, stage_progress, stdout_console
-        from station.report import preload_plotting, write_outputs
+        from station.plotting import Plotter
+        from station.report import write_outputs
 
-        from mocks.sim_station import DEFAULT_TIME_SCALE, ROBOT_KINDS
         from station.dataset import check_new_dataset_folder
         from station.errors import StationError
         from station.log import open_log
@@ -89,10 +92,10 @@ def register(app: typer.Typer) -> None:
         if acq.skipped:
             console.print(f"{len(acq.skipped)} view(s) skipped: " + "; ".join(f"{o.view}: {o.reason}" for o in acq.skipped))
         t_cal = time.perf_counter()
-        preload_plotting()
-        with stage_progress() as progress:
-            run = calibrate_dataset(ds_dir, CalibrateOptions(preconditioning=preconditioning), progress)
-        files = write_outputs(run, out_dir)
+        with Plotter() as plotter:  # imports matplotlib in a second process while we detect
+            with stage_progress() as progress:
+                run = calibrate_dataset(ds_dir, CalibrateOptions(preconditioning=preconditioning), progress)
+            files = write_outputs(run, out_dir, plotter=plotter)
         t_cal = time.perf_counter() - t_cal
         console.print(
             f"simulated acquisition ({robot}): {acq.new_shots} of {acq.planned} planned views in {t_acq:.1f} s → {ds_dir}"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from station.acquire import acquire_simulated
+from station.simulated import acquire_simulated
 from station.calibrate import CalibrateOptions, calibrate_dataset
 from station.dataset import load_dataset
 from station.report import write_outputs
