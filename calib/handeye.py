@@ -8,6 +8,12 @@ Frame mapping onto OpenCV's ``calibrateRobotWorldHandEye`` (world = board, gripp
           R/t_base2gripper = T_flange_base = inv(T_base_flange)
   outputs R/t_base2world  = T_board_base
           R/t_gripper2cam = T_camera_flange, so T_flange_camera = its inverse.
+
+Eye-to-hand (camera fixed, board on the flange) is the same equation with board and camera
+swapped (world = camera, "cam" = board): ``shah(..., mount="eye-to-hand")`` feeds it
+T_board_camera = inv(measured T_camera_board) and returns T_camera_base and T_flange_board, in
+the fields ``T_board_base`` and ``T_flange_camera`` that the model takes as its fixed and tool mounts
+(``calib.model``).
 """
 
 from __future__ import annotations
@@ -29,10 +35,22 @@ MIN_ROTATION_RAD = 1e-2  # relative flange rotations smaller than this carry no 
 
 @dataclass(frozen=True, eq=False)
 class HandEye:
-    """T_board_base and T_flange_camera (4, 4) each."""
+    """T_board_base and T_flange_camera (4, 4) each: the fixed mount (the base in the frame fixed
+    in the cell) and the tool mount (the flange's load). Eye-to-hand: T_camera_base and
+    T_flange_board (``camera_base`` / ``flange_board`` name them)."""
 
     T_board_base: F64
     T_flange_camera: F64
+
+    @property
+    def camera_base(self) -> F64:
+        """Eye-to-hand: T_camera_base (the fixed mount)."""
+        return self.T_board_base
+
+    @property
+    def flange_board(self) -> F64:
+        """Eye-to-hand: T_flange_board (the tool mount)."""
+        return self.T_flange_camera
 
 
 def orthonormalize(R: ArrayLike) -> F64:
@@ -52,15 +70,21 @@ def _check_poses(T: ArrayLike, name: str) -> F64:
     return T
 
 
-def shah(T_base_flange: ArrayLike, T_board_camera: ArrayLike) -> HandEye:
+def shah(T_base_flange: ArrayLike, T_board_camera: ArrayLike, mount: str = "eye-in-hand") -> HandEye:
     """Shah's closed-form robot-world/hand-eye calibration.
 
     T_base_flange: (N, 4, 4) flange poses from (nominal) forward kinematics; T_board_camera: (N, 4, 4)
-    measured camera poses. Needs N >= 3 and rotations about at least two non-parallel axes.
+    measured camera poses. mount: "eye-in-hand" (returns T_board_base, T_flange_camera) or
+    "eye-to-hand" (returns T_camera_base, T_flange_board in the same fields; see the module
+    docstring). Needs N >= 3 and rotations about at least two non-parallel axes.
     Raises CalibrationError otherwise, or if OpenCV fails.
     """
+    if mount not in ("eye-in-hand", "eye-to-hand"):
+        raise CalibrationError(f"shah: unknown mount {mount!r} (choose from eye-in-hand, eye-to-hand)")
     A = _check_poses(T_base_flange, "T_base_flange")
     B = _check_poses(T_board_camera, "T_board_camera")
+    if mount == "eye-to-hand":
+        B = inv(B)  # the chain's fixed frame is the camera: T_camera_board plays T_board_camera
     if A.shape[0] != B.shape[0]:
         raise CalibrationError(f"shah: {A.shape[0]} flange poses but {B.shape[0]} camera poses")
     N = A.shape[0]

@@ -168,8 +168,8 @@ def _priority(model: KinematicModel, cols: Sequence[int], still: set[str]) -> li
             t = "still"
         elif p.kind == "offset":
             t = "offset"
-        elif p.group in ("base", "camera"):
-            t = p.group
+        elif p.group in ("base", "camera", "board"):  # board: the tool mount of an eye-to-hand setup
+            t = "camera" if p.group == "board" else p.group
         else:
             t = "rot" if p.kind.startswith("r") else "trans"
         return tiers[t], c

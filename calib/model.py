@@ -18,6 +18,19 @@ meaning nominal; its layout is ``candidates``: 6 base, then 7 per movable joint 
 The offset ``x_i[6]`` is in rad for revolute joints and m for prismatic ones. Right-multiplication is
 local to the joint's own URDF origin, so fixed joints between movable ones do not matter.
 
+Mounts (``MOUNTS``). Eye-in-hand (the default) is the chain above: the board fixed in the cell,
+the camera on the flange. Eye-to-hand (the camera fixed in the cell, the board on the flange) is
+the same algebra with the two roles swapped: the chain measures
+
+    T_camera_board(q, x) = T_camera_base @ T_base_flange(q, x) @ T_flange_board,
+    T_camera_base = T0_camera_base @ exp6(x_base),  T_flange_board = T0_flange_board @ exp6(x_board),
+
+so the "fixed mount" argument of every method (``T0_board_base`` by name) is T0_camera_base and
+the "tool mount" (``T0_flange_camera``) is T0_flange_board; the last six candidates are named
+``board.*`` (group "board"). ``predict`` and ``jacobian`` still return the camera pose in the
+board frame, T_board_camera = inv(T_camera_board), with the Jacobian in the convention below, so
+measurements, preconditioners, covariances and metrics are the same for both mounts.
+
 Jacobian convention (``jacobian``): rows 0-2 are dP/dx, P the camera origin in the board frame (m);
 rows 3-5 the angular velocity of the camera frame expressed in the board frame (rad), i.e. a
 board-aligned twist at the camera origin. A perturbation of T_board_camera then reads
@@ -39,13 +52,17 @@ from calib.se3 import exp6_and_right_jacobian, exp6_batch, inv, skew
 F64 = NDArray[np.float64]
 
 POSE_KINDS = ("tx", "ty", "tz", "rx", "ry", "rz")
+EYE_IN_HAND = "eye-in-hand"  # board fixed in the cell, camera on the flange
+EYE_TO_HAND = "eye-to-hand"  # camera fixed in the cell, board on the flange
+MOUNTS = (EYE_IN_HAND, EYE_TO_HAND)
 JOINT_KINDS = POSE_KINDS + ("offset",)
 
 
 @dataclass(frozen=True)
 class Param:
     """One candidate error parameter. name e.g. "base.tx", "elbow_joint.offset", "camera.ry";
-    group "base" | "joint" | "camera"; joint the joint name for group "joint", else None;
+    group "base" | "joint" | "camera" (eye-to-hand: "board", the board on the flange); joint the
+    joint name for group "joint", else None;
     kind one of tx ty tz rx ry rz (components of the twist (v, w)) or offset."""
 
     name: str
@@ -79,8 +96,8 @@ class KinematicModel:
     (rad or m; continuous joints get -pi..pi); ``joint_types`` ("revolute" | "prismatic");
     ``axes`` (n, 3) unit joint axes in each joint's frame; ``candidates`` (6 + 7 n + 6 Params);
     ``angular`` (n_candidates,) bool, True for parameters in rad (rotations, revolute offsets);
-    ``pin_model`` the reduced pinocchio model (chain joints only, ids 1..n) and ``pin_full_model``.
-    Build with ``from_urdf``.
+    ``pin_model`` the reduced pinocchio model (chain joints only, ids 1..n) and ``pin_full_model``;
+    ``mount`` one of MOUNTS (see the module docstring). Build with ``from_urdf``.
     """
 
     def __init__(self) -> None:  # use from_urdf
@@ -95,11 +112,17 @@ class KinematicModel:
         base_frame: str,
         flange_frame: str,
         joints: Sequence[str] | None = None,
+        mount: str = EYE_IN_HAND,
     ) -> "KinematicModel":
         """Build from URDF text. base_frame/flange_frame: link (or frame) names; base_frame need not
         be the URDF root. joints: if given, must equal the chain's movable joints, in order.
-        Raises ModelError (bad URDF, unknown frames, no chain between them, joint mismatch)."""
+        mount: "eye-in-hand" | "eye-to-hand" (see the module docstring).
+        Raises ModelError (bad URDF, unknown frames, no chain between them, joint mismatch, unknown
+        mount)."""
         import pinocchio as pin
+
+        if mount not in MOUNTS:
+            raise ModelError(f"unknown mount {mount!r} (choose from {', '.join(MOUNTS)})")
 
         try:
             full = pin.buildModelFromXML(urdf_text)
@@ -151,10 +174,11 @@ class KinematicModel:
         lock = [j for j in range(1, full.njoints) if j not in chain_ids]
         red = pin.buildReducedModel(full, lock, pin.neutral(full)) if lock else full.copy()
         self = object.__new__(cls)
-        self._init_from_reduced(full, red, base_frame, flange_frame, chain_names)
+        self._init_from_reduced(full, red, base_frame, flange_frame, chain_names, mount)
         return self
 
-    def _init_from_reduced(self, full: Any, red: Any, base_frame: str, flange_frame: str, names: list[str]) -> None:
+    def _init_from_reduced(self, full: Any, red: Any, base_frame: str, flange_frame: str, names: list[str],
+                           mount: str = EYE_IN_HAND) -> None:
         # full, red: the full and the reduced pinocchio.Model
         import pinocchio as pin
 
@@ -164,6 +188,8 @@ class KinematicModel:
         n = len(names)
         self.pin_full_model = full
         self.pin_model = red
+        self.mount = mount
+        self._eye_to_hand = mount == EYE_TO_HAND
         self.base_frame = base_frame
         self.flange_frame = flange_frame
         self.joint_names: tuple[str, ...] = tuple(names)
@@ -231,7 +257,8 @@ class KinematicModel:
         cands = [Param(f"base.{k}", "base", None, k) for k in POSE_KINDS]
         for nm in names:
             cands += [Param(f"{nm}.{k}", "joint", nm, k) for k in JOINT_KINDS]
-        cands += [Param(f"camera.{k}", "camera", None, k) for k in POSE_KINDS]
+        tool = self.tool_frame
+        cands += [Param(f"{tool}.{k}", tool, None, k) for k in POSE_KINDS]
         self.candidates: tuple[Param, ...] = tuple(cands)
         self.n_candidates = len(cands)
         # True where the candidate is an angle (rad): rotations and revolute-joint offsets
@@ -254,6 +281,23 @@ class KinematicModel:
     @property
     def names(self) -> tuple[str, ...]:
         return tuple(p.name for p in self.candidates)
+
+    @property
+    def fixed_frame(self) -> str:
+        """What is fixed in the cell: "board" (eye-in-hand) or "camera" (eye-to-hand)."""
+        return "camera" if self._eye_to_hand else "board"
+
+    @property
+    def tool_frame(self) -> str:
+        """What the flange carries: "camera" (eye-in-hand) or "board" (eye-to-hand)."""
+        return "board" if self._eye_to_hand else "camera"
+
+    def chain_poses(self, T_board_camera: ArrayLike) -> F64:
+        """The measured camera poses (..., 4, 4) as the chain fixed frame -> tool frame sees them:
+        T_board_camera itself (eye-in-hand), T_camera_board = its inverse (eye-to-hand). What
+        Shah's method and the motion check take (they are written for the chain)."""
+        T = np.asarray(T_board_camera, dtype=np.float64)
+        return inv(T) if self._eye_to_hand else T
 
     def joint_slice(self, i: int) -> slice:
         """Slice of joint i's 7 candidates (6 origin twist + offset) in x."""
@@ -361,7 +405,8 @@ class KinematicModel:
     def predict(
         self, q: ArrayLike, x: ArrayLike | None, T0_board_base: ArrayLike, T0_flange_camera: ArrayLike
     ) -> F64:
-        """T_board_camera (N, 4, 4) for q (N, n) (or (4, 4) for q (n,))."""
+        """T_board_camera (N, 4, 4) for q (N, n) (or (4, 4) for q (n,)). Eye-to-hand: the mounts
+        are T0_camera_base and T0_flange_board (see the module docstring)."""
         q2, single = self._q(q)
         T = self._predict(q2, self._x(x), np.asarray(T0_board_base, dtype=np.float64),
                           np.asarray(T0_flange_camera, dtype=np.float64))
@@ -371,8 +416,9 @@ class KinematicModel:
     def _predict(self, q: F64, x: F64, T0bb: F64, T0fc: F64) -> F64:
         """predict without input checks (q (N, n), x (n_candidates,), T0s (4, 4) float arrays)."""
         E, _, C, _ = self._consts(x)
-        return self._chain(q, x, C, T0bb @ E[0] @ self._T_base_world, self._T_last_flange @ T0fc @ E[-1],
-                           keep=False)[0]
+        T = self._chain(q, x, C, T0bb @ E[0] @ self._T_base_world, self._T_last_flange @ T0fc @ E[-1],
+                        keep=False)[0]
+        return inv(T) if self._eye_to_hand else T
 
     def jacobian(
         self,
@@ -427,6 +473,15 @@ class KinematicModel:
         Jr7[1:n + 1, :, 6] = self._screws
         Jall = (Bk @ Jr7[:, None]).transpose(1, 2, 0, 3).reshape(N, 6, 7 * (n + 2))
         J = Jall[:, :, idx]
+        if self._eye_to_hand:
+            # The chain gave T_camera_board and its camera-aligned twist at the board origin; the
+            # inverse T_board_camera = [R, P] moves by the twist [[-R, [P]x R], [0, -R]] @ (dP', w').
+            Ti = inv(T)
+            R, P = Ti[:, :3, :3], Ti[:, :3, 3]
+            Jb = np.empty_like(J)
+            Jb[:, :3] = -(R @ J[:, :3]) + skew(P) @ (R @ J[:, 3:])
+            Jb[:, 3:] = -(R @ J[:, 3:])
+            return Ti, Jb
         return T, J
 
     def evaluator(
