@@ -6,6 +6,10 @@ The corrected URDF is the nominal one with
   offset in, so the file at the encoder reading q gives the calibrated pose; no ``<calibration>``),
 - a new link ``camera_optical`` on a fixed joint ``<flange> -> camera_optical`` carrying the
   identified hand-eye transform.
+Eye-to-hand (``mount="eye-to-hand"``: the camera fixed in the cell, the board on the flange): the
+root stays the robot's; ``camera_optical`` hangs on a fixed joint ``<base> -> camera_optical``
+carrying the identified T_base_camera, and ``board`` on a fixed joint ``<flange> -> board``
+carrying T_flange_board.
 Everything else (visuals, collisions, limits, other links, comments) is kept; joint and link names
 are unchanged. Numbers are written with ``repr`` of Python floats, which round-trips exactly.
 
@@ -97,6 +101,7 @@ def corrected_urdf(
     board_link: str = "board",
     camera_link: str = "camera_optical",
     comment: str | None = None,
+    mount: str = "eye-in-hand",
 ) -> str:
     """The calibrated URDF text.
 
@@ -111,10 +116,17 @@ def corrected_urdf(
 
     If base_frame is not the URDF's root, the board is attached to the root with
     ``T_board_base @ inv(T_root_base)``, T_root_base from the (fixed-only) root -> base chain.
-    Raises ModelError for unknown frames/joints, a broken chain, or non-rigid transforms.
+    mount "eye-to-hand": T_board_base and T_flange_camera are the model's fixed and tool mounts
+    T_camera_base and T_flange_board (``calib.model``); the camera link then hangs on base_frame
+    (with inv(T_camera_base)) and the board link on the flange (module docstring).
+    Raises ModelError for unknown frames/joints, a broken chain, non-rigid transforms or an
+    unknown mount.
     """
-    T_bb = _check_T(T_board_base, "T_board_base")
-    T_fc = _check_T(T_flange_camera, "T_flange_camera")
+    if mount not in ("eye-in-hand", "eye-to-hand"):
+        raise ModelError(f"unknown mount {mount!r} (choose from eye-in-hand, eye-to-hand)")
+    e2h = mount == "eye-to-hand"
+    T_bb = _check_T(T_board_base, "T_camera_base" if e2h else "T_board_base")
+    T_fc = _check_T(T_flange_camera, "T_flange_board" if e2h else "T_flange_camera")
 
     try:
         # Keep the nominal file's comments: they often carry provenance.
@@ -155,7 +167,7 @@ def corrected_urdf(
     # root -> base: fixed joints only, so the board pose of the root is a constant.
     T_root_base = np.eye(4)
     link = base_frame
-    while link in parent_joint:
+    while not e2h and link in parent_joint:
         j = parent_joint[link]
         if j.get("type") != "fixed":
             raise ModelError(
@@ -175,6 +187,9 @@ def corrected_urdf(
         j = joints[name]
         _set_origin(j, _origin_T(j, f"joint {name!r}") @ C)
 
+    if e2h:
+        return _eye_to_hand_links(robot, nominal_urdf, joints, base_frame, flange_frame, T_bb, T_fc,
+                                  board_link, camera_link, comment)
     new_joint_names = (f"{board_link}-{root_link}", f"{flange_frame}-{camera_link}")
     for jn in new_joint_names:
         if jn in joints:
@@ -213,6 +228,40 @@ def corrected_urdf(
     tail[-1].tail = "\n"
     if not (robot.text or "").strip():
         robot.text = "\n  "
+    prolog = "".join(f"<!--{c}-->\n" for c in _prolog_comments(nominal_urdf))
+    return '<?xml version="1.0"?>\n' + prolog + ET.tostring(robot, encoding="unicode") + "\n"
+
+
+def _fixed_link(parent: str, child: str, T: F64) -> list[ET.Element]:
+    """A fixed joint ``parent-child`` with origin T and the new link ``child``."""
+    j = ET.Element("joint", {"name": f"{parent}-{child}", "type": "fixed"})
+    ET.SubElement(j, "parent", {"link": parent})
+    ET.SubElement(j, "child", {"link": child})
+    _set_origin(j, T)
+    return [j, ET.Element("link", {"name": child})]
+
+
+def _eye_to_hand_links(robot: ET.Element, nominal_urdf: str, joints: Mapping[str, ET.Element], base_frame: str,
+                       flange_frame: str, T_camera_base: F64, T_flange_board: F64, board_link: str,
+                       camera_link: str, comment: str | None) -> str:
+    """The eye-to-hand tail of ``corrected_urdf``: camera on the base, board on the flange."""
+    tail = _fixed_link(base_frame, camera_link, inv(T_camera_base)) + _fixed_link(flange_frame, board_link, T_flange_board)
+    for el in tail[::2]:
+        if el.get("name") in joints:
+            raise ModelError(f"joint {el.get('name')!r} already exists in the URDF")
+    if comment:
+        c = ET.Comment(f" {comment.replace('--', '- -')} ")
+        c.tail = "\n  "
+        robot.insert(0, c)
+    for el in tail:
+        ET.indent(el, space="  ", level=1)
+        el.tail = "\n  "
+    if len(robot):
+        robot[-1].tail = "\n\n  "
+    if not (robot.text or "").strip():
+        robot.text = "\n  "
+    robot.extend(tail)
+    tail[-1].tail = "\n"
     prolog = "".join(f"<!--{c}-->\n" for c in _prolog_comments(nominal_urdf))
     return '<?xml version="1.0"?>\n' + prolog + ET.tostring(robot, encoding="unicode") + "\n"
 

@@ -13,6 +13,13 @@ The accepted views are then ordered to keep joint travel short (greedy nearest n
 move time = max over joints of |dq| / v_max) and each IK solution is re-seeded from its
 predecessor.
 
+Eye-to-hand (``mount="eye-to-hand"``: the camera fixed in the cell, the board on the flange): the
+same views, seen from the board: a candidate is a camera pose relative to the board (target,
+direction, roll and standoff as above, the target also off the optical axis by up to a quarter
+of the field of view and the standoff varied by +-20 % so that the flange's positions spread),
+which the fixed camera turns into the board pose the arm must reach; the collision model then
+has the board on the flange and the camera body fixed in the cell.
+
 Board frame (OpenCV's ChArUco object frame): corners on z = 0, the printed face seen from the
 -z side; a camera looking straight at it has its optical z along board +z. A "direction" is the
 unit viewing direction (camera -> target) in the board frame, so d . z_board > 0.
@@ -250,8 +257,9 @@ class PlanOptions:
 
 @dataclass(frozen=True, eq=False)
 class PlannedView:
-    """One view: q (n,) rad on the nominal model; T_base_camera (4, 4) the camera pose it gives
-    (through the rough mount); target_board (3,) m the aimed board point; direction (3,) unit
+    """One view: q (n,) rad on the nominal model; T_base_camera (4, 4) the pose of the flange's load
+    it gives through the rough mount: the camera's (eye-in-hand) or, eye-to-hand, the board's
+    T_base_board (the camera being fixed); target_board (3,) m the aimed board point; direction (3,) unit
     viewing direction in the board frame; roll_rad about the optical axis; n_corners predicted
     visible with the margin."""
 
@@ -367,13 +375,16 @@ def _tf(M: pin.SE3) -> coal.Transform3s:
 
 
 class PlanningScene:
-    """Everything the checks need, built once: the nominal chain with the camera as tool, the
-    collision model (URDF primitives + table + board + camera body) and the board corners.
+    """Everything the checks need, built once: the nominal chain with the flange's load (camera,
+    or eye-to-hand the board) as tool, the collision model (URDF primitives + table + board +
+    camera body) and the board corners.
 
     urdf_text: nominal URDF; base_frame / flange_frame: frame names; T_base_board (4, 4) and
-    T_flange_camera (4, 4): the (rough) board pose and camera mount; camera, board: intrinsics
-    and board. table_z_m: table plane in the base frame (None: no table). camera_body_m: camera
-    box size, behind the lens. collision_margin_m: clearance required for every pair.
+    T_flange_camera (4, 4): the (rough) board pose and camera mount, i.e. the fixed and the tool
+    mount; for mount "eye-to-hand" these two are T_base_camera (the fixed camera) and
+    T_flange_board (the board on the flange). camera, board: intrinsics and board. table_z_m:
+    table plane in the base frame (None: no table). camera_body_m: camera box size, behind the
+    lens. collision_margin_m: clearance required for every pair.
     Not thread-safe (shared pinocchio/coal scratch data).
     """
 
@@ -391,17 +402,27 @@ class PlanningScene:
         camera_body_m: tuple[float, float, float] = (0.06, 0.045, 0.03),
         collision_margin_m: float = 0.005,
         disable_always_colliding: bool = True,
+        mount: str = "eye-in-hand",
     ) -> None:
+        if mount not in ("eye-in-hand", "eye-to-hand"):
+            raise CalibrationError(f"unknown mount {mount!r} (choose from eye-in-hand, eye-to-hand)")
+        self.mount = mount
+        self.eye_to_hand = mount == "eye-to-hand"
         self.urdf_text = urdf_text
-        self.T_base_board = np.asarray(T_base_board, dtype=np.float64).copy()
+        T_fixed = np.asarray(T_base_board, dtype=np.float64).copy()
+        T_tool = np.asarray(T_flange_camera, dtype=np.float64).copy()
+        # Eye-in-hand: the board is fixed and the camera is the tool; eye-to-hand the reverse.
+        self.T_base_board = T_fixed
+        self.T_flange_camera = T_tool
+        if self.eye_to_hand:
+            self.T_base_camera, self.T_flange_board = T_fixed, T_tool
         self.T_board_base = se3.inv(self.T_base_board)
-        self.T_flange_camera = np.asarray(T_flange_camera, dtype=np.float64).copy()
         self.camera = camera
         self.board = board
         self.table_z_m = table_z_m
         self.corners = board.corners_board()
         model = model_from_urdf(urdf_text)
-        self.chain = Chain(model, base_frame, flange_frame, T_tip_tool=self.T_flange_camera)
+        self.chain = Chain(model, base_frame, flange_frame, T_tip_tool=T_tool)
         m = self.chain.model
         # Move-time weights: URDF velocity limits (1 rad/s where the URDF gives none).
         v = self.chain.velocity_limit
@@ -420,15 +441,26 @@ class PlanningScene:
             self.env["table"] = gm.addGeometryObject(pin.GeometryObject("__table__", 0, 0, M, coal.Box(4.0, 4.0, th)))
         w, h = board.size_m
         bt = 0.004  # board thickness, below the printed face (board +z points into the board)
-        Mb = oMb * pin.SE3(self.T_base_board) * pin.SE3(np.eye(3), np.array([w / 2.0, h / 2.0, bt / 2.0]))
-        self.env["board"] = gm.addGeometryObject(pin.GeometryObject("__board__", 0, 0, Mb, coal.Box(w, h, bt)))
-        tip = m.frames[m.getFrameId(flange_frame)]
-        self.camera_joint = tip.parentJoint
+        board_box = pin.SE3(np.eye(3), np.array([w / 2.0, h / 2.0, bt / 2.0]))
         bx, by, bz = camera_body_m
-        Mc = tip.placement * pin.SE3(self.T_flange_camera) * pin.SE3(np.eye(3), np.array([0.0, 0.0, -bz / 2.0]))
+        camera_box = pin.SE3(np.eye(3), np.array([0.0, 0.0, -bz / 2.0]))
+        tip = m.frames[m.getFrameId(flange_frame)]
+        self.camera_joint = tip.parentJoint  # the joint the tool (camera or board) hangs on
+        tool_M = tip.placement * pin.SE3(T_tool) * (board_box if self.eye_to_hand else camera_box)
+        tool_shape = coal.Box(w, h, bt) if self.eye_to_hand else coal.Box(bx, by, bz)
+        fixed_M = oMb * pin.SE3(T_fixed) * (camera_box if self.eye_to_hand else board_box)
+        fixed_shape = coal.Box(bx, by, bz) if self.eye_to_hand else coal.Box(w, h, bt)
+        # env["board"]: the object fixed in the cell (the board, or eye-to-hand the camera body);
+        # camera_geom: the flange's load (the camera body, or eye-to-hand the board).
+        fixed_name, tool_name = ("__camera_body__", "__board__") if self.eye_to_hand else ("__board__", "__camera_body__")
+        self.env["board"] = gm.addGeometryObject(pin.GeometryObject(fixed_name, 0, 0, fixed_M, fixed_shape))
         self.camera_geom = gm.addGeometryObject(
-            pin.GeometryObject("__camera_body__", self.camera_joint, m.getFrameId(flange_frame), Mc, coal.Box(bx, by, bz))
+            pin.GeometryObject(tool_name, self.camera_joint, m.getFrameId(flange_frame), tool_M, tool_shape)
         )
+        # The reasons the two objects report: what the arm or the load hits.
+        fixed_reason, tool_reason = (
+            ("collision_camera", "collision_board") if self.eye_to_hand else ("collision_board", "collision_camera"))
+        self._tool_reason = tool_reason
         # Collision pairs, each tagged with the reason it reports.
         parents = list(m.parents)
 
@@ -444,13 +476,13 @@ class PlanningScene:
         for a in self.robot_geoms:
             if "table" in self.env and objs[a].parentJoint != 0:
                 pairs.append((a, self.env["table"], "collision_table"))
-            pairs.append((a, self.env["board"], "collision_board"))
+            pairs.append((a, self.env["board"], fixed_reason))
         for a in self.robot_geoms:
             if objs[a].parentJoint != self.camera_joint:
-                pairs.append((a, self.camera_geom, "collision_camera"))
+                pairs.append((a, self.camera_geom, tool_reason))
         for k in ("table", "board"):
             if k in self.env:
-                pairs.append((self.camera_geom, self.env[k], "collision_camera"))
+                pairs.append((self.camera_geom, self.env[k], tool_reason))
         self.gmodel = gm
         self._set_pairs(pairs, collision_margin_m)
         if disable_always_colliding:
@@ -462,10 +494,11 @@ class PlanningScene:
         pin.framesForwardKinematics(m, self.chain.data, pin.neutral(m))
         self.reach_origin = (self.chain.baseMo * self.chain.data.oMi[1]).translation.copy() if m.njoints > 1 else np.zeros(3)
         self.reach_m = float(sum(np.linalg.norm(p) for p in jp[1:]) + np.linalg.norm(tip.placement.translation))
-        self.T_camera_flange = se3.inv(self.T_flange_camera)
+        self.T_camera_flange = se3.inv(T_tool)  # the tool's (eye-to-hand: the board's) flange pose
 
     def _check_static(self, objs: Any) -> None:  # objs: pinocchio GeometryModel.geometryObjects
-        """Fixed robot geometry (on the universe) against the board: a config error, not a view."""
+        """Fixed robot geometry (on the universe) against the board (eye-to-hand: the camera
+        body): a config error, not a view."""
         req, res = coal.CollisionRequest(), coal.CollisionResult()
         b = self.env["board"]
         oMb = _tf(self.gmodel.geometryObjects[b].placement)
@@ -474,13 +507,19 @@ class PlanningScene:
                 continue
             res.clear()
             if coal.collide(objs[g].geometry, _tf(objs[g].placement), objs[b].geometry, oMb, req, res):
+                if self.eye_to_hand:
+                    raise CalibrationError(
+                        f"the camera (pose {np.round(self.T_base_camera[:3, 3], 3).tolist()} m in the base frame) "
+                        f"intersects the robot's fixed geometry {objs[g].name!r}: check the camera pose"
+                    )
                 raise CalibrationError(
                     f"the board (pose {np.round(self.T_base_board[:3, 3], 3).tolist()} m in the base frame) "
                     f"intersects the robot's fixed geometry {objs[g].name!r}: check the board pose"
                 )
 
     def reachable(self, T_base_camera: ArrayLike) -> bool:
-        """False when the flange for this camera pose is certainly beyond the arm's reach."""
+        """False when the flange for this tool pose (the camera's; eye-to-hand the board's) is
+        certainly beyond the arm's reach."""
         p = (np.asarray(T_base_camera, dtype=np.float64) @ self.T_camera_flange)[:3, 3]
         return bool(np.linalg.norm(p - self.reach_origin) <= self.reach_m + 1e-6)
 
@@ -513,11 +552,12 @@ class PlanningScene:
             pin.updateGeometryPlacements(m, d, self.gmodel, self.gdata)
             pin.computeCollisions(self.gmodel, self.gdata, False)
             hits += [r.isCollision() for r in self.gdata.collisionResults]
-        keep = [p for p, h in zip(self.pairs, hits) if not (p[2] in ("collision_self", "collision_camera") and h >= 0.95 * n_samples)]
+        droppable = ("collision_self", self._tool_reason)
+        keep = [p for p, h in zip(self.pairs, hits) if not (p[2] in droppable and h >= 0.95 * n_samples)]
         self.dropped_pairs = [
             (self.gmodel.geometryObjects[a].name, self.gmodel.geometryObjects[b].name)
             for (a, b, r), h in zip(self.pairs, hits)
-            if r in ("collision_self", "collision_camera") and h >= 0.95 * n_samples
+            if r in droppable and h >= 0.95 * n_samples
         ]
         self._set_pairs(keep, self.margin)
 
@@ -549,22 +589,47 @@ class PlanningScene:
 
     # ---- camera checks
 
+    def _camera_and_board(self, T_tool: ArrayLike) -> tuple[F64, F64]:
+        """(T_base_camera, T_base_board) when the flange's load is at T_tool (4, 4) in the base."""
+        T = np.asarray(T_tool, dtype=np.float64)
+        return (self.T_base_camera, T) if self.eye_to_hand else (T, self.T_base_board)
+
+    def view_pose(self, rng: np.random.Generator, target: F64, direction: F64, standoff_m: float,
+                  roll_rad: float) -> F64:
+        """The tool pose (4, 4) in the base frame of a view aimed at target (3,) m of the board
+        along direction (3,) (board frame) from standoff_m, rolled by roll_rad: the camera's
+        (``aim_camera``) or, eye-to-hand, the board's that puts the fixed camera there, with the
+        target off the optical axis and the standoff varied (drawn from rng; module docstring)."""
+        if not self.eye_to_hand:
+            return aim_camera(self.T_base_board, target, direction, standoff_m, roll_rad)
+        scale = rng.uniform(0.8, 1.2)
+        T_board_camera = aim_camera(np.eye(4), target, direction, standoff_m * scale, roll_rad)
+        # Turn the camera about its own x and y so the target lands off the image centre.
+        half = np.arctan2(0.25 * np.array([self.camera.height, self.camera.width]),
+                          np.array([self.camera.K[1, 1], self.camera.K[0, 0]]))
+        tilt = rng.uniform(-half, half)
+        T_board_camera = T_board_camera @ se3.make_T(se3.rotvec_to_R([tilt[0], tilt[1], 0.0]), np.zeros(3))
+        return self.T_base_camera @ se3.inv(T_board_camera)
+
     def visible(self, T_base_camera: ArrayLike, margin_px: float) -> NDArray[np.bool_]:
-        """(N,) corners seen with margin_px from the camera pose T_base_camera (4, 4)."""
-        T_camera_board = se3.inv(T_base_camera) @ self.T_base_board
+        """(N,) corners seen with margin_px with the flange's load at T_base_camera (4, 4): the
+        camera pose (eye-in-hand) or the board pose (eye-to-hand)."""
+        cam, brd = self._camera_and_board(T_base_camera)
+        T_camera_board = se3.inv(cam) @ brd
         return corners_in_image(self.camera, T_camera_board, self.corners, margin_px)
 
     def line_of_sight_clear(self, q: ArrayLike, T_base_camera: ArrayLike, visible: NDArray[np.bool_], near_m: float = 0.02) -> bool:
         """True when no robot link enters the pyramid from the camera (starting near_m ahead of
-        the lens) to the convex hull of the visible corners, at q (n,) rad."""
+        the lens) to the convex hull of the visible corners, at q (n,) rad; T_base_camera: the
+        flange's load pose (eye-to-hand: the board's, as ``visible``)."""
         P = self.corners[visible]
         if len(P) < 3:
             return True
         hull = cv2.convexHull(P[:, :2].astype(np.float32)).reshape(-1, 2).astype(np.float64)
         Pb = np.c_[hull, np.zeros(len(hull))]
-        T = np.asarray(T_base_camera, dtype=np.float64)
+        T, T_bb = self._camera_and_board(T_base_camera)
         oMb = self.chain.oMbase.homogeneous
-        far = (Pb @ self.T_base_board[:3, :3].T + self.T_base_board[:3, 3]) @ oMb[:3, :3].T + oMb[:3, 3]
+        far = (Pb @ T_bb[:3, :3].T + T_bb[:3, 3]) @ oMb[:3, :3].T + oMb[:3, 3]
         c = oMb[:3, :3] @ T[:3, 3] + oMb[:3, 3]
         rays = far - c
         dist = np.linalg.norm(rays, axis=1, keepdims=True)
@@ -617,6 +682,7 @@ def plan_views(
     *,
     q_start: ArrayLike | None = None,
     joint_limits: tuple[ArrayLike, ArrayLike] | None = None,
+    mount: str = "eye-in-hand",
 ) -> Plan:
     """Plan the acquisition views on the NOMINAL model.
 
@@ -626,12 +692,14 @@ def plan_views(
     (the tour starts there and the first IK is seeded from it); None: the middle of the limits.
     joint_limits: (lower (n,), upper (n,)) rad narrower than the URDF's, e.g. what a driver can
     reach this session (a KUKA RSI correction envelope); intersected with the URDF limits.
+    mount: "eye-to-hand" for a fixed camera and the board on the flange; T_base_board and
+    T_flange_camera are then the rough T_base_camera and T_flange_board (``PlanningScene``).
     Returns a Plan (fewer views than asked when not enough are feasible: see plan.message).
     """
     scene = PlanningScene(
         urdf_text, base_frame, flange_frame, T_base_board, T_flange_camera, camera, board,
         table_z_m=options.table_z_m, camera_body_m=options.camera_body_m,
-        collision_margin_m=options.collision_margin_m,
+        collision_margin_m=options.collision_margin_m, mount=mount,
     )
     if joint_limits is not None:
         lo = np.maximum(scene.chain.lower, np.asarray(joint_limits[0], dtype=np.float64))
@@ -685,7 +753,7 @@ def _plan(scene: PlanningScene, o: PlanOptions, q_start: F64 | None) -> Plan:
         target = np.r_[rng.uniform(lo_xy, hi_xy), 0.0]
         d = sample_cone(rng, o.cone_deg)
         roll = float(np.deg2rad(rng.uniform(*o.roll_range_deg)))
-        T = aim_camera(scene.T_base_board, target, d, o.standoff_m, roll)
+        T = scene.view_pose(rng, target, d, o.standoff_m, roll)
         # Cheap checks first: the camera pose alone decides visibility and overlap.
         vis = scene.visible(T, o.margin_px)
         if vis.sum() < need:

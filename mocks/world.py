@@ -14,6 +14,12 @@ The board lies on the table (z = table_z_m in the base frame, the robot standing
 front of the robot; the camera is mounted on the flange looking roughly along flange z. The
 world also offers ROUGH board and camera poses, as an operator's config would give them.
 
+Eye-to-hand (``mount="eye-to-hand"``): the camera stands fixed in the cell in front of the robot,
+0.3 m from a point 0.35 m above the table, looking back at the robot and slightly down; the board
+is screwed onto the flange, printed face outwards. Its truth is ``T_base_camera`` and
+``T_flange_board`` (and their rough values); the eye-in-hand fields ``T_base_board`` and
+``T_flange_camera`` are NaN there, so a simulator that uses them by mistake fails at once.
+
 Randomness: each ingredient draws from its own stream ``default_rng([seed, k])`` so adding an
 ingredient later does not change the others.
 """
@@ -55,6 +61,12 @@ BOARD_DISTANCE_M: dict[str, float] = {"ur5e": 0.45, "kr6_r900": 0.50, "iiwa7": 0
 
 # Independent random streams (see module docstring).
 _S_JOINTS, _S_OFFSETS, _S_BOARD, _S_MOUNT, _S_ROUGH_BOARD, _S_ROUGH_MOUNT, _S_HOME = range(1, 8)
+_S_E2H_CAMERA, _S_E2H_BOARD, _S_E2H_ROUGH_CAMERA, _S_E2H_ROUGH_BOARD = range(8, 12)
+EYE_IN_HAND, EYE_TO_HAND = "eye-in-hand", "eye-to-hand"
+MOUNTS = (EYE_IN_HAND, EYE_TO_HAND)
+# Eye-to-hand: the fixed camera's distance to the point it looks at, and that point's height.
+E2H_CAMERA_DISTANCE_M = 0.3
+E2H_FOCUS_HEIGHT_M = 0.35
 
 
 def default_camera() -> CameraModel:
@@ -98,7 +110,8 @@ class WorldTruth:
 
     joint_origin_twists: (n, 6) (v m, w rad) with T_true = T_nominal @ exp6(twist) for each movable
     joint's origin; joint_offsets_rad: (n,), kinematics at q + offset; T_base_board, T_flange_camera:
-    (4, 4) true poses; *_rough: what the operator's config says.
+    (4, 4) true poses; *_rough: what the operator's config says. Eye-to-hand: T_base_camera and
+    T_flange_board (and *_rough) instead (the eye-in-hand ones are NaN).
     """
 
     robot: str
@@ -113,6 +126,11 @@ class WorldTruth:
     T_base_board_rough: F64
     T_flange_camera_rough: F64
     table_z_m: float
+    mount: str = EYE_IN_HAND
+    T_base_camera: F64 | None = None
+    T_flange_board: F64 | None = None
+    T_base_camera_rough: F64 | None = None
+    T_flange_board_rough: F64 | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -147,6 +165,17 @@ class SimWorld:
     _nominal_flange: Chain = field(repr=False)
     _scene: PlanningScene = field(repr=False)
     _lock: Any = field(repr=False, default_factory=threading.Lock)
+    # Eye-to-hand (see the module docstring); None for eye-in-hand.
+    mount: str = EYE_IN_HAND
+    T_base_camera: F64 | None = None
+    T_flange_board: F64 | None = None
+    T_base_camera_rough: F64 | None = None
+    T_flange_board_rough: F64 | None = None
+    _true_board: Chain | None = field(repr=False, default=None)
+
+    @property
+    def eye_to_hand(self) -> bool:
+        return self.mount == EYE_TO_HAND
 
     # ------------------------------------------------------------------ construction
 
@@ -165,6 +194,7 @@ class SimWorld:
         rough_sigma_m: float = 3e-3,
         rough_sigma_rad: float = np.deg2rad(1.0),
         table_z_m: float = 0.0,
+        mount: str = EYE_IN_HAND,
     ) -> "SimWorld":
         """Build the world of (robot, seed) deterministically.
 
@@ -173,8 +203,11 @@ class SimWorld:
         positions. origin_sigma_m / origin_sigma_rad: std per axis of the joint-origin
         perturbation; offset_sigma_rad: std of the joint offsets. rough_sigma_m / rough_sigma_rad:
         std per axis of the error of the rough board pose and camera mount. table_z_m: table
-        height in the base frame (the robot stands on it).
+        height in the base frame (the robot stands on it). mount: "eye-in-hand" or "eye-to-hand"
+        (camera fixed, board on the flange; see the module docstring).
         """
+        if mount not in MOUNTS:
+            raise ModelError(f"unknown mount {mount!r} (choose from {', '.join(MOUNTS)})")
         urdf_path = ROBOTS_DIR / f"{robot}.urdf"
         if not urdf_path.exists():
             known = sorted(p.stem for p in ROBOTS_DIR.glob("*.urdf"))
@@ -230,6 +263,11 @@ class SimWorld:
         true_flange = Chain(true, base_frame, flange_frame, q_offset=offsets)
         true_camera = true_flange.with_tool(T_flange_camera)
         nominal_flange = Chain(nominal, base_frame, flange_frame)
+        if mount == EYE_TO_HAND:
+            return cls._create_eye_to_hand(
+                robot, seed, urdf_path, urdf_text, base_frame, flange_frame, camera, board, table_z_m,
+                encoder_noise_rad, twists, offsets, nominal, true, true_flange, nominal_flange, stream,
+                rough_sigma_m, rough_sigma_rad)
 
         # Collision model (URDF primitives, table, board, camera body) at the true board and
         # mount; evaluated on the nominal kinematics, which are within mm of the truth (the 5 mm
@@ -271,6 +309,52 @@ class SimWorld:
             _scene=scene,
         )
 
+    @classmethod
+    def _create_eye_to_hand(cls, robot: str, seed: int, urdf_path: Path, urdf_text: str, base_frame: str,
+                            flange_frame: str, camera: CameraModel, board: BoardSpec, table_z_m: float,
+                            encoder_noise_rad: float, twists: F64, offsets: F64, nominal: pin.Model,
+                            true: pin.Model, true_flange: Chain, nominal_flange: Chain, stream: Any,
+                            rough_sigma_m: float, rough_sigma_rad: float) -> "SimWorld":
+        """The eye-to-hand world: the same true robot, a fixed camera and the board on the flange."""
+        # Camera: looking at a point in front of the robot from further out and a little above,
+        # the top of the image up (camera -y along base +z).
+        rc = stream(_S_E2H_CAMERA)
+        dist = BOARD_DISTANCE_M.get(robot, 0.5)
+        az = rc.uniform(-np.deg2rad(15), np.deg2rad(15))
+        focus = np.array([dist * np.cos(az), dist * np.sin(az), table_z_m + E2H_FOCUS_HEIGHT_M])
+        el = np.deg2rad(20.0) + rc.normal(0.0, np.deg2rad(2.0))
+        out = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])  # focus -> camera
+        T_base_camera = aim_camera(np.eye(4), focus, -out, E2H_CAMERA_DISTANCE_M, rc.normal(0.0, 0.02),
+                                   up_base=[0.0, 0.0, 1.0])
+        # Board: centred on the flange axis 12 mm out, printed face outwards (board z into the
+        # flange), a random turn about the flange axis.
+        rb = stream(_S_E2H_BOARD)
+        w, h = board.size_m
+        R = _rot("z", rb.uniform(-np.pi, np.pi)) @ _rot("x", np.pi) @ se3.rotvec_to_R(rb.normal(0.0, 0.01, 3))
+        T_flange_board = se3.make_T(R, np.array([0.0, 0.0, 0.012]) + rb.normal(0.0, 0.002, 3)) @ se3.make_T(
+            np.eye(3), [-w / 2, -h / 2, 0.0])
+        T_base_camera_rough = _jitter(T_base_camera, stream(_S_E2H_ROUGH_CAMERA), rough_sigma_m, rough_sigma_rad)
+        T_flange_board_rough = _jitter(T_flange_board, stream(_S_E2H_ROUGH_BOARD), rough_sigma_m, rough_sigma_rad)
+        true_board = true_flange.with_tool(T_flange_board)
+        scene = PlanningScene(urdf_text, base_frame, flange_frame, T_base_camera, T_flange_board, camera, board,
+                              table_z_m=table_z_m, mount=EYE_TO_HAND)
+        # Home: the board square to the camera, its centre on the optical axis.
+        T_board_camera_home = aim_camera(np.eye(4), [w / 2, h / 2, 0.0], [0.0, 0.0, 1.0], E2H_CAMERA_DISTANCE_M)
+        q_home = _home_ik(true_board, T_base_camera @ se3.inv(T_board_camera_home), stream(_S_HOME), scene)
+        nan = np.full((4, 4), np.nan)
+        return cls(
+            robot=robot, seed=int(seed), urdf_path=urdf_path, urdf_text=urdf_text, base_frame=base_frame,
+            flange_frame=flange_frame, joint_names=true_flange.joint_names, camera=camera, board=board,
+            table_z_m=float(table_z_m), encoder_noise_rad=float(encoder_noise_rad), joint_origin_twists=twists,
+            joint_offsets_rad=offsets, T_base_board=nan, T_flange_camera=nan, T_base_board_rough=nan,
+            T_flange_camera_rough=nan, lower=true_flange.lower.copy(), upper=true_flange.upper.copy(),
+            velocity_limit=true_flange.velocity_limit.copy(), q_home=q_home, nominal_model=nominal,
+            true_model=true, _true_flange=true_flange, _true_camera=true_board, _nominal_flange=nominal_flange,
+            _scene=scene, mount=EYE_TO_HAND, T_base_camera=T_base_camera, T_flange_board=T_flange_board,
+            T_base_camera_rough=T_base_camera_rough, T_flange_board_rough=T_flange_board_rough,
+            _true_board=true_board,
+        )
+
     # ------------------------------------------------------------------ kinematics
 
     @property
@@ -283,19 +367,32 @@ class SimWorld:
             return self._true_flange.fk(q).copy()
 
     def true_T_base_camera(self, q: ArrayLike) -> F64:
-        """(4, 4) true camera (optical frame) pose in the base frame at q (n,) rad."""
+        """(4, 4) true camera (optical frame) pose in the base frame at q (n,) rad (eye-to-hand:
+        the fixed camera's, whatever q)."""
+        if self.T_base_camera is not None:
+            return self.T_base_camera.copy()
         with self._lock:
             return self._true_camera.fk(q).copy()
 
+    def true_T_base_board(self, q: ArrayLike) -> F64:
+        """(4, 4) true board pose in the base frame at q (n,) rad (eye-in-hand: the fixed board's)."""
+        if self._true_board is None:
+            return self.T_base_board.copy()
+        with self._lock:
+            return self._true_board.fk(q).copy()
+
     def true_T_board_camera(self, q: ArrayLike) -> F64:
         """(4, 4) true camera pose in the board frame at q (n,) rad."""
-        return se3.inv(self.T_base_board) @ self.true_T_base_camera(q)
+        return se3.inv(self.true_T_base_board(q)) @ self.true_T_base_camera(q)
 
     def with_board_moved(self, dp_m: ArrayLike) -> "SimWorld":
         """The same world with the board translated by dp_m (3,) m in the base frame (a bumped
-        board); everything else, the robot's kinematics included, is shared."""
+        board); everything else, the robot's kinematics included, is shared. Eye-in-hand only
+        (eye-to-hand the board is on the flange)."""
         from dataclasses import replace
 
+        if self.eye_to_hand:
+            raise ModelError("with_board_moved: the board of an eye-to-hand world is on the flange")
         T = self.T_base_board.copy()
         T[:3, 3] += np.asarray(dp_m, dtype=np.float64).reshape(3)
         return replace(self, T_base_board=T)
@@ -384,6 +481,9 @@ class SimWorld:
         q_prev = self.q_home.copy()
         tries = 0
         max_tries = 30 * n + 50 if max_tries is None else max_tries
+        if self.eye_to_hand:
+            return self._views_eye_to_hand(n, rng, standoff_m, cone_deg, roll_range_deg, min_corners, margin_px,
+                                           table_clearance_m, collision_free, max_tries, lo_xy, hi_xy)
         T_board_base = se3.inv(self.T_base_board)
         while len(out) < n and tries < max_tries:
             tries += 1
@@ -419,6 +519,54 @@ class SimWorld:
             )
         return np.array(out)
 
+    def _views_eye_to_hand(self, n: int, rng: np.random.Generator, standoff_m: float, cone_deg: float,
+                           roll_range_deg: tuple[float, float], min_corners: int, margin_px: float,
+                           table_clearance_m: float, collision_free: bool, max_tries: int, lo_xy: F64,
+                           hi_xy: F64) -> F64:
+        """``views`` for the eye-to-hand world: the board on the flange shown to the fixed camera
+        (the planner's candidate views, ``PlanningScene.view_pose``), IK of the TRUE board chain."""
+        assert self._true_board is not None and self.T_base_camera is not None
+        corners = self.board.corners_board()
+        T_camera_base = se3.inv(self.T_base_camera)
+        out: list[F64] = []
+        q_prev = self.q_home.copy()
+        tries = 0
+        while len(out) < n and tries < max_tries:
+            tries += 1
+            target = np.r_[rng.uniform(lo_xy, hi_xy), 0.0]
+            d = sample_cone(rng, cone_deg)
+            roll = np.deg2rad(rng.uniform(*roll_range_deg))
+            with self._lock:
+                T_bb = self._scene.view_pose(rng, target, d, standoff_m, roll)
+            vis = corners_in_image(self.camera, T_camera_base @ T_bb, corners, margin_px)
+            if vis.sum() < min_corners:
+                continue
+            with self._lock:
+                r = solve_ik(self._true_board, T_bb, q_prev, tol_pos=1e-9, tol_rot=1e-9, max_iter=80,
+                             restarts=6, rng=rng)
+                if not r.success:
+                    continue
+                self._true_board.fk_frames(r.q)
+                z_joints = np.array([(self._true_board.baseMo * M).translation[2] for M in self._true_board.data.oMi[1:]])
+            board_z = (T_bb[:3, :3] @ corners.T + T_bb[:3, 3:4])[2]
+            if np.min(z_joints) < self.table_z_m + table_clearance_m or board_z.min() < self.table_z_m + table_clearance_m:
+                continue
+            if collision_free:
+                with self._lock:
+                    if self._scene.collision(r.q) is not None:
+                        continue
+                    vis0 = corners_in_image(self.camera, T_camera_base @ T_bb, corners, 0.0)
+                    if not self._scene.line_of_sight_clear(r.q, T_bb, vis0):
+                        continue
+            out.append(r.q)
+            q_prev = r.q
+        if len(out) < n:
+            raise ModelError(
+                f"SimWorld({self.robot!r}, seed={self.seed}, eye-to-hand).views: found {len(out)} of {n} views "
+                f"in {tries} tries (standoff {standoff_m} m, cone {cone_deg} deg)"
+            )
+        return np.array(out)
+
     # ------------------------------------------------------------------ truth for reports
 
     def truth(self) -> WorldTruth:
@@ -435,6 +583,11 @@ class SimWorld:
             T_base_board_rough=self.T_base_board_rough.copy(),
             T_flange_camera_rough=self.T_flange_camera_rough.copy(),
             table_z_m=self.table_z_m,
+            mount=self.mount,
+            T_base_camera=None if self.T_base_camera is None else self.T_base_camera.copy(),
+            T_flange_board=None if self.T_flange_board is None else self.T_flange_board.copy(),
+            T_base_camera_rough=None if self.T_base_camera_rough is None else self.T_base_camera_rough.copy(),
+            T_flange_board_rough=None if self.T_flange_board_rough is None else self.T_flange_board_rough.copy(),
         )
 
     def true_joint_placements(self) -> F64:
@@ -450,7 +603,19 @@ class SimWorld:
     def to_dict(self) -> dict[str, Any]:
         """The truth and the rough config as plain JSON types (lists of floats), for reports."""
         cam = self.camera
+        if self.eye_to_hand:
+            assert self.T_base_camera is not None and self.T_flange_board is not None
+            assert self.T_base_camera_rough is not None and self.T_flange_board_rough is not None
+            truth: dict[str, Any] = {"T_base_camera": self.T_base_camera.tolist(),
+                                     "T_flange_board": self.T_flange_board.tolist()}
+            rough = {"T_base_camera": self.T_base_camera_rough.tolist(),
+                     "T_flange_board": self.T_flange_board_rough.tolist()}
+        else:
+            truth = {"T_base_board": self.T_base_board.tolist(), "T_flange_camera": self.T_flange_camera.tolist()}
+            rough = {"T_base_board": self.T_base_board_rough.tolist(),
+                     "T_flange_camera": self.T_flange_camera_rough.tolist()}
         return {
+            "mount": self.mount,
             "robot": self.robot,
             "seed": self.seed,
             "urdf": str(self.urdf_path.relative_to(ROOT)) if self.urdf_path.is_relative_to(ROOT) else str(self.urdf_path),
@@ -462,16 +627,12 @@ class SimWorld:
             "camera": {"width": cam.width, "height": cam.height, "K": cam.K.tolist(), "dist": cam.dist.tolist()},
             "board": self.board.to_dict(),
             "truth": {
-                "T_base_board": self.T_base_board.tolist(),
-                "T_flange_camera": self.T_flange_camera.tolist(),
+                **truth,
                 "joint_offsets_rad": self.joint_offsets_rad.tolist(),
                 "joint_origin_twists": self.joint_origin_twists.tolist(),
                 "joint_origins_true": self.true_joint_placements().tolist(),
             },
-            "rough": {
-                "T_base_board": self.T_base_board_rough.tolist(),
-                "T_flange_camera": self.T_flange_camera_rough.tolist(),
-            },
+            "rough": rough,
             "q_home": self.q_home.tolist(),
         }
 

@@ -277,7 +277,7 @@ def calibrate_dataset(
     with ThreadPoolExecutor(2, "calibrate-side") as side:
         fingerprint_f = side.submit(ds.fingerprint)
         model_f = side.submit(KinematicModel.from_urdf, ds.urdf_text(), ds.robot.base_frame, ds.robot.flange_frame,
-                              ds.robot.joints)
+                              ds.robot.joints, ds.mount)
         used, excluded = observe_dataset(ds, options, progress)
         timings["observe"] = time.perf_counter() - t
         model = model_f.result()
@@ -300,9 +300,12 @@ def calibrate_dataset(
     if progress:
         progress("identify", 0, 1)
     q_all = np.stack([s.q for s in used])
-    check_motion_consistency(model.fk_base_flange(q_all), np.stack([s.T_board_camera for s in used]), [s.id for s in used],
+    # Eye-to-hand: the board turns with the flange as the camera sees it (the chain's poses); the
+    # mounts below are then T_camera_base and T_flange_board (calib.model).
+    T_meas_all = np.stack([s.T_board_camera for s in used])
+    check_motion_consistency(model.fk_base_flange(q_all), model.chain_poses(T_meas_all), [s.id for s in used],
                              q=q_all, joint_names=model.joint_names)
-    he = shah(model.fk_base_flange(q_all), np.stack([s.T_board_camera for s in used]))
+    he = shah(model.fk_base_flange(q_all), T_meas_all, mount=model.mount)
     q_id = np.stack([s.q for s in ident])
     meas = _measurements(ident, ds)
     sel = select_identifiable(model, q_id, he.T_board_base, he.T_flange_camera, L=options.L)

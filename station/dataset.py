@@ -1,4 +1,8 @@
-"""The ``station.dataset/1`` format: a folder of shots, read, written and validated here.
+"""The ``station.dataset/1`` and ``/2`` formats: a folder of shots, read, written and validated here.
+
+Version 2 adds the ``mount`` block (``{"kind": "eye-to-hand"}``: the camera fixed in the cell, the
+board on the flange); an eye-in-hand dataset is still written as version 1, so older readers
+read it, while they refuse a version-2 one instead of taking it for eye-in-hand.
 
 Layout (documented for users in docs/dataset-format.md)::
 
@@ -42,11 +46,15 @@ from station.fileio import fsync_dir as _fsync_dir
 
 F64 = NDArray[np.float64]
 
-FORMAT = "station.dataset/1"
+FORMAT = "station.dataset/1"  # eye-in-hand (no mount block)
+FORMAT_V2 = "station.dataset/2"  # with the mount block (eye-to-hand)
+FORMATS = (FORMAT, FORMAT_V2)
+EYE_IN_HAND, EYE_TO_HAND = "eye-in-hand", "eye-to-hand"  # as calib.model.MOUNTS
+MOUNTS = (EYE_IN_HAND, EYE_TO_HAND)
 META_FILE = "dataset.json"
 SHOTS_FILE = "shots.jsonl"
 IMAGES_DIR = "images"
-RESERVED_KEYS = ("format", "robot", "camera", "board")
+RESERVED_KEYS = ("format", "robot", "camera", "board", "mount")
 SHOT_KEYS = ("id", "q", "image", "T_board_camera")
 # Encoders may report a hair beyond a software limit; anything further is a unit mistake.
 LIMIT_SLACK_RAD = 1e-6
@@ -118,7 +126,9 @@ class Shot:
 class Dataset:
     """A loaded dataset. folder: the dataset folder; camera and board are None for datasets whose
     shots all carry measured poses; extra: every other top-level key of dataset.json (kept);
-    warnings: what loading tolerated (a truncated last line of shots.jsonl)."""
+    warnings: what loading tolerated (a truncated last line of shots.jsonl); mount: "eye-in-hand"
+    (version 1) or the version-2 mount block's kind. The shots' T_board_camera is the camera pose
+    in the board frame for both mounts."""
 
     folder: Path
     robot: RobotInfo
@@ -130,6 +140,7 @@ class Dataset:
     # The exact bytes loaded, so the fingerprint describes what was validated (None: read disk).
     _meta_bytes: bytes | None = field(default=None, repr=False)
     _shots_bytes: bytes | None = field(default=None, repr=False)
+    mount: str = EYE_IN_HAND
 
     @property
     def urdf_path(self) -> Path:
@@ -453,17 +464,40 @@ def _read_json_file(path: Path) -> tuple[dict, bytes]:
     return meta, raw
 
 
-def _parse_meta(folder: Path) -> tuple[dict, bytes, RobotInfo, _Chain, CameraModel | None, BoardSpec | None]:
+def _parse_mount(meta: Mapping, file: Path) -> str:
+    """The mount kind: "eye-in-hand" for version 1 (which has no mount block), the block's kind for
+    version 2. A version-1 file with a mount block is refused rather than read as eye-in-hand."""
+    if meta["format"] == FORMAT:
+        if "mount" in meta:
+            kind = meta["mount"].get("kind") if isinstance(meta["mount"], Mapping) else meta["mount"]
+            raise _err(file, "mount", f"a {FORMAT!r} dataset has no mount block (it is eye-in-hand); "
+                       f"this one says {json.dumps(kind)}: its format must be {FORMAT_V2!r}")
+        return EYE_IN_HAND
+    if "mount" not in meta:
+        raise _err(file, "mount", f"missing (a {FORMAT_V2!r} dataset says its mount, e.g. "
+                   f'{{"kind": "{EYE_TO_HAND}"}})')
+    b = _block(meta, "mount", file)
+    kind = _req(b, "kind", file, "mount")
+    if kind not in MOUNTS:
+        raise _err(file, "mount.kind", f"expected one of {', '.join(MOUNTS)}, got {json.dumps(kind)}")
+    unknown = sorted(set(b) - {"kind"})
+    if unknown:
+        raise _err(file, "mount", f"unknown key(s) {unknown} (a mount block has only kind)")
+    return str(kind)
+
+
+def _parse_meta(folder: Path) -> tuple[dict, bytes, RobotInfo, _Chain, CameraModel | None, BoardSpec | None, str]:
     file = folder / META_FILE
     meta, raw = _read_json_file(file)
     if "format" not in meta:
-        raise _err(file, "format", f"missing (expected {FORMAT!r})")
-    if meta["format"] != FORMAT:
-        raise _err(file, "format", f"expected {FORMAT!r}, got {json.dumps(meta['format'])}")
+        raise _err(file, "format", f"missing (expected {FORMAT!r} or {FORMAT_V2!r})")
+    if meta["format"] not in FORMATS:
+        raise _err(file, "format", f"expected {FORMAT!r} or {FORMAT_V2!r}, got {json.dumps(meta['format'])}")
+    mount = _parse_mount(meta, file)
     robot, chain = _parse_robot(meta, folder, file)
     camera = _parse_camera(_block(meta, "camera", file), file) if meta.get("camera") is not None else None
     board = _parse_board(_block(meta, "board", file), file) if meta.get("board") is not None else None
-    return meta, raw, robot, chain, camera, board
+    return meta, raw, robot, chain, camera, board, mount
 
 
 # --------------------------------------------------------------------------------------------------
@@ -589,10 +623,11 @@ def load_dataset(folder: Path | str, *, check_images: bool = True) -> Dataset:
     folder = Path(folder)
     if not folder.is_dir():
         raise DatasetError(f"{folder}: dataset folder not found")
-    meta, meta_raw, robot, chain, camera, board = _parse_meta(folder)
+    meta, meta_raw, robot, chain, camera, board, mount = _parse_meta(folder)
     shots, warnings, shots_raw, _ = _parse_shots(folder, robot, chain, camera, board, check_images)
     extra = {k: v for k, v in meta.items() if k not in RESERVED_KEYS}
-    return Dataset(folder, robot, camera, board, MappingProxyType(extra), shots, warnings, meta_raw, shots_raw)
+    return Dataset(folder, robot, camera, board, MappingProxyType(extra), shots, warnings, meta_raw, shots_raw,
+                   mount)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -827,12 +862,17 @@ def create_dataset(
     *,
     urdf_source: Path | str,
     overwrite: bool = False,
+    mount: str = EYE_IN_HAND,
 ) -> DatasetWriter:
     """Start a new dataset in folder (created if needed): copies urdf_source to folder/robot.urdf,
     writes dataset.json and an empty shots.jsonl. Refuses if folder already holds a dataset unless
     overwrite=True (which removes its dataset.json, shots.jsonl and images/ first).
-    camera and board may be None only if every shot will carry a measured T_board_camera."""
+    camera and board may be None only if every shot will carry a measured T_board_camera.
+    mount: "eye-in-hand" (written as station.dataset/1) or "eye-to-hand" (station.dataset/2 with
+    its mount block)."""
     folder = Path(folder)
+    if mount not in MOUNTS:
+        raise DatasetError(f"{folder}: unknown mount {mount!r} (choose from {', '.join(MOUNTS)})")
     meta_path = folder / META_FILE
     urdf_rel = _relative_inside(PurePosixPath(robot.urdf).as_posix(), folder, meta_path, "robot.urdf")
     try:
@@ -847,7 +887,7 @@ def create_dataset(
     if clash:
         raise DatasetError(f"{meta_path}: extra keys {clash} are reserved")
     meta: dict[str, Any] = {
-        "format": FORMAT,
+        "format": FORMAT if mount == EYE_IN_HAND else FORMAT_V2,
         "robot": {
             "urdf": PurePosixPath(urdf_rel).as_posix(),
             "base_frame": robot.base_frame,
@@ -855,6 +895,8 @@ def create_dataset(
             "joints": list(robot.joints),
         },
     }
+    if mount != EYE_IN_HAND:
+        meta["mount"] = {"kind": mount}
     if camera is not None:
         meta["camera"] = _camera_block(camera)
     if board is not None:
@@ -891,7 +933,7 @@ def open_for_append(folder: Path | str) -> DatasetWriter:
     folder = Path(folder)
     if not folder.is_dir():
         raise DatasetError(f"{folder}: dataset folder not found")
-    meta, _, robot, chain, camera, board = _parse_meta(folder)
+    meta, _, robot, chain, camera, board, _ = _parse_meta(folder)
     shots, warnings, raw, good_end = _parse_shots(folder, robot, chain, camera, board, check_images=False)
     path = folder / SHOTS_FILE
     if good_end < len(raw):  # a cut last line: drop it so the next line starts clean

@@ -4,7 +4,8 @@
   and the Universal Robots ROS drivers read (``kinematics_parameters_file`` / ``kinematics_config``);
 - ``joint_origins.yaml``: every corrected joint ``<origin>`` (and the nominal one, and the
   correction), for xacro users;
-- ``transforms.yaml``: board -> base and flange -> camera as TransformStamped-like entries;
+- ``transforms.yaml``: board -> base and flange -> camera (eye-to-hand: base -> camera and
+  flange -> board) as TransformStamped-like entries;
 - ``static_transforms.sh``: the same two as ``static_transform_publisher`` command lines.
 
 The text comes from calib/ (``calib.export``, ``calib.ur_kinematics``); this module only gathers
@@ -44,19 +45,28 @@ def export_texts(run: Any) -> dict[str, str]:
     head = (f"Written by calibration-station {__version__} (`station calibrate`) from the dataset {ds.folder}\n"
             f"(sha256 {run.fingerprint}); {chosen.name} calibration.")
     nominal = ds.urdf_text()
-    transforms = [(BOARD_LINK, base, chosen.T_board_base), (flange, CAMERA_LINK, chosen.T_flange_camera)]
+    e2h = run.model.mount == "eye-to-hand"
+    if e2h:  # the fixed mount is T_camera_base, the tool mount T_flange_board (calib.model)
+        from calib.se3 import inv
+
+        transforms = [(base, CAMERA_LINK, inv(chosen.T_board_base)), (flange, BOARD_LINK, chosen.T_flange_camera)]
+        what = "T_base_camera (base -> camera optical frame) and T_flange_board (flange -> board)"
+        static = "base -> camera optical frame and flange -> board"
+    else:
+        transforms = [(BOARD_LINK, base, chosen.T_board_base), (flange, CAMERA_LINK, chosen.T_flange_camera)]
+        what = "T_board_base (board -> base) and T_flange_camera (flange -> camera optical frame)"
+        static = "board -> base and flange -> camera optical frame"
     out = {
         "joint_origins": joint_origins_yaml(
             nominal, corrections, offsets_rad=offsets,
             comment=head + "\norigin: the corrected <origin> of each joint (xyz m, rpy rad); nominal @ correction = origin."),
-        "transforms": tf_yaml(transforms, comment=head + "\nT_board_base (board -> base) and T_flange_camera "
-                              "(flange -> camera optical frame); translation m, rotation quaternion."),
-        "static_transforms": static_transform_commands(
-            transforms, comment=head + "\nStatic TFs board -> base and flange -> camera optical frame."),
+        "transforms": tf_yaml(transforms, comment=head + f"\n{what}; translation m, rotation quaternion."),
+        "static_transforms": static_transform_commands(transforms, comment=head + f"\nStatic TFs {static}."),
     }
     if is_ur_chain(run.model.joint_names):
         text = corrected_urdf(nominal, base_frame=base, flange_frame=flange, T_board_base=chosen.T_board_base,
-                              T_flange_camera=chosen.T_flange_camera, origin_corrections=corrections)
+                              T_flange_camera=chosen.T_flange_camera, origin_corrections=corrections,
+                              mount=run.model.mount)
         try:
             kin = ur_kinematics(text, base, run.model.joint_names)
         except StationError as e:

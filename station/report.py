@@ -35,7 +35,22 @@ def corrected_urdf_text(run: CalibrationRun) -> str:
         T_board_base=run.chosen.T_board_base,
         T_flange_camera=run.chosen.T_flange_camera,
         origin_corrections=run.model.origin_corrections(run.chosen.x),
+        mount=run.model.mount,
     )
+
+
+def named_mounts(run: CalibrationRun, m: MethodResult | None = None) -> list[tuple[str, str, np.ndarray]]:
+    """The identified mounts of a method (default: the chosen one) as (label, key, T (4, 4)), named
+    by the setup: eye-in-hand T_board_base and T_flange_camera; eye-to-hand T_base_camera (the
+    fixed camera in the base frame), its inverse T_camera_base and T_flange_board."""
+    m = run.chosen if m is None else m
+    if run.model.mount == "eye-to-hand":
+        from calib.se3 import inv
+
+        return [("base → camera", "T_base_camera", inv(m.T_board_base)),
+                ("camera → base", "T_camera_base", m.T_board_base),
+                ("flange → board", "T_flange_board", m.T_flange_camera)]
+    return [("board → base", "T_board_base", m.T_board_base), ("flange → camera", "T_flange_camera", m.T_flange_camera)]
 
 
 def _fmt(m: SplitMetrics | None, attr: str, scale: float, spec: str) -> str:
@@ -90,8 +105,7 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
             "identification": m.identification.__dict__ if m.identification else None,
             "verification": m.verification.__dict__ if m.verification else None,
             "truth": m.truth.__dict__ if m.truth else None,
-            "T_board_base": _pose_dict(m.T_board_base),
-            "T_flange_camera": _pose_dict(m.T_flange_camera),
+            **{key: _pose_dict(T) for _, key, T in named_mounts(run, m)},
         }
         if m.result is not None:
             r = m.result
@@ -116,13 +130,13 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
         "preconditioning": run.options.preconditioning,
         "encoder_sigma_rad": run.encoder_sigma_rad,
         "L_m": run.options.L,
+        "mount": run.model.mount,
         "robot": {
             "base_frame": run.dataset.robot.base_frame,
             "flange_frame": run.dataset.robot.flange_frame,
             "joints": list(run.model.joint_names),
         },
-        "T_board_base": _pose_dict(run.chosen.T_board_base),
-        "T_flange_camera": _pose_dict(run.chosen.T_flange_camera),
+        **{key: _pose_dict(T) for _, key, T in named_mounts(run)},
         "parameters": params,
         "n_identified": len(kept),
         "correlation": res.corr if res is not None else None,
@@ -148,6 +162,8 @@ def report_markdown(run: CalibrationRun, plot: bool = True) -> str:
         "",
         f"- Dataset: `{ds.folder}` (sha256 `{run.fingerprint[:16]}…`)",
         f"- Robot: {len(run.model.joint_names)} joints, `{ds.robot.base_frame}` → `{ds.robot.flange_frame}`",
+        "- Setup: " + ("eye-to-hand (camera fixed in the cell, board on the flange)" if run.model.mount == "eye-to-hand"
+                       else "eye-in-hand (camera on the flange, board fixed in the cell)"),
         f"- Shots: {len(ds.shots)} in the dataset, {len(run.used)} usable, "
         f"{len(run.identification_ids)} for identification, {len(run.verification_ids)} for verification",
         f"- Exported model: combined calibration with **{run.options.preconditioning}** preconditioning "
@@ -177,7 +193,7 @@ def report_markdown(run: CalibrationRun, plot: bool = True) -> str:
     if plot:
         out += ["", "![Per-shot errors](errors.png)"]
     out += ["", "## Identified transforms", ""]
-    for name, T in (("board → base", run.chosen.T_board_base), ("flange → camera", run.chosen.T_flange_camera)):
+    for name, _, T in named_mounts(run):
         xyz, rpy = T_to_urdf_origin(T)
         out.append(
             f"- {name}: xyz = ({', '.join(f'{v * 1e3:.4f}' for v in xyz)}) mm, "

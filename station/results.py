@@ -119,7 +119,9 @@ class SplitMetrics:
 
 @dataclass(frozen=True)
 class MethodResult:
-    """One calibration method (Shah on nominal kinematics, or the combined model)."""
+    """One calibration method (Shah on nominal kinematics, or the combined model). T_board_base and
+    T_flange_camera are the model's fixed and tool mounts: for an eye-to-hand dataset T_camera_base
+    and T_flange_board (``calib.model``; ``station.report`` names them by the setup)."""
 
     name: str
     identification: SplitMetrics | None

@@ -28,8 +28,11 @@ def make_sim_dataset(
     overwrite: bool = False,
     progress: Callable[[int, int], None] | None = None,
     board: BoardSpec | None = None,
+    mount: str = "eye-in-hand",
 ) -> SimWorld:
-    """Write a station.dataset/1 folder of n_shots views of the simulated world (robot, seed).
+    """Write a dataset folder of n_shots views of the simulated world (robot, seed): a
+    station.dataset/1 one, or for mount "eye-to-hand" (the camera fixed in the cell, the board on
+    the flange; standoff_m ~0.3 m then) a station.dataset/2 one.
 
     images: render each view (blur + noise) and store a PNG; otherwise store the true camera pose
     as a measured T_board_camera, perturbed by pose_noise = (sigma_m, sigma_rad) per axis.
@@ -40,7 +43,7 @@ def make_sim_dataset(
     """
     from calib.se3 import exp6
 
-    world = sim_world(robot, seed, board=board)
+    world = sim_world(robot, seed, board=board, mount=mount)
     rng = np.random.default_rng([seed, 7])
     q_true = world.views(n_shots, rng, standoff_m=standoff_m)
     info = RobotInfo(Path("robot.urdf"), world.base_frame, world.flange_frame, world.joint_names)
@@ -53,6 +56,7 @@ def make_sim_dataset(
         extra,
         urdf_source=world.urdf_path,
         overwrite=overwrite,
+        mount=mount,
     )
     with writer:
         for i, qt in enumerate(q_true):

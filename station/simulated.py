@@ -72,10 +72,12 @@ def fault_specs(specs: Iterable[str | FaultSpec], robot: str | None = None) -> t
     return out
 
 
-def sim_world(robot: str = "ur5e", seed: int = 0, *, board: BoardSpec | None = None) -> SimWorld:
-    """The simulated world of (robot, seed): the same in every process. board: the target on the
-    table (default ``mocks.world.default_board()``)."""
-    return SimWorld.create(robot, seed, board=board)
+def sim_world(robot: str = "ur5e", seed: int = 0, *, board: BoardSpec | None = None,
+              mount: str = "eye-in-hand") -> SimWorld:
+    """The simulated world of (robot, seed): the same in every process. board: the target
+    (default ``mocks.world.default_board()``); mount: "eye-in-hand" (board on the table, camera on
+    the flange) or "eye-to-hand" (camera fixed in the cell, board on the flange)."""
+    return SimWorld.create(robot, seed, board=board, mount=mount)
 
 
 class _FaultTrigger:
