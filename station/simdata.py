@@ -4,7 +4,7 @@ the app that imports mocks/)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +29,7 @@ def make_sim_dataset(
     progress: Callable[[int, int], None] | None = None,
     board: BoardSpec | None = None,
     mount: str = "eye-in-hand",
+    world_options: Mapping[str, float] | None = None,
 ) -> SimWorld:
     """Write a dataset folder of n_shots views of the simulated world (robot, seed): a
     station.dataset/1 one, or for mount "eye-to-hand" (the camera fixed in the cell, the board on
@@ -39,11 +40,13 @@ def make_sim_dataset(
     encoder_noise: q is the controller's noisy reading (else the true joint position).
     Each shot carries its true camera pose under ``sim_true_T_board_camera``. board: the world's
     board (default ``mocks.world.default_board()``; a plain chessboard is viewed whole: raise
-    standoff_m to ~0.35 m for the A4 size). Returns the world.
+    standoff_m to ~0.35 m for the A4 size). world_options: keyword arguments of
+    ``SimWorld.create`` (e.g. ``origin_sigma_m=0`` for a robot whose joint origins are exact).
+    Returns the world.
     """
     from calib.se3 import exp6
 
-    world = sim_world(robot, seed, board=board, mount=mount)
+    world = sim_world(robot, seed, board=board, mount=mount, **dict(world_options or {}))
     rng = np.random.default_rng([seed, 7])
     q_true = world.views(n_shots, rng, standoff_m=standoff_m)
     info = RobotInfo(Path("robot.urdf"), world.base_frame, world.flange_frame, world.joint_names)

@@ -73,11 +73,12 @@ def fault_specs(specs: Iterable[str | FaultSpec], robot: str | None = None) -> t
 
 
 def sim_world(robot: str = "ur5e", seed: int = 0, *, board: BoardSpec | None = None,
-              mount: str = "eye-in-hand") -> SimWorld:
+              mount: str = "eye-in-hand", **options: float) -> SimWorld:
     """The simulated world of (robot, seed): the same in every process. board: the target
     (default ``mocks.world.default_board()``); mount: "eye-in-hand" (board on the table, camera on
-    the flange) or "eye-to-hand" (camera fixed in the cell, board on the flange)."""
-    return SimWorld.create(robot, seed, board=board, mount=mount)
+    the flange) or "eye-to-hand" (camera fixed in the cell, board on the flange); options: the
+    other keyword arguments of ``SimWorld.create`` (noise levels)."""
+    return SimWorld.create(robot, seed, board=board, mount=mount, **options)  # type: ignore[arg-type]
 
 
 class _FaultTrigger:

@@ -1,0 +1,179 @@
+"""Eye-to-hand (camera fixed in the cell, board on the flange) through the station, against the
+simulator's truth: a station.dataset/2 folder of rendered views -> `station calibrate`'s pipeline
+-> calibration.json / report / exports / corrected URDF named by the setup; misuse of the format."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pinocchio as pin
+import pytest
+import yaml
+
+from calib import se3
+from station import cli
+from station.calibrate import CalibrateOptions, calibrate_dataset
+from station.dataset import FORMAT, FORMAT_V2, load_dataset
+from station.errors import DatasetError
+from station.report import write_outputs
+from station.simdata import make_sim_dataset
+
+E2H = "eye-to-hand"
+
+
+@pytest.fixture(scope="module")
+def e2h(tmp_path_factory):
+    root = tmp_path_factory.mktemp("e2h")
+    world = make_sim_dataset(root / "ds", seed=1, n_shots=14, standoff_m=0.3, mount=E2H)
+    run = calibrate_dataset(root / "ds", CalibrateOptions())
+    write_outputs(run, root / "out", report="md")
+    return root, world, run
+
+
+def test_dataset_is_version_2_with_its_mount_and_loads_as_eye_to_hand(e2h):
+    root, _, _ = e2h
+    meta = json.loads((root / "ds" / "dataset.json").read_text())
+    assert meta["format"] == FORMAT_V2 and meta["mount"] == {"kind": E2H}
+    ds = load_dataset(root / "ds")
+    assert ds.mount == E2H and "mount" not in ds.extra
+
+
+def test_combined_beats_shah_twentyfold_against_the_truth(e2h):
+    _, _, run = e2h
+    assert run.model.mount == E2H
+    assert len(run.identifiability.kept) == 30  # 4 per revolute joint + 6, as eye-in-hand
+    shah, comb = run.methods[0], run.chosen
+    assert comb.name == "combined weighted"
+    # held-out camera poses against the simulator's truth
+    assert comb.truth.position_m < 30e-6 and comb.truth.rotation_rad < 150e-6, comb.truth
+    assert shah.truth.position_m / comb.truth.position_m >= 20, (shah.truth, comb.truth)
+    assert comb.verification.reprojection_px < 0.5
+
+
+def _rz(a: float) -> np.ndarray:
+    return se3.make_T(se3.rotvec_to_R([0.0, 0.0, a]), np.zeros(3))
+
+
+def test_mounts_recovered_on_a_robot_with_exact_joint_origins(tmp_path):
+    """With exact joint origins nothing but the two structural ambiguities separates the mounts from
+    the truth: the camera's turn about the first joint's axis is that joint's offset, the board's
+    about the last joint's axis the last offset; folded back, both mounts match the truth."""
+    w = make_sim_dataset(tmp_path / "ds", seed=1, n_shots=14, standoff_m=0.3, mount=E2H,
+                         world_options={"origin_sigma_m": 0.0, "origin_sigma_rad": 0.0})
+    run = calibrate_dataset(tmp_path / "ds", CalibrateOptions(compare=False))
+    m, ch = run.model, run.chosen
+    d1 = ch.x[m.index("shoulder_pan_joint.offset")] - w.joint_offsets_rad[0]
+    dn = ch.x[m.index("wrist_3_joint.offset")] - w.joint_offsets_rad[-1]
+    A1 = w.nominal_joint_placements()[0]
+    T_base_camera = se3.inv(ch.T_board_base @ A1 @ _rz(d1) @ se3.inv(A1))
+    T_last_flange = m._T_last_flange
+    T_flange_board = se3.inv(T_last_flange) @ _rz(dn) @ T_last_flange @ ch.T_flange_camera
+    for est, true, pos, rot in ((T_base_camera, w.T_base_camera, 150e-6, 250e-6),
+                                (T_flange_board, w.T_flange_board, 20e-6, 60e-6)):
+        assert np.linalg.norm(est[:3, 3] - true[:3, 3]) < pos
+        assert se3.rotation_angle(est[:3, :3].T @ true[:3, :3]) < rot
+    # what it takes the ambiguity for is real: the raw camera mount is millimetres off
+    assert np.linalg.norm(se3.inv(ch.T_board_base)[:3, 3] - w.T_base_camera[:3, 3]) > 5 * 150e-6
+
+
+def test_outputs_say_the_setup(e2h):
+    root, _, run = e2h
+    out = root / "out"
+    cal = json.loads((out / "calibration.json").read_text())
+    assert cal["mount"] == E2H
+    assert {"T_base_camera", "T_camera_base", "T_flange_board"} <= set(cal) and "T_board_base" not in cal
+    np.testing.assert_allclose(np.array(cal["T_base_camera"]["T"]), se3.inv(run.chosen.T_board_base), atol=1e-15)
+    np.testing.assert_allclose(np.array(cal["T_flange_board"]["T"]), run.chosen.T_flange_camera, atol=0)
+    assert [p["name"] for p in cal["parameters"]][-6:] == [f"board.{k}" for k in ("tx", "ty", "tz", "rx", "ry", "rz")]
+    assert "T_flange_board" in cal["methods"][0] and "T_flange_camera" not in cal["methods"][0]
+    md = (out / "report.md").read_text()
+    assert "- Setup: eye-to-hand (camera fixed in the cell, board on the flange)" in md
+    assert "- base → camera: xyz" in md and "- flange → board: xyz" in md
+    tfs = yaml.safe_load((out / "transforms.yaml").read_text())["transforms"]
+    assert [(t["header"]["frame_id"], t["child_frame_id"]) for t in tfs] == [("base_link", "camera_optical"),
+                                                                           ("tool0", "board")]
+    np.testing.assert_allclose(tfs[1]["xyz"], run.chosen.T_flange_camera[:3, 3], atol=1e-15)
+
+
+def test_corrected_urdf_has_the_fixed_camera_and_the_board_on_the_flange(e2h):
+    root, world, run = e2h
+    path = root / "out" / "corrected.urdf"
+    urdf = path.read_text()
+    model = pin.buildModelFromXML(urdf)
+    data = model.createData()
+    cam, board = model.getFrameId("camera_optical"), model.getFrameId("board")
+    # the camera hangs on the base (fixed joint from base_link), the board on the flange
+    assert model.frames[model.frames[cam].parentFrame].name.startswith("base_link")
+    assert model.frames[board].parentJoint == model.getJointId("wrist_3_joint")
+    rng = np.random.default_rng(5)
+    q = world.views(6, rng, standoff_m=0.3)
+    T_pred = run.model.predict(q, run.chosen.x, run.methods[0].T_board_base, run.methods[0].T_flange_camera)
+    for qi, Tp in zip(q, T_pred):
+        qp = pin.neutral(model)
+        for name, v in zip(run.model.joint_names, qi):
+            qp[model.idx_qs[model.getJointId(name)]] = v
+        pin.framesForwardKinematics(model, data, qp)
+        T = se3.inv(data.oMf[board].homogeneous) @ data.oMf[cam].homogeneous
+        assert np.allclose(T, Tp, atol=1e-10), np.abs(T - Tp).max()
+    if shutil.which("check_urdf") or os.environ.get("CI"):
+        r = subprocess.run(["check_urdf", str(path)], capture_output=True, text=True)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "camera_optical" in r.stdout and "board" in r.stdout
+        assert "root Link: board" not in r.stdout  # the robot's own root stays the root
+        broken = root / "broken.urdf"
+        broken.write_text(re.sub(r'<link name="board"\s*/>', "", urdf))
+        assert subprocess.run(["check_urdf", str(broken)], capture_output=True, text=True).returncode != 0
+
+
+# -- misuse ---------------------------------------------------------------------------------------
+
+
+def _edit(src, dst, **changes):
+    shutil.copytree(src, dst)
+    meta = json.loads((dst / "dataset.json").read_text())
+    for k, v in changes.items():
+        if v is None:
+            meta.pop(k, None)
+        else:
+            meta[k] = v
+    (dst / "dataset.json").write_text(json.dumps(meta))
+    return dst
+
+
+@pytest.fixture(scope="module")
+def poses_e2h(tmp_path_factory):
+    root = tmp_path_factory.mktemp("e2h-poses")
+    make_sim_dataset(root / "ds", seed=2, n_shots=12, images=False, standoff_m=0.3, mount=E2H)
+    return root
+
+
+@pytest.mark.parametrize("changes, words", [
+    ({"format": FORMAT}, "a 'station.dataset/1' dataset has no mount block (it is eye-in-hand); this one says "
+                         "\"eye-to-hand\": its format must be 'station.dataset/2'"),
+    ({"mount": None}, "field mount: missing (a 'station.dataset/2' dataset says its mount"),
+    ({"mount": {"kind": "eye-on-base"}}, "field mount.kind: expected one of eye-in-hand, eye-to-hand, got \"eye-on-base\""),
+    ({"mount": {"kind": E2H, "where": "cell"}}, "unknown key(s) ['where']"),
+    ({"format": "station.dataset/3"}, "expected 'station.dataset/1' or 'station.dataset/2', got \"station.dataset/3\""),
+], ids=["read-as-v1", "no-mount", "unknown-kind", "extra-key", "future-version"])
+def test_a_mislabelled_dataset_is_refused_in_one_line(poses_e2h, tmp_path, capsys, changes, words):
+    ds = _edit(poses_e2h / "ds", tmp_path / "ds", **changes)
+    with pytest.raises(DatasetError) as e:
+        load_dataset(ds)
+    assert words in str(e.value) and "\n" not in str(e.value), str(e.value)
+    rc = cli.run(["calibrate", str(ds), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and words in err[0], err
+    assert not (tmp_path / "out").exists()
+
+
+def test_pose_only_eye_to_hand_dataset_calibrates_through_the_cli(poses_e2h, tmp_path, capsys):
+    rc = cli.run(["calibrate", str(poses_e2h / "ds"), "--out", str(tmp_path / "out"), "--report", "md"])
+    assert rc == 0, capsys.readouterr().err
+    cal = json.loads((tmp_path / "out" / "calibration.json").read_text())
+    shah, comb = cal["methods"][0]["truth"], cal["methods"][1]["truth"]  # exact poses, noisy encoders
+    assert cal["mount"] == E2H and comb["position_m"] < 30e-6 and shah["position_m"] / comb["position_m"] >= 20
