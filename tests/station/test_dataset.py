@@ -192,7 +192,9 @@ def _mutate_meta(tmp_path, fn) -> Path:
 @pytest.mark.parametrize(
     "fn,parts",
     [
-        (lambda m: m.update(format="station.dataset/2"), ["field format", "expected 'station.dataset/1'", "station.dataset/2"]),
+        (lambda m: m.update(format="station.dataset/3"), ["field format", "expected 'station.dataset/1'", "station.dataset/3"]),
+        # version 2 says its mount: one without the block is not taken for eye-in-hand
+        (lambda m: m.update(format="station.dataset/2"), ["field mount", "missing", "station.dataset/2"]),
         (lambda m: m.pop("format"), ["field format: missing"]),
         (lambda m: m.pop("robot"), ["field robot: missing"]),
         (lambda m: m["robot"].pop("joints"), ["field robot.joints: missing"]),
