@@ -18,6 +18,10 @@ plain dict in the TOML schema of station/config.py (mocks never import the stati
 ``register_sim_schemes()`` makes ``sim://`` addresses work with drivers.registry:
 robot "sim://ur5e?seed=3&time_scale=20", camera "sim://ur5e?seed=3" (the camera attaches to the
 live sim robot of the same world in this process, else to a still arm at the world's home pose).
+``&mount=eye-to-hand`` on both selects the eye-to-hand world (camera fixed in the cell, board on
+the flange; ``build_sim_station(..., mount="eye-to-hand")``), whose config has
+``[camera.mount] kind = "eye-to-hand"`` with the rough camera pose in the base frame and the
+rough board pose on the flange.
 """
 
 from __future__ import annotations
@@ -45,6 +49,9 @@ ROBOT_KINDS = ("sim", "ur", "kuka")
 DEFAULT_ARM = {"sim": "ur5e", "ur": "ur5e", "kuka": "kr6_r900"}
 # RSI answers every 4 ms / time_scale: beyond ~2x a loaded 2-core machine makes replies late.
 DEFAULT_TIME_SCALE = {"sim": 20.0, "ur": 20.0, "kuka": 2.0}
+
+# Eye-to-hand the A4 board on the flange is viewed from further away than eye-in-hand's 0.2 m.
+E2H_STANDOFF_M = 0.3
 
 # Station defaults for a simulated UR-like arm: movej's usual 1.05 rad/s and 1.4 rad/s^2.
 SIM_SPEED = 1.05
@@ -88,9 +95,22 @@ class SimStation:
 # Addresses
 
 
-def sim_address(arm: str = "ur5e", seed: int = 0, time_scale: float = 20.0) -> str:
-    """The robot address of a simulated arm, e.g. sim://ur5e?seed=3&time_scale=20."""
-    return f"sim://{arm}?seed={int(seed)}&time_scale={time_scale:g}"
+EYE_IN_HAND = "eye-in-hand"
+
+
+def _mount_query(mount: str) -> str:
+    return "" if mount == EYE_IN_HAND else f"&mount={mount}"
+
+
+def sim_address(arm: str = "ur5e", seed: int = 0, time_scale: float = 20.0, mount: str = EYE_IN_HAND) -> str:
+    """The robot address of a simulated arm, e.g. sim://ur5e?seed=3&time_scale=20 (eye-to-hand:
+    ...&mount=eye-to-hand)."""
+    return f"sim://{arm}?seed={int(seed)}&time_scale={time_scale:g}{_mount_query(mount)}"
+
+
+def sim_camera_address(arm: str = "ur5e", seed: int = 0, mount: str = EYE_IN_HAND) -> str:
+    """The camera address of a simulated world, e.g. sim://ur5e?seed=3."""
+    return f"sim://{arm}?seed={int(seed)}{_mount_query(mount)}"
 
 
 def parse_sim_address(address: str) -> tuple[str, int, float, dict[str, str]]:
@@ -110,23 +130,27 @@ def parse_sim_address(address: str) -> tuple[str, int, float, dict[str, str]]:
     return arm, seed, time_scale, opts
 
 
-# Live in-process sim robots by (arm, seed): the camera of the same world attaches to them.
-_LIVE: dict[tuple[str, int], SimRobot] = {}
-_WORLDS: dict[tuple[str, int], SimWorld] = {}
+# Live in-process sim robots by (arm, seed, mount): the camera of the same world attaches to them.
+_LIVE: dict[tuple[str, int, str], SimRobot] = {}
+_WORLDS: dict[tuple[str, int, str], SimWorld] = {}
 _LOCK = threading.Lock()
 
 
-def world_for(arm: str, seed: int) -> SimWorld:
-    """The (cached) SimWorld of (arm, seed); building it is deterministic in any process."""
+def world_for(arm: str, seed: int, mount: str = EYE_IN_HAND) -> SimWorld:
+    """The (cached) SimWorld of (arm, seed, mount); building it is deterministic in any process."""
     with _LOCK:
-        w = _WORLDS.get((arm, seed))
+        w = _WORLDS.get((arm, seed, mount))
         if w is None:
             try:
-                w = SimWorld.create(arm, seed)
+                w = SimWorld.create(arm, seed, mount=mount)
             except Exception as e:
-                raise AddressError(f"simulator sim://{arm}?seed={seed}: cannot build the world: {e}") from e
-            _WORLDS[(arm, seed)] = w
+                raise AddressError(f"simulator sim://{arm}?seed={seed}{_mount_query(mount)}: cannot build the world: {e}") from e
+            _WORLDS[(arm, seed, mount)] = w
         return w
+
+
+def _address_mount(opts: dict[str, str]) -> str:
+    return opts.pop("mount", EYE_IN_HAND)
 
 
 def make_sim_robot(world: SimWorld, address: str, clock: SimClock, seed: int = 0) -> SimRobot:
@@ -145,19 +169,21 @@ def make_sim_robot(world: SimWorld, address: str, clock: SimClock, seed: int = 0
 
 
 def _open_sim_robot(address: str, **_: Any) -> SimRobot:
-    arm, seed, time_scale, _opts = parse_sim_address(address)
-    world = world_for(arm, seed)
+    arm, seed, time_scale, opts = parse_sim_address(address)
+    mount = _address_mount(opts)
+    world = world_for(arm, seed, mount)
     robot = make_sim_robot(world, address, SimClock(time_scale), seed)
     with _LOCK:
-        _LIVE[(arm, seed)] = robot
+        _LIVE[(arm, seed, mount)] = robot
     return robot
 
 
 def _open_sim_camera(address: str, **_: Any) -> SimCamera:
-    arm, seed, time_scale, _opts = parse_sim_address(address)
-    world = world_for(arm, seed)
+    arm, seed, time_scale, opts = parse_sim_address(address)
+    mount = _address_mount(opts)
+    world = world_for(arm, seed, mount)
     with _LOCK:
-        robot = _LIVE.get((arm, seed))
+        robot = _LIVE.get((arm, seed, mount))
     if robot is not None:
         return SimCamera(address, world, robot.true_joints, clock=robot.clock, seed=seed)
     q = world.q_home.copy()
@@ -212,9 +238,16 @@ def station_config(
     """The station config (TOML schema of station/config.py, as a dict) for a simulated world.
 
     Board pose and camera mount are the world's ROUGH values; the truth stays in the world.
+    Eye-to-hand: the camera's rough place in the cell and the board's on the flange.
     """
     lo, hi = workspace_box(world)
     b = world.board
+    if world.eye_to_hand:
+        assert world.T_base_camera_rough is not None and world.T_flange_board_rough is not None
+        cam_mount = {"kind": "eye-to-hand", **_pose_dict(world.T_base_camera_rough)}
+        board_pose = _pose_dict(world.T_flange_board_rough)
+    else:
+        cam_mount, board_pose = _pose_dict(world.T_flange_camera_rough), _pose_dict(world.T_base_board_rough)
     cfg: dict[str, Any] = {
         "robot": {
             "address": robot_address,
@@ -225,8 +258,8 @@ def station_config(
             "accel": SIM_ACCEL,
             "joint_margin_deg": 2.0,
         },
-        "camera": {"address": camera_address, "mount": _pose_dict(world.T_flange_camera_rough)},
-        "board": {**{k: v for k, v in b.to_dict().items() if k != "kind"}, "pose": _pose_dict(world.T_base_board_rough)},
+        "camera": {"address": camera_address, "mount": cam_mount},
+        "board": {**{k: v for k, v in b.to_dict().items() if k != "kind"}, "pose": board_pose},
         "plan": {"views": int(views), "standoff_m": float(standoff_m), "cone_deg": float(cone_deg), "seed": int(plan_seed)},
         "workspace": {"min_m": lo, "max_m": hi, "margin_m": 0.01},
         "settle": {"velocity_threshold": 0.002, "dwell_s": 0.15, "timeout_s": 5.0},
@@ -285,27 +318,33 @@ def build_sim_station(
     plan_seed: int = 0,
     host: str | None = None,
     instrument: bool = False,
+    mount: str = EYE_IN_HAND,
 ) -> SimStation:
     """Build a simulated station (see the module docstring). robot: "sim", "ur" or "kuka"; arm: a
     fixture robot (default ur5e, kr6_r900 for kuka); time_scale: simulated s per wall s (RSI
     runs its 4 ms cycle time_scale times faster: keep it small, see DEFAULT_TIME_SCALE);
-    instrument: add the serial lighting / temperature instrument (its config read per shot)."""
+    instrument: add the serial lighting / temperature instrument (its config read per shot);
+    mount: "eye-in-hand" or "eye-to-hand" (the camera fixed in the cell, the board on the flange;
+    the in-process robot "sim" only)."""
     if robot not in ROBOT_KINDS:
         raise AddressError(f"unknown simulated robot kind {robot!r} (known: {', '.join(ROBOT_KINDS)})")
+    if mount != EYE_IN_HAND and robot != "sim":
+        raise AddressError(f"the {mount} simulated station runs the in-process robot only (robot 'sim', not {robot!r})")
     arm = arm or DEFAULT_ARM[robot]
     register_sim_schemes()
-    world = world_for(arm, seed)
+    world = world_for(arm, seed, mount)
     clock = SimClock(time_scale)
-    cam_address = f"sim://{arm}?seed={int(seed)}"
+    cam_address = sim_camera_address(arm, seed, mount)
     if robot == "sim":
-        address = sim_address(arm, seed, time_scale)
+        address = sim_address(arm, seed, time_scale, mount)
         sim = make_sim_robot(world, address, clock, seed)
         with _LOCK:
-            _LIVE[(arm, seed)] = sim
+            _LIVE[(arm, seed, mount)] = sim
         camera = SimCamera(cam_address, world, sim.true_joints, clock=clock, seed=seed)
-        cfg = station_config(world, address, cam_address, views=views, plan_seed=plan_seed)
+        standoff = {"standoff_m": E2H_STANDOFF_M} if world.eye_to_hand else {}
+        cfg = station_config(world, address, cam_address, views=views, plan_seed=plan_seed, **standoff)
         st = SimStation("sim", world, sim, camera, clock, cfg, address, sim_robot=sim)
-        st._closers.append(lambda: _LIVE.pop((arm, seed), None))
+        st._closers.append(lambda: _LIVE.pop((arm, seed, mount), None))
     elif robot == "ur":
         st = _build_ur(world, arm, seed, clock, cam_address, views, plan_seed, host)
     else:

@@ -533,17 +533,20 @@ def plan_acquisition(
     if cfg.board.pose is None:  # acquire() estimates it first (estimate_board_pose)
         raise ConfigError(f"{cfg.source}: [board.pose] is needed to plan the views (or let `station acquire` "
                           "estimate it from a first detection)")
+    # Eye-to-hand the fixed mount is the camera's place and the tool the board (calib.planning).
+    e2h = cfg.camera.eye_to_hand
     return plan_views(
         Path(cfg.robot.urdf).read_text(),
         cfg.robot.base_frame,
         cfg.robot.flange_frame,
-        cfg.board.pose.T,
-        cfg.camera.mount.T,
+        cfg.camera.mount.T if e2h else cfg.board.pose.T,
+        cfg.board.pose.T if e2h else cfg.camera.mount.T,
         camera,
         cfg.board.spec,
         opts,
         q_start=q_start,
         joint_limits=joint_limits,
+        mount=cfg.camera.kind,
     )
 
 
@@ -566,7 +569,9 @@ def estimate_board_pose(
 ) -> tuple[StationConfig, dict[str, Any]]:
     """A rough T_base_board from one detection at the start pose, for configs without [board.pose]:
     T_base_board = T_base_flange(q_start, nominal URDF) @ T_flange_camera (rough mount) @ T_camera_board
-    (PnP). Good to the mount's and the nominal model's errors (mm, degree), enough to plan views.
+    (PnP). Eye-to-hand the board's place on the flange instead: T_flange_board =
+    inv(T_base_flange(q_start)) @ T_base_camera (rough mount) @ T_camera_board. Good to the mount's
+    and the nominal model's errors (mm, degree), enough to plan views.
     Returns the config with the estimate filled in, and a record for dataset.json."""
     from calib.model import KinematicModel
     from calib.observations import Observation, observe
@@ -581,11 +586,14 @@ def estimate_board_pose(
             f"({obs.reason}); jog the arm so camera {camera.address} sees the whole board, or give [board.pose]"
         )
     kin = KinematicModel.from_urdf(Path(cfg.robot.urdf).read_text(), cfg.robot.base_frame, cfg.robot.flange_frame)
-    T = kin.fk_base_flange(q_start) @ cfg.camera.mount.T @ inv(obs.T_board_camera)
+    if cfg.camera.eye_to_hand:
+        T = inv(kin.fk_base_flange(q_start)) @ cfg.camera.mount.T @ inv(obs.T_board_camera)
+    else:
+        T = kin.fk_base_flange(q_start) @ cfg.camera.mount.T @ inv(obs.T_board_camera)
     pose = Pose.from_T(T)
     new = replace(cfg, board=replace(cfg.board, pose=pose))
     record = {
-        "T_base_board": T.tolist(),
+        ("T_flange_board" if cfg.camera.eye_to_hand else "T_base_board"): T.tolist(),
         "q_start": [float(v) for v in q_start],
         "n_corners": int(obs.n_corners),
         "rms_px": float(obs.rms_px),
@@ -700,9 +708,12 @@ def acquire(
     if cfg.board.pose is None:
         cfg, board_estimate = estimate_board_pose(cfg, camera, model, q_start)
         progress.note(
-            "board pose estimated from a first detection at the start pose: xyz "
+            ("board pose on the flange" if cfg.camera.eye_to_hand else "board pose")
+            + " estimated from a first detection at the start pose: xyz "
             + " ".join(f"{v:.4f}" for v in cfg.board.pose.xyz_m) + " m"  # type: ignore[union-attr]
         )
+        if cfg.camera.eye_to_hand:  # the guard checks the board's place on the flange too
+            guard = SafetyGuard.from_config(cfg)
     plan = plan_acquisition(cfg, model, q_start, _driver_envelope(robot, progress))
     if not plan.views:
         raise StationError(f"{cfg.source}: no view can be planned: {plan.message}")
@@ -737,7 +748,7 @@ def acquire(
     if stop.is_set():  # Ctrl-C while planning or at the question: leave nothing behind
         nothing = AcquireResult(out, len(plan.views), int(plan.requested), str(plan.message), (), (), 0.0, interrupted=True)
         raise AcquisitionInterrupted("interrupted before the first motion: nothing moved, no dataset written", nothing)
-    writer = create_dataset(out, info, model, cfg.board.spec, meta, urdf_source=cfg.robot.urdf)
+    writer = create_dataset(out, info, model, cfg.board.spec, meta, urdf_source=cfg.robot.urdf, mount=cfg.camera.kind)
     try:
         run = _Run(cfg, robot, camera, model, guard, clock, stop, progress, instrument, writer, plan, retries, run_info)
         for i, reason in unsafe.items():
@@ -990,16 +1001,22 @@ def _screw(T: F64) -> tuple[float, float, float]:
 
 
 def camera_motion_mismatch(
-    fk: Callable[[F64], F64], q_a: F64, T_board_camera_a: F64, q_b: F64, T_board_camera_b: F64
+    fk: Callable[[F64], F64], q_a: F64, T_board_camera_a: F64, q_b: F64, T_board_camera_b: F64,
+    eye_to_hand: bool = False,
 ) -> str | None:
     """None when the camera motion the board poses show between two views (T_board_camera (4, 4)
     at joints q_a, q_b, rad) is the one the nominal model (fk: (n,) -> (4, 4) T_base_flange) gives
-    for the flange, within CAMERA_HEALTH_*_TOL; else what differs, in words."""
+    for the flange, within CAMERA_HEALTH_*_TOL; else what differs, in words. eye_to_hand: the
+    board is what moves with the flange; its motion as the fixed camera sees it is compared."""
     A = se3.inv(fk(q_a)) @ fk(q_b)  # the flange's motion, as the nominal model has it
-    B = se3.inv(T_board_camera_a) @ T_board_camera_b  # the camera's, as the images have it
+    if eye_to_hand:  # T_camera_board = T_camera_base T_base_flange T_flange_board: conjugate to A
+        B = T_board_camera_a @ se3.inv(T_board_camera_b)
+    else:
+        B = se3.inv(T_board_camera_a) @ T_board_camera_b  # the camera's, as the images have it
     th_a, d_a, n_a = _screw(A)
     th_b, d_b, n_b = _screw(B)
-    what = (f"the nominal model moved the camera by {math.degrees(th_a):.1f} deg / {n_a * 1000:.0f} mm, the images "
+    moved = "board" if eye_to_hand else "camera"
+    what = (f"the nominal model moved the {moved} by {math.degrees(th_a):.1f} deg / {n_a * 1000:.0f} mm, the images "
             f"show {math.degrees(th_b):.1f} deg / {n_b * 1000:.0f} mm")
     if abs(th_a - th_b) > CAMERA_HEALTH_ROT_TOL_RAD:
         return what
@@ -1073,7 +1090,8 @@ def _capture(run: _Run, view: int) -> tuple[Any, Still, F64, float, float, int, 
             reasons.append(obs.reason)
             continue
         if prev is not None:
-            why = camera_motion_mismatch(run.guard.fk_flange, prev[1], prev[2], q_before, obs.T_board_camera)
+            why = camera_motion_mismatch(run.guard.fk_flange, prev[1], prev[2], q_before, obs.T_board_camera,
+                                         eye_to_hand=run.cfg.camera.eye_to_hand)
             if why is not None:
                 stale = (f"its frame does not follow the arm from view {prev[0]} to view {view}: {why} (a frozen or "
                          "stale frame, or a camera not on this arm)")

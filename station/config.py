@@ -23,6 +23,12 @@ Layout (see fixtures/stations/ur5e_example.toml for a commented hardware example
 ``[board.pose]`` (rough T_base_board) and ``[camera.mount]`` (rough T_flange_camera) take
 ``xyz_m`` (or ``xyz_mm``) and ``rpy_deg`` (or ``rpy``, rad): URDF convention, fixed-axis roll
 about x, then pitch about y, then yaw about z, i.e. R = Rz(yaw) Ry(pitch) Rx(roll).
+
+``[camera.mount] kind``: "eye-in-hand" (default: the camera on the flange, the board fixed in the
+cell) or "eye-to-hand" (the camera fixed in the cell, the board on the flange). Eye-to-hand, the
+two rough poses swap roles: ``[camera.mount]`` is the camera in the base frame (rough
+T_base_camera) and ``[board.pose]`` the board on the flange (rough T_flange_board; left out, the
+acquisition estimates it from a first detection at the start pose).
 """
 
 from __future__ import annotations
@@ -48,6 +54,7 @@ from station.errors import ConfigError
 F64 = NDArray[np.float64]
 
 DEG = math.pi / 180.0
+MOUNT_KINDS = ("eye-in-hand", "eye-to-hand")  # [camera.mount] kind
 
 # Views planned when nothing says otherwise (the config's [plan] views, `--sim`, `station demo`):
 # the method's split of 15 identification and 5 held-out verification shots.
@@ -115,12 +122,18 @@ class RobotConfig:
 @dataclass(frozen=True)
 class CameraConfig:
     """address: driver address; settings: manual capture settings; intrinsics: overrides the
-    device's factory intrinsics when given; mount: rough T_flange_camera."""
+    device's factory intrinsics when given; mount: rough T_flange_camera (eye-to-hand: rough
+    T_base_camera); kind: "eye-in-hand" | "eye-to-hand" (``[camera.mount] kind``)."""
 
     address: str
     settings: CameraSettings
     intrinsics: CameraModel | None
     mount: Pose
+    kind: str = "eye-in-hand"
+
+    @property
+    def eye_to_hand(self) -> bool:
+        return self.kind == "eye-to-hand"
 
 
 @dataclass(frozen=True)
@@ -133,9 +146,10 @@ class InstrumentConfig:
 
 @dataclass(frozen=True)
 class BoardConfig:
-    """spec: the ChArUco board; source: "inline" or the board file's path; pose: rough T_base_board,
-    or None when the config leaves ``[board.pose]`` out: the acquisition then estimates it from a
-    first detection at the operator's start pose (and saves the estimate in the dataset)."""
+    """spec: the ChArUco board; source: "inline" or the board file's path; pose: rough T_base_board
+    (eye-to-hand: rough T_flange_board), or None when the config leaves ``[board.pose]`` out: the
+    acquisition then estimates it from a first detection at the operator's start pose (and saves
+    the estimate in the dataset)."""
 
     spec: BoardSpec
     source: str
@@ -203,6 +217,8 @@ class StationConfig:
         """A JSON/TOML-compatible dict in SI keys that ``parse_config`` reads back to an equal config
         (paths absolute). Stored in the dataset so ``--resume`` needs no config file."""
         cam: dict[str, Any] = {"address": self.camera.address, "mount": self.camera.mount.to_dict()}
+        if self.camera.eye_to_hand:
+            cam["mount"]["kind"] = self.camera.kind
         s = self.camera.settings
         for k in ("exposure_us", "iso", "focus"):
             if getattr(s, k) is not None:
@@ -637,9 +653,15 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     )
     isec = cs.sub("intrinsics")
     intr = _intrinsics(isec) if isec is not None else None
-    mount = _pose(cs.sub("mount"), source, "camera.mount", reach_m=1.0)
+    msec = cs.sub("mount")
+    kind = (msec.string("kind", "eye-in-hand") if msec is not None else None) or "eye-in-hand"
+    if kind not in MOUNT_KINDS:
+        assert msec is not None
+        raise ConfigError(f"{msec.where('kind')}: unknown mount kind {kind!r} (choose from {', '.join(MOUNT_KINDS)})")
+    # Eye-to-hand the mount is the camera's place in the cell: as far as a board pose may be.
+    mount = _pose(msec, source, "camera.mount", reach_m=10.0 if kind == "eye-to-hand" else 1.0)
     cs.finish()
-    camera = CameraConfig(cam_address, settings, intr, mount)
+    camera = CameraConfig(cam_address, settings, intr, mount, kind)
 
     # [instrument] (optional)
     instrument = None
@@ -663,7 +685,9 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     else:
         spec = _board_fields(bs)
         bsource = "inline"
-    bpose = _pose(bs.sub("pose"), source, "board.pose", reach_m=10.0) if bs.has("pose") else None
+    # Eye-to-hand the board pose is its place on the flange: as near as a camera mount.
+    bpose = (_pose(bs.sub("pose"), source, "board.pose", reach_m=1.0 if camera.eye_to_hand else 10.0)
+             if bs.has("pose") else None)
     bs.finish()
     board = BoardConfig(spec, bsource, bpose)
 

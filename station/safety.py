@@ -43,7 +43,8 @@ class SafetyGuard:
     """Checks targets against joint limits and a workspace box, and caps speed and acceleration.
 
     fk_flange: (n,) rad -> (4, 4) T_base_flange of the nominal model. lower/upper: (n,) rad allowed
-    joint range. T_flange_camera: (4, 4) rough camera mount. box: the workspace (base frame, m).
+    joint range. T_flange_camera: (4, 4) rough mount of the flange's load, named tool_name in
+    messages (the camera; eye-to-hand the board). box: the workspace (base frame, m).
     speed_cap (rad/s), accel_cap (rad/s^2): the largest values any move may use.
     step: joint-space path sampling step, rad (the largest joint travel between samples).
     """
@@ -61,7 +62,9 @@ class SafetyGuard:
         joint_names: tuple[str, ...] | None = None,
         step: float = math.radians(2.0),
         where: str = "",
+        tool_name: str = "camera",
     ) -> None:
+        self.tool_name = tool_name
         self.fk_flange = fk_flange
         self.lower = np.asarray(lower, dtype=np.float64).copy()
         self.upper = np.asarray(upper, dtype=np.float64).copy()
@@ -97,16 +100,22 @@ class SafetyGuard:
             tuple(float(v) - mm for v in cfg.workspace.max_m),  # type: ignore[arg-type]
         )
         names = tuple(chain.joint_names)
+        # Eye-to-hand the flange carries the board: its rough pose there, when the config gives it.
+        if cfg.camera.eye_to_hand:
+            tool, tool_name = (cfg.board.pose.T if cfg.board.pose is not None else np.eye(4)), "board"
+        else:
+            tool, tool_name = cfg.camera.mount.T, "camera"
         return cls(
             chain.fk,
             lower,
             upper,
-            cfg.camera.mount.T,
+            tool,
             box,
             cfg.robot.speed,
             cfg.robot.accel,
             joint_names=names if len(names) == lower.size else None,
             where=f"{cfg.source}: ",
+            tool_name=tool_name,
         )
 
     # ------------------------------------------------------------------------------------------
@@ -136,7 +145,7 @@ class SafetyGuard:
         smallest clearance to the box boundary, m."""
         clear = math.inf
         lo, hi = np.asarray(self.box.min_m), np.asarray(self.box.max_m)
-        for name, p in zip(("flange", "camera"), self.points(q)):
+        for name, p in zip(("flange", self.tool_name), self.points(q)):
             if not self.box.contains(p):
                 raise SafetyError(
                     f"{what}: the {name} would be at {_fmt(p)} m, "

@@ -19,7 +19,14 @@ from typing import Any
 
 from calib.board import BoardSpec
 from mocks import faults as _faults
-from mocks.sim_station import DEFAULT_ARM, DEFAULT_TIME_SCALE, ROBOT_KINDS, build_sim_station, register_sim_schemes, world_for
+from mocks.sim_station import (
+    DEFAULT_ARM,
+    DEFAULT_TIME_SCALE,
+    ROBOT_KINDS,
+    build_sim_station,
+    register_sim_schemes,
+    world_for,
+)
 from mocks.standalone_camera import announce, camera_address, shared_state_name, withdraw
 from mocks.world import ROBOTS_DIR, SimWorld
 from station.acquire import AcquireResult, NullProgress, ProgressSink, StopRequest, acquire, resume
@@ -109,10 +116,13 @@ class _FaultTrigger:
         self.inner.close()
 
 
+MOUNTS = ("eye-in-hand", "eye-to-hand")
+
+
 def _sim_block(robot: str, arm: str, seed: int, time_scale: float, views: int, instrument: bool,
-               specs: tuple[FaultSpec, ...]) -> dict[str, Any]:
+               specs: tuple[FaultSpec, ...], mount: str = "eye-in-hand") -> dict[str, Any]:
     return {"robot": robot, "arm": arm, "seed": int(seed), "time_scale": float(time_scale), "views": int(views),
-            "instrument": bool(instrument), "faults": [str(s) for s in specs]}
+            "instrument": bool(instrument), "faults": [str(s) for s in specs], "mount": mount}
 
 
 def acquire_simulated(
@@ -128,6 +138,7 @@ def acquire_simulated(
     faults: Iterable[str | FaultSpec] = (),
     instrument: bool = True,
     preflight: bool = False,
+    mount: str = "eye-in-hand",
 ) -> AcquireResult:
     """Acquire ``views`` views on the simulated station (``station acquire --sim``; ``station demo``).
 
@@ -138,14 +149,17 @@ def acquire_simulated(
     has the serial lighting / temperature instrument (read per shot); preflight: check the robot
     may be taken first, as an unattended run does. The dataset records how to rebuild the station
     and which faults fired ("sim" in dataset.json) so ``resume_simulated`` / ``--resume`` can
-    continue it without repeating them.
+    continue it without repeating them. mount: "eye-to-hand" for the world with the camera fixed in
+    the cell and the board on the flange (robot "sim" only; a station.dataset/2 folder).
     """
+    if mount not in MOUNTS:
+        raise ConfigError(f"unknown mount {mount!r} (choose from {', '.join(MOUNTS)})")
     specs = fault_specs(faults, robot)
-    st = build_sim_station(robot, arm, seed, time_scale, views=views, instrument=instrument)
+    st = build_sim_station(robot, arm, seed, time_scale, views=views, instrument=instrument, mount=mount)
     try:
         injector = _faults.FaultInjector(st, specs)
-        cfg = parse_config(st.config, source=f"simulated station ({st.kind}, {st.world.robot}, seed {seed})")
-        extra = {"sim": _sim_block(st.kind, st.world.robot, seed, time_scale, views, instrument, specs)}
+        cfg = parse_config(st.config, source=f"simulated station ({st.kind}, {st.world.robot}, seed {seed}, {mount})")
+        extra = {"sim": _sim_block(st.kind, st.world.robot, seed, time_scale, views, instrument, specs, mount)}
         return acquire(
             cfg, st.robot, st.camera, out, clock=st.clock, simulated=True,
             progress=_FaultTrigger(progress or NullProgress(), injector), stop=stop, extra=extra,
@@ -184,7 +198,7 @@ def resume_simulated(
         specs = fault_specs(sim.get("faults", []) if faults is None else faults, kind)
         ts = float(time_scale or sim.get("time_scale", 20.0))
         st = build_sim_station(kind, str(sim["arm"]), int(sim["seed"]), ts, views=int(sim.get("views", 20)),
-                               instrument=bool(sim.get("instrument", False)))
+                               instrument=bool(sim.get("instrument", False)), mount=str(sim.get("mount", ds.mount)))
     except (KeyError, TypeError, ValueError) as e:
         raise DatasetError(f"{folder / 'dataset.json'}: malformed 'sim' block: {e}") from e
     fired = _fired_before(ds.extra)

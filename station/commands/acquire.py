@@ -29,7 +29,10 @@ The simulated station (--sim) can rehearse failures through the real clients: --
 KIND@VIEW[:ARG], repeatable, fires a fault as the acquisition reaches that view (the plan's view
 number, from 1); a fault that fired does not fire again on --resume.
 
-With --sim the station is simulated (20 views unless --views says otherwise). The same --seed
+With --sim the station is simulated (20 views unless --views says otherwise); --mount
+eye-to-hand simulates a camera fixed in the cell looking at the board on the flange (the
+in-process robot only; the dataset is a station.dataset/2 folder, which `station calibrate`
+calibrates as eye-to-hand). A config says its setup in [camera.mount] kind. The same --seed
 gives the same world, plan and views; the numbers are not bit-exact from run to run: the
 simulated arm runs on a clock that follows wall time (times --time-scale), so where it is
 sampled at each exposure and the encoder noise drawn at each joint reading depend on the
@@ -41,6 +44,7 @@ Examples:
   station acquire --config station.toml --out runs/2024-04-04 --yes --views 30
   station acquire --sim --out /tmp/sim-ds        # simulated, no config
   station acquire --sim --robot ur --seed 3 --out /tmp/sim-ur
+  station acquire --sim --mount eye-to-hand --out /tmp/sim-e2h
   station acquire --sim --sim-fault pstop@4 --out /tmp/sim-pstop
   station acquire --sim --robot ur --sim-fault drop@3:1 --out /tmp/sim-drop
   station acquire --sim --robot kuka --sim-fault rsi-late@2 --out /tmp/rsi
@@ -74,6 +78,7 @@ def register(app: typer.Typer) -> None:
         time_scale: Optional[float] = typer.Option(None, "--time-scale", help="With --sim: simulated seconds per wall second (default 20; 2 for kuka)."),
         yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before the first motion (hardware)."),
         fault: Optional[list[str]] = typer.Option(None, "--sim-fault", help="With --sim: fire a fault KIND@VIEW[:ARG] (repeatable; kinds below)."),
+        mount: str = typer.Option("eye-in-hand", "--mount", help="With --sim: eye-in-hand (camera on the flange) | eye-to-hand (camera fixed, board on the flange; --robot sim)."),
     ) -> None:
         from station.errors import StationError
 
@@ -82,8 +87,13 @@ def register(app: typer.Typer) -> None:
             raise StationError("give exactly one of --config FILE, --sim or --resume DATASET (see station acquire --help)")
         if sim and config is not None:
             raise StationError("--sim needs no --config (the simulated station makes its own)")
-        if not sim and (robot != "sim" or arm is not None or seed != 0 or fault is not None):
-            raise StationError("--robot, --arm, --seed and --sim-fault apply to --sim only (a config names its devices)")
+        if not sim and (robot != "sim" or arm is not None or seed != 0 or fault is not None or mount != "eye-in-hand"):
+            raise StationError("--robot, --arm, --seed, --mount and --sim-fault apply to --sim only (a config names its "
+                               "devices and says its setup in [camera.mount] kind)")
+        if mount not in ("eye-in-hand", "eye-to-hand"):
+            raise StationError(f"--mount must be eye-in-hand or eye-to-hand, got {mount!r}")
+        if mount == "eye-to-hand" and robot != "sim":
+            raise StationError(f"--mount eye-to-hand simulates the in-process robot only (--robot sim, not {robot!r})")
         if resume_dir is not None and out is not None:
             raise StationError("--resume continues the dataset where it is: drop --out")
         if resume_dir is None and out is None:
@@ -111,7 +121,8 @@ def register(app: typer.Typer) -> None:
             from station.simulated import DEFAULT_TIME_SCALE
 
             ts = time_scale or DEFAULT_TIME_SCALE.get(robot, 20.0)
-            run_sim(out, robot=robot, arm=arm, views=views or DEFAULT_VIEWS, seed=seed, time_scale=ts, faults=specs)
+            run_sim(out, robot=robot, arm=arm, views=views or DEFAULT_VIEWS, seed=seed, time_scale=ts, faults=specs,
+                    mount=mount)
         else:
             assert config is not None
             run_config(config, out, views=views, yes=yes)
@@ -228,18 +239,18 @@ def warn_if_too_few_views(views: int, urdf: Path, base_frame: str, flange_frame:
 
 
 def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, time_scale: float,
-            faults: Any = ()) -> None:
+            faults: Any = (), mount: str = "eye-in-hand") -> None:
     """`station acquire --sim`: build the simulated station and acquire into out (faults: specs)."""
     from station.simulated import DEFAULT_ARM, acquire_simulated, world_for
 
     if robot in DEFAULT_ARM:
-        world = world_for(arm or DEFAULT_ARM[robot], seed)
+        world = world_for(arm or DEFAULT_ARM[robot], seed, mount)
         warn_if_too_few_views(views, world.urdf_path, world.base_frame, world.flange_frame)
     progress = logged_progress(out)
 
     def go(stop: Any) -> Any:
         return acquire_simulated(out, robot=robot, arm=arm, seed=seed, views=views, time_scale=time_scale,
-                                 progress=progress, stop=stop, faults=faults, preflight=_unattended())
+                                 progress=progress, stop=stop, faults=faults, preflight=_unattended(), mount=mount)
 
     _finish(go, _ByStopRequest())
 
