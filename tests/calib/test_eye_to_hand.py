@@ -132,3 +132,59 @@ def test_identification_recovers_the_eye_to_hand_truth(make):
     dp0, dr0 = pose_error(m.predict(q_test, None, he.T_board_base, he.T_flange_camera), truth)
     assert dp < 2e-5 and dr < 5e-5, (dp, dr)
     assert dp0 / dp > 20, (dp0, dp)
+
+
+# -- planning ---------------------------------------------------------------------------------------
+
+
+def test_eye_to_hand_plan_shows_the_board_on_the_flange_to_the_fixed_camera():
+    """Every planned view, re-checked with a fresh pinocchio model and cv2: the joints within the
+    limits, the board (nominal FK @ rough board mount) facing the camera within the cone, enough
+    corners inside the image with the margin, every corner above the table, the camera body clear
+    of every link (coal distance); and the views spread the flange over the workspace."""
+    import coal
+    import cv2
+    import pinocchio as pin
+
+    from calib.planning import PlanOptions, plan_views
+    from mocks.world import SimWorld
+
+    w = SimWorld.create("ur5e", 4, mount=EYE_TO_HAND)
+    o = PlanOptions(n_views=12, seed=2, standoff_m=0.3, cone_deg=35.0)
+    plan = plan_views(w.urdf_text, w.base_frame, w.flange_frame, w.T_base_camera_rough, w.T_flange_board_rough,
+                      w.camera, w.board, o, q_start=w.q_home, mount=EYE_TO_HAND)
+    assert len(plan.views) == 12, plan.message
+    model = pin.buildModelFromXML(w.urdf_text)
+    data = model.createData()
+    gm = pin.buildGeomFromUrdfString(model, w.urdf_text, pin.GeometryType.COLLISION)
+    gd = pin.GeometryData(gm)
+    fid, bid = model.getFrameId(w.flange_frame), model.getFrameId(w.base_frame)
+    bx, by, bz = o.camera_body_m
+    body = coal.Box(bx, by, bz)
+    P = w.board.corners_board()
+    flange_positions = []
+    for v in plan.views:
+        assert np.all(v.q >= w.lower) and np.all(v.q <= w.upper)
+        pin.framesForwardKinematics(model, data, v.q)
+        pin.updateGeometryPlacements(model, data, gm, gd)
+        oMb = data.oMf[bid].homogeneous
+        T_base_board = se3.inv(oMb) @ data.oMf[fid].homogeneous @ w.T_flange_board_rough
+        assert np.allclose(T_base_board, v.T_base_camera, atol=1e-6)  # the view's tool pose: the board's
+        T_cb = se3.inv(w.T_base_camera_rough) @ T_base_board
+        # facing: the camera looks along board +z (at the printed face), within the cone
+        assert T_cb[:3, 2] @ np.array([0, 0, 1.0]) > np.cos(np.deg2rad(o.cone_deg + 20))
+        uv, _ = cv2.projectPoints(P, cv2.Rodrigues(T_cb[:3, :3])[0], T_cb[:3, 3], w.camera.K, w.camera.dist)
+        uv = uv.reshape(-1, 2)
+        m = o.margin_px
+        inside = ((P @ T_cb[:3, :3].T + T_cb[:3, 3])[:, 2] > 0) & (uv[:, 0] >= m) & (uv[:, 0] <= w.camera.width - 1 - m) \
+            & (uv[:, 1] >= m) & (uv[:, 1] <= w.camera.height - 1 - m)
+        assert inside.sum() >= o.min_corners
+        assert (P @ T_base_board[:3, :3].T + T_base_board[:3, 3])[:, 2].min() > o.table_z_m
+        Mc = oMb @ w.T_base_camera_rough @ se3.make_T(np.eye(3), [0, 0, -bz / 2])
+        for g in range(len(gm.geometryObjects)):
+            d = coal.distance(gm.geometryObjects[g].geometry, coal.Transform3s(gd.oMg[g].rotation, gd.oMg[g].translation),
+                              body, coal.Transform3s(Mc[:3, :3], Mc[:3, 3]), coal.DistanceRequest(), coal.DistanceResult())
+            assert d > 0, gm.geometryObjects[g].name
+        flange_positions.append(data.oMf[fid].translation.copy())
+    spread = np.ptp(np.array(flange_positions), axis=0)
+    assert spread.max() > 0.1, spread  # the flange moves about, not only its wrist

@@ -177,3 +177,53 @@ def test_pose_only_eye_to_hand_dataset_calibrates_through_the_cli(poses_e2h, tmp
     cal = json.loads((tmp_path / "out" / "calibration.json").read_text())
     shah, comb = cal["methods"][0]["truth"], cal["methods"][1]["truth"]  # exact poses, noisy encoders
     assert cal["mount"] == E2H and comb["position_m"] < 30e-6 and shah["position_m"] / comb["position_m"] >= 20
+
+
+# -- acquisition on the simulated station ------------------------------------------------------------
+
+
+def test_station_acquire_sim_eye_to_hand_then_calibrate(tmp_path, capsys):
+    ds = tmp_path / "ds"
+    rc = cli.run(["acquire", "--sim", "--mount", E2H, "--views", "14", "--time-scale", "60", "--out", str(ds)])
+    assert rc == 0, capsys.readouterr().err
+    meta = json.loads((ds / "dataset.json").read_text())
+    assert meta["format"] == FORMAT_V2 and meta["mount"] == {"kind": E2H}
+    assert meta["station_config"]["camera"]["mount"]["kind"] == E2H and meta["sim"]["mount"] == E2H
+    assert len(load_dataset(ds).shots) == 14
+    rc = cli.run(["calibrate", str(ds), "--report", "md"])
+    assert rc == 0, capsys.readouterr().err
+    cal = json.loads((ds / "calibration" / "calibration.json").read_text())
+    shah, comb = cal["methods"][0]["truth"], cal["methods"][-1]["truth"]
+    assert cal["mount"] == E2H and cal["methods"][-1]["name"] == "combined weighted"
+    assert comb["position_m"] < 30e-6 and comb["rotation_rad"] < 150e-6, comb
+    assert shah["position_m"] / comb["position_m"] >= 20, (shah, comb)
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--sim", "--mount", E2H, "--robot", "ur"], "--mount eye-to-hand simulates the in-process robot only"),
+    (["--sim", "--mount", "sideways"], "--mount must be eye-in-hand or eye-to-hand, got 'sideways'"),
+    (["--config", "fixtures/stations/sim.toml", "--mount", E2H], "apply to --sim only"),
+], ids=["e2h-ur", "unknown-mount", "mount-with-config"])
+def test_acquire_mount_misuse_is_one_line(tmp_path, capsys, argv, words):
+    rc = cli.run(["acquire", *argv, "--out", str(tmp_path / "ds")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and words in err[0], err
+    assert not (tmp_path / "ds").exists()
+
+
+def test_config_mount_kind(tmp_path):
+    from mocks.sim_station import build_sim_station
+    from station.config import parse_config
+
+    with build_sim_station("sim", seed=0, mount=E2H) as st:
+        raw = st.config
+        world = st.world
+    cfg = parse_config(raw, source="e2h.toml")
+    assert cfg.camera.kind == E2H and cfg.camera.eye_to_hand
+    assert np.allclose(cfg.camera.mount.T, world.T_base_camera_rough, atol=1e-9)  # the camera in the cell
+    assert np.allclose(cfg.board.pose.T, world.T_flange_board_rough, atol=1e-9)  # the board on the flange
+    assert parse_config(cfg.to_dict(), source="again").camera.kind == E2H
+    raw["camera"]["mount"]["kind"] = "eye-on-base"
+    with pytest.raises(Exception, match=r"\[camera.mount\] kind: unknown mount kind 'eye-on-base' "
+                                        r"\(choose from eye-in-hand, eye-to-hand\)"):
+        parse_config(raw, source="e2h.toml")
