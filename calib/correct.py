@@ -14,6 +14,11 @@ Two models come out of a calibration:
   column). The nominal origins are recovered from the corrected URDF by undoing the identified
   corrections, so the calibration output folder alone suffices.
 
+Eye-to-hand (the camera fixed in the cell, the board on the flange): the corrected URDF carries a
+``camera_optical`` link on the base and a ``board`` link on the flange; the command model's fixed
+frame is then the camera (poses given in ``"camera"`` or ``"base"``) and its default target the
+board (``mount="eye-to-hand"``; ``from_corrected_urdf`` tells the two layouts apart).
+
 Whole paths (``CommandModel.solve_path``) follow one continuous IK branch: every pose is solved from
 the previous solution, and a segment whose target moves more than a small step is tracked through
 intermediate poses on the SE(3) geodesic, so the arm never jumps to another branch between two
@@ -38,8 +43,9 @@ from calib.se3 import exp6, inv, is_rigid, log6
 
 F64 = NDArray[np.float64]
 
-FRAMES = ("board", "base")
+FRAMES = ("board", "base")  # eye-in-hand; eye-to-hand ("camera", "base") (CommandModel.frames)
 CAMERA = "camera"  # the target name of the camera optical frame (T_flange_camera)
+BOARD = "board"  # eye-to-hand: the target name of the board on the flange (T_flange_board)
 BOARD_LINK = "board"  # link names calib.export.corrected_urdf adds
 CAMERA_LINK = "camera_optical"
 
@@ -107,7 +113,10 @@ class CommandModel:
     (joints not on that chain are locked at zero). T_board_base: (4, 4) base in the board frame, m.
     T_flange_camera: (4, 4) camera optical frame in the flange frame, m. name: for messages
     ("corrected", "nominal"). Targets: ``"camera"`` or any frame (link) of the URDF; poses are given
-    in the ``"board"`` or the ``"base"`` frame. Not thread-safe (pinocchio scratch data).
+    in the ``"board"`` or the ``"base"`` frame. mount "eye-to-hand": T_board_base and
+    T_flange_camera are T_camera_base and T_flange_board, the default target is ``"board"`` and
+    poses are given in ``"camera"`` or ``"base"`` (``frames``; the default frame is the first).
+    Not thread-safe (pinocchio scratch data).
     """
 
     def __init__(
@@ -118,7 +127,14 @@ class CommandModel:
         T_board_base: ArrayLike,
         T_flange_camera: ArrayLike,
         name: str = "model",
+        mount: str = "eye-in-hand",
     ) -> None:
+        if mount not in ("eye-in-hand", "eye-to-hand"):
+            raise ModelError(f"unknown mount {mount!r} (choose from eye-in-hand, eye-to-hand)")
+        self.mount = mount
+        e2h = mount == "eye-to-hand"
+        self.tool_target = BOARD if e2h else CAMERA  # what the flange carries
+        self.frames: tuple[str, ...] = (CAMERA, "base") if e2h else FRAMES  # the fixed frame first
         self.name = name
         self.urdf_text = urdf_text
         self.base_frame = base_frame
@@ -151,11 +167,25 @@ class CommandModel:
 
         base_frame: default the child of the board's joint (the nominal URDF's root);
         flange_frame: default the parent of the camera link. T_board_base and T_flange_camera are
-        read from the file's board and camera joints.
+        read from the file's board and camera joints. An eye-to-hand file (the board link hangs
+        on the flange, the camera link on the base) gives an eye-to-hand model: base_frame
+        default the camera link's parent, flange_frame the board link's.
         """
         links = _links_and_joints(corrected_urdf_text)
         by_child = {c: (p, j) for j, p, c in links}
         board_children = [c for j, p, c in links if p == board_link]
+        if camera_link in by_child and board_link in by_child:  # eye-to-hand
+            base = base_frame or by_child[camera_link][0]
+            flange = flange_frame or by_child[board_link][0]
+            model = model_from_urdf(corrected_urdf_text)
+            data = model.createData()
+            pin.framesForwardKinematics(model, data, pin.neutral(model))
+            for f in (base, flange, board_link, camera_link):
+                if not model.existFrame(f):
+                    raise ModelError(f"frame {f!r} not in the corrected URDF")
+            oM = {f: data.oMf[model.getFrameId(f)].homogeneous for f in (base, flange, board_link, camera_link)}
+            return cls(corrected_urdf_text, base, flange, inv(oM[camera_link]) @ oM[base],
+                       inv(oM[flange]) @ oM[board_link], name="corrected", mount="eye-to-hand")
         if camera_link not in by_child or not board_children:
             raise ModelError(
                 f"the URDF has no {board_link!r} root link or no {camera_link!r} link: "
@@ -176,28 +206,36 @@ class CommandModel:
 
     # ------------------------------------------------------------------ chains
 
-    def chain(self, target: str = CAMERA) -> Chain:
-        """The IK chain base -> target (cached). target: "camera" or a frame of the URDF."""
+    def chain(self, target: str | None = None) -> Chain:
+        """The IK chain base -> target (cached). target: "camera" (eye-to-hand "board": the
+        flange's load, the default) or a frame of the URDF."""
+        target = self.tool_target if target is None else target
         c = self._chains.get(target)
         if c is None:
-            if target == CAMERA:
+            if target == self.tool_target:
                 c = Chain(self.model, self.base_frame, self.flange_frame, T_tip_tool=self.T_flange_camera)
+            elif target == CAMERA and self.mount == "eye-to-hand":
+                raise ModelError(f"the {self.name} model is eye-to-hand: the camera is fixed in the cell, it cannot be "
+                                 "moved; command the board (target board) or a link of the robot")
             else:
                 if not self.model.existFrame(target):
                     frames = sorted({f.name for f in self.model.frames if f.type == pin.FrameType.BODY})
                     raise ModelError(f"target {target!r} is not a frame of the {self.name} model "
-                                     f"(choose camera or one of: {', '.join(frames)})")
+                                     f"(choose {self.tool_target} or one of: {', '.join(frames)})")
                 c = Chain(self.model, self.base_frame, target)
             self._chains[target] = c
         return c
 
-    def T_frame_base(self, frame: str) -> F64:
-        """(4, 4) the base in ``frame`` ("board" or "base")."""
-        if frame == "board":
+    def T_frame_base(self, frame: str | None = None) -> F64:
+        """(4, 4) the base in ``frame`` (one of ``frames``: "board" or "base"; eye-to-hand
+        "camera" or "base"; None: the fixed frame, the first)."""
+        frame = self.frames[0] if frame is None else frame
+        if frame == self.frames[0]:
             return self.T_board_base
         if frame == "base":
             return np.eye(4)
-        raise ModelError(f"unknown frame {frame!r} (choose from {', '.join(FRAMES)})")
+        raise ModelError(f"unknown frame {frame!r} for the {self.mount} {self.name} model "
+                         f"(choose from {', '.join(self.frames)})")
 
     @property
     def nq(self) -> int:
@@ -205,7 +243,7 @@ class CommandModel:
 
     # ------------------------------------------------------------------ forward / inverse
 
-    def fk(self, q: ArrayLike, *, frame: str = "board", target: str = CAMERA) -> F64:
+    def fk(self, q: ArrayLike, *, frame: str | None = None, target: str | None = None) -> F64:
         """(n,) rad -> (4, 4) T_<frame>_<target> according to this model."""
         q = self._q(q, "q")
         return self.T_frame_base(frame) @ self.chain(target).fk(q)
@@ -215,8 +253,8 @@ class CommandModel:
         T_frame_target: ArrayLike,
         q_seed: ArrayLike | None = None,
         *,
-        frame: str = "board",
-        target: str = CAMERA,
+        frame: str | None = None,
+        target: str | None = None,
         restarts: int = 12,
         rng: np.random.Generator | None = None,
     ) -> IKResult:
@@ -284,8 +322,8 @@ class CommandModel:
         T_frame_targets: ArrayLike,
         q_start: ArrayLike | None = None,
         *,
-        frame: str = "board",
-        target: str = CAMERA,
+        frame: str | None = None,
+        target: str | None = None,
         max_step_m: float = 0.02,
         max_step_rad: float = 0.1,
     ) -> PathSolution:
@@ -383,8 +421,10 @@ def nominal_from_corrected(
     parameters: Mapping[str, float],
     T_board_base: ArrayLike,
     T_flange_camera: ArrayLike,
+    mount: str = "eye-in-hand",
 ) -> CommandModel:
-    """The baseline: nominal kinematics with the given (Shah's) board -> base and flange -> camera.
+    """The baseline: nominal kinematics with the given (Shah's) board -> base and flange -> camera
+    (eye-to-hand: camera -> base and flange -> board).
 
     The nominal joint origins are the corrected URDF's with the identified corrections undone:
     origin_nominal = origin_corrected @ inv(C), C = exp6(twist) @ motion(offset) as
@@ -395,7 +435,7 @@ def nominal_from_corrected(
     from calib.export import right_multiply_origins
     from calib.model import KinematicModel
 
-    km = KinematicModel.from_urdf(corrected_urdf_text, base_frame, flange_frame)
+    km = KinematicModel.from_urdf(corrected_urdf_text, base_frame, flange_frame, mount=mount)
     unknown = sorted(set(parameters) - set(km.names))
     if unknown:
         raise ModelError(f"calibration parameters {unknown[:3]} are not parameters of the {base_frame} -> "
@@ -403,7 +443,8 @@ def nominal_from_corrected(
     x = np.array([float(parameters.get(n, 0.0)) for n in km.names])
     undo = {name: inv(C) for name, C in km.origin_corrections(x).items()}
     nominal_text = right_multiply_origins(corrected_urdf_text, undo)
-    return CommandModel(nominal_text, base_frame, flange_frame, T_board_base, T_flange_camera, name="nominal")
+    return CommandModel(nominal_text, base_frame, flange_frame, T_board_base, T_flange_camera, name="nominal",
+                        mount=mount)
 
 
 def pose_errors(T_a: ArrayLike, T_b: ArrayLike) -> tuple[F64, F64]:
@@ -418,6 +459,7 @@ def pose_errors(T_a: ArrayLike, T_b: ArrayLike) -> tuple[F64, F64]:
 
 
 __all__ = [
+    "BOARD",
     "CAMERA",
     "FRAMES",
     "CommandModel",

@@ -14,7 +14,7 @@ from typer.core import TyperCommand
 
 HELP = """Command the robot through the corrected model: print the joint values that put the camera, or any frame of the corrected URDF, at a pose, to send to a controller that runs its own nominal kinematics. With --joints, the other way: the pose the corrected model predicts.
 
---model is a calibration output folder (corrected.urdf and calibration.json, as `station calibrate` writes them) or a corrected.urdf. --pose X Y Z RX RY RZ is the target's position (m) and rotation vector (axis times angle, rad) in --frame: the board or the robot's base. --mm and --deg read and print positions in mm and angles (rotation vectors, joint values) in deg; --json is always in m and rad.
+--model is a calibration output folder (corrected.urdf and calibration.json, as `station calibrate` writes them) or a corrected.urdf. --pose X Y Z RX RY RZ is the target's position (m) and rotation vector (axis times angle, rad) in --frame: the board or the robot's base. An eye-to-hand calibration (camera fixed in the cell, board on the flange) commands the board instead (the default --target), with poses in the camera's frame (the default --frame) or the base's. --mm and --deg read and print positions in mm and angles (rotation vectors, joint values) in deg; --json is always in m and rad.
 
 Several --pose options are answered in order along one continuous IK branch, starting from --near (e.g. the arm's current joint values); --each solves every pose on its own. --nominal also prints what a user without the combined calibration would command: the nominal kinematics with Shah's hand-eye / robot-world transforms (the report's baseline column). A pose out of reach, or reachable only outside the joint limits, is refused in one line (exit code 2).
 
@@ -33,6 +33,8 @@ Examples:
       --pose 0.48 0.12 0.3 2.47 -1.91 -0.06
   station correct -m runs/demo/calibration \\
       --joints "0.5,-2.1,-1.4,1.9,-1.6,-2.9" --nominal
+  station correct -m /tmp/sim-e2h/calibration --frame camera --target board \\
+      --joints "0.5,-1.4,-2.2,-2.3,-1.2,1.6"
 """
 
 CAL_FILE = "calibration.json"
@@ -86,13 +88,15 @@ def load_models(path: Path, *, need_nominal: bool = False) -> Models:
         try:
             params = {str(p["name"]): float(p["identified"]) for p in cal["parameters"]}
             shah = next(m for m in cal["methods"] if str(m["name"]).startswith("Shah"))
-            T_bb = np.array(shah["T_board_base"]["T"], dtype=np.float64)
-            T_fc = np.array(shah["T_flange_camera"]["T"], dtype=np.float64)
+            mount = str(cal.get("mount", "eye-in-hand"))
+            fixed, tool = ("T_camera_base", "T_flange_board") if mount == "eye-to-hand" else ("T_board_base", "T_flange_camera")
+            T_bb = np.array(shah[fixed]["T"], dtype=np.float64)
+            T_fc = np.array(shah[tool]["T"], dtype=np.float64)
         except (KeyError, TypeError, ValueError, StopIteration) as e:
             raise StationError(f"{cal_path}: no parameters or Shah (baseline) method to rebuild the nominal model from") from e
         try:
             assert base is not None and flange is not None  # read with the calibration above
-            nominal = nominal_from_corrected(urdf_text, base, flange, params, T_bb, T_fc)
+            nominal = nominal_from_corrected(urdf_text, base, flange, params, T_bb, T_fc, mount=mount)
         except StationError as e:
             raise StationError(f"{cal_path}: {e}") from e
     return Models(corrected, nominal, path)
@@ -199,8 +203,8 @@ def register(app: typer.Typer) -> None:
         joints: Optional[List[str]] = typer.Option(
             None, "--joints", help='Comma-separated joint values (rad; deg with --deg): print the predicted pose instead. Repeatable.'
         ),
-        frame: str = typer.Option("board", "--frame", help="Frame of the poses: board | base."),
-        target: str = typer.Option("camera", "--target", help="camera (optical frame) or any link of the corrected URDF, e.g. tool0."),
+        frame: Optional[str] = typer.Option(None, "--frame", help="Frame of the poses: board | base (eye-to-hand: camera | base); default the first."),
+        target: Optional[str] = typer.Option(None, "--target", help="camera (optical frame; eye-to-hand: board, the default) or any link of the corrected URDF, e.g. tool0."),
         nominal: bool = typer.Option(False, "--nominal", help="Also print the baseline: nominal kinematics + Shah hand-eye/world."),
         near: Optional[str] = typer.Option(None, "--near", help="Comma-separated joint values to start the IK branch from (e.g. the current position)."),
         path: bool = typer.Option(True, "--path/--each", help="--path: one continuous IK branch through the poses, in order; --each: every pose on its own, nearest --near."),
@@ -208,16 +212,19 @@ def register(app: typer.Typer) -> None:
         deg: bool = typer.Option(False, "--deg", help="Rotation vectors and joint values in deg (input and output)."),
         as_json: bool = typer.Option(False, "--json", help="Print JSON (always SI: m, rad)."),
     ) -> None:
-        from calib.correct import FRAMES
         from station.commands.robot import parse_joints
         from station.errors import StationError
 
-        if frame not in FRAMES:
-            raise StationError(f"--frame must be one of {', '.join(FRAMES)}, got {frame!r}")
         if bool(pose) == bool(joints):
             raise StationError("give --pose (joint values for poses) or --joints (poses for joint values), not both or neither")
         models = load_models(model, need_nominal=nominal)
         corr = models.corrected
+        # Eye-to-hand the fixed frame is the camera and the flange carries the board.
+        frame = corr.frames[0] if frame is None else frame
+        target = corr.tool_target if target is None else target
+        if frame not in corr.frames:
+            raise StationError(f"--frame must be one of {', '.join(corr.frames)}" + (
+                " (an eye-to-hand calibration)" if corr.mount == "eye-to-hand" else "") + f", got {frame!r}")
         names = corr.joint_names
         ang = np.degrees if deg else (lambda a: a)
         lin_unit, ang_unit = ("mm" if mm else "m"), ("deg" if deg else "rad")

@@ -227,3 +227,40 @@ def test_config_mount_kind(tmp_path):
     with pytest.raises(Exception, match=r"\[camera.mount\] kind: unknown mount kind 'eye-on-base' "
                                         r"\(choose from eye-in-hand, eye-to-hand\)"):
         parse_config(raw, source="e2h.toml")
+
+
+# -- commanding through the corrected eye-to-hand model ------------------------------------------------
+
+
+def test_station_correct_commands_the_board_through_the_corrected_model(e2h, capsys):
+    """IK of the corrected model for board poses in the camera frame, run on the TRUE robot, puts the
+    board where asked; the baseline (nominal kinematics + Shah) misses by far more."""
+    from station.commands.correct import load_models
+
+    root, world, _ = e2h
+    models = load_models(root / "out", need_nominal=True)
+    corr, nom = models.corrected, models.nominal
+    assert (corr.mount, corr.frames, corr.tool_target) == (E2H, ("camera", "base"), "board")
+    assert nom.mount == E2H
+    rng = np.random.default_rng(8)
+    q_views = world.views(10, rng, standoff_m=0.3)
+    T_camera_base = se3.inv(world.T_base_camera)
+    err = {"corrected": [], "nominal": []}
+    for qv in q_views:
+        goal = T_camera_base @ world.true_T_base_board(qv)  # a board pose the camera sees
+        for name, m in (("corrected", corr), ("nominal", nom)):
+            q = m.ik(goal, qv).q
+            got = T_camera_base @ world.true_T_base_board(q)
+            err[name].append(np.linalg.norm(got[:3, 3] - goal[:3, 3]))
+    c, n = np.mean(err["corrected"]), np.mean(err["nominal"])
+    assert c < 30e-6 and n / c >= 10, (c, n)
+    # the CLI: the board in the camera frame by default; the camera cannot be a target
+    q0 = ",".join(f"{v:.6f}" for v in q_views[0])
+    assert cli.run(["correct", "-m", str(root / "out"), "--joints", q0, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["frame"] == "camera" and out["target"] == "board"
+    for argv, words in ((["--target", "camera"], "the camera is fixed in the cell"),
+                        (["--frame", "board"], "--frame must be one of camera, base (an eye-to-hand calibration)")):
+        assert cli.run(["correct", "-m", str(root / "out"), "--joints", q0, *argv]) == 2
+        err_lines = capsys.readouterr().err.strip().splitlines()
+        assert len(err_lines) == 1 and words in err_lines[0], err_lines
