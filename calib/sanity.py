@@ -115,12 +115,15 @@ def _pairs(n: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
 
 
 def motion_consistency(T_base_flange: ArrayLike, T_board_camera: ArrayLike, ids: Sequence[int] | None = None, *,
-                       q: ArrayLike | None = None, joint_names: Sequence[str] | None = None) -> MotionCheck:
+                       q: ArrayLike | None = None, joint_names: Sequence[str] | None = None,
+                       mount: str = "eye-in-hand") -> MotionCheck:
     """Compare the flange's and the camera's rotation between pairs of shots (see the module
     docstring). T_base_flange: (N, 4, 4) nominal forward kinematics of the shots' joints;
     T_board_camera: (N, 4, 4) measured camera poses in the board frame; ids: shot ids (messages);
     q (N, n) rad and joint_names (n,): when given, a failed check names the joints whose readings
-    never change (a stuck encoder reading explains a camera that turns more than the flange)."""
+    never change (a stuck encoder reading explains a camera that turns more than the flange).
+    mount "eye-to-hand": the poses given are the chain's, T_camera_board
+    (``KinematicModel.chain_poses``), and the messages speak of the board seen from the camera."""
     F = np.asarray(T_base_flange, dtype=np.float64)
     C = np.asarray(T_board_camera, dtype=np.float64)
     if F.shape != C.shape or F.ndim != 3 or F.shape[1:] != (4, 4):
@@ -137,6 +140,7 @@ def motion_consistency(T_base_flange: ArrayLike, T_board_camera: ArrayLike, ids:
     n_pairs = int(info.sum())
     max_a = float(a.max())
     max_b = float(b.max())
+    thing, seen = ("board", "camera") if mount == "eye-to-hand" else ("camera", "board")
     if n_pairs == 0:
         return MotionCheck(0, 0, max_a, max_b, None, True,
                            f"the flange turns at most {math.degrees(max_a):.1f} deg between shots: nothing to compare")
@@ -147,19 +151,22 @@ def motion_consistency(T_base_flange: ArrayLike, T_board_camera: ArrayLike, ids:
     worst = (ids[int(i[k])], ids[int(j[k])], float(a[k]), float(b[k]))
     ok = n_bad <= MAX_BAD_FRACTION * n_pairs
     if ok:
-        msg = (f"{n_pairs - n_bad} of {n_pairs} pairs of shots: the camera turns as the flange does "
+        msg = (f"{n_pairs - n_bad} of {n_pairs} pairs of shots: the {thing} turns as the flange does "
                f"(worst: shots {worst[0]} and {worst[1]}, flange {math.degrees(worst[2]):.2f} deg, "
-               f"camera {math.degrees(worst[3]):.2f} deg)")
+               f"{thing} {math.degrees(worst[3]):.2f} deg)")
     elif float(b[info].max()) < FROZEN_RAD:
-        msg = (f"the camera does not move with the arm: between the shots the flange turns by up to "
-               f"{math.degrees(float(a[info].max())):.1f} deg but the camera, as seen from the board, by at most "
+        where = ("a camera that does not see this arm's board" if mount == "eye-to-hand"
+                 else "a camera that is not the one on this arm's flange")
+        msg = (f"the {thing} does not move with the arm: between the shots the flange turns by up to "
+               f"{math.degrees(float(a[info].max())):.1f} deg but the {thing}, as seen from the {seen}, by at most "
                f"{math.degrees(float(b[info].max())):.2f} deg; the images do not follow the arm (a frozen or stale "
-               "camera, or a camera that is not the one on this arm's flange): check the camera address")
+               f"camera, or {where}): check the camera address")
     else:
-        msg = (f"the camera does not move with the arm: in {n_bad} of {n_pairs} pairs of shots the camera's rotation "
-               f"seen from the board differs from the flange's by more than {math.degrees(MISMATCH_RAD):.0f} deg "
-               f"(e.g. shots {worst[0]} and {worst[1]}: flange {math.degrees(worst[2]):.1f} deg, camera "
-               f"{math.degrees(worst[3]):.1f} deg); a camera that is not on this arm, or joint readings that are "
+        where = "a board that is not on this arm" if mount == "eye-to-hand" else "a camera that is not on this arm"
+        msg = (f"the {thing} does not move with the arm: in {n_bad} of {n_pairs} pairs of shots the {thing}'s rotation "
+               f"seen from the {seen} differs from the flange's by more than {math.degrees(MISMATCH_RAD):.0f} deg "
+               f"(e.g. shots {worst[0]} and {worst[1]}: flange {math.degrees(worst[2]):.1f} deg, {thing} "
+               f"{math.degrees(worst[3]):.1f} deg); {where}, or joint readings that are "
                "not this arm's (wrong joint order, units or dataset)")
     if not ok and q is not None:
         qq = np.asarray(q, dtype=np.float64).reshape(n, -1)
@@ -171,9 +178,10 @@ def motion_consistency(T_base_flange: ArrayLike, T_board_camera: ArrayLike, ids:
 
 
 def check_motion_consistency(T_base_flange: ArrayLike, T_board_camera: ArrayLike, ids: Sequence[int] | None = None, *,
-                             q: ArrayLike | None = None, joint_names: Sequence[str] | None = None) -> MotionCheck:
+                             q: ArrayLike | None = None, joint_names: Sequence[str] | None = None,
+                             mount: str = "eye-in-hand") -> MotionCheck:
     """``motion_consistency``, raising CalibrationError with its message when the check fails."""
-    res = motion_consistency(T_base_flange, T_board_camera, ids, q=q, joint_names=joint_names)
+    res = motion_consistency(T_base_flange, T_board_camera, ids, q=q, joint_names=joint_names, mount=mount)
     if not res.ok:
         raise CalibrationError(res.message)
     return res

@@ -304,7 +304,7 @@ def calibrate_dataset(
     # mounts below are then T_camera_base and T_flange_board (calib.model).
     T_meas_all = np.stack([s.T_board_camera for s in used])
     check_motion_consistency(model.fk_base_flange(q_all), model.chain_poses(T_meas_all), [s.id for s in used],
-                             q=q_all, joint_names=model.joint_names)
+                             q=q_all, joint_names=model.joint_names, mount=model.mount)
     he = shah(model.fk_base_flange(q_all), T_meas_all, mount=model.mount)
     q_id = np.stack([s.q for s in ident])
     meas = _measurements(ident, ds)

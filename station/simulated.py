@@ -155,6 +155,9 @@ def acquire_simulated(
     if mount not in MOUNTS:
         raise ConfigError(f"unknown mount {mount!r} (choose from {', '.join(MOUNTS)})")
     specs = fault_specs(faults, robot)
+    bumps = [str(s) for s in specs if s.kind == "board-bump"]
+    if mount == "eye-to-hand" and bumps:
+        raise ConfigError(f"fault {bumps[0]} does not apply to the eye-to-hand station (its board is on the flange)")
     st = build_sim_station(robot, arm, seed, time_scale, views=views, instrument=instrument, mount=mount)
     try:
         injector = _faults.FaultInjector(st, specs)

@@ -110,10 +110,11 @@ def test_motion_check_passes_on_the_chain_poses_and_catches_a_board_not_on_this_
     Tcb, Tfb = _mounts(rng)
     q = random_q(m, rng, 12)
     T = _by_hand(m, q, m.zeros(), Tcb, Tfb)
-    check_motion_consistency(m.fk_base_flange(q), m.chain_poses(T))
+    ok = check_motion_consistency(m.fk_base_flange(q), m.chain_poses(T), mount=EYE_TO_HAND)
+    assert "the board turns as the flange does" in ok.message
     # the joint readings of another arm's shots (shuffled): the board does not follow this flange
-    with pytest.raises(CalibrationError, match="does not move with the arm"):
-        check_motion_consistency(m.fk_base_flange(q[::-1]), m.chain_poses(T))
+    with pytest.raises(CalibrationError, match="the board does not move with the arm.*seen from the camera"):
+        check_motion_consistency(m.fk_base_flange(q[::-1]), m.chain_poses(T), mount=EYE_TO_HAND)
 
 
 @pytest.mark.parametrize("make", [standard, weighted])

@@ -264,3 +264,32 @@ def test_station_correct_commands_the_board_through_the_corrected_model(e2h, cap
         assert cli.run(["correct", "-m", str(root / "out"), "--joints", q0, *argv]) == 2
         err_lines = capsys.readouterr().err.strip().splitlines()
         assert len(err_lines) == 1 and words in err_lines[0], err_lines
+
+
+def test_interrupted_eye_to_hand_acquisition_resumes_as_eye_to_hand(tmp_path, capsys):
+    ds = tmp_path / "ds"
+    rc = cli.run(["acquire", "--sim", "--mount", E2H, "--views", "6", "--time-scale", "60",
+                  "--sim-fault", "pstop@3", "--out", str(ds)])
+    assert rc == 4, capsys.readouterr().err
+    assert "resume with: station acquire --resume" in capsys.readouterr().err
+    first = len(load_dataset(ds).shots)
+    assert 0 < first < 6
+    assert cli.run(["acquire", "--resume", str(ds), "--time-scale", "60"]) == 0, capsys.readouterr().err
+    done = load_dataset(ds)
+    assert done.mount == E2H and len(done.shots) == 6
+    # every shot, before and after the stop, is of the eye-to-hand world (seed 0): its true camera
+    # pose is that world's at the recorded joints (to the encoder noise)
+    from station.simulated import sim_world
+
+    world = sim_world("ur5e", 0, mount=E2H)
+    for s in done.shots:
+        T = np.asarray(s.extra["sim_true_T_board_camera"])
+        assert np.linalg.norm(T[:3, 3] - world.true_T_board_camera(s.q)[:3, 3]) < 1e-4, s.id
+    assert json.loads((ds / "dataset.json").read_text())["format"] == FORMAT_V2
+
+
+def test_a_board_bump_does_not_apply_to_the_eye_to_hand_station(tmp_path, capsys):
+    rc = cli.run(["acquire", "--sim", "--mount", E2H, "--sim-fault", "board-bump@2:3", "--out", str(tmp_path / "ds")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "does not apply to the eye-to-hand station" in err[0], err
+    assert not (tmp_path / "ds").exists()
