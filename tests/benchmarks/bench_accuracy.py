@@ -9,7 +9,10 @@ measured in the same run. Targets: combined mean position error <= 15 µm and >=
 Shah; whole calibrate on 20 images <= 3 s. sigma² is the solver's residual variance (m² for
 standard, rad-mixed for spherical, unit-free for weighted: ~1 when the PnP covariances are right).
 
-    .venv/bin/python tests/benchmarks/bench_accuracy.py [--seeds 10] [--shots 20]
+    .venv/bin/python tests/benchmarks/bench_accuracy.py [--seeds 10] [--shots 20] [--mount eye-to-hand]
+
+--mount eye-to-hand: the camera fixed in the cell and the board on the flange (station.dataset/2,
+viewed from 0.3 m); the errors are still those of the camera pose in the board frame.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--shots", type=int, default=20)
     ap.add_argument("--robot", default="ur5e")
+    ap.add_argument("--mount", default="eye-in-hand", choices=("eye-in-hand", "eye-to-hand"))
     ap.add_argument("--preconditioning", default="auto", help="the exported mode (the others are compared)")
     ap.add_argument("--encoder-sigma", type=float, default=None,
                     help="rad; let the weighted mode model the encoder noise (the simulator's is 1e-5 rad)")
@@ -41,7 +45,8 @@ def main() -> int:
     sigmas = []
     for seed in range(args.seeds):
         with tempfile.TemporaryDirectory() as d:
-            make_sim_dataset(Path(d) / "ds", robot=args.robot, seed=seed, n_shots=args.shots)
+            make_sim_dataset(Path(d) / "ds", robot=args.robot, seed=seed, n_shots=args.shots, mount=args.mount,
+                             standoff_m=0.3 if args.mount == "eye-to-hand" else 0.2)
             t = time.perf_counter()
             opts = CalibrateOptions(preconditioning=args.preconditioning, encoder_sigma_rad=args.encoder_sigma)
             run = calibrate_dataset(Path(d) / "ds", opts)
@@ -63,7 +68,7 @@ def main() -> int:
             r["sigma2"].append(m.result.sigma2 if m.result is not None else float("nan"))
         per = "   ".join(f"{m.name.replace('combined ', '')} {rows[m.name]['pos'][-1] * 1e6:6.2f} µm" for m in run.methods)
         print(f"seed {seed}: position error vs truth  {per}   calibrate {times[-1]:.2f} s", flush=True)
-    print(f"\nHeld-out error against the truth, mean over {args.seeds} seeds ({args.robot}, {args.shots} shots, "
+    print(f"\nHeld-out error against the truth, mean over {args.seeds} seeds ({args.robot}, {args.mount}, {args.shots} shots, "
           "5 held-out verification shots per seed):\n")
     print(f"{'method':<22}{'position µm':>13}{'rotation µrad':>15}{'z-rot µrad':>12}{'reproj px':>11}{'vs Shah':>9}"
           f"{'wins':>6}{'sigma²':>11}")
