@@ -338,9 +338,22 @@ class SimWorld:
         true_board = true_flange.with_tool(T_flange_board)
         scene = PlanningScene(urdf_text, base_frame, flange_frame, T_base_camera, T_flange_board, camera, board,
                               table_z_m=table_z_m, mount=EYE_TO_HAND)
-        # Home: the board square to the camera, its centre on the optical axis.
-        T_board_camera_home = aim_camera(np.eye(4), [w / 2, h / 2, 0.0], [0.0, 0.0, 1.0], E2H_CAMERA_DISTANCE_M)
-        q_home = _home_ik(true_board, T_base_camera @ se3.inv(T_board_camera_home), stream(_S_HOME), scene)
+        # Home: the board's centre on the optical axis, square to the camera or, where that needs a
+        # straight (singular, self-colliding) wrist, tilted by 25 deg.
+        rh = stream(_S_HOME)
+        dirs = [np.array([0.0, 0.0, 1.0])] + [
+            np.array([np.sin(np.deg2rad(25)) * np.cos(a), np.sin(np.deg2rad(25)) * np.sin(a), np.cos(np.deg2rad(25))])
+            for a in np.linspace(0.0, 2 * np.pi, 8, endpoint=False)]
+        q_home = None
+        for d in dirs:
+            T_board_camera_home = aim_camera(np.eye(4), [w / 2, h / 2, 0.0], d, E2H_CAMERA_DISTANCE_M)
+            try:
+                q_home = _home_ik(true_board, T_base_camera @ se3.inv(T_board_camera_home), rh, scene)
+                break
+            except ModelError:
+                continue
+        if q_home is None:
+            raise ModelError(f"no IK solution for the eye-to-hand home pose of {robot!r}")
         nan = np.full((4, 4), np.nan)
         return cls(
             robot=robot, seed=int(seed), urdf_path=urdf_path, urdf_text=urdf_text, base_frame=base_frame,
@@ -544,7 +557,8 @@ class SimWorld:
             with self._lock:
                 r = solve_ik(self._true_board, T_bb, q_prev, tol_pos=1e-9, tol_rot=1e-9, max_iter=80,
                              restarts=6, rng=rng)
-                if not r.success:
+                # not at a joint limit either: the noisy encoder reading must stay inside it
+                if not r.success or np.any(r.q < self.lower + 1e-3) or np.any(r.q > self.upper - 1e-3):
                     continue
                 self._true_board.fk_frames(r.q)
                 z_joints = np.array([(self._true_board.baseMo * M).translation[2] for M in self._true_board.data.oMi[1:]])
