@@ -66,7 +66,9 @@ class ImportOptions:
     """How to read the source. rotation: one of ROTATIONS; pose: one of POSES; length_unit: "m" |
     "mm" (positions); angle_unit: "rad" | "deg" (rotvec, rpy); joint_unit: "rad" | "deg" (None: as
     angle_unit); format: "csv" | "json" | None (by the file's suffix); joint_columns: column names
-    of the joints in chain order (None: the joint names, else q1..qn)."""
+    of the joints in chain order (None: the joint names, else q1..qn); mount: "eye-in-hand" (a
+    station.dataset/1 folder) or "eye-to-hand" (the camera fixed, the board or marker on the
+    flange: a station.dataset/2 folder)."""
 
     rotation: str = "quat-wxyz"
     pose: str = "T_board_camera"
@@ -75,13 +77,15 @@ class ImportOptions:
     joint_unit: str | None = None
     format: str | None = None
     joint_columns: tuple[str, ...] | None = None
+    mount: str = "eye-in-hand"
 
     def __post_init__(self) -> None:
         for name, value, allowed in (("rotation", self.rotation, ROTATIONS), ("pose", self.pose, POSES),
                                      ("length unit", self.length_unit, ("m", "mm")),
                                      ("angle unit", self.angle_unit, ("rad", "deg")),
                                      ("joint unit", self.joint_unit or "rad", ("rad", "deg")),
-                                     ("format", self.format or "csv", ("csv", "json"))):
+                                     ("format", self.format or "csv", ("csv", "json")),
+                                     ("mount", self.mount, ("eye-in-hand", "eye-to-hand"))):
             if value not in allowed:
                 raise DatasetError(f"unknown {name} {value!r} (choose from {', '.join(allowed)})")
 
@@ -262,6 +266,7 @@ def import_poses(
     progress: Callable[[int, int], None] | None = None,
 ) -> ImportResult:
     """Read source (CSV/JSON, see module docstring) and write a station.dataset/1 folder at out
+    (station.dataset/2 for options.mount "eye-to-hand")
     with the URDF copied in. base_frame / flange_frame: default the URDF's root link and its
     ``flange``/``tool0`` (``calib.ik.default_frames``). Every row is validated before anything is
     written. Raises DatasetError naming the file, row and column at fault."""
@@ -333,9 +338,10 @@ def import_poses(
             "angle_unit": options.angle_unit,
             "joint_unit": options.joint_unit or options.angle_unit,
             "joint_columns": list(jcols),
+            "mount": options.mount,
         }
     }
-    writer = create_dataset(out, info, None, None, meta, urdf_source=urdf, overwrite=overwrite)
+    writer = create_dataset(out, info, None, None, meta, urdf_source=urdf, overwrite=overwrite, mount=options.mount)
     with writer:
         for i, s in enumerate(shots):
             writer.append(s)

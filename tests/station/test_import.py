@@ -191,3 +191,34 @@ def test_cli_imports_the_fixture_and_refuses_in_one_line(tmp_path):
                                   "--rotation", "rotvec"], capture_output=True, text=True)
     assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert "row 1 (line 2), column rx: missing" in r.stderr and not (tmp_path / "c").exists()
+
+
+def test_eye_to_hand_poses_import_as_version_2_and_calibrate_like_the_original(tmp_path):
+    """A fixed camera's tracker output (the board on the flange, T_camera_board) imported with
+    --mount eye-to-hand: a station.dataset/2 folder that calibrates exactly as the original."""
+    make_sim_dataset(tmp_path / "ds", robot="ur5e", seed=4, n_shots=14, images=False, pose_noise=(5e-6, 2e-5),
+                     mount="eye-to-hand", standoff_m=0.3)
+    ds = load_dataset(tmp_path / "ds")
+    src = tmp_path / "tracker.csv"
+    _export(ds, src, fmt="csv", rotation="rotvec", pose="T_camera_board", mm=True, deg=False, names=True)
+    from station import cli
+
+    assert cli.run(["import", str(src), "--urdf", str(URDF), "--out", str(tmp_path / "imp"), "--rotation", "rotvec",
+                    "--pose", "T_camera_board", "--length-unit", "mm", "--mount", "eye-to-hand",
+                    "--flange-frame", "tool0"]) == 0
+    imp = load_dataset(tmp_path / "imp")
+    assert imp.mount == "eye-to-hand" and json.loads((tmp_path / "imp" / "dataset.json").read_text())["format"] == \
+        "station.dataset/2"
+    opts = CalibrateOptions(compare=False)
+    ref, got = calibrate_dataset(ds, opts), calibrate_dataset(imp, opts)
+    assert got.model.mount == "eye-to-hand"
+    np.testing.assert_allclose(got.chosen.x, ref.chosen.x, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(got.chosen.T_board_base, ref.chosen.T_board_base, atol=1e-9, rtol=0)  # T_camera_base
+    np.testing.assert_allclose(got.chosen.T_flange_camera, ref.chosen.T_flange_camera, atol=1e-9, rtol=0)  # T_flange_board
+    # imported as eye-in-hand, the same poses fit no eye-in-hand model: refused, not calibrated
+    import_poses(src, tmp_path / "wrong", URDF, ImportOptions(rotation="rotvec", pose="T_camera_board", length_unit="mm"),
+                 flange_frame="tool0")
+    from station.errors import CalibrationError
+
+    with pytest.raises(CalibrationError):
+        calibrate_dataset(tmp_path / "wrong", opts)
