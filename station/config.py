@@ -12,8 +12,8 @@ Layout (see fixtures/stations/ur5e_example.toml for a commented hardware example
                   joint_margin|joint_margin_deg, realtime_priority
     [camera]      address, exposure_us, iso, focus, [camera.intrinsics] (optional), [camera.mount]
     [instrument]  address, temperature_query                       (optional section)
-    [board]       file | (squares, square_m|square_mm, marker_m|marker_mm, dictionary, legacy),
-                  [board.pose]
+    [board]       file | (kind = "charuco" | "chessboard", squares, square_m|square_mm,
+                  marker_m|marker_mm, dictionary, legacy: ChArUco only), [board.detection], [board.pose]
     [plan]        views, standoff_m|standoff_mm, cone|cone_deg, seed, min_corners,
                   table_z_m|table_z_mm, order
     [workspace]   min_m, max_m, margin_m                (an axis-aligned box in the base frame)
@@ -23,6 +23,12 @@ Layout (see fixtures/stations/ur5e_example.toml for a commented hardware example
 ``[board.pose]`` (rough T_base_board) and ``[camera.mount]`` (rough T_flange_camera) take
 ``xyz_m`` (or ``xyz_mm``) and ``rpy_deg`` (or ``rpy``, rad): URDF convention, fixed-axis roll
 about x, then pitch about y, then yaw about z, i.e. R = Rz(yaw) Ry(pitch) Rx(roll).
+
+``[camera.mount] kind``: "eye-in-hand" (default: the camera on the flange, the board fixed in the
+cell) or "eye-to-hand" (the camera fixed in the cell, the board on the flange). Eye-to-hand, the
+two rough poses swap roles: ``[camera.mount]`` is the camera in the base frame (rough
+T_base_camera) and ``[board.pose]`` the board on the flange (rough T_flange_board; left out, the
+acquisition estimates it from a first detection at the start pose).
 """
 
 from __future__ import annotations
@@ -52,6 +58,7 @@ F64 = NDArray[np.float64]
 Vec3 = tuple[float, float, float]
 
 DEG = math.pi / 180.0
+MOUNT_KINDS = ("eye-in-hand", "eye-to-hand")  # [camera.mount] kind
 
 # Views planned when nothing says otherwise (the config's [plan] views, `--sim`, `station demo`):
 # the method's split of 15 identification and 5 held-out verification shots.
@@ -120,12 +127,18 @@ class RobotConfig:
 @dataclass(frozen=True)
 class CameraConfig:
     """address: driver address; settings: manual capture settings; intrinsics: overrides the
-    device's factory intrinsics when given; mount: rough T_flange_camera."""
+    device's factory intrinsics when given; mount: rough T_flange_camera (eye-to-hand: rough
+    T_base_camera); kind: "eye-in-hand" | "eye-to-hand" (``[camera.mount] kind``)."""
 
     address: str
     settings: CameraSettings
     intrinsics: CameraModel | None
     mount: Pose
+    kind: str = "eye-in-hand"
+
+    @property
+    def eye_to_hand(self) -> bool:
+        return self.kind == "eye-to-hand"
 
 
 @dataclass(frozen=True)
@@ -138,9 +151,10 @@ class InstrumentConfig:
 
 @dataclass(frozen=True)
 class BoardConfig:
-    """spec: the ChArUco board; source: "inline" or the board file's path; pose: rough T_base_board,
-    or None when the config leaves ``[board.pose]`` out: the acquisition then estimates it from a
-    first detection at the operator's start pose (and saves the estimate in the dataset)."""
+    """spec: the ChArUco board; source: "inline" or the board file's path; pose: rough T_base_board
+    (eye-to-hand: rough T_flange_board), or None when the config leaves ``[board.pose]`` out: the
+    acquisition then estimates it from a first detection at the operator's start pose (and saves
+    the estimate in the dataset)."""
 
     spec: BoardSpec
     source: str
@@ -209,6 +223,8 @@ class StationConfig:
         """A JSON/TOML-compatible dict in SI keys that ``parse_config`` reads back to an equal config
         (paths absolute). Stored in the dataset so ``--resume`` needs no config file."""
         cam: dict[str, Any] = {"address": self.camera.address, "mount": self.camera.mount.to_dict()}
+        if self.camera.eye_to_hand:
+            cam["mount"]["kind"] = self.camera.kind
         s = self.camera.settings
         for k in ("exposure_us", "iso", "focus"):
             if getattr(s, k) is not None:
@@ -239,7 +255,7 @@ class StationConfig:
             },
             "camera": cam,
             "board": {
-                **{k: v for k, v in b.to_dict().items() if k != "kind"},
+                **{k: v for k, v in b.to_dict().items() if not (k == "kind" and v == "charuco")},
                 **({"pose": self.board.pose.to_dict()} if self.board.pose is not None else {}),
             },
             "plan": {
@@ -583,6 +599,11 @@ def _pose(sec: _Section | None, source: str, name: str, reach_m: float) -> Pose:
 
 
 def _board_fields(sec: _Section) -> BoardSpec:
+    kind = sec.string("kind", "charuco")
+    if kind not in ("charuco", "chessboard"):
+        raise ConfigError(f"{sec.where('kind')}: unknown board kind {kind!r} (charuco or chessboard)")
+    det = sec.sub("detection")
+    detection = dict(det.data) if det is not None else {}
     squares = sec.raw("squares", required=True)
     if (
         not isinstance(squares, (list, tuple))
@@ -591,15 +612,22 @@ def _board_fields(sec: _Section) -> BoardSpec:
     ):
         raise ConfigError(f"{sec.where('squares')}: expected [columns, rows] integers, got {squares!r}")
     square = sec.quantity("square", _LENGTH, required=True, positive=True)
+    where = f"{sec.source}: [{sec.name}.detection]" if det is not None else f"{sec.source}: [{sec.name}]"
+    if kind == "chessboard":
+        try:
+            return BoardSpec.chessboard((int(squares[0]), int(squares[1])), float(square), detection)
+        except ValueError as e:
+            raise ConfigError(f"{where if 'detection' in str(e) else f'{sec.source}: [{sec.name}]'} {e}") from e
     marker = sec.quantity("marker", _LENGTH, required=True, positive=True)
     _suspect_length(sec, "square", _LENGTH, float(square or 0), 0.001, 0.5, "ChArUco square size")
     _suspect_length(sec, "marker", _LENGTH, float(marker or 0), 0.001, 0.5, "ChArUco marker size")
     dictionary = sec.string("dictionary", required=True)
     legacy = sec.boolean("legacy", False)
     try:
-        return BoardSpec((int(squares[0]), int(squares[1])), square, marker, dictionary, legacy)
+        return BoardSpec((int(squares[0]), int(squares[1])), square, marker, dictionary, legacy,
+                         detection=tuple(detection.items()))
     except ValueError as e:
-        raise ConfigError(f"{sec.source}: [{sec.name}] {e}") from e
+        raise ConfigError(f"{where if 'detection' in str(e) else f'{sec.source}: [{sec.name}]'} {e}") from e
 
 
 def _board_file(path: Path, where: str) -> BoardSpec:
@@ -678,9 +706,15 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     )
     isec = cs.sub("intrinsics")
     intr = _intrinsics(isec) if isec is not None else None
-    mount = _pose(cs.sub("mount"), source, "camera.mount", reach_m=1.0)
+    msec = cs.sub("mount")
+    kind = (msec.string("kind", "eye-in-hand") if msec is not None else None) or "eye-in-hand"
+    if kind not in MOUNT_KINDS:
+        assert msec is not None
+        raise ConfigError(f"{msec.where('kind')}: unknown mount kind {kind!r} (choose from {', '.join(MOUNT_KINDS)})")
+    # Eye-to-hand the mount is the camera's place in the cell: as far as a board pose may be.
+    mount = _pose(msec, source, "camera.mount", reach_m=10.0 if kind == "eye-to-hand" else 1.0)
     cs.finish()
-    camera = CameraConfig(cam_address, settings, intr, mount)
+    camera = CameraConfig(cam_address, settings, intr, mount, kind)
 
     # [instrument] (optional)
     instrument = None
@@ -704,7 +738,9 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     else:
         spec = _board_fields(bs)
         bsource = "inline"
-    bpose = _pose(bs.sub("pose"), source, "board.pose", reach_m=10.0) if bs.has("pose") else None
+    # Eye-to-hand the board pose is its place on the flange: as near as a camera mount.
+    bpose = (_pose(bs.sub("pose"), source, "board.pose", reach_m=1.0 if camera.eye_to_hand else 10.0)
+             if bs.has("pose") else None)
     bs.finish()
     board = BoardConfig(spec, bsource, bpose)
 

@@ -96,7 +96,8 @@ def rebuild_run(out_dir: Path, dataset: Path | None = None, progress: Progress |
         sigma_floor_m=o.get("sigma_floor_m"), sigma_floor_rad=o.get("sigma_floor_rad"),
         encoder_sigma_rad=o.get("encoder_sigma_rad"),
     )
-    model = KinematicModel.from_urdf(ds.urdf_text(), ds.robot.base_frame, ds.robot.flange_frame, ds.robot.joints)
+    model = KinematicModel.from_urdf(ds.urdf_text(), ds.robot.base_frame, ds.robot.flange_frame, ds.robot.joints,
+                                     ds.mount)
     observed, _ = observe_dataset(ds, options, progress)
     by_id = {s.id: s for s in observed}
     shots = cj["shots"]
@@ -125,7 +126,11 @@ def rebuild_run(out_dir: Path, dataset: Path | None = None, progress: Progress |
     chosen = None
     for m in cj["methods"]:
         x = np.asarray(m["x"], dtype=np.float64)
-        Tbb, Tfc = _T(m["T_board_base"]), _T(m["T_flange_camera"])
+        # The model's two mounts (calib.model): eye-to-hand they are T_camera_base and T_flange_board.
+        if model.mount == "eye-to-hand":
+            Tbb, Tfc = _T(m["T_camera_base"]), _T(m["T_flange_board"])
+        else:
+            Tbb, Tfc = _T(m["T_board_base"]), _T(m["T_flange_camera"])
         res = None
         sv = m.get("solver")
         if sv is not None:

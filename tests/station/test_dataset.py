@@ -192,7 +192,9 @@ def _mutate_meta(tmp_path, fn) -> Path:
 @pytest.mark.parametrize(
     "fn,parts",
     [
-        (lambda m: m.update(format="station.dataset/2"), ["field format", "expected 'station.dataset/1'", "station.dataset/2"]),
+        (lambda m: m.update(format="station.dataset/3"), ["field format", "expected 'station.dataset/1'", "station.dataset/3"]),
+        # version 2 says its mount: one without the block is not taken for eye-in-hand
+        (lambda m: m.update(format="station.dataset/2"), ["field mount", "missing", "station.dataset/2"]),
         (lambda m: m.pop("format"), ["field format: missing"]),
         (lambda m: m.pop("robot"), ["field robot: missing"]),
         (lambda m: m["robot"].pop("joints"), ["field robot.joints: missing"]),
@@ -221,7 +223,7 @@ def _mutate_meta(tmp_path, fn) -> Path:
         (lambda m: m["camera"].update(width=0), ["field camera.width: must be >= 1"]),
         (lambda m: m["camera"].update(height=48.5), ["field camera.height: expected an integer"]),
         (lambda m: m["board"].update(dictionary="DICT_5X5_1001"), ["field board.dictionary", "unknown OpenCV ArUco dictionary", "DICT_5X5_1001"]),
-        (lambda m: m["board"].update(kind="chessboard"), ["field board.kind"]),
+        (lambda m: m["board"].update(kind="circles"), ["field board.kind", "circles"]),
         (lambda m: m["board"].update(square_m=20.0), ["field board.square_m", "metres expected"]),
         (lambda m: m["board"].update(marker_m=0.02), ["field board.marker_m", "smaller than square_m"]),
         (lambda m: m["board"].update(squares=[11]), ["field board.squares", "[columns, rows]"]),
