@@ -340,9 +340,12 @@ class URMotion:
     def _finish(self) -> None:
         if not self._finished:
             self._finished = True
+            rx = self.robot._rx
+            # The end time from the data already there: after a lost link, reading it through
+            # read_timestamp() would reconnect (seconds of attempts) before the fault is told.
             try:
-                self.t_end_ctrl = self.robot.read_timestamp()
-            except DriverError:
+                self.t_end_ctrl = float(rx.getTimestamp()) if rx is not None and rx.isConnected() else None
+            except Exception:  # a dying link: no end time
                 self.t_end_ctrl = None
         if self.robot._motion is self:
             self.robot._motion = None
@@ -565,7 +568,8 @@ class URRobot:
             except DriverError as e:
                 short = str(e).removeprefix(f"UR {self.address}: ")
                 err = DriverTimeoutError if silent and isinstance(e, DriverTimeoutError) else ConnectionLostError
-                raise err(f"UR {self.address}: {why}; connecting again failed: {short}") from e
+                cause = "the controller is not answering" if silent else "connection lost"
+                raise err(f"UR {self.address}: {cause}: {why}; connecting again failed: {short}") from e
             return self._rx
 
     def _reset_link(self, why: str, silent: bool = False) -> None:

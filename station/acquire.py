@@ -406,7 +406,7 @@ class Retries:
             except DriverError as e:
                 if i == n - 1:
                     if first is not None and str(first) != str(e):  # name what went wrong first, too
-                        err = type(e)(f"{first}; the retry failed too: {e}")
+                        err = type(e)(f"{first}; the retry failed too: {_unprefixed(str(e), str(first))}")
                         err.exit_code = e.exit_code
                         raise err from e
                     raise
@@ -415,6 +415,13 @@ class Retries:
                 if delay_s > 0:
                     self.sleep(delay_s)
         raise AssertionError("unreachable")
+
+
+def _unprefixed(text: str, like: str) -> str:
+    """text without the device prefix ("instrument /dev/ttyUSB0: ") it shares with like, so a
+    message joining two errors of one device names it once."""
+    head = like.split(": ", 1)[0] + ": "
+    return text[len(head):] if len(head) > 2 and text.startswith(head) else text
 
 
 @contextlib.contextmanager

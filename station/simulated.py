@@ -94,10 +94,13 @@ class _FaultTrigger:
         self.inner.start(total, done, planned)
 
     def begin(self, view: int, k: int) -> None:
+        before = len(self.injector.fired)
         try:
             self.injector.at_view(view + 1)
         except Exception as e:  # a simulator that is already gone: the fault shows as what it did
             log.warning("fault injection at view %d failed: %s", view + 1, e)
+        for spec in self.injector.fired[before:]:  # the log says when each rehearsed fault was armed
+            log.warning("simulated fault %s armed as view %d begins", spec, view + 1)
         self.inner.begin(view, k)
 
     def end(self, outcome: Any) -> None:

@@ -136,7 +136,7 @@ def test_disconnect_raises_connection_lost(sim, inst):
     with pytest.raises(ConnectionLostError, match=rf"{sim.port}.*'\*IDN\?'"):
         inst.identify()
     # The pty is gone: reopening fails clearly, naming the port.
-    with pytest.raises(ConnectionLostError, match=rf"port {sim.port} could not be opened"):
+    with pytest.raises(ConnectionLostError, match=rf"instrument {sim.port}: the port could not be opened"):
         inst.identify()
 
 

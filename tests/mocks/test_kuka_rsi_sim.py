@@ -122,3 +122,23 @@ def test_true_joints_are_published_to_shared_state(raw):
         assert q[0] == pytest.approx(1.0 * DEG)
     finally:
         sim.close()
+
+
+@pytest.mark.parametrize("process", [False, True], ids=["thread", "process"])
+def test_set_faults_takes_effect_in_a_running_session(raw, process):
+    """Issue 8: faults set while RSI runs change the next cycles, not only the next session."""
+    from mocks.kuka_rsi import RsiFaults
+
+    sim = start_kuka_simulator(f"127.0.0.1:{raw.port}", seed=2, process=process)
+    try:
+        raw.serve(20)
+        before = sim.stats()
+        assert before.running and before.lost_to_driver == 0
+        sim.set_faults(RsiFaults(drop_to_driver=1.0))  # every packet to the driver lost from now on
+        with pytest.raises((socket.timeout, TimeoutError)):
+            raw.serve(1000)
+        s = sim.stats()
+        assert s.sessions == before.sessions  # the same session, now without packets
+        assert s.lost_to_driver > 0
+    finally:
+        sim.close()
