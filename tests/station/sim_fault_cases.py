@@ -2,7 +2,7 @@
 showed: shared by tests/station/test_sim_faults.py (one fast case per kind) and
 tests/benchmarks/bench_faults.py (every kind on every robot it applies to).
 
-``run_case(kind, robot, folder)`` runs ``station acquire --sim --robot ROBOT --sim-fault SPEC``
+``run_case(kind, robot, folder)`` (kind "none": no fault, the baseline) runs ``station acquire --sim --robot ROBOT --sim-fault SPEC``
 (the console script, so the terminal output is what an operator sees, ur_rtde's own included),
 checks the dataset it left, resumes it (``station acquire --resume``), checks every planned view
 was recorded exactly once and runs ``station calibrate`` on it. ``EXPECT[kind]`` says what each
@@ -107,6 +107,7 @@ class CaseResult:
     resume_ok: bool
     calibrate_ok: bool
     seconds: float
+    note: str = ""  # a recovered run's retry note ("retried (policy [retries]): 1 capture")
 
 
 def _station(args: list[str], timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
@@ -169,10 +170,12 @@ def run_case(kind: str, robot: str, folder: Path, *, time_scale: float | None = 
     """Rehearse one fault kind on one simulated robot into folder/ds and check everything the issue
     asks (see the module docstring); the failed checks are in ``problems``."""
     t0 = time.monotonic()
-    exp = EXPECT[kind]
-    spec = spec or SPECS[kind]
+    exp = EXPECT.get(kind, Expect((0,)))  # kind "none": a run without a fault (the baseline)
+    spec = spec or SPECS.get(kind, "")
     ds = folder / "ds"
-    args = ["acquire", "--sim", "--robot", robot, "--views", str(VIEWS), "--sim-fault", spec, "--out", str(ds)]
+    args = ["acquire", "--sim", "--robot", robot, "--views", str(VIEWS), "--out", str(ds)]
+    if spec:
+        args += ["--sim-fault", spec]
     if time_scale is not None:
         args += ["--time-scale", f"{time_scale:g}"]
     r = _station(args)
@@ -238,5 +241,6 @@ def run_case(kind: str, robot: str, folder: Path, *, time_scale: float | None = 
         calibrate_ok = rc.returncode == 0 and (ds / "calibration" / "calibration.json").is_file()
         if not calibrate_ok:
             problems.append(f"calibrate exit {rc.returncode}: {rc.stderr[-600:]!r}")
+    note = next((x for x in r.stdout.splitlines() if x.startswith("retried")), "")
     return CaseResult(kind, robot, ds, r.returncode, line, problems, told_after, resume_ok, calibrate_ok,
-                      time.monotonic() - t0)
+                      time.monotonic() - t0, note)
