@@ -2,6 +2,7 @@
 
     .venv/bin/python tests/benchmarks/bench_rsi.py                 # 10,000 cycles at 4 ms (40 s)
     .venv/bin/python tests/benchmarks/bench_rsi.py --cycles 2500 --gil-load --backend thread
+    .venv/bin/python tests/benchmarks/bench_rsi.py --compare-rt 20   # normal priority, then SCHED_FIFO 20
 
 What it does, in one run:
 1. starts a busy-loop process (the "other core loaded"), the driver (RSI server in its own
@@ -13,6 +14,11 @@ What it does, in one run:
    late replies it counted (Delay) and the replies later than 1 ms;
 4. measures the per-cycle processing time of the driver's hot path against a naive ElementTree
    parse + build of the same packets, in the same process and conditions, and prints the ratio.
+
+With --compare-rt PRIO it runs the whole measurement twice in one go, at normal priority (the
+baseline) and with the station's real-time set-up (``[robot] realtime_priority = PRIO``: the RSI
+loop under SCHED_FIFO with its memory locked; the simulated controller likewise, as a real one
+runs real-time), and ends with a two-row table of the replies later than 1 ms.
 """
 
 from __future__ import annotations
@@ -137,7 +143,12 @@ def main() -> None:
     ap.add_argument("--gil-load", action="store_true", help="also keep a CPU-bound Python thread busy in this process")
     ap.add_argument("--rt", type=int, default=0, help="SCHED_FIFO priority for the driver's receive thread (0: off)")
     ap.add_argument("--micro", type=int, default=35_000, help="packets per micro-benchmark variant")
+    ap.add_argument("--compare-rt", type=int, default=0, metavar="PRIO",
+                    help="run twice: normal priority, then SCHED_FIFO PRIO; print both and a summary table")
     a = ap.parse_args()
+    if a.compare_rt:
+        compare_rt(a)
+        return
     cycle_s = a.cycle_ms / 1000.0
 
     load0, cpu0 = os.getloadavg()[0], cpu_times()
@@ -177,6 +188,7 @@ def main() -> None:
         s = sim.stats()
         lat = sim.latencies()[: a.cycles]
         dstats = robot.stats()
+        rt_detail = robot.realtime_status().detail
     finally:
         stop_gil.set()
         robot.close()
@@ -194,6 +206,7 @@ def main() -> None:
     print(f"KUKA RSI benchmark: {len(lat)} cycles at {a.cycle_ms:g} ms in {run_s:.1f} s, {moves} moves; backend "
           f"{a.backend}; busy-loop process {'off' if a.no_load else 'on'}; GIL-load thread {'on' if a.gil_load else 'off'}"
           f"{'; SCHED_FIFO ' + str(a.rt) + ' (driver and controller)' if a.rt else ''}")
+    print(f"real-time: {rt_detail}")
     print(f"machine: {os.cpu_count()} cores, load average {load0:.2f} before; {cpu_idle_share(cpu0, cpu1):.0%} CPU idle "
           "during the run (a quiet machine with the busy loop shows ~50%)")
     print()
@@ -219,6 +232,42 @@ def main() -> None:
     print(f"  {'variant':<50}{'us/cycle':>10}{'vs naive':>10}")
     for name, t in micro:
         print(f"  {name:<50}{t * 1e6:>10.2f}{naive / t:>9.1f}x")
+
+
+def compare_rt(a: argparse.Namespace) -> None:
+    """The measurement at normal priority and with --rt a.compare_rt, one after the other (each in
+    a process of its own, so the first one's scheduling cannot leak into the second)."""
+    common = ["--cycles", str(a.cycles), "--cycle-ms", f"{a.cycle_ms:g}", "--backend", a.backend, "--micro", "2000"]
+    common += (["--no-load"] if a.no_load else []) + (["--gil-load"] if a.gil_load else [])
+    rows = []
+    for rt in (0, a.compare_rt):
+        r = subprocess.run([sys.executable, __file__, *common, "--rt", str(rt)], capture_output=True, text=True)
+        print(r.stdout, end="")
+        if r.returncode != 0:
+            print(r.stderr, end="")
+        got = {k: "?" for k in ("beyond", "late", "max", "p999", "load", "grant")}
+        for line in r.stdout.splitlines():
+            line = line.strip()
+            if line.startswith("replies later than 1 ms:"):
+                got["beyond"] = line.split(":")[1].split("(")[0].strip()
+                got["late"] = line.split("(Delay):")[1].split(";")[0].strip()
+            elif line.startswith("median "):
+                parts = dict(p.strip().rsplit(" ", 1) for p in line.replace(" ms", "").split(","))
+                got["max"], got["p999"] = parts.get("max", "?"), parts.get("p99.9", "?")
+            elif line.startswith("machine:"):
+                got["load"] = line.split("load average ")[1].split(" ")[0]
+            elif line.startswith("real-time:"):
+                got["grant"] = line.split(":", 1)[1].strip()
+        rows.append((rt, got))
+    print()
+    print(f"RSI replies later than 1 ms over {a.cycles} cycles of {a.cycle_ms:g} ms, busy-loop process "
+          f"{'off' if a.no_load else 'on'}")
+    print()
+    print("| set-up | replies > 1 ms | late (Delay) | p99.9 ms | max ms | load before | real-time granted |")
+    print("|---|---|---|---|---|---|---|")
+    for rt, g in rows:
+        name = "normal priority" if rt == 0 else f"realtime_priority = {rt}"
+        print(f"| {name} | {g['beyond']} | {g['late']} | {g['p999']} | {g['max']} | {g['load']} | {g['grant']} |")
 
 
 if __name__ == "__main__":
