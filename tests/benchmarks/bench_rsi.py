@@ -129,6 +129,13 @@ def cpu_idle_share(t0: list[int], t1: list[int]) -> float:
     return (d[3] + d[4]) / max(1, sum(d))  # idle + iowait over all
 
 
+def cpu_steal_share(t0: list[int], t1: list[int]) -> float:
+    """Share of the CPU time the hypervisor gave to others (steal): in a VM, time when no priority
+    inside it can run anything."""
+    d = [b - a for a, b in zip(t0, t1)]
+    return d[7] / max(1, sum(d)) if len(d) > 7 else 0.0
+
+
 def cpu_times() -> list[int]:
     with open("/proc/stat") as f:
         return [int(x) for x in f.readline().split()[1:]]
@@ -208,7 +215,8 @@ def main() -> None:
           f"{'; SCHED_FIFO ' + str(a.rt) + ' (driver and controller)' if a.rt else ''}")
     print(f"real-time: {rt_detail}")
     print(f"machine: {os.cpu_count()} cores, load average {load0:.2f} before; {cpu_idle_share(cpu0, cpu1):.0%} CPU idle "
-          "during the run (a quiet machine with the busy loop shows ~50%)")
+          "during the run (a quiet machine with the busy loop shows ~50%); "
+          f"{cpu_steal_share(cpu0, cpu1):.1%} stolen by the hypervisor")
     print()
     print("reply latency (controller: send -> matching reply)")
     print(f"  {'bin (ms)':<16}{'replies':>10}{'share':>10}")
@@ -245,7 +253,7 @@ def compare_rt(a: argparse.Namespace) -> None:
         print(r.stdout, end="")
         if r.returncode != 0:
             print(r.stderr, end="")
-        got = {k: "?" for k in ("beyond", "late", "max", "p999", "load", "grant")}
+        got = {k: "?" for k in ("beyond", "late", "max", "p999", "load", "grant", "steal")}
         for line in r.stdout.splitlines():
             line = line.strip()
             if line.startswith("replies later than 1 ms:"):
@@ -256,6 +264,7 @@ def compare_rt(a: argparse.Namespace) -> None:
                 got["max"], got["p999"] = parts.get("max", "?"), parts.get("p99.9", "?")
             elif line.startswith("machine:"):
                 got["load"] = line.split("load average ")[1].split(" ")[0]
+                got["steal"] = line.rsplit("; ", 1)[1].split(" ")[0]
             elif line.startswith("real-time:"):
                 got["grant"] = line.split(":", 1)[1].strip()
         rows.append((rt, got))
@@ -263,11 +272,11 @@ def compare_rt(a: argparse.Namespace) -> None:
     print(f"RSI replies later than 1 ms over {a.cycles} cycles of {a.cycle_ms:g} ms, busy-loop process "
           f"{'off' if a.no_load else 'on'}")
     print()
-    print("| set-up | replies > 1 ms | late (Delay) | p99.9 ms | max ms | load before | real-time granted |")
-    print("|---|---|---|---|---|---|---|")
+    print("| set-up | replies > 1 ms | late (Delay) | p99.9 ms | max ms | load before | CPU stolen | real-time granted |")
+    print("|---|---|---|---|---|---|---|---|")
     for rt, g in rows:
         name = "normal priority" if rt == 0 else f"realtime_priority = {rt}"
-        print(f"| {name} | {g['beyond']} | {g['late']} | {g['p999']} | {g['max']} | {g['load']} | {g['grant']} |")
+        print(f"| {name} | {g['beyond']} | {g['late']} | {g['p999']} | {g['max']} | {g['load']} | {g['steal']} | {g['grant']} |")
 
 
 if __name__ == "__main__":

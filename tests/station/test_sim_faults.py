@@ -75,6 +75,8 @@ def test_fault_is_told_truly_and_the_dataset_resumes_and_calibrates(outcomes, ki
     if r.code:
         assert runs[0]["stop_confirmed"] is (r.code == 4) and runs[0]["error"] in r.error_line
         assert [x["status"] for x in runs] == ["failed", "complete"]
+    if robot == "ur" and kind in ("drop", "kill"):  # ur_rtde's own words on the lost link: in the log only
+        assert "drivers.ur.rtde: " in (r.folder / "station.log").read_text()
     if EXPECT[kind].retried:  # the retry is recorded in the shot it saved and in the run
         what = EXPECT[kind].retried.split()[1]
         assert runs[0]["retries"] == {what: 1}
