@@ -189,7 +189,7 @@ class SerialInstrument:
             except (*_IO_ERRORS, ValueError) as e:
                 errno = getattr(e, "errno", None) or getattr(e.__context__, "errno", None)
                 why = os.strerror(errno) if isinstance(errno, int) else str(e)
-                raise ConnectionLostError(f"instrument {self.port}: the port could not be opened ({self.address}): {why}") from e
+                raise ConnectionLostError(f"instrument {self.port}: the port could not be opened: {why}") from e
             self._buf.clear()
             log.debug("opened %s at %d baud", self.port, o.baudrate)
 

@@ -566,9 +566,12 @@ class URRobot:
             try:
                 self._reconnect_receive()
             except DriverError as e:
-                short = str(e).removeprefix(f"UR {self.address}: ")
                 err = DriverTimeoutError if silent and isinstance(e, DriverTimeoutError) else ConnectionLostError
                 cause = "the controller is not answering" if silent else "connection lost"
+                # One line, the address once: what failed again, without the parts already said.
+                short = str(e).removeprefix(f"UR {self.address}: ").removeprefix(f"{cause}: ")
+                short = short.replace(f"RTDE connection to {self.host}:30004 lost ", "")
+                short = short.replace(f"(Error: Could not connect to: {self.host} at 30004, verify the IP)", "could not connect")
                 raise err(f"UR {self.address}: {cause}: {why}; connecting again failed: {short}") from e
             return self._rx
 
