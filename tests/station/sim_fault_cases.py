@@ -213,6 +213,10 @@ def run_case(kind: str, robot: str, folder: Path, *, time_scale: float | None = 
                 problems.append(f"an unconfirmed stop not told as such: {line!r}")
         if line.count("; the arm is stopped") + line.count("could not confirm the arm stopped") != 1:
             problems.append(f"the arm's state told other than once: {line!r}")
+        head = re.split(r"; the arm is stopped|; could not confirm the arm stopped", line)[0]
+        for name in set(re.findall(r"\b[a-z][a-z-]*://[^\s:;,)]+|/dev/pts/\d+", head)):
+            if head.count(name) != 1:
+                problems.append(f"the device {name} named {head.count(name)} times: {line!r}")
         if not line.endswith(f"resume with: station acquire --resume {ds}"):
             problems.append(f"no resume hint: {line!r}")
     told_after = _told_after(ds) if r.returncode != 0 else None
