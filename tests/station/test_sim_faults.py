@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import io
 import json
+import warnings
 from contextlib import redirect_stderr
 
 import pytest
@@ -55,11 +56,17 @@ def outcomes(tmp_path_factory):
         folder = tmp_path_factory.mktemp(f"{kind}-{robot}-{attempt}")
         return run_case(kind, robot, folder, time_scale=ts)
 
+    # The longest first (RSI runs in real time / 2, the UR cases start a simulator per run), so no
+    # long case is left to run alone at the end.
+    order = sorted(CASES, key=lambda c: {"kuka": 0, "ur": 1}.get(c[1], 2))
     with ThreadPoolExecutor(WORKERS) as pool:
-        results = dict(zip([c[0] for c in CASES], pool.map(one, CASES), strict=True))
+        results = dict(zip([c[0] for c in order], pool.map(one, order), strict=True))
     for case in CASES:
         if results[case[0]].problems:
+            first = results[case[0]].problems
             results[case[0]] = one(case, 1)
+            if not results[case[0]].problems:
+                warnings.warn(f"fault case {case[0]}@{case[1]} passed only when run again: {first}", stacklevel=1)
     return results
 
 
