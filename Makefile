@@ -25,6 +25,16 @@ test: $(STAMP)
 	$(BIN)/mypy
 	$(BIN)/python -m pytest -q
 
+# every benchmark (tests/benchmarks/bench_*.py; `run_all.py NAME` runs a subset): tables with ratios
+bench: $(STAMP)
+	$(BIN)/python tests/benchmarks/run_all.py
+
+# the static checks of `make test` alone
+lint: $(STAMP)
+	$(BIN)/lint-imports
+	$(BIN)/ruff check --quiet .
+	$(BIN)/mypy
+
 # mypy as configured in pyproject.toml (strict on calib/ and drivers/protocols.py, basic elsewhere)
 typecheck: $(STAMP)
 	$(BIN)/mypy
