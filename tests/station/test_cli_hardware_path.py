@@ -102,7 +102,11 @@ def test_sim_ur_then_status_acquire_calibrate(tmp_path):
 
         r = station("calibrate", str(ds))  # the `next:` hint, as printed
         cal = json.loads((ds / "calibration" / "calibration.json").read_text())
-        assert cal["shots"]["used"] == 8 and cal["n_identified"] == 30
+        # 8 views (6 identification shots) for 30 identifiable parameters: the exported model is the
+        # nested one the held-out evidence supports (do no harm), and calibration.json says which.
+        sel = cal["model_selection"]
+        chosen = next(c for c in sel["candidates"] if c["name"] == sel["chosen"])
+        assert cal["shots"]["used"] == 8 and cal["n_identified"] == chosen["n_params"] >= 12, sel
         # The camera saw the arm's motion (not a frozen frame): the combined model beats Shah against the
         # simulator's truth, through the real ur_rtde driver and the controller's noisy encoders.
         shah, combined = cal["methods"][0]["truth"], next(m for m in cal["methods"] if m["name"].startswith("combined"))["truth"]
