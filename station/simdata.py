@@ -4,11 +4,12 @@ the app that imports mocks/)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
 
+from calib.board import BoardSpec
 from drivers.protocols import TRUTH_KEY
 from station.dataset import RobotInfo, Shot, create_dataset
 from station.simulated import SimWorld, sim_world
@@ -26,17 +27,26 @@ def make_sim_dataset(
     standoff_m: float = 0.2,
     overwrite: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    board: BoardSpec | None = None,
+    mount: str = "eye-in-hand",
+    world_options: Mapping[str, float] | None = None,
 ) -> SimWorld:
-    """Write a station.dataset/1 folder of n_shots views of the simulated world (robot, seed).
+    """Write a dataset folder of n_shots views of the simulated world (robot, seed): a
+    station.dataset/1 one, or for mount "eye-to-hand" (the camera fixed in the cell, the board on
+    the flange; standoff_m ~0.3 m then) a station.dataset/2 one.
 
     images: render each view (blur + noise) and store a PNG; otherwise store the true camera pose
     as a measured T_board_camera, perturbed by pose_noise = (sigma_m, sigma_rad) per axis.
     encoder_noise: q is the controller's noisy reading (else the true joint position).
-    Each shot carries its true camera pose under ``sim_true_T_board_camera``. Returns the world.
+    Each shot carries its true camera pose under ``sim_true_T_board_camera``. board: the world's
+    board (default ``mocks.world.default_board()``; a plain chessboard is viewed whole: raise
+    standoff_m to ~0.35 m for the A4 size). world_options: keyword arguments of
+    ``SimWorld.create`` (e.g. ``origin_sigma_m=0`` for a robot whose joint origins are exact).
+    Returns the world.
     """
     from calib.se3 import exp6
 
-    world = sim_world(robot, seed)
+    world = sim_world(robot, seed, board=board, mount=mount, **dict(world_options or {}))
     rng = np.random.default_rng([seed, 7])
     q_true = world.views(n_shots, rng, standoff_m=standoff_m)
     info = RobotInfo(Path("robot.urdf"), world.base_frame, world.flange_frame, world.joint_names)
@@ -49,6 +59,7 @@ def make_sim_dataset(
         extra,
         urdf_source=world.urdf_path,
         overwrite=overwrite,
+        mount=mount,
     )
     with writer:
         for i, qt in enumerate(q_true):
