@@ -200,7 +200,8 @@ def test_mount_bumped_drifted_kill_9_then_recalibrated_rollback_and_corruption(f
     assert m2 != m1 and sd.current_id() == m2 and second["previous"] == m1
     assert second["check"]["verdict"] == "drifted"
     err2 = truth_error(sd, m2, SimWorld.create("ur5e", SEED).with_drift(mount_shift_m=5e-4, mount_tilt_rad=1e-3))
-    assert err2 <= 1.5 * err1 + 2e-6, (err1, err2)  # 2 um: the yardstick's own noise
+    sel = json.loads((root / "models" / m2 / "calibration.json").read_text())["model_selection"]
+    assert err2 <= 1.5 * err1 + 2e-6, (err1, err2, sel["chosen"], sel["steps"])  # 2 um: the yardstick's own noise
 
     # diff: the camera moved (flagged beyond 3 sigma), by about the bump at the check views
     code, out, _ = cli("models", "diff", m1, m2, "--station", str(root), "--json")
