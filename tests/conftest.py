@@ -50,3 +50,11 @@ def camera():
     from calib.camera import CameraModel
 
     return CameraModel.ideal(1920, 1080, 60.0)
+
+
+@pytest.fixture(autouse=True)
+def _private_state_home(tmp_path_factory, monkeypatch):
+    """Commands run by a test that works on no dataset or station folder log to
+    $XDG_STATE_HOME/station/station.log: a per-session folder, never the user's own log (child
+    processes inherit it). A test that sets XDG_STATE_HOME itself overrides this."""
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path_factory.getbasetemp() / "xdg-state"))
