@@ -1,0 +1,648 @@
+"""The ``reprojection`` identification mode: maximum likelihood on the detected corner pixels.
+
+Residuals are the pixel errors of every detected ChArUco corner through the whole chain
+board -> base -> joints -> flange -> camera -> pixels (``calib.projection``, OpenCV's model), so
+no PnP pose, and none of its linearisation, stands between the images and the model.
+
+Noise model (errors in variables). Each corner is seen with isotropic Gaussian pixel noise
+sigma_px; each joint reading q_i is the true joint value plus Gaussian noise sigma_q (rad, or m for
+prismatic joints). The true joint values enter as unknowns q_i + dq_i with the prior
+dq_i ~ N(0, sigma_q^2 I), so the whitened residual vector is
+
+    [ (project(T_board_camera(x, q_i + dq_i)^-1 X_j) - u_ij) / sigma_px   (2 per corner)
+      dq_i / sigma_q                                                       (n per shot)
+      (theta - theta_0) / sigma_theta                                      (refined intrinsics) ]
+
+and its least-squares minimum is the maximum-likelihood estimate of x (and of the intrinsics when
+they are refined). With sigma_q = 0 the joint readings are taken as exact (no dq).
+
+Structure. Per corner, d r / d x = d px / d X_c . d X_c / d xi_i . d xi_i / d x: the analytic
+projection Jacobian (incl. distortion), the camera-pose twist Jacobian and the model's pose
+Jacobian (``KinematicModel.jacobian``); d xi_i / d dq_i is the same Jacobian's joint-offset columns.
+The pixel rows of shot i enter the normal equations only through the 6x6 matrix
+H_i = sum_j P_ij^T P_ij and the gradient g_i = sum_j P_ij^T r_ij in its pose twist (P_ij the 2x6
+pixel-to-twist Jacobian), so one Gauss-Newton step costs O(corners) for H_i and O(shots k^2) for
+the normal equations; the per-shot dq_i are eliminated by their n x n blocks (Schur complement),
+never forming the (2C + N n) x (k + N n) Jacobian. No finite differences.
+
+Noise levels. sigma_px and sigma_q, when not given, are variance components estimated from the
+residuals (Foerstner's iteration, i.e. REML in the linearised model): sigma_k^2 <- |r_k|^2 / r_k
+with r_k the group's redundancy (its rows minus its share of the hat-matrix trace), re-solving
+between updates. The pixel noise then comes out of the within-image residuals and the encoder
+noise out of the pose discrepancies between images, which the model cannot explain.
+
+Solver: Levenberg-Marquardt on the column-scaled global block (like ``calib.identify``), the dq
+blocks damped with the same factor on their diagonal. The result mirrors
+``calib.identify.IdentificationResult`` (status, message, x, std, corr, covariance, sigma2).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from calib.camera import CameraModel
+from calib.errors import CalibrationError
+from calib.identify import (
+    STATUS_DIVERGED,
+    STATUS_FTOL,
+    STATUS_GTOL,
+    STATUS_MAX_ITER,
+    STATUS_TEXT,
+    STATUS_XTOL,
+    Identifiability,
+    identify,
+    select_identifiable,
+)
+from calib.model import KinematicModel, exp6_batch
+from calib.precondition import Measurements, standard
+from calib.projection import camera_theta, project, theta_camera, theta_names
+
+F64 = NDArray[np.float64]
+
+NAME = "reprojection"
+# Variance-component floors: below these the group no longer matters (kept > 0 for the algebra).
+_MIN_SIGMA_PX = 1e-6
+_MIN_SIGMA_Q = 1e-10
+
+
+# ---------------------------------------------------------------------------------------------
+# Packed corners
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Corners:
+    """All detected corners of N shots, packed shot by shot.
+
+    shot (C,) shot index of each corner; ids (C,) ChArUco corner ids; px (C, 2) detected pixels;
+    X (C, 3) board points (m); start (N,) index of each shot's first corner (for reduceat);
+    count (N,) corners per shot."""
+
+    shot: NDArray[np.int64]
+    ids: NDArray[np.int64]
+    px: F64
+    X: F64
+    start: NDArray[np.int64]
+    count: NDArray[np.int64]
+
+    @property
+    def n(self) -> int:
+        return int(self.px.shape[0])
+
+    @classmethod
+    def from_measurements(cls, meas: Measurements, min_corners: int = 4) -> "Corners":
+        """Pack ``meas.corners`` with ``meas.board_points``. Every shot needs >= min_corners."""
+        if meas.corners is None or meas.board_points is None:
+            raise CalibrationError(
+                "reprojection mode needs the detected corners and the board geometry (image shots); "
+                "these measurements carry poses only"
+            )
+        P = meas.board_points
+        shot, ids, px, count = [], [], [], []
+        for i, (cid, cpx) in enumerate(meas.corners):
+            cid = np.asarray(cid, dtype=np.int64).reshape(-1)
+            if cid.size < min_corners:
+                raise CalibrationError(f"shot {i}: {cid.size} corners (reprojection mode needs >= {min_corners})")
+            shot.append(np.full(cid.size, i))
+            ids.append(cid)
+            px.append(np.asarray(cpx, dtype=np.float64).reshape(-1, 2))
+            count.append(cid.size)
+        ids_a = np.concatenate(ids)
+        cnt = np.array(count, dtype=np.int64)
+        return cls(np.concatenate(shot), ids_a, np.concatenate(px), P[ids_a],
+                   np.r_[0, np.cumsum(cnt)[:-1]].astype(np.int64), cnt)
+
+
+def camera_points(T_board_camera: F64, corners: Corners) -> F64:
+    """Board points of every corner in its shot's camera frame (C, 3): R^T (X - P)."""
+    R = T_board_camera[corners.shot, :3, :3]
+    d = corners.X - T_board_camera[corners.shot, :3, 3]
+    return np.einsum("cji,cj->ci", R, d)
+
+
+def pooled_pixel_sigma(meas: Measurements, camera: CameraModel | None = None) -> float:
+    """Pixel noise (px, 1 sigma per axis) pooled over the shots from the residuals of their own
+    measured (PnP) poses: sqrt(sum |r|^2 / (2 C - 6 N)). These residuals do not depend on the robot
+    or its encoders, only on the detection."""
+    cam = meas.camera if camera is None else camera
+    if cam is None:
+        raise CalibrationError("pooled_pixel_sigma: no camera model")
+    c = Corners.from_measurements(meas)
+    uv = project(camera_theta(cam), camera_points(meas.T_board_camera, c)).uv
+    dof = 2 * c.n - 6 * meas.n_shots
+    if dof <= 0:
+        raise CalibrationError(f"{c.n} corners on {meas.n_shots} shots leave no redundancy for the pixel noise")
+    return float(np.sqrt(np.sum((uv - c.px) ** 2) / dof))
+
+
+# ---------------------------------------------------------------------------------------------
+# Options and result
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class IntrinsicsPrior:
+    """Refine the intrinsics with the given ones as a Gaussian prior.
+
+    refine: names among ``calib.projection.theta_names(nd)`` (fx fy cx cy k1 k2 p1 p2 k3 ...);
+    std: prior 1-sigma per refined name (px for fx fy cx cy, unit-free for distortion), same order.
+    """
+
+    refine: tuple[str, ...]
+    std: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if len(self.refine) != len(self.std):
+            raise CalibrationError(f"IntrinsicsPrior: {len(self.refine)} names but {len(self.std)} std values")
+        if len(set(self.refine)) != len(self.refine):
+            raise CalibrationError("IntrinsicsPrior: duplicate names")
+        bad = [s for s in self.std if not (np.isfinite(s) and s > 0)]
+        if bad:
+            raise CalibrationError(f"IntrinsicsPrior: std must be finite and > 0, got {bad}")
+
+
+@dataclass(frozen=True)
+class ReprojectionOptions:
+    """Settings of the reprojection solver.
+
+    pixel_sigma_px: corner noise (px per axis); None: estimated (variance component).
+    encoder_sigma_rad: joint-reading noise (rad; m for prismatic joints); None: estimated; 0: the
+    readings are exact (no errors-in-variables unknowns).
+    intrinsics: refine them (``IntrinsicsPrior``) or None (held at the given camera).
+    max_iter, xtol, ftol, gtol, damping_*: as ``calib.identify.SolverOptions`` (per inner solve).
+    vce_max_iter: variance-component updates at most; vce_rtol: stop when every sigma^2 changes by
+    less than this fraction.
+    max_rotation_rad / max_translation_m: validity bounds of the error parameters (DIVERGED beyond).
+    """
+
+    pixel_sigma_px: float | None = None
+    encoder_sigma_rad: float | None = None
+    intrinsics: IntrinsicsPrior | None = None
+    max_iter: int = 50
+    xtol: float = 1e-10
+    ftol: float = 1e-12
+    gtol: float = 1e-10
+    damping_start: float = 1e-6
+    damping_up: float = 10.0
+    damping_down: float = 10.0
+    max_tries: int = 30
+    vce_max_iter: int = 60
+    vce_rtol: float = 1e-3
+    max_rotation_rad: float = 0.5
+    max_translation_m: float = 0.5
+
+    def __post_init__(self) -> None:
+        for label, v in (("pixel_sigma_px", self.pixel_sigma_px), ("encoder_sigma_rad", self.encoder_sigma_rad)):
+            if v is not None and not (np.isfinite(v) and v >= 0):
+                raise CalibrationError(f"ReprojectionOptions.{label} must be finite and >= 0, got {v}")
+        if self.pixel_sigma_px is not None and self.pixel_sigma_px == 0:
+            raise CalibrationError("ReprojectionOptions.pixel_sigma_px must be > 0 (or None to estimate it)")
+
+
+@dataclass(frozen=True, eq=False)
+class ReprojectionResult:
+    """Result of ``identify_reprojection``; the fields of ``calib.identify.IdentificationResult``
+    plus the noise model and the per-shot estimates.
+
+    x (n_candidates,), params, names, success, status, message, n_iter (total inner iterations),
+    cost (whitened, unit-free), cost_history, std (n_candidates,) 1 sigma (NaN for dropped),
+    corr (k, k), cond, T_board_base, T_flange_camera, preconditioner ("reprojection"),
+    n_equations (2 x corners), sigma2 (cost / (n_equations - k): ~1 when the noise model holds).
+    covariance: (k, k) of x[params] in SI units (m, rad), marginal over the dq and intrinsics.
+    pixel_sigma_px, encoder_sigma_rad: the noise levels used (given or estimated; ``estimated``
+    says which). dq: (N, n) estimated joint-reading corrections (true = reading + dq).
+    camera: the intrinsics at the end (refined or as given); intrinsics_names: the refined ones;
+    intrinsics_std: their 1 sigma; intrinsics_covariance (p, p); cross_covariance (k, p) between
+    x[params] and the refined intrinsics. rms_px: overall pixel RMS; shot_rms_px (N,).
+    vce_iterations: variance-component updates made."""
+
+    x: F64
+    params: tuple[int, ...]
+    names: tuple[str, ...]
+    success: bool
+    status: int
+    message: str
+    n_iter: int
+    cost: float
+    cost_history: tuple[float, ...]
+    std: F64
+    corr: F64
+    cond: float
+    T_board_base: F64
+    T_flange_camera: F64
+    preconditioner: str = NAME
+    n_equations: int = 0
+    sigma2: float = float("nan")
+    covariance: F64 = field(default_factory=lambda: np.zeros((0, 0)))
+    pixel_sigma_px: float = float("nan")
+    encoder_sigma_rad: float = float("nan")
+    estimated: tuple[str, ...] = ()
+    dq: F64 = field(default_factory=lambda: np.zeros((0, 0)))
+    camera: CameraModel | None = None
+    intrinsics_names: tuple[str, ...] = ()
+    intrinsics_std: F64 = field(default_factory=lambda: np.zeros(0))
+    intrinsics_covariance: F64 = field(default_factory=lambda: np.zeros((0, 0)))
+    cross_covariance: F64 = field(default_factory=lambda: np.zeros((0, 0)))
+    rms_px: float = float("nan")
+    shot_rms_px: F64 = field(default_factory=lambda: np.zeros(0))
+    vce_iterations: int = 0
+
+
+# ---------------------------------------------------------------------------------------------
+# The problem: evaluation of residuals and normal-equation blocks
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _State:
+    x: F64  # (n_candidates,)
+    theta: F64  # (4 + nd,) full intrinsics vector
+    dq: F64  # (N, n) or (N, 0)
+
+
+@dataclass
+class _Eval:
+    """Residual pieces and (with_jac) normal-equation blocks at one state, whitened."""
+
+    cost: float
+    cost_px: float
+    cost_q: float
+    cost_th: float
+    res: F64  # (C, 2) whitened pixel residuals
+    # blocks (None without Jacobian)
+    Ayy: F64 | None = None  # (m, m) m = k + p
+    gy: F64 | None = None  # (m,)
+    Aqq: F64 | None = None  # (N, n, n)
+    Ayq: F64 | None = None  # (N, m, n)
+    gq: F64 | None = None  # (N, n)
+
+
+class _Problem:
+    """Everything fixed during one solve; evaluates costs and normal-equation blocks."""
+
+    def __init__(self, model: KinematicModel, q: F64, corners: Corners, T0bb: F64, T0fc: F64,
+                 cols: list[int], theta0: F64, refine_idx: NDArray[np.int64], prior_std: F64,
+                 eiv: bool) -> None:
+        self.model, self.q, self.c, self.T0bb, self.T0fc = model, q, corners, T0bb, T0fc
+        self.cols = cols
+        self.k = len(cols)
+        self.offsets = [i for i, p in enumerate(model.candidates) if p.kind == "offset"]
+        self.eiv = eiv
+        self.nq = model.n if eiv else 0
+        self.idx = model._colmap[cols + (self.offsets if eiv else [])]
+        self.theta0 = theta0
+        self.refine = refine_idx
+        self.p = int(refine_idx.size)
+        self.prior_std = prior_std
+        self.weights = np.ones(corners.n)  # per-corner weights (robust loss; 0 = rejected)
+        self.N = q.shape[0]
+
+    def evaluate(self, s: _State, sig_px: float, sig_q: float, with_jac: bool) -> _Eval:
+        m, c = self.model, self.c
+        qq = self.q + s.dq if self.eiv else self.q
+        if with_jac:
+            T, J = m._jacobian(qq, s.x, self.T0bb, self.T0fc, self.idx)
+        else:
+            T, J = m._predict(qq, s.x, self.T0bb, self.T0fc), None
+        R = T[c.shot, :3, :3]
+        d = c.X - T[c.shot, :3, 3]
+        Xc = np.einsum("cji,cj->ci", R, d)
+        if np.any(Xc[:, 2] <= 1e-6):
+            raise _Behind()
+        pr = project(s.theta, Xc, jac_point=with_jac, jac_theta=with_jac and self.p > 0)
+        sw = np.sqrt(self.weights) / sig_px
+        res = (pr.uv - c.px) * sw[:, None]
+        cost_px = float(np.sum(res * res))
+        cost_q = float(np.sum(s.dq * s.dq)) / sig_q**2 if self.eiv else 0.0
+        dth = (s.theta[self.refine] - self.theta0[self.refine]) / self.prior_std if self.p else np.zeros(0)
+        cost_th = float(dth @ dth)
+        ev = _Eval(cost_px + cost_q + cost_th, cost_px, cost_q, cost_th, res)
+        if not with_jac:
+            return ev
+        # Pixel -> camera-twist Jacobian: X_c = R^T exp(-[w]x)(X - P - dP) => dX_c = -R^T dP + R^T [d]x w
+        A = pr.d_uv_d_Xc * sw[:, None, None]  # (C, 2, 3) whitened
+        AR = np.einsum("cai,cji->caj", A, R)  # A R^T
+        Pc = np.empty((c.n, 2, 6))
+        Pc[:, :, :3] = -AR
+        # (A R^T) [d]x: row a -> (AR_a) x d ... [d]x w = d x w, so (AR)[d]x = -(AR x d) row-wise
+        Pc[:, :, 3:] = np.cross(AR, d[:, None, :])
+        H = np.add.reduceat(np.einsum("cai,caj->cij", Pc, Pc), c.start, axis=0)  # (N, 6, 6)
+        g = np.add.reduceat(np.einsum("cai,ca->ci", Pc, res), c.start, axis=0)  # (N, 6)
+        k, p = self.k, self.p
+        Jx = J[:, :, :k]
+        JxH = np.einsum("nai,nab->nib", Jx, H)  # (N, k, 6)
+        mdim = k + p
+        Ayy = np.zeros((mdim, mdim))
+        gy = np.zeros(mdim)
+        Ayy[:k, :k] = np.einsum("nib,nbj->ij", JxH, Jx)
+        gy[:k] = np.einsum("nai,na->i", Jx, g)
+        if p:
+            Q = pr.d_uv_d_theta[:, :, self.refine] * sw[:, None, None]  # (C, 2, p)
+            E = np.add.reduceat(np.einsum("cai,caj->cij", Pc, Q), c.start, axis=0)  # (N, 6, p)
+            Ayy[:k, k:] = np.einsum("nbi,nbj->ij", Jx, E)
+            Ayy[k:, :k] = Ayy[:k, k:].T
+            Ayy[k:, k:] = np.einsum("cai,caj->ij", Q, Q) + np.diag(1.0 / self.prior_std**2)
+            gy[k:] = np.einsum("cai,ca->i", Q, res) + dth / self.prior_std
+        ev.Ayy, ev.gy = Ayy, gy
+        if self.eiv:
+            Jq = J[:, :, k:]
+            HJq = H @ Jq  # (N, 6, n)
+            Aqq = np.swapaxes(Jq, 1, 2) @ HJq
+            Aqq[:, np.arange(self.nq), np.arange(self.nq)] += 1.0 / sig_q**2
+            Ayq = np.zeros((self.N, mdim, self.nq))
+            Ayq[:, :k] = JxH @ Jq
+            if p:
+                Ayq[:, k:] = np.swapaxes(E, 1, 2) @ Jq
+            ev.Aqq, ev.Ayq = Aqq, Ayq
+            ev.gq = np.einsum("nai,na->ni", Jq, g) + s.dq / sig_q**2
+        return ev
+
+    def step(self, s: _State, dy: F64, dqs: F64 | None) -> _State:
+        x = s.x.copy()
+        x[self.cols] += dy[:self.k]
+        th = s.theta.copy()
+        if self.p:
+            th[self.refine] += dy[self.k:]
+        dq = s.dq + dqs if self.eiv else s.dq
+        return _State(x, th, dq)
+
+
+class _Behind(Exception):
+    """A board point ended up behind the camera at a trial point (the step is rejected)."""
+
+
+def _schur(ev: _Eval, lam: float, Dy: F64, eiv: bool):
+    """Reduced system of the damped normal equations. Returns (S (m, m) in scaled coordinates,
+    b (m,) scaled, Ainv (N, n, n) or None, K = Ayq Ainv (N, m, n) or None)."""
+    S = ev.Ayy.copy()
+    b = ev.gy.copy()
+    Ainv = K = None
+    if eiv:
+        Aqq = ev.Aqq
+        if lam > 0:
+            Aqq = Aqq.copy()
+            n = Aqq.shape[1]
+            Aqq[:, np.arange(n), np.arange(n)] *= 1.0 + lam
+        Ainv = np.linalg.inv(Aqq)
+        K = ev.Ayq @ Ainv
+        S -= np.einsum("nij,nkj->ik", K, ev.Ayq)
+        b -= np.einsum("nij,nj->i", K, ev.gq)
+    S = S / np.outer(Dy, Dy)
+    b = b / Dy
+    return S, b, Ainv, K
+
+
+def _solve_step(ev: _Eval, lam: float, Dy: F64, eiv: bool) -> tuple[F64, F64 | None]:
+    S, b, Ainv, K = _schur(ev, lam, Dy, eiv)
+    if lam > 0:
+        S = S + lam * np.diag(np.diag(S).clip(min=1e-300))
+    dz = -np.linalg.solve(S, b)
+    dy = dz / Dy
+    dqs = None
+    if eiv:
+        dqs = -np.einsum("nij,nj->ni", Ainv, ev.gq + np.einsum("nmi,m->ni", ev.Ayq, dy))
+    return dy, dqs
+
+
+def _inner_solve(pb: _Problem, s: _State, sig_px: float, sig_q: float, opt: ReprojectionOptions,
+                 lim: F64, hist: list[float]) -> tuple[_State, _Eval, int, int, str]:
+    """LM at fixed noise levels. Returns (state, evaluation with blocks, iterations, status, message)."""
+    ev = pb.evaluate(s, sig_px, sig_q, True)
+    hist.append(ev.cost)
+    Dy = np.sqrt(np.maximum(np.diag(ev.Ayy), 1e-300))
+    lam = 0.0
+    status, message = STATUS_MAX_ITER, STATUS_TEXT[STATUS_MAX_ITER]
+    it = 0
+    for it in range(1, opt.max_iter + 1):
+        gs = ev.gy / Dy
+        if pb.eiv:
+            # gradient test on the reduced problem (dq at their conditional optimum)
+            _, bs, _, _ = _schur(ev, 0.0, Dy, True)
+            gs = bs
+        rn = np.sqrt(max(ev.cost, 1e-300))
+        if float(np.abs(gs).max()) <= opt.gtol * rn:
+            status, message = STATUS_GTOL, STATUS_TEXT[STATUS_GTOL]
+            it -= 1
+            break
+        accepted = small = False
+        for _ in range(opt.max_tries):
+            try:
+                dy, dqs = _solve_step(ev, lam, Dy, pb.eiv)
+            except np.linalg.LinAlgError:
+                lam = max(lam * opt.damping_up, opt.damping_start)
+                continue
+            dz = dy * Dy
+            zn = float(np.linalg.norm(np.r_[s.x[pb.cols], s.theta[pb.refine]] * Dy))
+            small = float(np.linalg.norm(dz)) <= opt.xtol * (zn + opt.xtol)
+            s_new = pb.step(s, dy, dqs)
+            try:
+                ev_new = pb.evaluate(s_new, sig_px, sig_q, True)
+                c_new = ev_new.cost if np.isfinite(ev_new.cost) else np.inf
+            except _Behind:
+                c_new = np.inf
+            if c_new < ev.cost or (small and c_new <= ev.cost):
+                accepted = True
+                decrease = ev.cost - c_new
+                s, ev = s_new, ev_new
+                hist.append(ev.cost)
+                lam = lam / opt.damping_down if lam > opt.damping_start * 1e-6 else 0.0
+                break
+            if small:
+                break
+            lam = max(lam * opt.damping_up, opt.damping_start)
+        if accepted and (np.abs(s.x[pb.cols]) > lim).any():
+            i = int(np.nonzero(np.abs(s.x[pb.cols]) > lim)[0][0])
+            return s, ev, it, STATUS_DIVERGED, (
+                f"diverged: {pb.model.candidates[pb.cols[i]].name} reached {s.x[pb.cols][i]:.3g} (limit {lim[i]:g}); "
+                "the initial guess of the mounts or kinematics is too far off")
+        if small:
+            status, message = STATUS_XTOL, STATUS_TEXT[STATUS_XTOL]
+            break
+        if not accepted:
+            return s, ev, it, STATUS_DIVERGED, (
+                f"diverged: no step reduces the cost after {opt.max_tries} damping increases (cost {ev.cost:.3g})")
+        if decrease <= opt.ftol * (ev.cost + decrease):
+            status, message = STATUS_FTOL, STATUS_TEXT[STATUS_FTOL]
+            break
+    return s, ev, it, status, message
+
+
+@dataclass(frozen=True)
+class _Stats:
+    Syy: F64  # (m, m) covariance of y (natural units, not scaled by sigma2)
+    h_q: float  # hat-matrix trace of the encoder prior rows
+    h_th: float  # ... of the intrinsics prior rows
+    S: F64  # undamped reduced normal matrix (natural units)
+
+
+def _statistics(pb: _Problem, ev: _Eval) -> _Stats:
+    m = pb.k + pb.p
+    S, _, Ainv, K = _schur(ev, 0.0, np.ones(m), pb.eiv)
+    Syy = np.linalg.inv(S)
+    h_q = 0.0
+    if pb.eiv:
+        # diag blocks of the full inverse: Ainv_i + K_i^T Syy K_i; trace / sigma_q^2 handled by caller
+        h_q = float(np.trace(Ainv, axis1=1, axis2=2).sum() + np.einsum("nmi,mk,nki->", K, Syy, K))
+    h_th = float(np.sum(np.diag(Syy)[pb.k:] / pb.prior_std**2)) if pb.p else 0.0
+    return _Stats(Syy, h_q, h_th, S)
+
+
+# ---------------------------------------------------------------------------------------------
+# The entry point
+# ---------------------------------------------------------------------------------------------
+
+
+def _resolve_refine(theta0: F64, prior: IntrinsicsPrior | None) -> tuple[NDArray[np.int64], F64]:
+    if prior is None:
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    names = theta_names(theta0.size - 4)
+    unknown = [r for r in prior.refine if r not in names or r.startswith("tau")]
+    if unknown:
+        raise CalibrationError(f"cannot refine {unknown}: the camera's intrinsics are {list(names[:min(len(names), 16)])}")
+    idx = np.array([names.index(r) for r in prior.refine], dtype=np.int64)
+    order = np.argsort(idx)
+    return idx[order], np.asarray(prior.std, dtype=np.float64)[order]
+
+
+def identify_reprojection(
+    model: KinematicModel,
+    q: ArrayLike,
+    meas: Measurements,
+    T0_board_base: ArrayLike,
+    T0_flange_camera: ArrayLike,
+    *,
+    params: Identifiability | Sequence[int] | None = None,
+    options: ReprojectionOptions = ReprojectionOptions(),
+    x0: ArrayLike | None = None,
+    corner_weights: ArrayLike | None = None,
+) -> ReprojectionResult:
+    """Maximum-likelihood identification from the detected corners of image shots.
+
+    q: (N, n) joint readings; meas: Measurements with corners, camera and board_points (image
+    shots; T_board_camera, the PnP poses, only seed the pixel-noise estimate and the start);
+    T0_*: (4, 4) nominal mounts (e.g. from Shah); params: the parameters to identify (default
+    ``select_identifiable``); x0: start (default: the ``standard`` identification, a few ms).
+    corner_weights: (C,) per-corner weights in [0, 1] in ``Corners`` order (robust loss; 0 drops
+    a corner), default 1. Raises CalibrationError on invalid input; a failed solve is reported
+    through status and message."""
+    from calib.identify import _as_pose, _as_q, _resolve_params  # shared input checks
+
+    q = _as_q(model, q)
+    if not isinstance(meas, Measurements):
+        raise CalibrationError(f"meas must be calib.precondition.Measurements, got {type(meas).__name__}")
+    if q.shape[0] != meas.n_shots:
+        raise CalibrationError(f"q has {q.shape[0]} shots but meas has {meas.n_shots}")
+    corners = Corners.from_measurements(meas)
+    if meas.camera is None:
+        raise CalibrationError("reprojection mode needs the camera intrinsics (Measurements.camera)")
+    T0bb, T0fc = _as_pose(T0_board_base, "T0_board_base"), _as_pose(T0_flange_camera, "T0_flange_camera")
+    if params is None:
+        params = select_identifiable(model, q, T0bb, T0fc)
+    cols = _resolve_params(model, params, q, T0bb, T0fc, 0.8)
+    k = len(cols)
+    theta0 = camera_theta(meas.camera)
+    refine, prior_std = _resolve_refine(theta0, options.intrinsics)
+    opt = options
+    if x0 is None:
+        r0 = identify(model, q, meas, T0bb, T0fc, preconditioner=standard(), params=cols)
+        x = r0.x.copy() if r0.success else model.zeros()
+    else:
+        x = np.array(x0, dtype=np.float64)
+        if x.shape != (model.n_candidates,) or not np.all(np.isfinite(x)):
+            raise CalibrationError(f"x0 must be finite with shape ({model.n_candidates},), got {x.shape}")
+    m_eq = 2 * corners.n
+    if m_eq <= k + refine.size:
+        raise CalibrationError(f"{corners.n} corners give {m_eq} equations for {k + refine.size} parameters")
+
+    estimated = []
+    sig_px = opt.pixel_sigma_px
+    if sig_px is None:
+        sig_px = max(pooled_pixel_sigma(meas), _MIN_SIGMA_PX)
+        estimated.append("pixel_sigma_px")
+    sig_q = opt.encoder_sigma_rad
+    if sig_q is None:
+        sig_q = 1e-5  # a typical encoder; the variance-component iteration moves it
+        estimated.append("encoder_sigma_rad")
+    eiv = sig_q > 0
+    pb = _Problem(model, q, corners, T0bb, T0fc, cols, theta0, refine, prior_std, eiv)
+    if corner_weights is not None:
+        w = np.asarray(corner_weights, dtype=np.float64).reshape(-1)
+        if w.shape != (corners.n,) or np.any(~np.isfinite(w)) or np.any(w < 0):
+            raise CalibrationError(f"corner_weights must be ({corners.n},) finite and >= 0")
+        pb.weights = w
+    names = tuple(model.candidates[c].name for c in cols)
+    lim = np.where(model.angular[cols], opt.max_rotation_rad, opt.max_translation_m)
+    s = _State(x, theta0.copy(), np.zeros((q.shape[0], pb.nq)))
+    hist: list[float] = []
+    total_it = 0
+    n_vce = 0
+    try:
+        s, ev, it, status, message = _inner_solve(pb, s, sig_px, sig_q, opt, lim, hist)
+        total_it += it
+        if status >= 0 and estimated:
+            for n_vce in range(1, opt.vce_max_iter + 1):
+                st = _statistics(pb, ev)
+                n_par = k + refine.size + q.shape[0] * pb.nq
+                h_q = st.h_q / sig_q**2 if eiv else 0.0
+                r_px = m_eq - (n_par - h_q - st.h_th)
+                change = 0.0
+                if "pixel_sigma_px" in estimated and r_px > 0:
+                    new = max(sig_px * np.sqrt(ev.cost_px / r_px), _MIN_SIGMA_PX)
+                    change = max(change, abs(new**2 / sig_px**2 - 1.0))
+                    sig_px = new
+                if "encoder_sigma_rad" in estimated and eiv:
+                    r_q = q.shape[0] * pb.nq - h_q
+                    if r_q > 0.5:
+                        new = max(np.sqrt(float(np.sum(s.dq * s.dq)) / r_q), _MIN_SIGMA_Q)
+                        change = max(change, abs(new**2 / sig_q**2 - 1.0))
+                        sig_q = new
+                s, ev, it, status, message = _inner_solve(pb, s, sig_px, sig_q, opt, lim, hist)
+                total_it += it
+                if status < 0 or change < opt.vce_rtol:
+                    break
+    except _Behind:
+        status, message = STATUS_DIVERGED, "diverged: board points behind the camera at the initial guess"
+        ev = None
+    if status < 0 or ev is None:
+        return ReprojectionResult(
+            x=s.x, params=tuple(cols), names=names, success=False, status=status, message=message,
+            n_iter=total_it, cost=hist[-1] if hist else float("nan"), cost_history=tuple(hist),
+            std=np.full(model.n_candidates, np.nan), corr=np.full((k, k), np.nan), cond=float("inf"),
+            T_board_base=model.T_board_base(s.x, T0bb), T_flange_camera=model.T_flange_camera(s.x, T0fc),
+            n_equations=m_eq, pixel_sigma_px=sig_px, encoder_sigma_rad=sig_q if eiv else 0.0,
+            estimated=tuple(estimated), dq=s.dq, camera=meas.camera, vce_iterations=n_vce,
+        )
+    st = _statistics(pb, ev)
+    dof = m_eq - k - 0  # the priors add as many rows as unknowns (dq, intrinsics)
+    sigma2 = ev.cost / dof
+    Syy = st.Syy * sigma2
+    Cx = Syy[:k, :k]
+    sd = np.sqrt(np.maximum(np.diag(Cx), 0.0))
+    std = np.full(model.n_candidates, np.nan)
+    std[cols] = sd
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = Cx / np.outer(sd, sd)
+        Dn = np.sqrt(np.diag(st.S))
+        w = np.linalg.eigvalsh(st.S / np.outer(Dn, Dn))
+    cond = float(np.sqrt(w[-1] / w[0])) if w[0] > 0 else float("inf")
+    E = exp6_batch(s.x[model._twist_idx[[0, -1]]])
+    cam = theta_camera(s.theta, meas.camera) if refine.size else meas.camera
+    res_px = ev.res * sig_px / np.sqrt(np.maximum(pb.weights, 1e-300))[:, None]
+    res_px[pb.weights == 0] = 0.0
+    sq = np.add.reduceat(np.sum(res_px**2, axis=1), corners.start)
+    nw = np.add.reduceat((pb.weights > 0).astype(float), corners.start)
+    return ReprojectionResult(
+        x=s.x, params=tuple(cols), names=names, success=True, status=status, message=message,
+        n_iter=total_it, cost=ev.cost, cost_history=tuple(hist), std=std, corr=corr, cond=cond,
+        T_board_base=T0bb @ E[0], T_flange_camera=T0fc @ E[1], n_equations=m_eq, sigma2=sigma2,
+        covariance=Cx, pixel_sigma_px=float(sig_px), encoder_sigma_rad=float(sig_q) if eiv else 0.0,
+        estimated=tuple(estimated), dq=s.dq, camera=cam,
+        intrinsics_names=tuple(theta_names(theta0.size - 4)[i] for i in refine),
+        intrinsics_std=np.sqrt(np.maximum(np.diag(Syy)[k:], 0.0)), intrinsics_covariance=Syy[k:, k:],
+        cross_covariance=Syy[:k, k:], rms_px=float(np.sqrt(np.sum(sq) / max(np.sum(nw), 1))),
+        shot_rms_px=np.sqrt(sq / np.maximum(nw, 1)), vce_iterations=n_vce,
+    )
