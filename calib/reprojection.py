@@ -279,6 +279,61 @@ class _Eval:
     Aqq: F64 | None = None  # (N, n, n)
     Ayq: F64 | None = None  # (N, m, n)
     gq: F64 | None = None  # (N, n)
+    H: F64 | None = None  # (N, 6, 6) per-shot pixel information in the camera-pose twist
+    g: F64 | None = None  # (N, 6) per-shot pixel gradient in the camera-pose twist
+    Pc: F64 | None = None  # (C, 2, 6) whitened pixel-to-twist Jacobian per corner
+
+
+def _pixel_terms(T: F64, c: Corners, theta: F64, sw: F64, with_jac: bool, jac_theta: bool):
+    """Whitened pixel residuals (C, 2) = (projected - detected) * sw of poses T (N, 4, 4), and with
+    with_jac their Jacobian Pc (C, 2, 6) w.r.t. each shot's board-aligned camera twist (dP, w), plus
+    the Projection (its d_uv_d_theta when jac_theta). Raises _Behind for points behind a camera."""
+    R = T[c.shot, :3, :3]
+    d = c.X - T[c.shot, :3, 3]
+    Xc = np.einsum("cji,cj->ci", R, d)
+    if np.any(Xc[:, 2] <= 1e-6):
+        raise _Behind()
+    pr = project(theta, Xc, jac_point=with_jac, jac_theta=jac_theta)
+    res = (pr.uv - c.px) * sw[:, None]
+    if not with_jac:
+        return res, None, pr
+    # X_c = R^T exp(-[w]x)(X - P - dP)  =>  dX_c = -R^T dP + R^T [d]x w
+    AR = np.einsum("cai,cji->caj", pr.d_uv_d_Xc * sw[:, None, None], R)  # (d px / d X_c) R^T
+    Pc = np.empty((c.n, 2, 6))
+    Pc[:, :, :3] = -AR
+    Pc[:, :, 3:] = np.cross(AR, d[:, None, :])  # a [d]x w = (a x d) . w for each row a
+    return res, Pc, pr
+
+
+def free_poses(T: F64, corners: Corners, theta: F64, sigma_px: float, weights: F64, *,
+               robust_c: float | None = None, iters: int = 10) -> tuple[F64, F64, F64]:
+    """Each shot's own best camera pose (a PnP refinement of all shots at once): Gauss-Newton on
+    the board-aligned twist of every pose, from T (N, 4, 4), with corner weights (C,). robust_c:
+    also re-weight by the Cauchy weight 1 / (1 + (|r| / (robust_c s))^2) every iteration, s the
+    median-based pixel scale of all corners, so mis-detected corners do not pull their shot's pose. Returns (poses (N, 4, 4), residuals
+    (C, 2) px against them, final weights (C,))."""
+    T = T.copy()
+    w = weights.copy()
+    for _ in range(iters):
+        sw = np.sqrt(w) / sigma_px
+        res, Pc, _ = _pixel_terms(T, corners, theta, sw, True, False)
+        H = np.add.reduceat(np.einsum("cai,caj->cij", Pc, Pc), corners.start, axis=0)
+        g = np.add.reduceat(np.einsum("cai,ca->ci", Pc, res), corners.start, axis=0)
+        H += 1e-12 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(6)
+        xi = -np.linalg.solve(H, g[:, :, None])[:, :, 0]
+        T[:, :3, 3] += xi[:, :3]
+        T[:, :3, :3] = exp6_batch(np.c_[np.zeros((T.shape[0], 3)), xi[:, 3:]])[:, :3, :3] @ T[:, :3, :3]
+        raw = _pixel_terms(T, corners, theta, np.ones(corners.n), False, False)[0]
+        if robust_c is not None:
+            # the scale is the robust spread of all shots' residuals (most shots are clean), so a
+            # shot pulled by its wrong corners cannot widen its own tolerance
+            e2 = np.sum(raw * raw, axis=1)
+            scale = max(float(np.sqrt(np.median(e2[weights > 0]) / (2.0 * np.log(2.0)))), _MIN_SIGMA_PX)
+            w = weights / (1.0 + e2 / (robust_c * scale) ** 2)
+        if float(np.abs(xi).max()) < 1e-12:
+            break
+    raw = _pixel_terms(T, corners, theta, np.ones(corners.n), False, False)[0]
+    return T, raw, w
 
 
 class _Problem:
@@ -308,14 +363,8 @@ class _Problem:
             T, J = m._jacobian(qq, s.x, self.T0bb, self.T0fc, self.idx)
         else:
             T, J = m._predict(qq, s.x, self.T0bb, self.T0fc), None
-        R = T[c.shot, :3, :3]
-        d = c.X - T[c.shot, :3, 3]
-        Xc = np.einsum("cji,cj->ci", R, d)
-        if np.any(Xc[:, 2] <= 1e-6):
-            raise _Behind()
-        pr = project(s.theta, Xc, jac_point=with_jac, jac_theta=with_jac and self.p > 0)
         sw = np.sqrt(self.weights) / sig_px
-        res = (pr.uv - c.px) * sw[:, None]
+        res, Pc, pr = _pixel_terms(T, c, s.theta, sw, with_jac, with_jac and self.p > 0)
         cost_px = float(np.sum(res * res))
         cost_q = float(np.sum(s.dq * s.dq)) / sig_q**2 if self.eiv else 0.0
         dth = (s.theta[self.refine] - self.theta0[self.refine]) / self.prior_std if self.p else np.zeros(0)
@@ -323,13 +372,6 @@ class _Problem:
         ev = _Eval(cost_px + cost_q + cost_th, cost_px, cost_q, cost_th, res)
         if not with_jac:
             return ev
-        # Pixel -> camera-twist Jacobian: X_c = R^T exp(-[w]x)(X - P - dP) => dX_c = -R^T dP + R^T [d]x w
-        A = pr.d_uv_d_Xc * sw[:, None, None]  # (C, 2, 3) whitened
-        AR = np.einsum("cai,cji->caj", A, R)  # A R^T
-        Pc = np.empty((c.n, 2, 6))
-        Pc[:, :, :3] = -AR
-        # (A R^T) [d]x: row a -> (AR_a) x d ... [d]x w = d x w, so (AR)[d]x = -(AR x d) row-wise
-        Pc[:, :, 3:] = np.cross(AR, d[:, None, :])
         H = np.add.reduceat(np.einsum("cai,caj->cij", Pc, Pc), c.start, axis=0)  # (N, 6, 6)
         g = np.add.reduceat(np.einsum("cai,ca->ci", Pc, res), c.start, axis=0)  # (N, 6)
         k, p = self.k, self.p
@@ -347,7 +389,7 @@ class _Problem:
             Ayy[k:, :k] = Ayy[:k, k:].T
             Ayy[k:, k:] = np.einsum("cai,caj->ij", Q, Q) + np.diag(1.0 / self.prior_std**2)
             gy[k:] = np.einsum("cai,ca->i", Q, res) + dth / self.prior_std
-        ev.Ayy, ev.gy = Ayy, gy
+        ev.Ayy, ev.gy, ev.H, ev.g, ev.Pc = Ayy, gy, H, g, Pc
         if self.eiv:
             Jq = J[:, :, k:]
             HJq = H @ Jq  # (N, 6, n)
@@ -646,3 +688,55 @@ def identify_reprojection(
         cross_covariance=Syy[:k, k:], rms_px=float(np.sqrt(np.sum(sq) / max(np.sum(nw), 1))),
         shot_rms_px=np.sqrt(sq / np.maximum(nw, 1)), vce_iterations=n_vce,
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Diagnostics at a solution (for the robust loss and the reports)
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Diagnostics:
+    """Per-corner and per-shot residual statistics at a reprojection solution.
+
+    corner_residual_px: (C, 2) projected minus detected px, in ``Corners`` order (rejected corners
+    included). corner_residual_free_px: (C, 2) the same against each shot's own best camera pose
+    (one weighted Gauss-Newton step in its pose twist from the model's), i.e. what is left once the
+    shot's pose is free: a mis-detected corner shows here, a wrong joint reading does not.
+    shot_pose_chi2: (N,) the shot's likelihood-ratio statistic against a free camera pose: the
+    pixel cost it would save with its own pose (g^T H^-1 g) plus its joint-correction prior cost
+    |dq|^2 / sigma_q^2, whitened; ~chi^2 with about 6 degrees of freedom when the model and the
+    noise levels hold. shot_dq_sigma: (N, n) dq / sigma_q (zeros without joint unknowns)."""
+
+    corner_residual_px: F64
+    corner_residual_free_px: F64
+    shot_pose_chi2: F64
+    shot_dq_sigma: F64
+
+
+def diagnostics(model: KinematicModel, q: ArrayLike, meas: Measurements, T0_board_base: ArrayLike,
+                T0_flange_camera: ArrayLike, result: ReprojectionResult,
+                corner_weights: ArrayLike | None = None, robust_c: float = 3.0) -> Diagnostics:
+    """Residual statistics of ``result`` on these shots (the same inputs as the solve).
+    robust_c: Cauchy constant (in units of the solution's pixel sigma) of the free-pose fit that
+    gives corner_residual_free_px."""
+    q = np.asarray(q, dtype=np.float64)
+    corners = Corners.from_measurements(meas)
+    cam = result.camera if result.camera is not None else meas.camera
+    theta = camera_theta(cam)
+    eiv = result.encoder_sigma_rad > 0
+    dq = result.dq if eiv else np.zeros((q.shape[0], 0))
+    sig_q = result.encoder_sigma_rad if eiv else 1.0
+    sig_px = result.pixel_sigma_px
+    w = np.ones(corners.n) if corner_weights is None else np.asarray(corner_weights, dtype=np.float64).reshape(-1)
+    T = model.predict(q + dq if eiv else q, result.x, T0_board_base, T0_flange_camera)
+    raw = _pixel_terms(T, corners, theta, np.ones(corners.n), False, False)[0]
+    # likelihood ratio against a free pose, same weights (least squares, like the fit)
+    _, raw_free, _ = free_poses(T, corners, theta, sig_px, w)
+    cost_model = np.add.reduceat(w * np.sum(raw**2, axis=1), corners.start) / sig_px**2
+    cost_free = np.add.reduceat(w * np.sum(raw_free**2, axis=1), corners.start) / sig_px**2
+    prior = np.sum(dq * dq, axis=1) / sig_q**2 if eiv else np.zeros(q.shape[0])
+    # robust free pose for the corner test
+    _, raw_rob, _ = free_poses(T, corners, theta, sig_px, np.where(w > 0, 1.0, 0.0), robust_c=robust_c)
+    return Diagnostics(raw, raw_rob, np.maximum(cost_model - cost_free, 0.0) + prior,
+                       dq / sig_q if eiv else np.zeros((q.shape[0], model.n)))
