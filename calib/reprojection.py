@@ -348,7 +348,7 @@ class _Problem:
         self.offsets = [i for i, p in enumerate(model.candidates) if p.kind == "offset"]
         self.eiv = eiv
         self.nq = model.n if eiv else 0
-        self.idx = model._colmap[cols + (self.offsets if eiv else [])]
+        self.jcols = cols + (self.offsets if eiv else [])
         self.theta0 = theta0
         self.refine = refine_idx
         self.p = int(refine_idx.size)
@@ -360,9 +360,9 @@ class _Problem:
         m, c = self.model, self.c
         qq = self.q + s.dq if self.eiv else self.q
         if with_jac:
-            T, J = m._jacobian(qq, s.x, self.T0bb, self.T0fc, self.idx)
+            T, J = m.jacobian(qq, s.x, self.T0bb, self.T0fc, cols=self.jcols)
         else:
-            T, J = m._predict(qq, s.x, self.T0bb, self.T0fc), None
+            T, J = m.predict(qq, s.x, self.T0bb, self.T0fc), None
         sw = np.sqrt(self.weights) / sig_px
         res, Pc, pr = _pixel_terms(T, c, s.theta, sw, with_jac, with_jac and self.p > 0)
         cost_px = float(np.sum(res * res))
@@ -538,6 +538,13 @@ def _statistics(pb: _Problem, ev: _Eval) -> _Stats:
 # ---------------------------------------------------------------------------------------------
 
 
+def _as_pose(T: ArrayLike, name: str) -> F64:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or np.abs(T[:3, :3].T @ T[:3, :3] - np.eye(3)).max() > 1e-6:
+        raise CalibrationError(f"{name} must be a finite rigid (4, 4) transform")
+    return T
+
+
 def _resolve_refine(theta0: F64, prior: IntrinsicsPrior | None) -> tuple[NDArray[np.int64], F64]:
     if prior is None:
         return np.zeros(0, dtype=np.int64), np.zeros(0)
@@ -571,9 +578,9 @@ def identify_reprojection(
     corner_weights: (C,) per-corner weights in [0, 1] in ``Corners`` order (robust loss; 0 drops
     a corner), default 1. Raises CalibrationError on invalid input; a failed solve is reported
     through status and message."""
-    from calib.identify import _as_pose, _as_q, _resolve_params  # shared input checks
-
-    q = _as_q(model, q)
+    q = np.asarray(q, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != model.n or not np.all(np.isfinite(q)):
+        raise CalibrationError(f"q must be finite (N, {model.n}) joint values, got shape {q.shape}")
     if not isinstance(meas, Measurements):
         raise CalibrationError(f"meas must be calib.precondition.Measurements, got {type(meas).__name__}")
     if q.shape[0] != meas.n_shots:
@@ -584,7 +591,9 @@ def identify_reprojection(
     T0bb, T0fc = _as_pose(T0_board_base, "T0_board_base"), _as_pose(T0_flange_camera, "T0_flange_camera")
     if params is None:
         params = select_identifiable(model, q, T0bb, T0fc)
-    cols = _resolve_params(model, params, q, T0bb, T0fc, 0.8)
+    cols = sorted(int(c) for c in (params.kept if isinstance(params, Identifiability) else params))
+    if not cols or len(set(cols)) != len(cols) or not all(0 <= c < model.n_candidates for c in cols):
+        raise CalibrationError(f"params must be distinct candidate indices in 0..{model.n_candidates - 1}, got {cols}")
     k = len(cols)
     theta0 = camera_theta(meas.camera)
     refine, prior_std = _resolve_refine(theta0, options.intrinsics)
@@ -671,7 +680,6 @@ def identify_reprojection(
         Dn = np.sqrt(np.diag(st.S))
         w = np.linalg.eigvalsh(st.S / np.outer(Dn, Dn))
     cond = float(np.sqrt(w[-1] / w[0])) if w[0] > 0 else float("inf")
-    E = exp6_batch(s.x[model._twist_idx[[0, -1]]])
     cam = theta_camera(s.theta, meas.camera) if refine.size else meas.camera
     res_px = ev.res * sig_px / np.sqrt(np.maximum(pb.weights, 1e-300))[:, None]
     res_px[pb.weights == 0] = 0.0
@@ -680,7 +688,8 @@ def identify_reprojection(
     return ReprojectionResult(
         x=s.x, params=tuple(cols), names=names, success=True, status=status, message=message,
         n_iter=total_it, cost=ev.cost, cost_history=tuple(hist), std=std, corr=corr, cond=cond,
-        T_board_base=T0bb @ E[0], T_flange_camera=T0fc @ E[1], n_equations=m_eq, sigma2=sigma2,
+        T_board_base=model.T_board_base(s.x, T0bb), T_flange_camera=model.T_flange_camera(s.x, T0fc),
+        n_equations=m_eq, sigma2=sigma2,
         covariance=Cx, pixel_sigma_px=float(sig_px), encoder_sigma_rad=float(sig_q) if eiv else 0.0,
         estimated=tuple(estimated), dq=s.dq, camera=cam,
         intrinsics_names=tuple(theta_names(theta0.size - 4)[i] for i in refine),
