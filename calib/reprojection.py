@@ -218,7 +218,8 @@ class ReprojectionResult:
     camera: the intrinsics at the end (refined or as given); intrinsics_names: the refined ones;
     intrinsics_std: their 1 sigma; intrinsics_covariance (p, p); cross_covariance (k, p) between
     x[params] and the refined intrinsics. rms_px: overall pixel RMS; shot_rms_px (N,).
-    vce_iterations: variance-component updates made."""
+    vce_iterations: variance-component updates made. intrinsics_identifiability: which intrinsics
+    were estimated, left to their prior or fixed, and why (None without refinement)."""
 
     x: F64
     params: tuple[int, ...]
@@ -250,6 +251,7 @@ class ReprojectionResult:
     rms_px: float = float("nan")
     shot_rms_px: F64 = field(default_factory=lambda: np.zeros(0))
     vce_iterations: int = 0
+    intrinsics_identifiability: "IntrinsicsIdentifiability | None" = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -534,6 +536,133 @@ def _statistics(pb: _Problem, ev: _Eval) -> _Stats:
 
 
 # ---------------------------------------------------------------------------------------------
+# Identifiability of the intrinsics
+# ---------------------------------------------------------------------------------------------
+
+STRUCTURAL_TOL = 1e-6  # geometric sine below which an intrinsic is a combination of the others
+PRIOR_RATIO_FIXED = 10.0  # data std / prior std above which the shots add nothing: held fixed
+WEAK_SINE = 0.1  # geometric sine below which a near-redundancy is reported
+
+
+@dataclass(frozen=True)
+class IntrinsicStatus:
+    """One refinable intrinsic.
+
+    status: "estimated" (the shots determine it better than its prior), "prior" (mostly set by
+    its prior: data_std > prior_std) or "fixed" (held at the given value: structurally redundant,
+    or the shots determine it more than PRIOR_RATIO_FIXED times worse than the prior).
+    sine: geometric separation (sine of the angle between its pixel column and the span of the
+    robot/mount parameters and of the intrinsics before it, joint readings exact; 0 = redundant);
+    related: the parameters its pixel column resembles most (pairwise |cosine| > 0.3, largest
+    first); data_std: its marginal 1 sigma
+    from the shots alone (joint readings as nuisance, no prior; inf when not determined);
+    prior_std; reason: one line."""
+
+    name: str
+    status: str
+    sine: float
+    related: tuple[str, ...]
+    data_std: float
+    prior_std: float
+    reason: str
+
+
+@dataclass(frozen=True)
+class IntrinsicsIdentifiability:
+    """The intrinsics analysis of a reprojection run (``analyse_intrinsics``)."""
+
+    entries: tuple[IntrinsicStatus, ...]
+
+    @property
+    def fixed(self) -> tuple[str, ...]:
+        return tuple(e.name for e in self.entries if e.status == "fixed")
+
+    @property
+    def weak(self) -> tuple[IntrinsicStatus, ...]:
+        """Near-redundancies worth reporting (geometric sine below WEAK_SINE)."""
+        return tuple(e for e in self.entries if e.sine < WEAK_SINE)
+
+    def lines(self) -> list[str]:
+        """Report lines: every fixed or prior-dominated intrinsic and every near-redundancy."""
+        out = [e.reason for e in self.entries if e.status != "estimated" or e.sine < WEAK_SINE]
+        return out or ["every refined intrinsic is determined by the shots better than by its prior"]
+
+
+def _kind_of(name: str, related: Sequence[str]) -> str:
+    rot = [r for r in related if r.startswith("camera.r")]
+    if name in ("cx", "cy") and rot:
+        return " (principal point against the mount rotation)"
+    if name in ("fx", "fy") and any(r in ("camera.tz", "fx", "fy") or r.endswith(".tz") for r in related):
+        return " (focal length against distance)"
+    return ""
+
+
+def analyse_intrinsics(pb: "_Problem", x: F64, sig_px: float, sig_q: float) -> IntrinsicsIdentifiability:
+    """Geometric redundancies and statistical support of the refined intrinsics of ``pb`` at the
+    model state x and the nominal intrinsics (see ``IntrinsicStatus``)."""
+    m, k, p = pb.model, pb.k, pb.p
+    names = [m.candidates[c].name for c in pb.cols] + [theta_names(pb.theta0.size - 4)[i] for i in pb.refine]
+    # geometric Gram matrix of the pixel columns (joint readings exact), priors removed
+    pg = _Problem(m, pb.q, pb.c, pb.T0bb, pb.T0fc, pb.cols, pb.theta0, pb.refine, pb.prior_std, False)
+    pg.weights = pb.weights
+    ev = pg.evaluate(_State(x, pb.theta0.copy(), np.zeros((pb.N, 0))), sig_px, 1.0, True)
+    G = ev.Ayy.copy()
+    G[k:, k:] -= np.diag(1.0 / pb.prior_std**2)
+    d = np.sqrt(np.maximum(np.diag(G), 1e-300))
+    A = G / np.outer(d, d)
+    # statistical: marginal information of the shots (joint readings as nuisance), no prior
+    if pb.eiv:
+        es = pb.evaluate(_State(x, pb.theta0.copy(), np.zeros((pb.N, pb.nq))), sig_px, sig_q, True)
+        S = _schur(es, 0.0, np.ones(k + p), True)[0]
+    else:
+        S = ev.Ayy.copy()
+    S[k:, k:] -= np.diag(1.0 / pb.prior_std**2)
+    Ds = np.sqrt(np.maximum(np.diag(S), 1e-300))
+    try:
+        Sinv = np.linalg.inv(S / np.outer(Ds, Ds)) / np.outer(Ds, Ds)
+        data_std = np.sqrt(np.where(np.diag(Sinv)[k:] > 0, np.diag(Sinv)[k:], np.inf))
+    except np.linalg.LinAlgError:
+        data_std = np.full(p, np.inf)
+    entries = []
+    basis = list(range(k))
+    for j in range(p):
+        col = k + j
+        Ab = A[np.ix_(basis, basis)]
+        a = A[basis, col]
+        beta = np.linalg.lstsq(Ab, a, rcond=1e-12)[0]
+        sine = float(np.sqrt(max(1.0 - a @ beta, 0.0)))
+        # the names it resembles most, by pairwise |cosine| (regression shares spread arbitrarily
+        # over correlated robot parameters; the pairwise view says what it trades against)
+        cos = np.abs(a)
+        top = [basis[i] for i in np.argsort(-cos)[:3] if cos[i] > 0.3]
+        related = tuple(names[t] for t in top)
+        nm, ps, ds = names[col], float(pb.prior_std[j]), float(data_std[j])
+        kind = _kind_of(nm, related)
+        if sine < STRUCTURAL_TOL:
+            status = "fixed"
+            reason = (f"{nm}: fixed at the given value: redundant with {', '.join(related)}{kind} "
+                      f"(geometric sine {sine:.2g}); no shot set can separate them")
+        elif not np.isfinite(ds) or ds > PRIOR_RATIO_FIXED * ps:
+            status = "fixed"
+            reason = (f"{nm}: fixed at the given value: the shots determine it only to ±{ds:.3g}, more than "
+                      f"{PRIOR_RATIO_FIXED:g}x its prior ±{ps:.3g}" + (f"; nearly redundant with {', '.join(related)}"
+                                                                      f"{kind} (sine {sine:.2g})" if sine < WEAK_SINE else ""))
+        elif ds > ps:
+            status = "prior"
+            reason = (f"{nm}: mostly set by its prior (shots ±{ds:.3g}, prior ±{ps:.3g})"
+                      + (f"; nearly redundant with {', '.join(related)}{kind} (sine {sine:.2g})" if sine < WEAK_SINE else ""))
+        else:
+            status = "estimated"
+            reason = (f"{nm}: estimated (shots ±{ds:.3g}, prior ±{ps:.3g})"
+                      + (f"; nearly redundant with {', '.join(related)}{kind} (geometric sine {sine:.2g}), separated "
+                         "by the shots' perspective and distortion" if sine < WEAK_SINE else ""))
+        entries.append(IntrinsicStatus(nm, status, sine, related, ds, ps, reason))
+        if status != "fixed":
+            basis.append(col)
+    return IntrinsicsIdentifiability(tuple(entries))
+
+
+# ---------------------------------------------------------------------------------------------
 # The entry point
 # ---------------------------------------------------------------------------------------------
 
@@ -625,6 +754,13 @@ def identify_reprojection(
         if w.shape != (corners.n,) or np.any(~np.isfinite(w)) or np.any(w < 0):
             raise CalibrationError(f"corner_weights must be ({corners.n},) finite and >= 0")
         pb.weights = w
+    intr_id = None
+    if refine.size:
+        intr_id = analyse_intrinsics(pb, x, sig_px, sig_q)
+        keep = np.array([e.status != "fixed" for e in intr_id.entries])
+        refine, prior_std = refine[keep], prior_std[keep]
+        pb = _Problem(model, q, corners, T0bb, T0fc, cols, theta0, refine, prior_std, eiv)
+        pb.weights = w if corner_weights is not None else pb.weights
     names = tuple(model.candidates[c].name for c in cols)
     lim = np.where(model.angular[cols], opt.max_rotation_rad, opt.max_translation_m)
     s = _State(x, theta0.copy(), np.zeros((q.shape[0], pb.nq)))
@@ -666,7 +802,13 @@ def identify_reprojection(
             T_board_base=model.T_board_base(s.x, T0bb), T_flange_camera=model.T_flange_camera(s.x, T0fc),
             n_equations=m_eq, pixel_sigma_px=sig_px, encoder_sigma_rad=sig_q if eiv else 0.0,
             estimated=tuple(estimated), dq=s.dq, camera=meas.camera, vce_iterations=n_vce,
+            intrinsics_identifiability=intr_id,
         )
+    if intr_id is not None and pb.p:
+        # the report's figures at the solution and the estimated noise (the fixing used the start)
+        final = {e.name: e for e in analyse_intrinsics(pb, s.x, sig_px, sig_q if eiv else 1.0).entries}
+        intr_id = IntrinsicsIdentifiability(tuple(final.get(e.name, e) if e.status != "fixed" else e
+                                                  for e in intr_id.entries))
     st = _statistics(pb, ev)
     dof = m_eq - k - 0  # the priors add as many rows as unknowns (dq, intrinsics)
     sigma2 = ev.cost / dof
@@ -695,7 +837,7 @@ def identify_reprojection(
         intrinsics_names=tuple(theta_names(theta0.size - 4)[i] for i in refine),
         intrinsics_std=np.sqrt(np.maximum(np.diag(Syy)[k:], 0.0)), intrinsics_covariance=Syy[k:, k:],
         cross_covariance=Syy[:k, k:], rms_px=float(np.sqrt(np.sum(sq) / max(np.sum(nw), 1))),
-        shot_rms_px=np.sqrt(sq / np.maximum(nw, 1)), vce_iterations=n_vce,
+        shot_rms_px=np.sqrt(sq / np.maximum(nw, 1)), vce_iterations=n_vce, intrinsics_identifiability=intr_id,
     )
 
 
