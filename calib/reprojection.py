@@ -891,3 +891,20 @@ def diagnostics(model: KinematicModel, q: ArrayLike, meas: Measurements, T0_boar
     _, raw_rob, _ = free_poses(T, corners, theta, sig_px, np.where(w > 0, 1.0, 0.0), robust_c=robust_c)
     return Diagnostics(raw, raw_rob, np.maximum(cost_model - cost_free, 0.0) + prior,
                        dq / sig_q if eiv else np.zeros((q.shape[0], model.n)))
+
+
+def information_covariance(model: KinematicModel, q: ArrayLike, meas: Measurements, T0_board_base: ArrayLike,
+                           T0_flange_camera: ArrayLike, params: Sequence[int], x: ArrayLike, *,
+                           pixel_sigma_px: float, encoder_sigma_rad: float) -> F64:
+    """Inverse Fisher information (k, k) of x[params] at x for KNOWN noise levels (the
+    Cramér-Rao bound of the reprojection model at x, the joint readings' corrections as nuisance
+    with their prior; not scaled by any residual variance)."""
+    q = np.asarray(q, dtype=np.float64)
+    corners = Corners.from_measurements(meas)
+    eiv = encoder_sigma_rad > 0
+    theta = camera_theta(meas.camera)
+    pb = _Problem(model, q, corners, np.asarray(T0_board_base, float), np.asarray(T0_flange_camera, float),
+                  list(params), theta, np.zeros(0, dtype=np.int64), np.zeros(0), eiv)
+    ev = pb.evaluate(_State(np.asarray(x, dtype=np.float64), theta, np.zeros((q.shape[0], pb.nq))),
+                     pixel_sigma_px, encoder_sigma_rad if eiv else 1.0, True)
+    return _statistics(pb, ev).Syy

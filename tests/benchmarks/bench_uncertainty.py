@@ -1,0 +1,122 @@
+"""Uncertainty you can trust (issue 12): predicted vs achieved camera-pose errors, and the
+reprojection mode against the Cramér–Rao bound.
+
+Per seed: a fresh simulated UR5e world, 20 rendered 1920x1080 identification shots detected as the
+station does (ChArUco + refinement + PnP), and 30 verification views planned independently (own
+random stream: other board points and directions). Each mode identifies; its predicted 1-sigma
+error at every verification view comes from its parameter covariance (``calib.uncertainty``):
+the ML modes' own (weighted, reprojection); for standard and spherical the covariance of their
+estimator under the estimated noise model (PnP covariances + the encoder noise the reprojection
+mode estimates). Achieved / predicted = sqrt(mean |e|^2) / sqrt(mean sigma^2) over all seeds and
+views, for the model alone (predicted at the TRUE joint values) and for the prediction at the
+joint READINGS (which adds the reading's own encoder noise). Target: in [0.8, 1.25] for every mode.
+Cramér–Rao: the reprojection model's inverse Fisher information at its estimate with the TRUE
+noise levels: the pixel noise measured on the renders (detected minus true corner pixels) and the
+simulator's encoder noise (1e-5 rad). Target: reprojection within 10 % of it.
+
+    .venv/bin/python tests/benchmarks/bench_uncertainty.py [--seeds 30] [--shots 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _simbench import errors, make_case  # noqa: E402
+
+
+def main() -> int:
+    from calib.identify import identify
+    from calib.precondition import spherical, standard, weighted
+    from calib.reprojection import identify_reprojection, information_covariance
+    from calib.uncertainty import estimator_covariance, predict_pose_uncertainty, shot_noise_covariance
+    from station.calibrate import encoder_covariance, estimate_encoder_sigma, with_encoder_noise
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", type=int, default=30)
+    ap.add_argument("--shots", type=int, default=20)
+    ap.add_argument("--robot", default="ur5e")
+    args = ap.parse_args()
+    modes = ("standard", "spherical", "weighted", "reprojection")
+    acc = {m: {k: [] for k in ("ep_m", "sp_m", "er_m", "sr_m", "ep_r", "sp_r", "er_r", "sr_r")} for m in modes}
+    crb = {"sp": [], "sr": [], "pred_p": [], "pred_r": []}
+    px_noise = []
+    sig_q_est = []
+    for seed in range(args.seeds):
+        c = make_case(args.robot, seed, args.shots)
+        px_noise.append(c.pixel_noise_px)
+        m, q, meas, he, sel = c.model, c.q, c.meas, c.he, c.sel
+        Tbb, Tfc = he.T_board_base, he.T_flange_camera
+        rr = identify_reprojection(m, q, meas, Tbb, Tfc, params=sel)
+        sq = rr.encoder_sigma_rad
+        sig_q_est.append(sq)
+        noise = shot_noise_covariance(m, q, rr.x, Tbb, Tfc, meas.cov, sq)
+        fits = {}
+        for name, pre in (("standard", standard()), ("spherical", spherical())):
+            r = identify(m, q, meas, Tbb, Tfc, preconditioner=pre, params=sel)
+            fits[name] = (r.x, estimator_covariance(m, q, meas, r.x, Tbb, Tfc, sel.kept, pre, noise), sq)
+        sw = estimate_encoder_sigma(m, q, meas, Tbb, Tfc, weighted(), sel)
+        mw = with_encoder_noise(meas, encoder_covariance(m, q, Tbb, Tfc), sw) if sw > 0 else meas
+        r = identify(m, q, mw, Tbb, Tfc, preconditioner=weighted(), params=sel)
+        fits["weighted"] = (r.x, r.corr * np.outer(r.std[list(r.params)], r.std[list(r.params)]), sw)
+        fits["reprojection"] = (rr.x, rr.covariance, sq)
+        for name, (x, C, s_q) in fits.items():
+            a = acc[name]
+            for tag, at_true, sig in (("m", True, 0.0), ("r", False, s_q)):
+                dp, dr = errors(c, x, at_true_q=at_true)
+                u = predict_pose_uncertainty(m, c.q_ver_true if at_true else c.q_ver, x, Tbb, Tfc, sel.kept, C,
+                                             encoder_sigma_rad=sig)
+                a["ep_" + tag] += list(np.sum(dp**2, axis=1))
+                a["sp_" + tag] += list(u.position_m**2)
+                a["er_" + tag] += list(np.sum(dr**2, axis=1))
+                a["sr_" + tag] += list(u.rotation_rad**2)
+        # Cramér–Rao at the reprojection estimate, true noise levels
+        Ccrb = information_covariance(m, q, meas, Tbb, Tfc, sel.kept, rr.x, pixel_sigma_px=c.pixel_noise_px,
+                                      encoder_sigma_rad=c.world.encoder_noise_rad)
+        u = predict_pose_uncertainty(m, c.q_ver_true, rr.x, Tbb, Tfc, sel.kept, Ccrb)
+        crb["sp"] += list(u.position_m**2)
+        crb["sr"] += list(u.rotation_rad**2)
+        up = predict_pose_uncertainty(m, c.q_ver_true, rr.x, Tbb, Tfc, sel.kept, rr.covariance)
+        crb["pred_p"] += list(up.position_m**2)
+        crb["pred_r"] += list(up.rotation_rad**2)
+        a = acc["reprojection"]
+        print(f"seed {seed}: reprojection model error {np.sqrt(np.mean(a['ep_m'][-30:])) * 1e6:.2f} µm rms, "
+              f"predicted {np.sqrt(np.mean(a['sp_m'][-30:])) * 1e6:.2f} µm; pixel noise {c.pixel_noise_px:.4f} px, "
+              f"sigma_q {sq * 1e6:.2f} µrad", flush=True)
+    rt = lambda v: float(np.sqrt(np.mean(v)))  # noqa: E731
+    print(f"\nAchieved / predicted camera-pose error, {args.seeds} seeds x 30 independent verification views "
+          f"({args.robot}, {args.shots} rendered identification shots):\n")
+    print(f"{'mode':<14}{'model pos µm':>14}{'pred':>8}{'ratio':>7}{'model rot µrad':>16}{'pred':>8}{'ratio':>7}"
+          f"{'at reading pos':>16}{'pred':>8}{'ratio':>7}{'rot ratio':>10}")
+    ok = True
+    for name in modes:
+        a = acc[name]
+        rows = [(rt(a["ep_m"]), rt(a["sp_m"])), (rt(a["er_m"]), rt(a["sr_m"])), (rt(a["ep_r"]), rt(a["sp_r"])),
+                (rt(a["er_r"]), rt(a["sr_r"]))]
+        ratios = [e / p for e, p in rows]
+        ok &= all(0.8 <= r <= 1.25 for r in ratios)
+        print(f"{name:<14}{rows[0][0] * 1e6:>14.2f}{rows[0][1] * 1e6:>8.2f}{ratios[0]:>7.2f}{rows[1][0] * 1e6:>16.1f}"
+              f"{rows[1][1] * 1e6:>8.1f}{ratios[1]:>7.2f}{rows[2][0] * 1e6:>16.2f}{rows[2][1] * 1e6:>8.2f}"
+              f"{ratios[2]:>7.2f}{ratios[3]:>10.2f}")
+    a = acc["reprojection"]
+    print(f"\nCramér–Rao bound (pixel noise measured on the renders {np.mean(px_noise):.4f} px per axis, "
+          f"encoder 10 µrad; the reprojection mode estimated {np.mean(sig_q_est) * 1e6:.2f} µrad on average):")
+    print(f"  position: CRB {rt(crb['sp']) * 1e6:.2f} µm; reprojection predicted {rt(crb['pred_p']) * 1e6:.2f} µm "
+          f"({rt(crb['pred_p']) / rt(crb['sp']):.3f}x), achieved {rt(a['ep_m']) * 1e6:.2f} µm "
+          f"({rt(a['ep_m']) / rt(crb['sp']):.3f}x)")
+    print(f"  rotation: CRB {rt(crb['sr']) * 1e6:.1f} µrad; reprojection predicted {rt(crb['pred_r']) * 1e6:.1f} µrad "
+          f"({rt(crb['pred_r']) / rt(crb['sr']):.3f}x), achieved {rt(a['er_m']) * 1e6:.1f} µrad "
+          f"({rt(a['er_m']) / rt(crb['sr']):.3f}x)")
+    within = abs(rt(crb["pred_p"]) / rt(crb["sp"]) - 1) <= 0.1 and abs(rt(a["ep_m"]) / rt(crb["sp"]) - 1) <= 0.1
+    print(f"targets: achieved/predicted in [0.8, 1.25] for every mode: {'met' if ok else 'NOT met'}; "
+          f"reprojection within 10 % of the CRB (predicted and achieved position): {'met' if within else 'NOT met'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
