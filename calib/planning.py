@@ -304,6 +304,7 @@ class Plan:
     unordered_tour_time_s: float = 0.0
     candidates: int = 0
     options: PlanOptions | None = None
+    design: Mapping[str, Any] | None = None  # optimal selection record (plan_optimal_views), else None
 
     @property
     def complete(self) -> bool:
@@ -325,6 +326,7 @@ class Plan:
             "candidates": int(self.candidates),
             "options": None if self.options is None else self.options.to_dict(),
             "views": [v.to_dict() for v in self.views],
+            **({"design": dict(self.design)} if self.design is not None else {}),
         }
 
     @classmethod
@@ -340,6 +342,7 @@ class Plan:
                 unordered_tour_time_s=float(d.get("unordered_tour_time_s", 0.0)),
                 candidates=int(d.get("candidates", 0)),
                 options=None if d.get("options") is None else PlanOptions.from_dict(d["options"]),
+                design=None if d.get("design") is None else dict(d["design"]),
             )
         except (KeyError, TypeError, ValueError) as e:
             raise CalibrationError(f"malformed plan: {e!r}") from e
@@ -802,3 +805,98 @@ def _order_and_reseed(scene: PlanningScene, views: list[PlannedView], q_start: F
         if not changed:
             break
     return views
+
+
+# --------------------------------------------------------------------------------------------
+# Optimal measurement configurations (calib.design on a feasible pool)
+# --------------------------------------------------------------------------------------------
+
+
+def _validity(scene: PlanningScene, o: PlanOptions):
+    """The planner's collision and line-of-sight check as a function (q, T, visible) -> reason | None."""
+
+    def valid(q: F64, T: F64, vis: NDArray[np.bool_]) -> str | None:
+        if o.check_collisions:
+            r = scene.collision(q)
+            if r is not None:
+                return r
+        if o.check_line_of_sight and not scene.line_of_sight_clear(q, T, vis, o.los_near_m):
+            return "line_of_sight"
+        return None
+
+    return valid
+
+
+def plan_optimal_views(
+    urdf_text: str,
+    base_frame: str,
+    flange_frame: str,
+    T_base_board: ArrayLike,
+    T_flange_camera: ArrayLike,
+    camera: CameraModel,
+    board: BoardSpec,
+    options: PlanOptions = PlanOptions(),
+    design: Any = None,
+    *,
+    pool_size: int | None = None,
+    q_start: ArrayLike | None = None,
+    joint_limits: tuple[ArrayLike, ArrayLike] | None = None,
+) -> Plan:
+    """Plan ``options.n_views`` views chosen for the identification from a large feasible pool.
+
+    The pool is a plan of pool_size views (default max(150, 6 n_views)) with every constraint of
+    ``options`` (reach, corners, overlap, collisions, line of sight; the overlap rule holds between
+    any two pool views, so every subset is non-overlapping); ``calib.design.select_views`` picks
+    n_views of them by the criterion of ``design`` (a ``calib.design.DesignOptions``; default
+    D-optimal) on the nominal model with the rough mounts; the chosen views are then ordered like
+    any plan. ``Plan.design`` records the criterion, the index of the choice and the indices of
+    random subsets of the pool of the same size (the plan's message quotes them)."""
+    from dataclasses import replace
+
+    from calib.design import DesignOptions, select_views, view_factors
+    from calib.identify import select_identifiable
+    from calib.model import KinematicModel
+
+    design = DesignOptions() if design is None else design
+    n = options.n_views
+    P = int(pool_size) if pool_size is not None else max(150, 6 * n)
+    if P < n:
+        raise CalibrationError(f"pool_size {P} is smaller than the {n} views wanted")
+    scene = PlanningScene(
+        urdf_text, base_frame, flange_frame, T_base_board, T_flange_camera, camera, board,
+        table_z_m=options.table_z_m, camera_body_m=options.camera_body_m,
+        collision_margin_m=options.collision_margin_m,
+    )
+    if joint_limits is not None:
+        lo = np.maximum(scene.chain.lower, np.asarray(joint_limits[0], dtype=np.float64))
+        hi = np.minimum(scene.chain.upper, np.asarray(joint_limits[1], dtype=np.float64))
+        if lo.shape != scene.chain.lower.shape or np.any(lo > hi):
+            raise CalibrationError(f"joint_limits {joint_limits!r} leave no range for some joint within the URDF limits")
+        scene.chain.lower, scene.chain.upper = lo, hi
+    qs = None if q_start is None else np.asarray(q_start, dtype=np.float64)
+    budget = options.max_candidates if options.max_candidates is not None else max(300, 40 * P)
+    pool = scene.plan(replace(options, n_views=P, order=False, max_candidates=budget), qs)
+    views = list(pool.views)
+    rec: dict[str, Any] = {"criterion": design.criterion, "pool": len(views), "pool_requested": P,
+                           "pixel_sigma_px": design.pixel_sigma_px, "encoder_sigma_rad": design.encoder_sigma_rad}
+    if len(views) > n:
+        model = KinematicModel.from_urdf(urdf_text, base_frame, flange_frame)
+        T0bb = se3.inv(np.asarray(T_base_board, dtype=np.float64))
+        Q = np.array([v.q for v in views])
+        sel = select_identifiable(model, Q, T0bb, T_flange_camera)
+        F = view_factors(model, Q, T0bb, T_flange_camera, sel.kept, camera, board.corners_board(), design)
+        d = select_views(F, n, design, params=sel.kept)
+        views = [views[i] for i in d.chosen]
+        rec.update({"index": d.index, "random_median": d.random_median, "random_best": d.random_best,
+                    "n_random": int(d.random_index.size), "parameters": len(sel.kept), "exchanges": d.exchanges,
+                    "pool_indices": [int(i) for i in d.chosen], "summary": d.summary()})
+        msg = (f"planned {n} views chosen {design.criterion.upper()}-optimally from a pool of {len(pool.views)} feasible "
+               f"views ({pool.candidates} candidates): {d.summary()}")
+    else:
+        rec["summary"] = f"the pool holds only {len(views)} feasible views: all taken, nothing to choose"
+        msg = pool.message + "; " + rec["summary"]
+    unordered = scene.tour_time([v.q for v in views], qs)
+    if options.order and len(views) > 1:
+        views = _order_and_reseed(scene, views, qs, options, _validity(scene, options))
+    tour = scene.tour_time([v.q for v in views], qs)
+    return Plan(tuple(views), n, dict(pool.rejected), msg, qs, tour, unordered, pool.candidates, options, rec)

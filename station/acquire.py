@@ -364,11 +364,14 @@ def connect_devices(
 
 
 def plan_acquisition(
-    cfg: StationConfig, camera: CameraModel, q_start: F64 | None, joint_limits: tuple[F64, F64] | None = None
+    cfg: StationConfig, camera: CameraModel, q_start: F64 | None, joint_limits: tuple[F64, F64] | None = None,
+    optimize: str | None = None, pool_size: int | None = None,
 ) -> Any:
     """The plan for this config (calib.planning on the nominal URDF, rough board pose and mount),
-    within joint_limits (rad) when the robot driver reaches less than the URDF allows."""
-    from calib.planning import PlanOptions, plan_views
+    within joint_limits (rad) when the robot driver reaches less than the URDF allows. optimize:
+    "d" | "o1" chooses the views from a large feasible pool (pool_size views; default
+    ``plan_optimal_views``'s) for the identification; None plans random non-overlapping views."""
+    from calib.planning import PlanOptions, plan_optimal_views, plan_views
 
     try:
         opts = PlanOptions(
@@ -382,6 +385,14 @@ def plan_acquisition(
         )
     except ValueError as e:
         raise ConfigError(f"{cfg.source}: [plan] {e}") from e
+    if optimize is not None:
+        from calib.design import DesignOptions
+
+        return plan_optimal_views(
+            Path(cfg.robot.urdf).read_text(), cfg.robot.base_frame, cfg.robot.flange_frame, cfg.board.pose.T,
+            cfg.camera.mount.T, camera, cfg.board.spec, opts, DesignOptions(criterion=optimize, seed=cfg.plan.seed),
+            pool_size=pool_size, q_start=q_start, joint_limits=joint_limits,
+        )
     return plan_views(
         Path(cfg.robot.urdf).read_text(),
         cfg.robot.base_frame,
@@ -516,8 +527,10 @@ def acquire(
     progress: ProgressSink | None = None,
     stop: StopRequest | None = None,
     extra: Mapping[str, Any] | None = None,
+    optimize: str | None = None,
 ) -> AcquireResult:
     """Plan and acquire a new dataset in ``out`` (see the module docstring).
+    optimize: "d" | "o1" to choose the views for the identification (``plan_acquisition``).
 
     The devices are given unconnected; acquire connects them (the caller closes them).
     simulated: skip the operator's confirmation (default: the robot address is sim://);
@@ -551,7 +564,7 @@ def acquire(
             "board pose estimated from a first detection at the start pose: xyz "
             + " ".join(f"{v:.4f}" for v in cfg.board.pose.xyz_m) + " m"  # type: ignore[union-attr]
         )
-    plan = plan_acquisition(cfg, model, q_start, _driver_envelope(robot, progress))
+    plan = plan_acquisition(cfg, model, q_start, _driver_envelope(robot, progress), optimize=optimize)
     if not plan.views:
         raise StationError(f"{cfg.source}: no view can be planned: {plan.message}")
     progress.note(f"plan: {plan.message} (tour {plan.tour_time_s:.1f} s at the URDF speed limits)")

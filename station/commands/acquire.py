@@ -23,6 +23,7 @@ A device fault stops the arm too and names the device; the dataset can be resume
 Examples:
   station acquire --config station.toml --out runs/2024-04-04
   station acquire --config station.toml --out runs/2024-04-04 --yes --views 30
+  station acquire --config station.toml --out runs/opt --views 15 --optimize d   # views chosen for the identification
   station acquire --sim --out /tmp/sim-ds                   # simulated station, no config needed
   station acquire --sim --robot ur --views 20 --seed 3 --out /tmp/sim-ur
   station acquire --resume runs/2024-04-04                  # continue where it stopped
@@ -44,6 +45,7 @@ def register(app: typer.Typer) -> None:
         time_scale: Optional[float] = typer.Option(None, "--time-scale", help="With --sim: simulated seconds per wall second (default 20; 2 for kuka)."),
         yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before the first motion (hardware)."),
         fault: Optional[str] = typer.Option(None, "--sim-fault", hidden=True, help="With --sim: inject pstop@K or camera@K."),
+        optimize: Optional[str] = typer.Option(None, "--optimize", help="Choose the views for the identification from a large feasible pool: d (D-optimal) or o1 (observability index); default random views."),
     ) -> None:
         from station.errors import StationError
 
@@ -56,6 +58,10 @@ def register(app: typer.Typer) -> None:
             raise StationError("--out DATASET is required for a new acquisition")
         if views is not None and views < 1:
             raise StationError(f"--views must be >= 1, got {views}")
+        if optimize is not None and optimize not in ("d", "o1"):
+            raise StationError(f"--optimize must be d or o1, got {optimize!r}")
+        if optimize is not None and config is None:
+            raise StationError("--optimize needs --config (a new acquisition from a station config)")
         if time_scale is not None and not time_scale > 0:
             raise StationError(f"--time-scale must be > 0, got {time_scale}")
         if sim:
@@ -64,7 +70,7 @@ def register(app: typer.Typer) -> None:
             ts = time_scale or DEFAULT_TIME_SCALE.get(robot, 20.0)
             run_sim(out, robot=robot, arm=arm, views=views or 12, seed=seed, time_scale=ts, fault=fault)  # type: ignore[arg-type]
         elif config is not None:
-            run_config(config, out, views=views, yes=yes)  # type: ignore[arg-type]
+            run_config(config, out, views=views, yes=yes, optimize=optimize)  # type: ignore[arg-type]
         else:
             run_resume(resume_dir, config=config, yes=yes, time_scale=time_scale)  # type: ignore[arg-type]
 
@@ -161,7 +167,7 @@ def _clock_for(robot: Any) -> Any:
     return clock if clock is not None and hasattr(clock, "now") and hasattr(clock, "sleep") else RealClock()
 
 
-def run_config(config: Path, out: Path, *, views: int | None, yes: bool) -> None:
+def run_config(config: Path, out: Path, *, views: int | None, yes: bool, optimize: str | None = None) -> None:
     """`station acquire --config FILE --out DATASET`."""
     from dataclasses import replace
 
@@ -177,7 +183,7 @@ def run_config(config: Path, out: Path, *, views: int | None, yes: bool) -> None
         _finish(
             lambda stop: acquire(
                 cfg, robot, camera, out, instrument=instrument, clock=_clock_for(robot), yes=yes, prompt=_prompt(),
-                progress=progress, stop=stop,
+                progress=progress, stop=stop, optimize=optimize,
             ),
             robot,
         )
