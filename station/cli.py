@@ -41,6 +41,7 @@ from station.commands import acquire as _acquire_cmd  # noqa: E402
 from station.commands import camera as _camera_cmd  # noqa: E402
 from station.commands import robot as _robot_cmd  # noqa: E402
 from station.commands import plan as _plan_cmd  # noqa: E402
+from station.commands import intrinsics as _intrinsics_cmd  # noqa: E402
 
 _calibrate.register(app)
 _demo.register(app)
@@ -49,6 +50,7 @@ _acquire_cmd.register(app)
 _robot_cmd.register(app)
 _camera_cmd.register(app)
 _plan_cmd.register(app)
+_intrinsics_cmd.register(app)
 
 
 def main() -> None:
