@@ -167,10 +167,11 @@ def calibrate_intrinsics(
             progress(len(dets), total)
     ok = [i for i, (_, d) in enumerate(dets) if len(d.ids) >= options.min_corners]
     problems: list[str] = []
-    if len(ok) < max(4, 3):
+    if len(ok) < 4:
         raise CalibrationError(
-            f"only {len(ok)} of {len(images)} images show at least {options.min_corners} ChArUco corners; "
-            f"add at least {options.min_images - len(ok)} images with the whole board in view")
+            f"poor intrinsics image set: {len(ok)} of {len(images)} images show >= {options.min_corners} ChArUco "
+            f"corners, too few to calibrate: add at least {options.min_images - len(ok)} images with the whole board "
+            "in view")
 
     def pts(idx, which):
         obj = [P[dets[i][1].ids].astype(np.float32).reshape(-1, 1, 3) for i in idx]
