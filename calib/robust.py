@@ -303,13 +303,17 @@ def robust_identify(
     params: Sequence[int] | None = None,
     robust: RobustOptions = RobustOptions(),
     solve=None,
+    test_cov: ArrayLike | None = None,
 ) -> RobustResult:
     """A pose-mode identification (``calib.identify.identify`` with ``preconditioner``) with
     per-shot IRLS weights (the loss on t_i = sqrt(|r_i|^2 / s)) and the shot rejection of the
     module docstring on the squared residual rows |r_i|^2 of each shot. ``solve(q, meas, w, params)
     -> (result, preconditioner)``, when given, replaces the fit (e.g. the variance-component fit,
     whose preconditioner is only known after it): it must apply the shot weights w (N,) itself and
-    return the unweighted preconditioner whose rows are tested."""
+    return the unweighted preconditioner whose rows are tested. test_cov (N, 6, 6): when given,
+    the shots are tested (and weighted) by e_i^T C_i^-1 e_i, e_i = (P - P~, log(R R~^T)) of the
+    fit, instead of by the mode's own rows: rows in m and rad mixed (standard, spherical) are not
+    chi^2 distributed, a pose error whitened by its noise model is."""
     q = np.asarray(q, dtype=np.float64)
     N = q.shape[0]
     T0bb = np.asarray(T0_board_base, dtype=np.float64)
@@ -338,8 +342,15 @@ def robust_identify(
         if params is None:
             params = list(res.params)
         T = model.predict(q[kept], res.x, T0bb, T0fc)
-        r = _rows(pre_used, T, mk)
-        d = np.sum(r * r, axis=1)
+        if test_cov is not None:
+            Tm = mk.T_board_camera
+            e = np.concatenate([T[:, :3, 3] - Tm[:, :3, 3],
+                                np.stack([_rotvec(T[j, :3, :3] @ Tm[j, :3, :3].T) for j in range(len(kept))])], axis=1)
+            Ck = np.asarray(test_cov, dtype=np.float64)[kept]
+            d = np.einsum("ni,ni->n", e, np.linalg.solve(Ck, e[:, :, None])[:, :, 0])
+        else:
+            r = _rows(pre_used, T, mk)
+            d = np.sum(r * r, axis=1)
         s_shot = max(float(np.median(d)) / _MED_CHI2_6, 1e-300)
         worst = int(np.argmax(d))
         if d[worst] / s_shot > thr_shot and len(kept) > robust.min_shots:

@@ -296,10 +296,19 @@ def calibrate_dataset(
             f"{ds.folder}: {options.preconditioning} preconditioning needs per-shot PnP pose covariances, i.e. "
             "image shots; this dataset has measured poses without covariances (choose standard or spherical)"
         )
-    # The comparison runs every mode these measurements allow (weighted only with covariances).
+    from station.ml import ML_MODES, NEEDS_CORNERS, POSE_ONLY_COMPARE, identify_mode, identify_pose_mode
+
+    if options.preconditioning in NEEDS_CORNERS and meas.corners is None:
+        raise StationError(f"{ds.folder}: {options.preconditioning} mode needs the detected corners, i.e. image shots; "
+                           "this dataset has measured poses (choose variance, standard or spherical)")
+    if options.refine_intrinsics and options.preconditioning != "reprojection":
+        raise StationError("--refine-intrinsics needs the reprojection mode (-p reprojection)")
+    # The comparison runs every mode these measurements allow (weighted only with covariances,
+    # reprojection only with corners, variance only without covariances).
     modes = [options.preconditioning] + (
         [m for m in PRECONDITIONINGS
-         if m != options.preconditioning and (m not in NEEDS_COVARIANCE or meas.cov is not None)]
+         if m != options.preconditioning and (m not in NEEDS_COVARIANCE or meas.cov is not None)
+         and (m not in NEEDS_CORNERS or meas.corners is not None) and (m not in POSE_ONLY_COMPARE or meas.cov is None)]
         if options.compare else []
     )
     L = options.L
@@ -326,36 +335,73 @@ def calibrate_dataset(
             meas_w = with_encoder_noise(meas, JJt, encoder_sigma)
     results: dict[str, MethodResult] = {}
     for mode in modes:
-        pre = options.preconditioner(mode)
-        res = identify(model, q_id, meas_w if mode in NEEDS_COVARIANCE else meas, he.T_board_base, he.T_flange_camera, preconditioner=pre, params=sel,
-                       options=SolverOptions())
+        det = None
+        dsm = ds
+        if mode in ML_MODES:
+            res, det = identify_mode(mode, model, q_id, meas, he.T_board_base, he.T_flange_camera, sel, ident_ids,
+                                     robust=options.robust, encoder_sigma_rad=options.encoder_sigma_rad,
+                                     refine_intrinsics=options.refine_intrinsics and mode == "reprojection")
+            if det.intrinsics is not None:  # its metrics with its own intrinsics
+                dsm = replace(ds, camera=det.intrinsics.camera)
+        elif options.robust:
+            res, det = identify_pose_mode(model, q_id, meas_w if mode in NEEDS_COVARIANCE else meas, he.T_board_base,
+                                          he.T_flange_camera, options.preconditioner(mode), sel, ident_ids, robust=True,
+                                          test_cov=meas_w.cov if meas_w is not meas else None)
+        else:
+            pre = options.preconditioner(mode)
+            res = identify(model, q_id, meas_w if mode in NEEDS_COVARIANCE else meas, he.T_board_base, he.T_flange_camera, preconditioner=pre, params=sel,
+                           options=SolverOptions())
         if not res.success:
             raise CalibrationError(f"identification ({mode} preconditioning) failed: {res.message}")
         Tbb, Tfc = res.T_board_base, res.T_flange_camera
         results[mode] = MethodResult(
             f"combined {mode}",
-            split_metrics(model, ident, res.x, he.T_board_base, he.T_flange_camera, ds, L),
-            split_metrics(model, ver, res.x, he.T_board_base, he.T_flange_camera, ds, L),
-            split_metrics(model, ver or ident, res.x, he.T_board_base, he.T_flange_camera, ds, L, against_truth=True),
+            split_metrics(model, ident, res.x, he.T_board_base, he.T_flange_camera, dsm, L),
+            split_metrics(model, ver, res.x, he.T_board_base, he.T_flange_camera, dsm, L),
+            split_metrics(model, ver or ident, res.x, he.T_board_base, he.T_flange_camera, dsm, L, against_truth=True),
             Tbb,
             Tfc,
             res.x,
             res,
+            det,
         )
     for mode in PRECONDITIONINGS:
         if mode in results:
             methods.append(results[mode])
     chosen = results[options.preconditioning]
     timings["identify"] = time.perf_counter() - t
+    uncertainty = _uncertainty(model, q_id, meas_w if options.preconditioning in NEEDS_COVARIANCE else meas, he, chosen,
+                               options, encoder_sigma, results, ver)
     if progress:
         progress("identify", 1, 1)
 
     run = CalibrationRun(
         ds, fingerprint, options, model, tuple(used), tuple(excluded), tuple(ident_ids), tuple(ver_ids),
         sel, tuple(methods), chosen, timings, encoder_sigma_rad=encoder_sigma if "weighted" in modes else None,
+        uncertainty=uncertainty,
     )
     timings["total"] = time.perf_counter() - t0
     return run
+
+
+def _uncertainty(model, q_id, meas, he, chosen, options, encoder_sigma, results, ver):  # noqa: ANN001, ANN202
+    """Predicted vs achieved errors of the exported model on the verification shots (station.ml).
+    The joint-reading noise comes from the chosen mode, else from the weighted or reprojection
+    estimate of this run."""
+    from station.ml import method_covariance, verification_uncertainty
+
+    if not ver:
+        return None
+    sq = encoder_sigma
+    for m in ("reprojection", "weighted"):
+        if sq is None and m in results and results[m].details is not None:
+            sq = results[m].details.encoder_sigma_rad
+    mode = options.preconditioning
+    pre = None if mode in ("reprojection", "variance") else options.preconditioner(mode)
+    C, s_q, src = method_covariance(model, q_id, meas, he.T_board_base, he.T_flange_camera, chosen.result, pre, sq,
+                                    chosen.details)
+    return verification_uncertainty(model, ver, chosen.x, he.T_board_base, he.T_flange_camera, chosen.result.params,
+                                    C, s_q, src)
 
 
 def _reasons(excluded: Sequence[tuple[int, str]], limit: int = 3) -> str:

@@ -15,6 +15,7 @@ import numpy as np
 from calib.export import T_to_urdf_origin, corrected_urdf
 from station.errors import StationError
 from station.fileio import atomic_write_bytes, atomic_write_text, dumps
+from station.ml_report import ml_json, ml_markdown, plot_uncertainty_map
 from station.results import CalibrationRun, MethodResult, SplitMetrics
 
 ROWS = (
@@ -150,6 +151,7 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
         },
         "methods": [method(m) for m in run.methods],
         "timings_s": run.timings_s,
+        **ml_json(run),  # uncertainty per verification shot, rejections, noise levels, refined intrinsics
     }
 
 
@@ -211,6 +213,7 @@ def report_markdown(run: CalibrationRun) -> str:
     if run.excluded:
         out += ["", "## Excluded shots", "", "| shot | reason |", "|---|---|"]
         out += [f"| {i} | {why} |" for i, why in run.excluded]
+    out += ml_markdown(run)
     out += [
         "",
         "Fitness: mean over shots of Δᵀ·Δ, Δ = (P − P̃, L·MRP(R̃ᵀR)) in m. Position and rotation errors are "
@@ -284,6 +287,9 @@ def write_outputs(run: CalibrationRun, out_dir: Path) -> dict[str, Path]:
         "plot": out_dir / "errors.png",
     }
     atomic_write_text(files["urdf"], corrected_urdf_text(run))
+    if run.uncertainty is not None:  # the workspace map of the predicted error (station.ml_report)
+        files["uncertainty_map"] = out_dir / "uncertainty.png"
+        plot_uncertainty_map(run, files["uncertainty_map"])
     atomic_write_text(files["json"], dumps(calibration_json(run)) + "\n")
     plot_errors(run, files["plot"])
     atomic_write_text(files["report"], report_markdown(run))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,8 +29,9 @@ from station.errors import StationError
 
 F64 = NDArray[np.float64]
 
-PRECONDITIONINGS = ("standard", "spherical", "weighted")
+PRECONDITIONINGS = ("standard", "spherical", "weighted", "reprojection", "variance")
 NEEDS_COVARIANCE = frozenset({"weighted"})  # modes that need per-shot PnP covariances (image shots)
+# reprojection: corner pixels (image shots); variance: noise levels from the residuals (station.ml)
 TRUTH_KEY = "sim_true_T_board_camera"  # shot extra written by the simulated camera
 
 Progress = Callable[[str, int, int], None]
@@ -56,6 +58,11 @@ class CalibrateOptions:
     joint Jacobian at that shot), to the PnP covariance. None: estimated from the data — the
     smallest sigma that makes the weighted fit's normalised residual variance 1 (0 if the PnP
     covariances alone already explain the residuals); see ``estimate_encoder_sigma``.
+    "reprojection" (image shots): maximum likelihood on the corner pixels, the joint readings as
+    errors in variables, pixel and encoder noise estimated (``station.ml``); refine_intrinsics: it
+    also refines the camera intrinsics, the dataset's as the prior. "variance" (any shots, compared
+    on measured-pose datasets): position, rotation and encoder noise estimated from the residuals.
+    robust: the robust loss with shot (and, in reprojection mode, corner) rejection, every mode.
     """
 
     preconditioning: str = "auto"
@@ -70,6 +77,8 @@ class CalibrateOptions:
     sigma_floor_m: float | None = None
     sigma_floor_rad: float | None = None
     encoder_sigma_rad: float | None = None
+    refine_intrinsics: bool = False
+    robust: bool = False
 
     def __post_init__(self) -> None:
         if self.preconditioning not in (*PRECONDITIONINGS, "auto"):
@@ -129,6 +138,7 @@ class MethodResult:
     T_flange_camera: F64
     x: F64
     result: IdentificationResult | None = None
+    details: Any = None  # station.ml.MethodDetails: rejections, noise levels, refined intrinsics, covariance
 
 
 @dataclass(frozen=True)
@@ -167,6 +177,8 @@ class CalibrationRun:
     # Joint-reading noise (rad) the weighted mode used: given, or estimated from the residuals;
     # None when the weighted mode did not run.
     encoder_sigma_rad: float | None = None
+    # station.ml.VerificationUncertainty of the exported model (None without verification shots)
+    uncertainty: Any = None
 
 
 __all__ = [

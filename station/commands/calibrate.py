@@ -21,6 +21,7 @@ Examples:
   station calibrate runs/2026-12-14
   station calibrate runs/2026-12-14 --out runs/2026-12-14/calib-spherical -p spherical
   station calibrate DATASET -p weighted --encoder-sigma-rad 1e-5
+  station calibrate DATASET -p reprojection --refine-intrinsics --robust
   station calibrate DATASET --verify-fraction 0.3 --seed 7
   station calibrate DATASET --verify-ids 3,8,12
 """
@@ -56,8 +57,10 @@ def register(app: typer.Typer) -> None:
         out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output folder (default: DATASET/calibration)."),
         preconditioning: str = typer.Option(
             "auto", "--preconditioning", "-p",
-            help="auto | standard | spherical | weighted (by the PnP pose covariances and the estimated encoder noise); "
-            "auto = weighted for image shots, standard for measured poses. The others are reported beside it.",
+            help="auto | standard | spherical | weighted (by the PnP pose covariances and the estimated encoder noise) | "
+            "reprojection (maximum likelihood on the corner pixels, image shots) | variance (noise levels estimated from "
+            "the residuals, measured poses); auto = weighted for image shots, standard for measured poses. The others "
+            "are reported beside it.",
         ),
         verify_fraction: float = typer.Option(0.25, "--verify-fraction", help="Share of shots held out for verification."),
         verify_ids: Optional[str] = typer.Option(None, "--verify-ids", help="Comma-separated shot ids to hold out instead."),
@@ -67,6 +70,12 @@ def register(app: typer.Typer) -> None:
         compare: bool = typer.Option(True, "--compare/--no-compare", help="Also run the other preconditionings."),
         encoder_sigma_rad: Optional[float] = typer.Option(
             None, "--encoder-sigma-rad", help="Weighted mode: the robot's joint-reading noise (rad, 1 sigma) added to each shot's covariance (default: estimated from the residuals)."
+        ),
+        refine_intrinsics: bool = typer.Option(
+            False, "--refine-intrinsics", help="Reprojection mode: also refine fx fy cx cy and the distortion, the dataset's intrinsics as the prior."
+        ),
+        robust: bool = typer.Option(
+            False, "--robust", help="Robust loss: reject inconsistent shots (and mis-detected corners), each with its reason."
         ),
     ) -> None:
         import logging
@@ -93,6 +102,8 @@ def register(app: typer.Typer) -> None:
             workers=workers,
             compare=compare,
             encoder_sigma_rad=encoder_sigma_rad,
+            refine_intrinsics=refine_intrinsics,
+            robust=robust,
         )
         if workers is not None and workers < 1:
             raise StationError(f"--workers must be >= 1, got {workers}")

@@ -63,7 +63,8 @@ def test_noise_free_poses_recover_the_truth(tmp_path):
 def test_rendered_images_combined_beats_shah_twentyfold(image_run):
     _, world, run = image_run
     names = [m.name for m in run.methods]
-    assert names == ["Shah HEW (nominal)", "combined standard", "combined spherical", "combined weighted"]
+    assert names == ["Shah HEW (nominal)", "combined standard", "combined spherical", "combined weighted",
+                     "combined reprojection"]
     shah, comb = run.methods[0], run.chosen
     assert comb.verification is not None and comb.truth is not None
     assert shah.truth.position_m / comb.truth.position_m >= 20
@@ -184,7 +185,8 @@ def test_weighted_mode_on_images_and_refused_without_covariances(image_run, tmp_
     # Pose-only shots have no covariance: skipped in the comparison, refused as the chosen mode.
     make_sim_dataset(tmp_path / "poses", seed=4, n_shots=20, images=False, pose_noise=(1e-6, 5e-6))
     r = calibrate_dataset(tmp_path / "poses", CalibrateOptions())
-    assert [m.name for m in r.methods] == ["Shah HEW (nominal)", "combined standard", "combined spherical"]
+    assert [m.name for m in r.methods] == ["Shah HEW (nominal)", "combined standard", "combined spherical",
+                                           "combined variance"]
     assert r.options.preconditioning == "standard" and r.encoder_sigma_rad is None  # auto falls back
     with pytest.raises(StationError, match="weighted preconditioning needs per-shot PnP pose covariances"):
         calibrate_dataset(tmp_path / "poses", CalibrateOptions(preconditioning="weighted"))
