@@ -125,12 +125,14 @@ class RobustResult:
 
 
 def _explain_joint(model: KinematicModel, dq_sigma: F64, dq: F64) -> str:
-    """'; the reading of joint J looks off by D rad' when one joint dominates the correction."""
+    """'; the reading of joint J looks off by D rad' when one joint carries >= 80 % of the joint
+    correction (dq / sigma_q) of a rejected shot."""
     if dq.size == 0:
         return ""
     a = np.abs(dq_sigma)
     j = int(np.argmax(a))
-    if a[j] < 5.0 or a[j] ** 2 < 0.8 * float(np.sum(a * a)):
+    # the shot is already judged inconsistent; name the joint when one carries most of the correction
+    if a[j] ** 2 < 0.8 * float(np.sum(a * a)):
         return ""
     unit = "rad" if model.joint_types[j] == "revolute" else "m"
     # true = reading + dq, so the reading's error is -dq
