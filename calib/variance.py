@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from calib.identify import IdentificationResult, identify
+from calib.identify import Identifiability, IdentificationResult, identify
 from calib.model import KinematicModel
 from calib.precondition import DEFAULT_L, Measurements, Weighted, _rotvec, so3_left_jacobian_inv, standard
 
@@ -243,3 +243,65 @@ class _Bound:
 
 def _log(R: F64) -> F64:
     return _rotvec(R[None])[0]
+
+
+def encoder_sigma_unit_variance(
+    model: KinematicModel,
+    q: ArrayLike,
+    meas: Measurements,
+    T0_board_base: ArrayLike,
+    T0_flange_camera: ArrayLike,
+    pre: Weighted,
+    params: Sequence[int] | Identifiability,
+    *,
+    hi: float = 1e-3,
+    rtol: float = 1e-3,
+    max_outer: int = 8,
+) -> tuple[float, IdentificationResult]:
+    """The joint-reading noise sigma_q (rad) for which the weighted fit with sigma_q^2 J_q J_q^T added
+    to the PnP covariances has normalised residual variance 1 — the same definition as
+    ``station.calibrate.estimate_encoder_sigma`` (bisection, ~14 solves), found in a few solves:
+    with the residuals e_i of the current fit held fixed, sigma^2_hat(s) = sum_i e_i^T (C_i + s^2 Q_i)^-1
+    e_i / (m - k) is monotone in s, so its root is a cheap 1-D search; the fit is then redone at that
+    s (warm start) and the two steps alternate until s settles. 0 when the PnP covariances alone give
+    sigma^2_hat <= 1, hi when even hi does not. Returns (sigma_q, the fit at sigma_q)."""
+    from scipy.optimize import brentq
+
+    q = np.asarray(q, dtype=np.float64)
+    cols = list(params.kept) if isinstance(params, Identifiability) else list(params)
+    C = pre.covariance(meas)
+    Jq = _joint_jacobian(model, q, model.zeros(), np.asarray(T0_board_base, float), np.asarray(T0_flange_camera, float))
+    Q = Jq @ np.swapaxes(Jq, 1, 2)
+    floors = Weighted(0.0, 0.0, pre.eig_floor)  # C already holds the floors
+
+    def fit(s: float, x0):
+        m = Measurements(meas.T_board_camera, cov=C + s * s * Q)
+        return identify(model, q, m, T0_board_base, T0_flange_camera, preconditioner=floors, params=cols, x0=x0)
+
+    r = fit(0.0, None)
+    if not r.success or r.sigma2 <= 1.0:
+        return 0.0, r
+    dof = r.n_equations - len(cols)
+    s = 0.0
+    for _ in range(max_outer):
+        T = model.predict(q, r.x, T0_board_base, T0_flange_camera)
+        Tm = meas.T_board_camera
+        e = np.concatenate([T[:, :3, 3] - Tm[:, :3, 3], _rotvec(T[:, :3, :3] @ np.swapaxes(Tm[:, :3, :3], 1, 2))], axis=1)
+
+        def g(log_s: float) -> float:
+            S = C + np.exp(2.0 * log_s) * Q
+            return float(np.einsum("ni,ni->", e, np.linalg.solve(S, e[:, :, None])[:, :, 0])) / dof - 1.0
+
+        lo_l, hi_l = np.log(1e-9), np.log(hi)
+        if g(hi_l) > 0:
+            s_new = hi
+        elif g(lo_l) <= 0:
+            s_new = 0.0
+        else:
+            s_new = float(np.exp(brentq(g, lo_l, hi_l, xtol=1e-6)))
+        r = fit(s_new, r.x)
+        done = s > 0 and abs(s_new / s - 1.0) < rtol
+        s = s_new
+        if done or s == 0.0 or s == hi:
+            break
+    return float(s), r

@@ -328,8 +328,11 @@ def calibrate_dataset(
     encoder_sigma = options.encoder_sigma_rad
     if meas.cov is not None and "weighted" in modes:
         if encoder_sigma is None:
-            encoder_sigma = estimate_encoder_sigma(model, q_id, meas, he.T_board_base, he.T_flange_camera,
-                                                   options.preconditioner("weighted"), sel)
+            # the same unit-variance estimate as estimate_encoder_sigma, in a few solves (calib.variance)
+            from calib.variance import encoder_sigma_unit_variance
+
+            encoder_sigma, _ = encoder_sigma_unit_variance(model, q_id, meas, he.T_board_base, he.T_flange_camera,
+                                                           options.preconditioner("weighted"), sel)
         if encoder_sigma > 0:
             JJt = encoder_covariance(model, q_id, he.T_board_base, he.T_flange_camera)
             meas_w = with_encoder_noise(meas, JJt, encoder_sigma)

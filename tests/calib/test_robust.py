@@ -145,3 +145,17 @@ def test_variance_components_with_a_robust_loss():
     rob = robust_identify(p.model, q, m, p.T_board_base, p.T_flange_camera, preconditioner=weighted(), solve=solve)
     assert rob.rejected_shots == (5,)
     assert "wrist_1_joint" in rob.rejections[0].reason
+
+
+def test_fast_encoder_sigma_matches_the_bisection():
+    """calib.variance.encoder_sigma_unit_variance: the station's unit-variance encoder noise in a
+    few solves, the same value as station.calibrate.estimate_encoder_sigma's bisection."""
+    from calib.variance import encoder_sigma_unit_variance
+    from station.calibrate import estimate_encoder_sigma
+
+    w, model, ident, ver, q, meas, he = _setup(seed=0, n=20)
+    sel = select_identifiable(model, q, he.T_board_base, he.T_flange_camera)
+    slow = estimate_encoder_sigma(model, q, meas, he.T_board_base, he.T_flange_camera, weighted(), sel)
+    fast, res = encoder_sigma_unit_variance(model, q, meas, he.T_board_base, he.T_flange_camera, weighted(), sel)
+    assert fast == pytest.approx(slow, rel=0.01) and 3e-6 < fast < 3e-5
+    assert res.sigma2 == pytest.approx(1.0, abs=0.01)
