@@ -13,7 +13,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.identify import IdentificationResult, Identifiability
+from calib.identify import Identifiability, IdentificationResult
+from drivers.protocols import TRUTH_KEY  # the shot extra a simulated camera puts its truth in
 from calib.model import KinematicModel
 from calib.precondition import (
     DEFAULT_L,
@@ -32,7 +33,6 @@ F64 = NDArray[np.float64]
 PRECONDITIONINGS = ("standard", "spherical", "weighted", "reprojection", "variance")
 NEEDS_COVARIANCE = frozenset({"weighted"})  # modes that need per-shot PnP covariances (image shots)
 # reprojection: corner pixels (image shots); variance: noise levels from the residuals (station.ml)
-TRUTH_KEY = "sim_true_T_board_camera"  # shot extra written by the simulated camera
 
 Progress = Callable[[str, int, int], None]
 """progress(stage, done, total): stage "detect" | "identify"."""

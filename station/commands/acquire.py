@@ -15,9 +15,19 @@ box first; speed and acceleration capped), wait until the arm settles, capture, 
 is detected (one retry, then the view is skipped with its reason) and record each shot to
 DATASET/shots.jsonl before moving on.
 
-On hardware the station asks before the first motion (--yes skips the question). Ctrl-C stops
-the arm at once and leaves a valid dataset; exit code 130 and a line telling how to resume.
-A device fault stops the arm too and names the device; the dataset can be resumed.
+On hardware the station asks before the first motion (--yes skips the question). Without a
+terminal (an unattended run) it first checks the robot may be taken (UR: remote control, no
+protective stop, no other program running; KUKA: the RSI program waiting) and refuses in one
+line otherwise (exit code 3), touching nothing. Ctrl-C stops the arm at once and leaves a valid
+dataset; exit code 130 and a line telling how to resume. A device fault stops the arm and names
+the device and the cause in one line; what it says about the arm is only what the controller
+confirmed: exit code 4 when it saw the arm at rest, 5 when it could not (check the cell). The
+dataset can be resumed. Device calls that are safe to repeat (captures, instrument queries,
+connecting) are retried per [retries] of the config and the retries reported.
+
+The simulated station (--sim) can rehearse failures through the real clients: --sim-fault
+KIND@VIEW[:ARG], repeatable, fires a fault as the acquisition reaches that view (the plan's view
+number, from 1); a fault that fired does not fire again on --resume.
 
 With --sim the station is simulated (20 views unless --views says otherwise). The same --seed
 gives the same world, plan and views; the numbers are not bit-exact from run to run: the
@@ -29,16 +39,30 @@ machine's timing (results differ by a few micrometres).
 Examples:
   station acquire --config station.toml --out runs/2024-04-04
   station acquire --config station.toml --out runs/2024-04-04 --yes --views 30
-  station acquire --config station.toml --out runs/opt --views 15 --optimize d   # views chosen for the identification
-  station acquire --sim --out /tmp/sim-ds                   # simulated station, no config needed
-  station acquire --sim --robot ur --views 20 --seed 3 --out /tmp/sim-ur
-  station acquire --resume runs/2024-04-04                  # continue where it stopped
+  station acquire --sim --out /tmp/sim-ds        # simulated, no config
+  station acquire --sim --robot ur --seed 3 --out /tmp/sim-ur
+  station acquire --sim --sim-fault pstop@4 --out /tmp/sim-pstop
+  station acquire --sim --robot ur --sim-fault drop@3:1 --out /tmp/sim-drop
+  station acquire --sim --robot kuka --sim-fault rsi-late@2 --out /tmp/rsi
+  station acquire --resume runs/2024-04-04        # go on where it stopped
+  station acquire --config station.toml --out runs/opt --optimize d
   station acquire --resume runs/2024-04-04 --config new-ip.toml
 """
 
 
+def _help() -> str:
+    from station.exitcodes import EXIT_CODES_HELP
+
+    try:
+        from station.simulated import FAULT_HELP
+    except ImportError:  # the simulators are not installed: no fault list
+        FAULT_HELP = ""
+    return HELP + ("\n\b\n" + FAULT_HELP + "\n" if FAULT_HELP else "") + "\n" + EXIT_CODES_HELP
+
+
+
 def register(app: typer.Typer) -> None:
-    @app.command("acquire", help=HELP, short_help="Plan views, move the robot through them and record a dataset (--config, --sim or --resume).")
+    @app.command("acquire", help=_help(), short_help="Plan views, move the robot through them and record a dataset (--config, --sim or --resume).")
     def acquire_cmd(
         config: Optional[Path] = typer.Option(None, "--config", "-c", help="Station config (TOML)."),
         out: Optional[Path] = typer.Option(None, "--out", "-o", help="New dataset folder."),
@@ -50,7 +74,7 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed", help="With --sim: seed of the simulated world."),
         time_scale: Optional[float] = typer.Option(None, "--time-scale", help="With --sim: simulated seconds per wall second (default 20; 2 for kuka)."),
         yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before the first motion (hardware)."),
-        fault: Optional[str] = typer.Option(None, "--sim-fault", hidden=True, help="With --sim: inject pstop@K or camera@K."),
+        fault: Optional[list[str]] = typer.Option(None, "--sim-fault", help="With --sim: fire a fault KIND@VIEW[:ARG] (repeatable; kinds below)."),
         optimize: Optional[str] = typer.Option(None, "--optimize", help="Choose the views for the identification from a large feasible pool: d (D-optimal) or o1 (observability index); default random views."),
     ) -> None:
         from station.errors import StationError
@@ -60,6 +84,8 @@ def register(app: typer.Typer) -> None:
             raise StationError("give exactly one of --config FILE, --sim or --resume DATASET (see station acquire --help)")
         if sim and config is not None:
             raise StationError("--sim needs no --config (the simulated station makes its own)")
+        if not sim and (robot != "sim" or arm is not None or seed != 0 or fault is not None):
+            raise StationError("--robot, --arm, --seed and --sim-fault apply to --sim only (a config names its devices)")
         if resume_dir is not None and out is not None:
             raise StationError("--resume continues the dataset where it is: drop --out")
         if resume_dir is None and out is None:
@@ -75,17 +101,23 @@ def register(app: typer.Typer) -> None:
         if resume_dir is not None:  # checked first: --resume DATASET --config FILE is a resume
             run_resume(resume_dir, config=config, yes=yes, time_scale=time_scale)
             return
+        if sim:
+            from station.simulated import ROBOT_KINDS, fault_specs
+
+            if robot not in ROBOT_KINDS:
+                raise StationError(f"--robot must be one of {' | '.join(ROBOT_KINDS)}, got {robot!r}")
+            specs = fault_specs(fault or [], robot)
         # Outputs before anything is planned, started or moved.
         from station.dataset import check_new_dataset_folder
 
         assert out is not None
         check_new_dataset_folder(out)
         if sim:
-            from mocks.sim_station import DEFAULT_TIME_SCALE
             from station.config import DEFAULT_VIEWS
+            from station.simulated import DEFAULT_TIME_SCALE
 
             ts = time_scale or DEFAULT_TIME_SCALE.get(robot, 20.0)
-            run_sim(out, robot=robot, arm=arm, views=views or DEFAULT_VIEWS, seed=seed, time_scale=ts, fault=fault)
+            run_sim(out, robot=robot, arm=arm, views=views or DEFAULT_VIEWS, seed=seed, time_scale=ts, faults=specs)
         else:
             assert config is not None
             run_config(config, out, views=views, yes=yes, optimize=optimize)
@@ -138,9 +170,22 @@ def logged_progress(folder: Path | None) -> Any:
     return _Logged()
 
 
+def _unattended() -> bool:
+    """No one at a terminal to answer: the run checks the robot may be taken before anything else."""
+    return _prompt() is None
+
+
 def _finish(fn: Any, robot: Any) -> None:
-    """Run an acquisition, turning an interrupt into exit code 130 and printing the summary."""
-    from station.acquire import AcquisitionInterrupted, StopRequest, sigint_stops, summary_lines
+    """Run an acquisition, turning an interrupt into exit code 130 and a device fault into one
+    line and exit code 4 (the arm's stop confirmed) or 5 (not), and printing the summary."""
+    from station.acquire import (
+        AcquisitionFailed,
+        AcquisitionInterrupted,
+        PreflightRefused,
+        StopRequest,
+        sigint_stops,
+        summary_lines,
+    )
 
     stop = StopRequest()
     try:
@@ -149,6 +194,9 @@ def _finish(fn: Any, robot: Any) -> None:
     except AcquisitionInterrupted as e:
         typer.secho(str(e), fg=typer.colors.YELLOW, err=True)
         raise typer.Exit(130) from None
+    except (AcquisitionFailed, PreflightRefused) as e:
+        typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(int(e.exit_code)) from None
     except KeyboardInterrupt:
         from station.acquire import _safe_stop
 
@@ -162,15 +210,42 @@ def _finish(fn: Any, robot: Any) -> None:
         typer.echo(line)
 
 
-def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, time_scale: float, fault: str | None = None) -> None:
-    """`station acquire --sim`: build the simulated station and acquire into out."""
-    from station.acquire import acquire_simulated
+def warn_if_too_few_views(views: int, urdf: Path, base_frame: str, flange_frame: str) -> None:
+    """A warning line (before anything moves) when `station calibrate` with its default 25 %
+    held out could not identify the model from this many views (calib.sanity's rule)."""
+    import logging
 
+    from calib.model import KinematicModel
+    from calib.sanity import min_identification_shots, structural_parameter_count
+
+    try:
+        model = KinematicModel.from_urdf(Path(urdf).read_text(), base_frame, flange_frame)
+    except Exception:  # the acquisition itself reports a bad URDF, with its own message
+        return
+    p = structural_parameter_count(model)
+    need = min_identification_shots(p)
+    ident = views - int(round(0.25 * views))
+    if ident < need:
+        enough = next(n for n in range(need, 4 * need + 8) if n - int(round(0.25 * n)) >= need)
+        msg = (f"{views} views give {ident} identification shots with calibrate's default 25 % held out; "
+               f"{p} parameters need at least {need}: ask for at least {enough} views")
+        logging.getLogger("station.acquire").warning("%s", msg)
+        typer.secho(f"warning: {msg}", fg=typer.colors.YELLOW, err=True)
+
+
+def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, time_scale: float,
+            faults: Any = ()) -> None:
+    """`station acquire --sim`: build the simulated station and acquire into out (faults: specs)."""
+    from station.simulated import DEFAULT_ARM, acquire_simulated, world_for
+
+    if robot in DEFAULT_ARM:
+        world = world_for(arm or DEFAULT_ARM[robot], seed)
+        warn_if_too_few_views(views, world.urdf_path, world.base_frame, world.flange_frame)
     progress = logged_progress(out)
 
     def go(stop: Any) -> Any:
         return acquire_simulated(out, robot=robot, arm=arm, seed=seed, views=views, time_scale=time_scale,
-                                 progress=progress, stop=stop, fault=fault)
+                                 progress=progress, stop=stop, faults=faults, preflight=_unattended())
 
     _finish(go, _ByStopRequest())
 
@@ -190,11 +265,12 @@ def open_devices(cfg: Any) -> tuple[Any, Any, Any]:
     from drivers.registry import open_camera, open_instrument, open_robot
 
     addrs = [cfg.robot.address, cfg.camera.address] + ([cfg.instrument.address] if cfg.instrument else [])
-    if any(urlsplit(a).scheme == "sim" for a in addrs):
-        from mocks.sim_station import register_sim_schemes
+    if any(urlsplit(a).scheme in ("sim", "simcam") for a in addrs):
+        from station.simulated import register_sim_schemes
 
         register_sim_schemes()
-    robot = open_robot(cfg.robot.address)
+    options = {"realtime_priority": cfg.robot.realtime_priority} if cfg.robot.realtime_priority > 0 else {}
+    robot = open_robot(cfg.robot.address, **options)
     camera = open_camera(cfg.camera.address)
     instrument = open_instrument(cfg.instrument.address) if cfg.instrument else None
     return robot, camera, instrument
@@ -227,13 +303,14 @@ def run_config(config: Path, out: Path, *, views: int | None, yes: bool, optimiz
     cfg = load_config(config)
     if views is not None:
         cfg = replace(cfg, plan=replace(cfg.plan, views=views))
+    warn_if_too_few_views(cfg.plan.views, cfg.robot.urdf, cfg.robot.base_frame, cfg.robot.flange_frame)
     robot, camera, instrument = open_devices(cfg)
     try:
         progress = logged_progress(out)
         _finish(
             lambda stop: acquire(
                 cfg, robot, camera, out, instrument=instrument, clock=_clock_for(robot), yes=yes, prompt=_prompt(),
-                progress=progress, stop=stop, optimize=optimize,
+                progress=progress, stop=stop, preflight=_unattended(), optimize=optimize,
             ),
             robot,
         )
@@ -257,9 +334,10 @@ def run_resume(folder: Path, *, config: Path | None = None, yes: bool, time_scal
         typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
     progress = logged_progress(None)
     if isinstance(ds.extra.get("sim"), dict) and config is None:
-        from station.acquire import resume_simulated
+        from station.simulated import resume_simulated
 
-        _finish(lambda stop: resume_simulated(folder, time_scale=time_scale, progress=progress, stop=stop), _ByStopRequest())
+        _finish(lambda stop: resume_simulated(folder, time_scale=time_scale, progress=progress, stop=stop,
+                                              preflight=_unattended()), _ByStopRequest())
         return
     if config is not None:
         from station.config import load_config
@@ -272,7 +350,7 @@ def run_resume(folder: Path, *, config: Path | None = None, yes: bool, time_scal
         _finish(
             lambda stop: resume(
                 folder, robot, camera, cfg=cfg, instrument=instrument, clock=_clock_for(robot), yes=yes,
-                prompt=_prompt(), progress=progress, stop=stop,
+                prompt=_prompt(), progress=progress, stop=stop, preflight=_unattended(),
             ),
             robot,
         )
