@@ -139,6 +139,7 @@ def view_factors(
         inside = (uv[:, 0] >= 0) & (uv[:, 0] <= camera.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= camera.height - 1)
         if inside.sum() < min_corners:
             continue
+        assert pr.d_uv_d_Xc is not None  # asked for (jac_point)
         A = pr.d_uv_d_Xc[inside] @ R.T  # (M, 2, 3): d px / d X_c . R^T
         dd = d[front][inside]
         Pc = np.concatenate([-A, np.cross(A, dd[:, None, :])], axis=2)  # (M, 2, 6)
@@ -162,7 +163,7 @@ def _gains(Minv: F64, F: F64) -> F64:
     return np.where(s > 0, ld, -np.inf)
 
 
-def design_index(F: F64, chosen: Sequence[int], criterion: str) -> float:
+def design_index(F: F64, chosen: Sequence[int] | NDArray[np.int64], criterion: str) -> float:
     """The criterion of a subset: log det(sum F^T F) for "d"; O1 for "o1" (F column-scaled)."""
     Fs = F[list(chosen)]
     M = np.einsum("vai,vaj->ij", Fs, Fs)

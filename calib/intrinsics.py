@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -93,7 +94,7 @@ class IntrinsicsResult:
     def n_used(self) -> int:
         return sum(1 for i in self.images if i.used)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         """The uncertainty record (plain JSON types) written beside the camera block."""
         K = self.camera.K
         return {
@@ -112,19 +113,37 @@ class IntrinsicsResult:
         }
 
 
-def _calibrate(obj: list, img: list, size: tuple[int, int], K0: F64 | None):
+@dataclass(frozen=True, eq=False)
+class _Pass:
+    """One OpenCV calibration: rms (px), K (3, 3), dist (5,), rvecs (per image, Rodrigues (3,)),
+    std (OpenCV's intrinsic 1 sigma, NAMES order first), per_view (per-image RMS, px)."""
+
+    rms: float
+    K: F64
+    dist: F64
+    rvecs: tuple[F64, ...]
+    std: F64
+    per_view: F64
+
+
+def _calibrate(obj: Sequence[NDArray[np.float32]], img: Sequence[NDArray[np.float32]], size: tuple[int, int],
+               K0: F64 | None) -> _Pass:
+    # no guess: OpenCV initialises K and the distortion itself (empty arrays as outputs)
     flags = cv2.CALIB_USE_INTRINSIC_GUESS if K0 is not None else 0
-    K = None if K0 is None else K0.copy()
+    K_in = np.eye(3) if K0 is None else K0.copy()
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     try:
-        rms, K, dist, rvecs, tvecs, std_i, _, per_view = cv2.calibrateCameraExtended(
-            obj, img, size, K, np.zeros(5) if K0 is not None else None, flags=flags, criteria=crit)
+        rms, K, dist, rvecs, _, std_i, _, per_view = cv2.calibrateCameraExtended(
+            obj, img, size, K_in, np.zeros(5), flags=flags, criteria=crit)
     except cv2.error as e:
         raise CalibrationError(f"OpenCV calibration failed: {e}") from e
-    return float(rms), K, dist.reshape(-1)[:5], rvecs, tvecs, std_i.reshape(-1), per_view.reshape(-1)
+    return _Pass(float(rms), np.asarray(K, dtype=np.float64), np.asarray(dist, dtype=np.float64).reshape(-1)[:5],
+                 tuple(np.asarray(r, dtype=np.float64).reshape(3) for r in rvecs),
+                 np.asarray(std_i, dtype=np.float64).reshape(-1), np.asarray(per_view, dtype=np.float64).reshape(-1))
 
 
-def _coverage(points: Sequence[F64], width: int, height: int) -> tuple[F64, NDArray[np.int64], tuple[str, ...]]:
+def _coverage(points: Sequence[F64], width: int, height: int) -> tuple[float, NDArray[np.int64], tuple[str, ...]]:
+    """(fraction of COVERAGE_GRID cells holding a corner, (rows, cols) counts, empty 3 x 3 regions)."""
     cols, rows = COVERAGE_GRID
     grid = np.zeros((rows, cols), dtype=np.int64)
     reg = np.zeros((3, 3), dtype=np.int64)
@@ -140,7 +159,7 @@ def _coverage(points: Sequence[F64], width: int, height: int) -> tuple[F64, NDAr
 
 
 def calibrate_intrinsics(
-    images: Sequence[tuple[str, NDArray]],
+    images: Sequence[tuple[str, NDArray[Any]]],
     board: BoardSpec,
     options: IntrinsicsOptions = IntrinsicsOptions(),
     *,
@@ -173,15 +192,15 @@ def calibrate_intrinsics(
             f"corners, too few to calibrate: add at least {options.min_images - len(ok)} images with the whole board "
             "in view")
 
-    def pts(idx, which):
+    def pts(idx: Sequence[int], which: dict[int, F64]) -> tuple[list[NDArray[np.float32]], list[NDArray[np.float32]]]:
         obj = [P[dets[i][1].ids].astype(np.float32).reshape(-1, 1, 3) for i in idx]
         img = [which[i].astype(np.float32).reshape(-1, 1, 2) for i in idx]
         return obj, img
 
     px = {i: dets[i][1].corners_px for i in ok}
     obj, img = pts(ok, px)
-    rms, K, dist, rvecs, tvecs, std, per = _calibrate(obj, img, (w, h), None)
-    cam = CameraModel(w, h, K, dist)
+    first = _calibrate(obj, img, (w, h), None)
+    cam = CameraModel(w, h, first.K, first.dist)
     # second pass: refinement in undistorted coordinates with the first model; outliers out
     dets2 = {}
     for n_done, i in enumerate(ok):
@@ -195,23 +214,25 @@ def calibrate_intrinsics(
     for i in ok2:
         dets[i] = (dets[i][0], dets2[i])
     obj, img = pts(ok2, px)
-    rms, K, dist, rvecs, tvecs, std, per = _calibrate(obj, img, (w, h), K)
+    second = _calibrate(obj, img, (w, h), first.K)
+    per = second.per_view
     med = float(np.median(per))
     thr = max(options.blur_factor * med, options.blur_floor_px)
     bad = [ok2[j] for j in range(len(ok2)) if per[j] > thr]
     used = [i for i in ok2 if i not in bad]
     if bad and len(used) >= 4:
         obj, img = pts(used, px)
-        rms, K, dist, rvecs, tvecs, std, per_used = _calibrate(obj, img, (w, h), K)
+        final = _calibrate(obj, img, (w, h), second.K)
     else:
         used = ok2
-        per_used = per
-    cam = CameraModel(w, h, K, dist)
+        final = second
+    K, std, per_used = final.K, final.std, final.per_view
+    cam = CameraModel(w, h, K, final.dist)
     rms_map = {i: float(per[j]) for j, i in enumerate(ok2)}
     rms_map.update({i: float(per_used[j]) for j, i in enumerate(used)})
     tilt = {}
     for j, i in enumerate(used):
-        R, _ = cv2.Rodrigues(rvecs[j])
+        R, _ = cv2.Rodrigues(final.rvecs[j])
         tilt[i] = float(np.degrees(np.arccos(np.clip(abs(R[2, 2]), 0.0, 1.0))))
     reports = []
     for i, (name, d) in enumerate(dets):
@@ -239,7 +260,7 @@ def calibrate_intrinsics(
         problems.append(f"only {tilted} image(s) see the board tilted by more than {options.min_tilt_deg:g} deg: add views "
                         "tilted by 20-45 deg about different axes (focal length and distance cannot be told apart "
                         "on fronto-parallel views)")
-    rel = max(stds["fx"] / K[0, 0], stds["fy"] / K[1, 1])
+    rel = max(stds["fx"] / float(K[0, 0]), stds["fy"] / float(K[1, 1]))
     if rel > options.max_rel_focal_std:
         problems.append(f"focal length uncertain to {rel:.2%} (need <= {options.max_rel_focal_std:.2%}): add tilted views "
                         "and views closer to the board")
@@ -247,7 +268,7 @@ def calibrate_intrinsics(
     if blurred:
         problems.append(f"{len(blurred)} image(s) blurred or mis-detected ({', '.join(blurred[:5])}"
                         f"{'...' if len(blurred) > 5 else ''}): retake them sharp, or leave them out")
-    res = IntrinsicsResult(cam, stds, float(rms), tuple(reports), cov, grid, empty, tuple(problems))
+    res = IntrinsicsResult(cam, stds, final.rms, tuple(reports), cov, grid, empty, tuple(problems))
     if strict and problems:
         raise CalibrationError("poor intrinsics image set: " + "; ".join(problems))
     return res

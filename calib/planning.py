@@ -24,7 +24,7 @@ import json
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import coal
 import cv2
@@ -37,6 +37,9 @@ from calib.board import BoardSpec
 from calib.camera import CameraModel
 from calib.errors import CalibrationError, ModelError
 from calib.ik import Chain, model_from_urdf, solve_ik
+
+if TYPE_CHECKING:  # imported at run time inside plan_optimal_views, the one user
+    from calib.design import DesignOptions
 
 F64 = NDArray[np.float64]
 
@@ -829,7 +832,7 @@ def _order_and_reseed(scene: PlanningScene, views: list[PlannedView], q_start: F
 # --------------------------------------------------------------------------------------------
 
 
-def _validity(scene: PlanningScene, o: PlanOptions):
+def _validity(scene: PlanningScene, o: PlanOptions) -> Callable[[F64, F64, NDArray[np.bool_]], str | None]:
     """The planner's collision and line-of-sight check as a function (q, T, visible) -> reason | None."""
 
     def valid(q: F64, T: F64, vis: NDArray[np.bool_]) -> str | None:
@@ -853,7 +856,7 @@ def plan_optimal_views(
     camera: CameraModel,
     board: BoardSpec,
     options: PlanOptions = PlanOptions(),
-    design: Any = None,
+    design: DesignOptions | None = None,
     *,
     pool_size: int | None = None,
     q_start: ArrayLike | None = None,

@@ -45,7 +45,8 @@ def camera_theta(camera: CameraModel) -> F64:
     d = camera.dist
     if d.size == 14 and np.any(d[12:] != 0):
         raise CalibrationError("tilted-sensor distortion (tau_x, tau_y != 0) is not supported by the projection model")
-    return np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2], d]
+    theta: F64 = np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2], d]
+    return theta
 
 
 def theta_camera(theta: F64, like: CameraModel) -> CameraModel:

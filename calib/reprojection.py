@@ -40,6 +40,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Literal, overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -57,9 +58,10 @@ from calib.identify import (
     identify,
     select_identifiable,
 )
-from calib.model import KinematicModel, exp6_batch
+from calib.model import KinematicModel
 from calib.precondition import Measurements, standard
-from calib.projection import camera_theta, project, theta_camera, theta_names
+from calib.projection import Projection, camera_theta, project, theta_camera, theta_names
+from calib.se3 import exp6_batch
 
 F64 = NDArray[np.float64]
 
@@ -121,7 +123,8 @@ def camera_points(T_board_camera: F64, corners: Corners) -> F64:
     """Board points of every corner in its shot's camera frame (C, 3): R^T (X - P)."""
     R = T_board_camera[corners.shot, :3, :3]
     d = corners.X - T_board_camera[corners.shot, :3, 3]
-    return np.einsum("cji,cj->ci", R, d)
+    Xc: F64 = np.einsum("cji,cj->ci", R, d)
+    return Xc
 
 
 def pooled_pixel_sigma(meas: Measurements, camera: CameraModel | None = None) -> float:
@@ -268,37 +271,57 @@ class _State:
 
 @dataclass
 class _Eval:
-    """Residual pieces and (with_jac) normal-equation blocks at one state, whitened."""
+    """Residual pieces at one state, whitened."""
 
     cost: float
     cost_px: float
     cost_q: float
     cost_th: float
     res: F64  # (C, 2) whitened pixel residuals
-    # blocks (None without Jacobian)
-    Ayy: F64 | None = None  # (m, m) m = k + p
-    gy: F64 | None = None  # (m,)
-    Aqq: F64 | None = None  # (N, n, n)
-    Ayq: F64 | None = None  # (N, m, n)
-    gq: F64 | None = None  # (N, n)
-    H: F64 | None = None  # (N, 6, 6) per-shot pixel information in the camera-pose twist
-    g: F64 | None = None  # (N, 6) per-shot pixel gradient in the camera-pose twist
-    Pc: F64 | None = None  # (C, 2, 6) whitened pixel-to-twist Jacobian per corner
 
 
-def _pixel_terms(T: F64, c: Corners, theta: F64, sw: F64, with_jac: bool, jac_theta: bool):
-    """Whitened pixel residuals (C, 2) = (projected - detected) * sw of poses T (N, 4, 4), and with
-    with_jac their Jacobian Pc (C, 2, 6) w.r.t. each shot's board-aligned camera twist (dP, w), plus
-    the Projection (its d_uv_d_theta when jac_theta). Raises _Behind for points behind a camera."""
+@dataclass
+class _EvalJ(_Eval):
+    """``_Eval`` plus the normal-equation blocks (m = k + p; the q blocks have n = 0 columns when
+    the joint readings are exact)."""
+
+    Ayy: F64  # (m, m)
+    gy: F64  # (m,)
+    Aqq: F64  # (N, n, n)
+    Ayq: F64  # (N, m, n)
+    gq: F64  # (N, n)
+    H: F64  # (N, 6, 6) per-shot pixel information in the camera-pose twist
+    g: F64  # (N, 6) per-shot pixel gradient in the camera-pose twist
+    Pc: F64  # (C, 2, 6) whitened pixel-to-twist Jacobian per corner
+
+
+def _camera_points_checked(T: F64, c: Corners) -> tuple[F64, F64, F64]:
+    """(R (C, 3, 3), d = X - P (C, 3), X_c (C, 3)) of every corner under poses T (N, 4, 4).
+    Raises _Behind for points behind a camera."""
     R = T[c.shot, :3, :3]
     d = c.X - T[c.shot, :3, 3]
-    Xc = np.einsum("cji,cj->ci", R, d)
+    Xc: F64 = np.einsum("cji,cj->ci", R, d)
     if np.any(Xc[:, 2] <= 1e-6):
         raise _Behind()
-    pr = project(theta, Xc, jac_point=with_jac, jac_theta=jac_theta)
-    res = (pr.uv - c.px) * sw[:, None]
-    if not with_jac:
-        return res, None, pr
+    return R, d, Xc
+
+
+def _pixel_residuals(T: F64, c: Corners, theta: F64, sw: F64) -> F64:
+    """Whitened pixel residuals (C, 2) = (projected - detected) * sw of poses T (N, 4, 4).
+    Raises _Behind for points behind a camera."""
+    Xc = _camera_points_checked(T, c)[2]
+    res: F64 = (project(theta, Xc).uv - c.px) * sw[:, None]
+    return res
+
+
+def _pixel_terms(T: F64, c: Corners, theta: F64, sw: F64, jac_theta: bool) -> tuple[F64, F64, Projection]:
+    """Whitened pixel residuals (C, 2) as ``_pixel_residuals``, their Jacobian Pc (C, 2, 6) w.r.t.
+    each shot's board-aligned camera twist (dP, w), and the Projection (with d_uv_d_theta when
+    jac_theta). Raises _Behind for points behind a camera."""
+    R, d, Xc = _camera_points_checked(T, c)
+    pr = project(theta, Xc, jac_point=True, jac_theta=jac_theta)
+    assert pr.d_uv_d_Xc is not None  # asked for above
+    res: F64 = (pr.uv - c.px) * sw[:, None]
     # X_c = R^T exp(-[w]x)(X - P - dP)  =>  dX_c = -R^T dP + R^T [d]x w
     AR = np.einsum("cai,cji->caj", pr.d_uv_d_Xc * sw[:, None, None], R)  # (d px / d X_c) R^T
     Pc = np.empty((c.n, 2, 6))
@@ -318,14 +341,14 @@ def free_poses(T: F64, corners: Corners, theta: F64, sigma_px: float, weights: F
     w = weights.copy()
     for _ in range(iters):
         sw = np.sqrt(w) / sigma_px
-        res, Pc, _ = _pixel_terms(T, corners, theta, sw, True, False)
+        res, Pc, _ = _pixel_terms(T, corners, theta, sw, False)
         H = np.add.reduceat(np.einsum("cai,caj->cij", Pc, Pc), corners.start, axis=0)
         g = np.add.reduceat(np.einsum("cai,ca->ci", Pc, res), corners.start, axis=0)
         H += 1e-12 * np.trace(H, axis1=1, axis2=2)[:, None, None] * np.eye(6)
         xi = -np.linalg.solve(H, g[:, :, None])[:, :, 0]
         T[:, :3, 3] += xi[:, :3]
         T[:, :3, :3] = exp6_batch(np.c_[np.zeros((T.shape[0], 3)), xi[:, 3:]])[:, :3, :3] @ T[:, :3, :3]
-        raw = _pixel_terms(T, corners, theta, np.ones(corners.n), False, False)[0]
+        raw = _pixel_residuals(T, corners, theta, np.ones(corners.n))
         if robust_c is not None:
             # the scale is the robust spread of all shots' residuals (most shots are clean), so a
             # shot pulled by its wrong corners cannot widen its own tolerance
@@ -334,7 +357,7 @@ def free_poses(T: F64, corners: Corners, theta: F64, sigma_px: float, weights: F
             w = weights / (1.0 + e2 / (robust_c * scale) ** 2)
         if float(np.abs(xi).max()) < 1e-12:
             break
-    raw = _pixel_terms(T, corners, theta, np.ones(corners.n), False, False)[0]
+    raw = _pixel_residuals(T, corners, theta, np.ones(corners.n))
     return T, raw, w
 
 
@@ -358,22 +381,26 @@ class _Problem:
         self.weights = np.ones(corners.n)  # per-corner weights (robust loss; 0 = rejected)
         self.N = q.shape[0]
 
-    def evaluate(self, s: _State, sig_px: float, sig_q: float, with_jac: bool) -> _Eval:
+    @overload
+    def evaluate(self, s: _State, sig_px: float, sig_q: float, with_jac: Literal[True]) -> _EvalJ: ...
+    @overload
+    def evaluate(self, s: _State, sig_px: float, sig_q: float, with_jac: Literal[False]) -> _Eval: ...
+
+    def evaluate(self, s: _State, sig_px: float, sig_q: float, with_jac: bool) -> _Eval | _EvalJ:
+        """Whitened costs at s; with_jac: also the normal-equation blocks (an ``_EvalJ``)."""
         m, c = self.model, self.c
         qq = self.q + s.dq if self.eiv else self.q
-        if with_jac:
-            T, J = m.jacobian(qq, s.x, self.T0bb, self.T0fc, cols=self.jcols)
-        else:
-            T, J = m.predict(qq, s.x, self.T0bb, self.T0fc), None
         sw = np.sqrt(self.weights) / sig_px
-        res, Pc, pr = _pixel_terms(T, c, s.theta, sw, with_jac, with_jac and self.p > 0)
-        cost_px = float(np.sum(res * res))
         cost_q = float(np.sum(s.dq * s.dq)) / sig_q**2 if self.eiv else 0.0
-        dth = (s.theta[self.refine] - self.theta0[self.refine]) / self.prior_std if self.p else np.zeros(0)
+        dth: F64 = (s.theta[self.refine] - self.theta0[self.refine]) / self.prior_std if self.p else np.zeros(0)
         cost_th = float(dth @ dth)
-        ev = _Eval(cost_px + cost_q + cost_th, cost_px, cost_q, cost_th, res)
         if not with_jac:
-            return ev
+            res = _pixel_residuals(m.predict(qq, s.x, self.T0bb, self.T0fc), c, s.theta, sw)
+            cost_px = float(np.sum(res * res))
+            return _Eval(cost_px + cost_q + cost_th, cost_px, cost_q, cost_th, res)
+        T, J = m.jacobian(qq, s.x, self.T0bb, self.T0fc, cols=self.jcols)
+        res, Pc, pr = _pixel_terms(T, c, s.theta, sw, self.p > 0)
+        cost_px = float(np.sum(res * res))
         H = np.add.reduceat(np.einsum("cai,caj->cij", Pc, Pc), c.start, axis=0)  # (N, 6, 6)
         g = np.add.reduceat(np.einsum("cai,ca->ci", Pc, res), c.start, axis=0)  # (N, 6)
         k, p = self.k, self.p
@@ -385,13 +412,16 @@ class _Problem:
         Ayy[:k, :k] = np.einsum("nib,nbj->ij", JxH, Jx)
         gy[:k] = np.einsum("nai,na->i", Jx, g)
         if p:
+            assert pr.d_uv_d_theta is not None  # asked for when p > 0
             Q = pr.d_uv_d_theta[:, :, self.refine] * sw[:, None, None]  # (C, 2, p)
             E = np.add.reduceat(np.einsum("cai,caj->cij", Pc, Q), c.start, axis=0)  # (N, 6, p)
             Ayy[:k, k:] = np.einsum("nbi,nbj->ij", Jx, E)
             Ayy[k:, :k] = Ayy[:k, k:].T
             Ayy[k:, k:] = np.einsum("cai,caj->ij", Q, Q) + np.diag(1.0 / self.prior_std**2)
             gy[k:] = np.einsum("cai,ca->i", Q, res) + dth / self.prior_std
-        ev.Ayy, ev.gy, ev.H, ev.g, ev.Pc = Ayy, gy, H, g, Pc
+        Aqq = np.zeros((self.N, 0, 0))
+        Ayq = np.zeros((self.N, mdim, 0))
+        gq = np.zeros((self.N, 0))
         if self.eiv:
             Jq = J[:, :, k:]
             HJq = H @ Jq  # (N, 6, n)
@@ -401,11 +431,11 @@ class _Problem:
             Ayq[:, :k] = JxH @ Jq
             if p:
                 Ayq[:, k:] = np.swapaxes(E, 1, 2) @ Jq
-            ev.Aqq, ev.Ayq = Aqq, Ayq
-            ev.gq = np.einsum("nai,na->ni", Jq, g) + s.dq / sig_q**2
-        return ev
+            gq = np.einsum("nai,na->ni", Jq, g) + s.dq / sig_q**2
+        return _EvalJ(cost_px + cost_q + cost_th, cost_px, cost_q, cost_th, res,
+                      Ayy, gy, Aqq, Ayq, gq, H, g, Pc)
 
-    def step(self, s: _State, dy: F64, dqs: F64 | None) -> _State:
+    def step(self, s: _State, dy: F64, dqs: F64) -> _State:
         x = s.x.copy()
         x[self.cols] += dy[:self.k]
         th = s.theta.copy()
@@ -419,19 +449,20 @@ class _Behind(Exception):
     """A board point ended up behind the camera at a trial point (the step is rejected)."""
 
 
-def _schur(ev: _Eval, lam: float, Dy: F64, eiv: bool):
+def _schur(ev: _EvalJ, lam: float, Dy: F64, eiv: bool) -> tuple[F64, F64, F64, F64]:
     """Reduced system of the damped normal equations. Returns (S (m, m) in scaled coordinates,
-    b (m,) scaled, Ainv (N, n, n) or None, K = Ayq Ainv (N, m, n) or None)."""
+    b (m,) scaled, Ainv (N, n, n), K = Ayq Ainv (N, m, n)); n = 0 without joint unknowns."""
     S = ev.Ayy.copy()
     b = ev.gy.copy()
-    Ainv = K = None
+    Ainv: F64 = np.zeros_like(ev.Aqq)
+    K: F64 = np.zeros_like(ev.Ayq)
     if eiv:
         Aqq = ev.Aqq
         if lam > 0:
             Aqq = Aqq.copy()
             n = Aqq.shape[1]
             Aqq[:, np.arange(n), np.arange(n)] *= 1.0 + lam
-        Ainv = np.linalg.inv(Aqq)
+        Ainv = np.asarray(np.linalg.inv(Aqq), dtype=np.float64)
         K = ev.Ayq @ Ainv
         S -= np.einsum("nij,nkj->ik", K, ev.Ayq)
         b -= np.einsum("nij,nj->i", K, ev.gq)
@@ -440,20 +471,21 @@ def _schur(ev: _Eval, lam: float, Dy: F64, eiv: bool):
     return S, b, Ainv, K
 
 
-def _solve_step(ev: _Eval, lam: float, Dy: F64, eiv: bool) -> tuple[F64, F64 | None]:
+def _solve_step(ev: _EvalJ, lam: float, Dy: F64, eiv: bool) -> tuple[F64, F64]:
+    """Damped Gauss-Newton step (dy (m,), dq step (N, n)) of the reduced system."""
     S, b, Ainv, K = _schur(ev, lam, Dy, eiv)
     if lam > 0:
         S = S + lam * np.diag(np.diag(S).clip(min=1e-300))
     dz = -np.linalg.solve(S, b)
-    dy = dz / Dy
-    dqs = None
+    dy: F64 = dz / Dy
+    dqs: F64 = np.zeros_like(ev.gq)
     if eiv:
         dqs = -np.einsum("nij,nj->ni", Ainv, ev.gq + np.einsum("nmi,m->ni", ev.Ayq, dy))
     return dy, dqs
 
 
 def _inner_solve(pb: _Problem, s: _State, sig_px: float, sig_q: float, opt: ReprojectionOptions,
-                 lim: F64, hist: list[float]) -> tuple[_State, _Eval, int, int, str]:
+                 lim: F64, hist: list[float]) -> tuple[_State, _EvalJ, int, int, str]:
     """LM at fixed noise levels. Returns (state, evaluation with blocks, iterations, status, message)."""
     ev = pb.evaluate(s, sig_px, sig_q, True)
     hist.append(ev.cost)
@@ -523,10 +555,10 @@ class _Stats:
     S: F64  # undamped reduced normal matrix (natural units)
 
 
-def _statistics(pb: _Problem, ev: _Eval) -> _Stats:
+def _statistics(pb: _Problem, ev: _EvalJ) -> _Stats:
     m = pb.k + pb.p
     S, _, Ainv, K = _schur(ev, 0.0, np.ones(m), pb.eiv)
-    Syy = np.linalg.inv(S)
+    Syy = np.asarray(np.linalg.inv(S), dtype=np.float64)
     h_q = 0.0
     if pb.eiv:
         # diag blocks of the full inverse: Ainv_i + K_i^T Syy K_i; trace / sigma_q^2 handled by caller
@@ -767,6 +799,7 @@ def identify_reprojection(
     hist: list[float] = []
     total_it = 0
     n_vce = 0
+    ev: _EvalJ | None = None
     try:
         s, ev, it, status, message = _inner_solve(pb, s, sig_px, sig_q, opt, lim, hist)
         total_it += it
@@ -874,6 +907,8 @@ def diagnostics(model: KinematicModel, q: ArrayLike, meas: Measurements, T0_boar
     q = np.asarray(q, dtype=np.float64)
     corners = Corners.from_measurements(meas)
     cam = result.camera if result.camera is not None else meas.camera
+    if cam is None:
+        raise CalibrationError("diagnostics need the camera intrinsics (Measurements.camera)")
     theta = camera_theta(cam)
     eiv = result.encoder_sigma_rad > 0
     dq = result.dq if eiv else np.zeros((q.shape[0], 0))
@@ -881,7 +916,7 @@ def diagnostics(model: KinematicModel, q: ArrayLike, meas: Measurements, T0_boar
     sig_px = result.pixel_sigma_px
     w = np.ones(corners.n) if corner_weights is None else np.asarray(corner_weights, dtype=np.float64).reshape(-1)
     T = model.predict(q + dq if eiv else q, result.x, T0_board_base, T0_flange_camera)
-    raw = _pixel_terms(T, corners, theta, np.ones(corners.n), False, False)[0]
+    raw = _pixel_residuals(T, corners, theta, np.ones(corners.n))
     # likelihood ratio against a free pose, same weights (least squares, like the fit)
     _, raw_free, _ = free_poses(T, corners, theta, sig_px, w)
     cost_model = np.add.reduceat(w * np.sum(raw**2, axis=1), corners.start) / sig_px**2
@@ -902,6 +937,8 @@ def information_covariance(model: KinematicModel, q: ArrayLike, meas: Measuremen
     q = np.asarray(q, dtype=np.float64)
     corners = Corners.from_measurements(meas)
     eiv = encoder_sigma_rad > 0
+    if meas.camera is None:
+        raise CalibrationError("information_covariance needs the camera intrinsics (Measurements.camera)")
     theta = camera_theta(meas.camera)
     pb = _Problem(model, q, corners, np.asarray(T0_board_base, float), np.asarray(T0_flange_camera, float),
                   list(params), theta, np.zeros(0, dtype=np.int64), np.zeros(0), eiv)

@@ -22,8 +22,9 @@ threshold, and for shots the joint whose reading would explain the discrepancy w
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Generic, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -42,6 +43,10 @@ from calib.reprojection import (
 )
 
 F64 = NDArray[np.float64]
+# The fit a robust solve wraps: reprojection mode or one of the pose modes.
+R_co = TypeVar("R_co", ReprojectionResult, IdentificationResult, covariant=True)
+# solve(q (N, n), measurements, shot weights (N,) or None, params) -> (fit, preconditioner whose rows are tested)
+PoseSolve = Callable[[F64, Measurements, "F64 | None", "Sequence[int] | None"], tuple[IdentificationResult, Preconditioner]]
 
 LOSSES = ("huber", "cauchy")
 _MED_CHI2_2 = float(chi2.median(2))  # 2 ln 2
@@ -101,7 +106,7 @@ class Rejection:
 
 
 @dataclass(frozen=True, eq=False)
-class RobustResult:
+class RobustResult(Generic[R_co]):
     """result: the final fit on the kept shots (ReprojectionResult or IdentificationResult);
     kept: indices of the kept shots (ascending); rejections: shots first, then corners;
     corner_weights: (C,) final weights over all given shots' corners in ``Corners`` order (0 for
@@ -110,7 +115,7 @@ class RobustResult:
     pixel scale (NaN in the pose modes); shot_scale: robust scale of the shot statistic;
     rounds: fits made."""
 
-    result: ReprojectionResult | IdentificationResult
+    result: R_co
     kept: tuple[int, ...]
     rejections: tuple[Rejection, ...]
     corner_weights: F64 | None
@@ -174,7 +179,7 @@ def robust_reprojection(
     params: Sequence[int] | None = None,
     options: ReprojectionOptions = ReprojectionOptions(),
     robust: RobustOptions = RobustOptions(),
-) -> RobustResult:
+) -> RobustResult[ReprojectionResult]:
     """``identify_reprojection`` with the robust loss and shot / corner rejection (module doc).
     Raises CalibrationError when too few shots or corners would be left."""
     q = np.asarray(q, dtype=np.float64)
@@ -301,12 +306,12 @@ def robust_identify(
     T0_board_base: ArrayLike,
     T0_flange_camera: ArrayLike,
     *,
-    preconditioner: Preconditioner,
+    preconditioner: Preconditioner | None = None,
     params: Sequence[int] | None = None,
     robust: RobustOptions = RobustOptions(),
-    solve=None,
+    solve: PoseSolve | None = None,
     test_cov: ArrayLike | None = None,
-) -> RobustResult:
+) -> RobustResult[IdentificationResult]:
     """A pose-mode identification (``calib.identify.identify`` with ``preconditioner``) with
     per-shot IRLS weights (the loss on t_i = sqrt(|r_i|^2 / s)) and the shot rejection of the
     module docstring on the squared residual rows |r_i|^2 of each shot. ``solve(q, meas, w, params)
@@ -315,7 +320,10 @@ def robust_identify(
     return the unweighted preconditioner whose rows are tested. test_cov (N, 6, 6): when given,
     the shots are tested (and weighted) by e_i^T C_i^-1 e_i, e_i = (P - P~, log(R R~^T)) of the
     fit, instead of by the mode's own rows: rows in m and rad mixed (standard, spherical) are not
-    chi^2 distributed, a pose error whitened by its noise model is."""
+    chi^2 distributed, a pose error whitened by its noise model is. One of preconditioner and
+    solve must be given."""
+    if preconditioner is None and solve is None:
+        raise CalibrationError("robust_identify needs a preconditioner or a solve function")
     q = np.asarray(q, dtype=np.float64)
     N = q.shape[0]
     T0bb = np.asarray(T0_board_base, dtype=np.float64)
@@ -328,11 +336,12 @@ def robust_identify(
     thr_shot = robust.shot_threshold(N)
     rounds = 0
 
-    def fit(idx: list[int], wk: F64):
+    def fit(idx: list[int], wk: F64) -> tuple[IdentificationResult, Preconditioner, Measurements]:
         mk = meas.take(idx)
         if solve is not None:
             res, pre_used = solve(q[idx], mk, wk, params)
             return res, pre_used, mk
+        assert preconditioner is not None  # checked on entry
         pre = _ShotWeighted(preconditioner, wk)
         return identify(model, q[idx], mk, T0bb, T0fc, preconditioner=pre, params=params), preconditioner, mk
 

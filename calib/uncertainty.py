@@ -90,7 +90,8 @@ def predict_pose_uncertainty(
     tot = Cm + Cr
 
     def rms(M: F64, sl: slice) -> F64:
-        return np.sqrt(np.maximum(np.trace(M[:, sl, sl], axis1=1, axis2=2), 0.0))
+        out: F64 = np.sqrt(np.maximum(np.trace(M[:, sl, sl], axis1=1, axis2=2), 0.0))
+        return out
 
     p, r = slice(0, 3), slice(3, 6)
     return PoseUncertainty(rms(tot, p), rms(tot, r), rms(Cm, p), rms(Cm, r), rms(Cr, p), rms(Cr, r), tot)
@@ -132,6 +133,6 @@ def estimator_covariance(
     M = np.einsum("nai,naj->ij", A, A)
     S = np.asarray(noise_cov, dtype=np.float64)
     B = np.einsum("nai,nab,nbc,ndc,ndj->ij", A, Jf, S, Jf, A, optimize=True)
-    Mi = np.linalg.inv(M)
-    C = Mi @ B @ Mi
+    Mi = np.asarray(np.linalg.inv(M), dtype=np.float64)
+    C: F64 = Mi @ B @ Mi
     return 0.5 * (C + C.T)

@@ -29,7 +29,16 @@ from numpy.typing import ArrayLike, NDArray
 
 from calib.identify import Identifiability, IdentificationResult, identify
 from calib.model import KinematicModel
-from calib.precondition import DEFAULT_L, Measurements, Weighted, _rotvec, so3_left_jacobian_inv, standard
+from calib.precondition import (
+    DEFAULT_L,
+    Measurements,
+    Preconditioner,
+    Weighted,
+    _rotvec,
+    so3_left_jacobian_inv,
+    standard,
+)
+from calib.robust import _ShotWeighted
 
 F64 = NDArray[np.float64]
 
@@ -101,7 +110,7 @@ def identify_variance_components(
     max_iter: int = 60,
     rtol: float = 1e-3,
     min_redundancy: float = 0.5,
-) -> tuple[IdentificationResult, PoseNoise, Weighted | object]:
+) -> tuple[IdentificationResult, PoseNoise, Preconditioner]:
     """Identify with the estimated noise model (module docstring). shot_weights (N,): robust
     per-shot weights (Sigma_i / w_i), default 1. Returns (result, noise model, the unweighted
     preconditioner of the final fit — ``Weighted`` on the estimated covariances, or the standard
@@ -113,9 +122,7 @@ def identify_variance_components(
     w = np.ones(N) if shot_weights is None else np.asarray(shot_weights, dtype=np.float64).reshape(N)
     pre0 = standard(DEFAULT_L)
 
-    def fallback(reason: str, res=None):
-        from calib.robust import _ShotWeighted
-
+    def fallback(reason: str) -> tuple[IdentificationResult, PoseNoise, Preconditioner]:
         r = identify(model, q, meas, T0bb, T0fc, preconditioner=_ShotWeighted(pre0, w), params=params)
         return r, PoseNoise(0.0, 0.0, 0.0, (0.0, 0.0, 0.0), 0, reason), pre0
 
@@ -213,8 +220,6 @@ def identify_variance_components(
     # final fit at the converged components
     Sig = np.einsum("k,knij->nij", th * active, Q)
     pre = Weighted(0.0, 0.0, 1e-12)
-    from calib.robust import _ShotWeighted
-
     res = identify(model, q, Measurements(Tm, cov=Sig), T0bb, T0fc, preconditioner=_ShotWeighted(pre, w),
                    params=params, x0=x)
     if not res.success:
@@ -237,12 +242,14 @@ class _Bound:
     def L(self) -> float:
         return DEFAULT_L
 
+    def _bound(self, meas: Measurements) -> Measurements:
+        return Measurements(meas.T_board_camera, cov=self.meas.cov)
+
+    def residual(self, T_pred: F64, meas: Measurements) -> tuple[F64, F64]:
+        return self.inner.residual(T_pred, self._bound(meas))
+
     def delta(self, T_pred: F64, meas: Measurements) -> F64:
-        return self.inner.delta(T_pred, Measurements(meas.T_board_camera, cov=self.meas.cov))
-
-
-def _log(R: F64) -> F64:
-    return _rotvec(R[None])[0]
+        return self.inner.delta(T_pred, self._bound(meas))
 
 
 def encoder_sigma_unit_variance(
@@ -274,7 +281,7 @@ def encoder_sigma_unit_variance(
     Q = Jq @ np.swapaxes(Jq, 1, 2)
     floors = Weighted(0.0, 0.0, pre.eig_floor)  # C already holds the floors
 
-    def fit(s: float, x0):
+    def fit(s: float, x0: F64 | None) -> IdentificationResult:
         m = Measurements(meas.T_board_camera, cov=C + s * s * Q)
         return identify(model, q, m, T0_board_base, T0_flange_camera, preconditioner=floors, params=cols, x0=x0)
 

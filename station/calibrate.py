@@ -26,7 +26,7 @@ from calib.handeye import shah
 from calib.identify import Identifiability, SolverOptions, identify, select_identifiable
 from calib.metrics import error_against_truth, pose_metrics
 from calib.model import KinematicModel
-from calib.precondition import Measurements, Preconditioner
+from calib.precondition import Measurements, Preconditioner, Weighted
 from calib.sanity import check_identification_shots, check_motion_consistency, structural_parameter_count
 from station.dataset import Dataset, Shot, load_dataset
 from station.errors import DatasetError, StationError
@@ -356,8 +356,10 @@ def calibrate_dataset(
             # the same unit-variance estimate as estimate_encoder_sigma, in a few solves (calib.variance)
             from calib.variance import encoder_sigma_unit_variance
 
+            pre_w = options.preconditioner("weighted")
+            assert isinstance(pre_w, Weighted)  # what CalibrateOptions.preconditioner("weighted") builds
             encoder_sigma, _ = encoder_sigma_unit_variance(model, q_id, meas, he.T_board_base, he.T_flange_camera,
-                                                           options.preconditioner("weighted"), sel)
+                                                           pre_w, sel)
         if encoder_sigma > 0:
             JJt = encoder_covariance(model, q_id, he.T_board_base, he.T_flange_camera)
             meas_w = with_encoder_noise(meas, JJt, encoder_sigma)

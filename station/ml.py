@@ -29,7 +29,7 @@ from calib.model import KinematicModel
 from calib.precondition import Measurements, Preconditioner
 from calib.projection import theta_names
 from calib.reprojection import IntrinsicsPrior, ReprojectionOptions, ReprojectionResult, identify_reprojection
-from calib.robust import robust_identify, robust_reprojection
+from calib.robust import Rejection, robust_identify, robust_reprojection
 from calib.uncertainty import estimator_covariance, predict_pose_uncertainty, shot_noise_covariance
 from calib.variance import PoseNoise, identify_variance_components
 
@@ -94,7 +94,7 @@ def default_intrinsics_prior(camera: CameraModel, names: Sequence[str] | None = 
     return IntrinsicsPrior(tuple(names), tuple(float(given.get(n, defaults[n])) for n in names))
 
 
-def _ids(rejections, shot_ids: Sequence[int]) -> tuple[tuple[int, int | None, str], ...]:
+def _ids(rejections: Sequence[Rejection], shot_ids: Sequence[int]) -> tuple[tuple[int, int | None, str], ...]:
     """calib rejections (shot = index into the identification shots) -> dataset shot ids; the
     reasons say "shot <index>", which is replaced by the dataset id."""
     out = []
@@ -122,56 +122,76 @@ def identify_mode(
 ) -> tuple[ReprojectionResult | IdentificationResult, MethodDetails]:
     """Identify with one of ML_MODES on the identification shots (ids ``shot_ids``)."""
     if mode == "reprojection":
-        prior = None
-        if refine_intrinsics:
-            prior = intrinsics_prior or default_intrinsics_prior(meas.camera)
-        opts = ReprojectionOptions(encoder_sigma_rad=encoder_sigma_rad, intrinsics=prior)
-        rej: tuple = ()
-        if robust:
-            rr = robust_reprojection(model, q, meas, T0_board_base, T0_flange_camera, params=list(sel.kept), options=opts)
-            res, rej = rr.result, _ids(rr.rejections, shot_ids)
-        else:
-            res = identify_reprojection(model, q, meas, T0_board_base, T0_flange_camera, params=sel, options=opts)
-        intr = None
-        if prior is not None and res.success:
-            ia = res.intrinsics_identifiability
-            std_by = dict(zip(res.intrinsics_names, res.intrinsics_std))
-            pri_by = dict(zip(prior.refine, prior.std))
-            intr = IntrinsicsRefinement(res.camera, meas.camera, res.intrinsics_names,
-                                        tuple(float(std_by[n]) for n in res.intrinsics_names),
-                                        tuple(float(pri_by[n]) for n in res.intrinsics_names),
-                                        ia.fixed if ia else (), tuple(ia.lines()) if ia else ())
-        det = MethodDetails(rej, {"pixel_sigma_px": res.pixel_sigma_px, "encoder_sigma_rad": res.encoder_sigma_rad},
-                            None, intr, res.covariance if res.success else None, float(res.encoder_sigma_rad),
-                            "reprojection: inverse information (maximum likelihood, noise levels "
-                            + ("estimated" if res.estimated else "given") + ")")
-        return res, det
+        return _reprojection_mode(model, q, meas, T0_board_base, T0_flange_camera, sel, shot_ids, robust=robust,
+                                  encoder_sigma_rad=encoder_sigma_rad, refine_intrinsics=refine_intrinsics,
+                                  intrinsics_prior=intrinsics_prior)
     if mode == "variance":
-        noise_box: list[PoseNoise] = []
-
-        def solve(qq, mm, w, params):
-            r, noise, pre = identify_variance_components(model, qq, mm, T0_board_base, T0_flange_camera,
-                                                         params=params, shot_weights=w)
-            noise_box[:] = [noise]
-            return r, pre
-
-        rej = ()
-        if robust:
-            rr = robust_identify(model, q, meas, T0_board_base, T0_flange_camera, preconditioner=None, solve=solve,
-                                 params=list(sel.kept))
-            res, rej = rr.result, _ids(rr.rejections, shot_ids)
-        else:
-            res, _ = solve(q, meas, None, list(sel.kept))
-        noise = noise_box[0]
-        k = list(res.params)
-        cov = res.corr * np.outer(res.std[k], res.std[k]) if res.success else None
-        det = MethodDetails(rej, {"position_m": noise.sigma_position_m, "rotation_rad": noise.sigma_rotation_rad,
-                                  "encoder_sigma_rad": noise.sigma_encoder_rad}, noise, None, cov,
-                            noise.sigma_encoder_rad,
-                            "variance: inverse information under the estimated noise model" if not noise.fallback
-                            else f"variance fall-back (fixed L): sigma^2 (J^T J)^-1 ({noise.fallback})")
-        return res, det
+        return _variance_mode(model, q, meas, T0_board_base, T0_flange_camera, sel, shot_ids, robust=robust)
     raise CalibrationError(f"unknown maximum-likelihood mode {mode!r}")
+
+
+def _reprojection_mode(
+    model: KinematicModel, q: F64, meas: Measurements, T0_board_base: F64, T0_flange_camera: F64,
+    sel: Identifiability, shot_ids: Sequence[int], *, robust: bool, encoder_sigma_rad: float | None,
+    refine_intrinsics: bool, intrinsics_prior: IntrinsicsPrior | None,
+) -> tuple[ReprojectionResult, MethodDetails]:
+    given = meas.camera
+    if given is None:
+        raise CalibrationError("reprojection mode needs the camera intrinsics (image shots)")
+    prior = None
+    if refine_intrinsics:
+        prior = intrinsics_prior or default_intrinsics_prior(given)
+    opts = ReprojectionOptions(encoder_sigma_rad=encoder_sigma_rad, intrinsics=prior)
+    rej: tuple[tuple[int, int | None, str], ...] = ()
+    if robust:
+        rr = robust_reprojection(model, q, meas, T0_board_base, T0_flange_camera, params=list(sel.kept), options=opts)
+        res, rej = rr.result, _ids(rr.rejections, shot_ids)
+    else:
+        res = identify_reprojection(model, q, meas, T0_board_base, T0_flange_camera, params=sel, options=opts)
+    intr = None
+    if prior is not None and res.success:
+        ia = res.intrinsics_identifiability
+        std_by = dict(zip(res.intrinsics_names, res.intrinsics_std))
+        pri_by = dict(zip(prior.refine, prior.std))
+        intr = IntrinsicsRefinement(res.camera or given, given, res.intrinsics_names,
+                                    tuple(float(std_by[n]) for n in res.intrinsics_names),
+                                    tuple(float(pri_by[n]) for n in res.intrinsics_names),
+                                    ia.fixed if ia else (), tuple(ia.lines()) if ia else ())
+    det = MethodDetails(rej, {"pixel_sigma_px": res.pixel_sigma_px, "encoder_sigma_rad": res.encoder_sigma_rad},
+                        None, intr, res.covariance if res.success else None, float(res.encoder_sigma_rad),
+                        "reprojection: inverse information (maximum likelihood, noise levels "
+                        + ("estimated" if res.estimated else "given") + ")")
+    return res, det
+
+
+def _variance_mode(
+    model: KinematicModel, q: F64, meas: Measurements, T0_board_base: F64, T0_flange_camera: F64,
+    sel: Identifiability, shot_ids: Sequence[int], *, robust: bool,
+) -> tuple[IdentificationResult, MethodDetails]:
+    noise_box: list[PoseNoise] = []
+
+    def solve(qq: F64, mm: Measurements, w: F64 | None,
+              params: Sequence[int] | None) -> tuple[IdentificationResult, Preconditioner]:
+        r, noise, pre = identify_variance_components(model, qq, mm, T0_board_base, T0_flange_camera,
+                                                     params=params, shot_weights=w)
+        noise_box[:] = [noise]
+        return r, pre
+
+    rej: tuple[tuple[int, int | None, str], ...] = ()
+    if robust:
+        rr = robust_identify(model, q, meas, T0_board_base, T0_flange_camera, solve=solve, params=list(sel.kept))
+        res, rej = rr.result, _ids(rr.rejections, shot_ids)
+    else:
+        res, _ = solve(q, meas, None, list(sel.kept))
+    noise = noise_box[0]
+    k = list(res.params)
+    cov = res.corr * np.outer(res.std[k], res.std[k]) if res.success else None
+    det = MethodDetails(rej, {"position_m": noise.sigma_position_m, "rotation_rad": noise.sigma_rotation_rad,
+                              "encoder_sigma_rad": noise.sigma_encoder_rad}, noise, None, cov,
+                        noise.sigma_encoder_rad,
+                        "variance: inverse information under the estimated noise model" if not noise.fallback
+                        else f"variance fall-back (fixed L): sigma^2 (J^T J)^-1 ({noise.fallback})")
+    return res, det
 
 
 def identify_pose_mode(

@@ -159,19 +159,21 @@ def uncertainty_map(run: CalibrationRun):  # noqa: ANN201 - (Q, P, PoseUncertain
     from station.ml import method_covariance
 
     u = run.uncertainty
-    if u is None:
+    res = run.chosen.result
+    if u is None or res is None:
         return None
     shah = run.methods[0]
     Q = _map_configurations(run, MAP_POINTS)
     ident = [s for s in run.used if s.id in set(run.identification_ids)]
+    covs = [s.cov for s in ident if s.cov is not None]
     meas = Measurements(np.stack([s.T_board_camera for s in ident]),
-                        cov=np.stack([s.cov for s in ident]) if all(s.cov is not None for s in ident) else None)
+                        cov=np.stack(covs) if len(covs) == len(ident) else None)
     mode = run.options.preconditioning
     pre = None if mode in ("reprojection", "variance") else run.options.preconditioner(mode)
     C, _, _ = method_covariance(run.model, np.stack([s.q for s in ident]), meas, shah.T_board_base,
-                                shah.T_flange_camera, run.chosen.result, pre, u.encoder_sigma_rad, run.chosen.details)
+                                shah.T_flange_camera, res, pre, u.encoder_sigma_rad, run.chosen.details)
     pu = predict_pose_uncertainty(run.model, Q, run.chosen.x, shah.T_board_base, shah.T_flange_camera,
-                                  run.chosen.result.params, C)
+                                  res.params, C)
     P = run.model.predict(Q, run.chosen.x, shah.T_board_base, shah.T_flange_camera)[:, :3, 3]
     return Q, P, pu, len(run.used)
 

@@ -25,6 +25,7 @@ from calib.precondition import (
     standard,
     weighted,
 )
+from calib.reprojection import ReprojectionResult
 from station.dataset import Dataset
 from station.errors import StationError
 
@@ -137,7 +138,7 @@ class MethodResult:
     T_board_base: F64
     T_flange_camera: F64
     x: F64
-    result: IdentificationResult | None = None
+    result: IdentificationResult | ReprojectionResult | None = None
     details: Any = None  # station.ml.MethodDetails: rejections, noise levels, refined intrinsics, covariance
 
 

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import typer
 
 from station.exitcodes import EXIT_CODES_HELP
+
+if TYPE_CHECKING:
+    from calib.camera import CameraModel
+    from station.config import StationConfig
 
 HELP = """Plan the views of an acquisition without moving anything and write the plan (the format
 `station acquire` saves in its dataset) to PLAN.json. The planner works on the nominal URDF with
@@ -54,7 +58,7 @@ def register(app: typer.Typer) -> None:
         run_plan(config, out, views=views, optimize=optimize, pool=pool)
 
 
-def camera_model_of(cfg) -> object:
+def camera_model_of(cfg: StationConfig) -> CameraModel:
     """The config's intrinsics, else the camera's factory intrinsics (the device is opened and closed)."""
     from station.errors import ConfigError
 
