@@ -28,9 +28,9 @@ images, an uncertain focal length) is refused with what to add or retake (exit c
 
 \b
 Examples:
-  station intrinsics --images shots/ --board fixtures/boards/charuco_a4.json --out camera.toml
+  station intrinsics -i shots/ -b fixtures/boards/charuco_a4.json -o cam.toml
   station intrinsics --images runs/2024-04-04 --config station.toml
-  station intrinsics --images a.png --images b.png --board board.json --json intrinsics.json
+  station intrinsics -i a.png -i b.png -b board.json --json intr.json
 
 """ + EXIT_CODES_HELP
 
@@ -88,16 +88,16 @@ def run_intrinsics(images: list[Path], *, board: Path | None, config: Path | Non
     from calib.intrinsics import NAMES, calibrate_intrinsics, camera_block_toml
     from station.errors import StationError
 
-    if (board is None) == (config is None):
-        raise StationError("give exactly one of --board FILE or --config FILE (for the board)")
-    if config is not None:
+    if config is not None and board is None:
         from station.config import load_config
 
         spec = load_config(config).board.spec
-    else:
+    elif board is not None and config is None:
         from station.config import _board_file
 
-        spec = _board_file(board, "--board")  # type: ignore[arg-type]
+        spec = _board_file(board, "--board")
+    else:
+        raise StationError("give exactly one of --board FILE or --config FILE (for the board)")
     if out is not None and json_out is None:
         json_out = out.with_suffix(".uncertainty.json")
     for target in (out, json_out):

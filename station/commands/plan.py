@@ -30,7 +30,8 @@ from the camera itself (it is opened, nothing moves).
 Examples:
   station plan --config station.toml --out plan.json --views 20
   station plan --config station.toml --out plan.json --views 15 --optimize d
-  station plan --config fixtures/stations/sim.toml --out /tmp/plan.json --views 12 --optimize o1
+  station plan -c fixtures/stations/sim.toml -o /tmp/plan.json \\
+      --views 12 --optimize o1
 
 """ + EXIT_CODES_HELP
 
