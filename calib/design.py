@@ -163,11 +163,14 @@ def _gains(Minv: F64, F: F64) -> F64:
     return np.where(s > 0, ld, -np.inf)
 
 
-def design_index(F: F64, chosen: Sequence[int] | NDArray[np.int64], criterion: str) -> float:
-    """The criterion of a subset: log det(sum F^T F) for "d"; O1 for "o1" (F column-scaled)."""
+def design_index(F: F64, chosen: Sequence[int] | NDArray[np.int64], criterion: str, ridge: float = 0.0) -> float:
+    """The criterion of a subset: log det(sum F^T F + ridge I) for "d"; O1 for "o1" (F column-scaled).
+    ridge > 0 keeps log det finite for subsets too small to determine every parameter (fewer than
+    k / 6 views), as in the search; -inf for a singular information without it."""
     Fs = F[list(chosen)]
     M = np.einsum("vai,vaj->ij", Fs, Fs)
     if criterion == "d":
+        M = M + ridge * np.eye(M.shape[0])
         return _logdet(M)
     k = M.shape[0]
     ev = np.clip(np.linalg.eigvalsh(M), 0.0, None)
@@ -222,7 +225,9 @@ def select_views(F: F64, n: int, options: DesignOptions = DesignOptions(), *, pa
         if not improved:
             break
     rng = np.random.default_rng(options.seed)
-    rand = np.array([design_index(Fs, rng.choice(P, n, replace=False), options.criterion)
+    # the same regulariser as the search: finite, comparable figures even when n views cannot
+    # determine all k parameters (6 n < k; calibrate refuses such a set anyway)
+    rand = np.array([design_index(Fs, rng.choice(P, n, replace=False), options.criterion, eps)
                      for _ in range(options.n_random)])
-    return Design(tuple(chosen), design_index(Fs, chosen, options.criterion), rand, options.criterion,
+    return Design(tuple(chosen), design_index(Fs, chosen, options.criterion, eps), rand, options.criterion,
                   tuple(params), swaps)

@@ -123,6 +123,7 @@ def acquire_simulated(
     faults: Iterable[str | FaultSpec] = (),
     instrument: bool = True,
     preflight: bool = False,
+    optimize: str | None = None,
 ) -> AcquireResult:
     """Acquire ``views`` views on the simulated station (``station acquire --sim``; ``station demo``).
 
@@ -131,7 +132,8 @@ def acquire_simulated(
     time_scale: simulated seconds per wall second; faults: fault specs (mocks.faults, e.g.
     "pstop@4", "drop@6:2") fired as the acquisition reaches their view; instrument: the station
     has the serial lighting / temperature instrument (read per shot); preflight: check the robot
-    may be taken first, as an unattended run does. The dataset records how to rebuild the station
+    may be taken first, as an unattended run does; optimize: "d" | "o1" chooses the views for the
+    identification (``station.acquire.plan_acquisition``). The dataset records how to rebuild the station
     and which faults fired ("sim" in dataset.json) so ``resume_simulated`` / ``--resume`` can
     continue it without repeating them.
     """
@@ -144,7 +146,7 @@ def acquire_simulated(
         return acquire(
             cfg, st.robot, st.camera, out, clock=st.clock, simulated=True,
             progress=_FaultTrigger(progress or NullProgress(), injector), stop=stop, extra=extra,
-            instrument=st.instrument, preflight=preflight, run_info=lambda: {FIRED_KEY: [str(s) for s in injector.fired]},
+            instrument=st.instrument, preflight=preflight, optimize=optimize, run_info=lambda: {FIRED_KEY: [str(s) for s in injector.fired]},
         )
     finally:
         st.close()

@@ -46,6 +46,7 @@ Examples:
   station acquire --sim --robot kuka --sim-fault rsi-late@2 --out /tmp/rsi
   station acquire --resume runs/2024-04-04        # go on where it stopped
   station acquire --config station.toml --out runs/opt --optimize d
+  station acquire --sim --out /tmp/sim-opt --views 12 --optimize d
   station acquire --resume runs/2024-04-04 --config new-ip.toml
 """
 
@@ -94,8 +95,8 @@ def register(app: typer.Typer) -> None:
             raise StationError(f"--views must be >= 1, got {views}")
         if optimize is not None and optimize not in ("d", "o1"):
             raise StationError(f"--optimize must be d or o1, got {optimize!r}")
-        if optimize is not None and config is None:
-            raise StationError("--optimize needs --config (a new acquisition from a station config)")
+        if optimize is not None and resume_dir is not None:
+            raise StationError("--optimize plans a new acquisition; a resumed one keeps the plan saved in its dataset")
         if time_scale is not None and not time_scale > 0:
             raise StationError(f"--time-scale must be > 0, got {time_scale}")
         if resume_dir is not None:  # checked first: --resume DATASET --config FILE is a resume
@@ -117,7 +118,8 @@ def register(app: typer.Typer) -> None:
             from station.simulated import DEFAULT_TIME_SCALE
 
             ts = time_scale or DEFAULT_TIME_SCALE.get(robot, 20.0)
-            run_sim(out, robot=robot, arm=arm, views=views or DEFAULT_VIEWS, seed=seed, time_scale=ts, faults=specs)
+            run_sim(out, robot=robot, arm=arm, views=views or DEFAULT_VIEWS, seed=seed, time_scale=ts, faults=specs,
+                    optimize=optimize)
         else:
             assert config is not None
             run_config(config, out, views=views, yes=yes, optimize=optimize)
@@ -234,7 +236,7 @@ def warn_if_too_few_views(views: int, urdf: Path, base_frame: str, flange_frame:
 
 
 def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, time_scale: float,
-            faults: Any = ()) -> None:
+            faults: Any = (), optimize: str | None = None) -> None:
     """`station acquire --sim`: build the simulated station and acquire into out (faults: specs)."""
     from station.simulated import DEFAULT_ARM, acquire_simulated, world_for
 
@@ -245,7 +247,8 @@ def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, ti
 
     def go(stop: Any) -> Any:
         return acquire_simulated(out, robot=robot, arm=arm, seed=seed, views=views, time_scale=time_scale,
-                                 progress=progress, stop=stop, faults=faults, preflight=_unattended())
+                                 progress=progress, stop=stop, faults=faults, preflight=_unattended(),
+                                 optimize=optimize)
 
     _finish(go, _ByStopRequest())
 

@@ -43,6 +43,21 @@ def test_selection_beats_every_random_subset_of_the_pool(criterion):
     assert "random" in d.summary()
 
 
+def test_too_few_views_for_every_parameter_still_give_finite_comparable_figures():
+    """4 views (24 pose rows) for 30 parameters: the information is singular for every subset; the
+    regularised criterion still ranks them (finite, the choice above the random median), so the
+    plan's record can be written as JSON."""
+    w, model, Q, T0bb, T0fc, sel = _pool()
+    assert 6 * 4 < len(sel.kept)
+    opts = DesignOptions(criterion="d", n_random=30)
+    F = view_factors(model, Q, T0bb, T0fc, sel.kept, w.camera, w.board.corners_board(), opts)
+    d = select_views(F, 4, opts, params=sel.kept)
+    assert np.isfinite(d.index) and np.all(np.isfinite(d.random_index))
+    assert d.index > d.random_median
+    Fs = F / np.sqrt(np.einsum("vai,vai->i", F, F))
+    assert design_index(Fs, d.chosen, "d") < d.index - 20  # without the ridge: singular (-inf or round-off)
+
+
 def test_d_optimal_views_predict_smaller_errors_at_independent_views():
     """The information criterion is what it should be: the predicted model error (from the
     information the chosen views would give) at 30 independent views is smaller than with the

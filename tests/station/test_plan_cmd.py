@@ -40,9 +40,26 @@ def test_plan_help_and_acquire_optimize_checks(tmp_path):
 
     r = CliRunner().invoke(app, ["plan", "--help"])
     assert r.exit_code == 0 and "Examples" in r.output and "station plan --config" in r.output
-    r = subprocess.run(STATION + ["acquire", "--sim", "--optimize", "d", "--out", str(tmp_path / "ds")], cwd=ROOT,
+    r = subprocess.run(STATION + ["acquire", "--sim", "--optimize", "e", "--out", str(tmp_path / "ds")], cwd=ROOT,
                        capture_output=True, text=True)
-    assert r.returncode == 2 and "--optimize needs --config" in r.stderr
+    assert r.returncode == 2 and "--optimize must be d or o1" in r.stderr and not (tmp_path / "ds").exists()
+
+
+def test_acquire_sim_optimize_records_the_design_and_resume_refuses_it(tmp_path):
+    """`station acquire --sim --optimize d`: the simulated acquisition runs on the chosen views and
+    its dataset's plan carries the design record; a resume keeps its plan (no --optimize)."""
+    ds = tmp_path / "ds"
+    r = subprocess.run(STATION + ["acquire", "--sim", "--optimize", "d", "--views", "4", "--time-scale", "200",
+                                  "--out", str(ds)], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "D-optimally from a pool of" in r.stderr + r.stdout
+    meta = json.loads((ds / "dataset.json").read_text())
+    design = meta["plan"]["design"]
+    assert design["criterion"] == "d" and design["index"] > design["random_median"]
+    assert len(meta["plan"]["views"]) == 4 and len((ds / "shots.jsonl").read_text().splitlines()) == 4
+    r = subprocess.run(STATION + ["acquire", "--resume", str(ds), "--optimize", "d"], cwd=ROOT,
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "keeps the plan saved" in r.stderr
 
 
 def test_acquire_optimize_plans_from_the_pool(tmp_path, monkeypatch):
