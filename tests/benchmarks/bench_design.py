@@ -15,7 +15,7 @@ noise) and at the true joint values (the model's error).
 Targets: at the same N, optimised views cut the mean position error by >= 30 % against random
 views, or reach the random-view error with >= 40 % fewer shots; the worst verification view improves.
 
-    .venv/bin/python tests/benchmarks/bench_design.py [--seeds 10] [--views 20] [--random 5]
+    .venv/bin/python tests/benchmarks/bench_design.py [--seeds 10] [--views 20] [--random 5] [--quick]
 """
 
 from __future__ import annotations
@@ -45,7 +45,10 @@ def main() -> int:
     ap.add_argument("--random", type=int, default=5)
     ap.add_argument("--pool", type=int, default=150)
     ap.add_argument("--robot", default="ur5e")
+    ap.add_argument("--quick", action="store_true", help="a few minutes: 3 seeds, 3 random plans each")
     args = ap.parse_args()
+    if args.quick:
+        args.seeds, args.random = min(args.seeds, 3), min(args.random, 3)
     N = args.views
     n_few = int(round(0.6 * N))  # 40 % fewer shots
     res: dict[str, list[tuple[float, float, float, float]]] = {}

@@ -19,7 +19,7 @@ the weighted residual with the same analytic Jacobian and x_scale="jac"; FIGAROH
 ``pip install -e '.[bench]'``) on the same PnP poses and nominal URDF.
 
     .venv/bin/python tests/benchmarks/bench_ml.py [--seeds 10] [--robots ur5e,iiwa7] [--shots 20]
-        [--long-shots 60] [--long-seeds 10] [--synthetic] [--skip-intrinsics] [--skip-timing]
+        [--long-shots 60] [--long-seeds 10] [--synthetic] [--skip-intrinsics] [--skip-timing] [--quick]
 """
 
 from __future__ import annotations
@@ -285,7 +285,11 @@ def main() -> int:
     ap.add_argument("--synthetic", action="store_true", help="simulated detections instead of rendered images")
     ap.add_argument("--skip-intrinsics", action="store_true")
     ap.add_argument("--skip-timing", action="store_true")
+    ap.add_argument("--quick", action="store_true",
+                    help="a few minutes: 3 seeds per arm, 2 seeds of the long block, 3 for the intrinsics")
     args = ap.parse_args()
+    if args.quick:
+        args.seeds, args.long_seeds = min(args.seeds, 3), min(args.long_seeds, 2)
     fig = available()
     print(f"FIGAROH: {fig or 'not installed (pip install -e .[bench]); its rows are left out'}")
     lines: list[str] = []

@@ -14,7 +14,7 @@ Cramér–Rao: the reprojection model's inverse Fisher information at its estima
 noise levels: the pixel noise measured on the renders (detected minus true corner pixels) and the
 simulator's encoder noise (1e-5 rad). Target: reprojection within 10 % of it.
 
-    .venv/bin/python tests/benchmarks/bench_uncertainty.py [--seeds 30] [--shots 20]
+    .venv/bin/python tests/benchmarks/bench_uncertainty.py [--seeds 30] [--shots 20] [--quick]
 """
 
 from __future__ import annotations
@@ -41,7 +41,10 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=30)
     ap.add_argument("--shots", type=int, default=20)
     ap.add_argument("--robot", default="ur5e")
+    ap.add_argument("--quick", action="store_true", help="a few minutes: 5 seeds")
     args = ap.parse_args()
+    if args.quick:
+        args.seeds = min(args.seeds, 5)
     modes = ("standard", "spherical", "weighted", "reprojection")
     acc = {m: {k: [] for k in ("ep_m", "sp_m", "er_m", "sr_m", "ep_r", "sp_r", "er_r", "sr_r")} for m in modes}
     crb = {"sp": [], "sr": [], "pred_p": [], "pred_r": []}
