@@ -6,7 +6,9 @@ Two levels, tested in this order after every fit:
 - Shot. A wrong joint reading, a board or camera knocked during the shot, or a board decoded one
   square off shifts the whole camera pose of that shot. Its statistic is the shot's
   likelihood-ratio chi^2 against a free pose (``calib.reprojection.diagnostics``; in the pose modes
-  its squared whitened residual), divided by a robust scale s = median / median(chi^2_6). The worst
+  its pose error whitened by its covariance after the fit when the noise model is given, else its
+  squared rows scaled by the degrees of freedom the fit leaves it: both ~chi^2_6 for a clean shot,
+  however many parameters the fit takes up), divided by a robust scale s = median / median(chi^2_6). The worst
   shot is rejected when it exceeds the chi^2_6 quantile at the family-wise level ``shot_alpha`` (a
   Bonferroni bound over the shots); then the fit is redone without it and the test repeats.
 - Corner (reprojection mode). A mis-detected corner (occlusion, clutter, a wrong id) shows as one
@@ -293,6 +295,47 @@ class _ShotWeighted:
         return np.asarray(r) * s[:, None], np.asarray(J) * s[:, None, None]
 
 
+def _shot_leverage(A: F64, w: F64) -> F64:
+    """Per-shot leverage h_i = w_i tr(A_i M^-1 A_i^T), M = sum w_i A_i^T A_i, of the whitened
+    per-shot Jacobians A (N, m, k) under the fit's shot weights w (N,): the share of the shot's
+    residual degrees of freedom the fitted parameters absorb (sum h_i = k)."""
+    M = np.einsum("n,nai,naj->ij", w, A, A)
+    Minv = np.linalg.pinv(M)
+    return np.asarray(w * np.einsum("nai,ij,naj->n", A, Minv, A), dtype=np.float64)
+
+
+def _studentise(d: F64, h: F64, dof: int = 6) -> F64:
+    """Squared residual norms d (N,) of dof-row shots scaled to dof degrees of freedom: a shot
+    whose rows the fit absorbs h_i of has E[d_i] = s (dof - h_i), so d_i dof / (dof - h_i) is
+    comparable across shots and with the chi^2_dof quantile (with 30 parameters on 15 shots the
+    fit absorbs a third of every shot's rows; unscaled, clean shots were rejected)."""
+    return np.asarray(d * dof / np.maximum(dof - h, 0.5), dtype=np.float64)
+
+
+def _whitened_fit_residuals(e: F64, C: F64, J: F64, Jf: F64, w: F64) -> F64:
+    """e_i^T Cov(e_i)^-1 e_i per shot: the pose errors e (N, 6) of a fit whitened by their own
+    covariance after the fit, so that they are ~chi^2_6 whatever the fit's metric.
+
+    The measured poses carry errors of covariance C (N, 6, 6); the fit (rows with Jacobian Jf
+    (N, m, 6) w.r.t. the pose twist, shot weights w) takes up dx = M^-1 sum_j w_j A_j^T Jf_j d_j,
+    A = Jf J, M = sum w A^T A, so e_i = J_i dx - d_i has Cov = C_i - J_i G_i C_i - (.)^T
+    + J_i Cx J_i^T with G_i = w_i M^-1 A_i^T Jf_i and Cx = sum_j G_j C_j G_j^T (first order). When
+    the fit's metric is the test's (weighted), this is C_i - J_i M^-1 J_i^T; for standard or
+    spherical fits the shots the fit over-trusts keep larger residuals, which this accounts for."""
+    A = Jf @ J  # (N, m, k)
+    Minv = np.linalg.pinv(np.einsum("n,nai,naj->ij", w, A, A))
+    G = w[:, None, None] * (Minv[None] @ np.swapaxes(A, 1, 2) @ Jf)  # (N, k, 6)
+    Cx = np.einsum("nia,nab,njb->ij", G, C, G)
+    JGC = J @ G @ C
+    Ce = C - JGC - np.swapaxes(JGC, 1, 2) + J @ Cx @ np.swapaxes(J, 1, 2)
+    Ce = 0.5 * (Ce + np.swapaxes(Ce, 1, 2))
+    lam, V = np.linalg.eigh(Ce)
+    # directions the fit absorbs completely carry no test information: floor them, do not divide by ~0
+    lam = np.maximum(lam, 1e-6 * lam[:, -1:])
+    u = np.einsum("nai,na->ni", V, e)
+    return np.asarray(np.sum(u * u / lam, axis=1), dtype=np.float64)
+
+
 def _rows(pre: Preconditioner, T: F64, meas: Measurements) -> F64:
     if hasattr(pre, "delta"):
         return np.asarray(pre.delta(T, meas))
@@ -352,16 +395,17 @@ def robust_identify(
             break
         if params is None:
             params = list(res.params)
-        T = model.predict(q[kept], res.x, T0bb, T0fc)
+        T, Jm = model.jacobian(q[kept], res.x, T0bb, T0fc, cols=list(params))
         if test_cov is not None:
             Tm = mk.T_board_camera
             e = np.concatenate([T[:, :3, 3] - Tm[:, :3, 3],
                                 np.stack([_rotvec(T[j, :3, :3] @ Tm[j, :3, :3].T) for j in range(len(kept))])], axis=1)
             Ck = np.asarray(test_cov, dtype=np.float64)[kept]
-            d = np.einsum("ni,ni->n", e, np.linalg.solve(Ck, e[:, :, None])[:, :, 0])
+            d = _whitened_fit_residuals(e, Ck, Jm, np.asarray(pre_used.residual(T, mk)[1], dtype=np.float64), w[kept])
         else:
-            r = _rows(pre_used, T, mk)
-            d = np.sum(r * r, axis=1)
+            r, Jf = pre_used.residual(T, mk)
+            r = np.asarray(r, dtype=np.float64)
+            d = _studentise(np.sum(r * r, axis=1), _shot_leverage(np.asarray(Jf, dtype=np.float64) @ Jm, w[kept]))
         s_shot = max(float(np.median(d)) / _MED_CHI2_6, 1e-300)
         worst = int(np.argmax(d))
         if d[worst] / s_shot > thr_shot and len(kept) > robust.min_shots:

@@ -9,7 +9,7 @@ import pytest
 
 from calib.errors import CalibrationError
 from calib.identify import identify, select_identifiable
-from calib.precondition import Measurements, weighted
+from calib.precondition import Measurements, standard, weighted
 from calib.reprojection import identify_reprojection
 from calib.robust import RobustOptions, robust_identify, robust_reprojection
 from calib.variance import identify_variance_components
@@ -90,6 +90,23 @@ def test_pose_mode_rejects_a_wrong_joint_reading(clean):
     assert "shoulder_lift_joint" in rob.rejections[0].reason
     args = (base.x, cov, cols, he.T_board_base, he.T_flange_camera, qv)
     assert _shift_in_sigma(model, rob.result.x, *args) < 1.0
+
+
+@pytest.mark.parametrize("seed", [2, 19])
+def test_pose_modes_reject_no_clean_shot_whatever_the_fit_metric(seed):
+    """15 clean shots, 30 parameters: the fit absorbs a third of every shot's pose rows, and a
+    standard fit tested in the PnP + encoder metric leaves the shots it over-trusts larger
+    residuals; the test whitens each residual by its covariance after the fit, so nothing is
+    rejected (these seeds lost a clean shot each when the residuals were taken as chi^2_6)."""
+    w, model, ident, ver, q, meas, he = _setup(seed=seed, n=15)
+    cols = list(select_identifiable(model, q, he.T_board_base, he.T_flange_camera).kept)
+    offsets = [i for i, p in enumerate(model.candidates) if p.kind == "offset"]
+    _, Jq = model.jacobian(q, None, he.T_board_base, he.T_flange_camera, cols=offsets)
+    mw = Measurements(meas.T_board_camera, cov=meas.cov + 1e-10 * Jq @ np.swapaxes(Jq, 1, 2))
+    for pre, mm in ((standard(), meas), (weighted(), mw)):
+        rob = robust_identify(model, q, mm, he.T_board_base, he.T_flange_camera, preconditioner=pre, params=cols,
+                              test_cov=mw.cov)
+        assert rob.rejections == (), (pre.name, [r.reason for r in rob.rejections])
 
 
 def test_robust_options_are_checked():
