@@ -306,9 +306,10 @@ def encoder_sigma_unit_variance(
             s_new = 0.0
         else:
             s_new = float(np.exp(brentq(g, lo_l, hi_l, xtol=1e-6)))
+        if s > 0 and abs(s_new / s - 1.0) < rtol:
+            break  # the fit at s already has sigma^2_hat = 1 to within rtol: no refit
         r = fit(s_new, r.x)
-        done = s > 0 and abs(s_new / s - 1.0) < rtol
         s = s_new
-        if done or s == 0.0 or s == hi:
+        if s == 0.0 or s == hi:
             break
     return float(s), r
