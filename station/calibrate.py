@@ -351,6 +351,7 @@ def calibrate_dataset(
     ]
     meas_w = meas
     encoder_sigma = options.encoder_sigma_rad
+    x0_weighted = None  # the estimate's last weighted fit: a warm start for the weighted mode
     if meas.cov is not None and "weighted" in modes:
         if encoder_sigma is None:
             # the same unit-variance estimate as estimate_encoder_sigma, in a few solves (calib.variance)
@@ -358,8 +359,9 @@ def calibrate_dataset(
 
             pre_w = options.preconditioner("weighted")
             assert isinstance(pre_w, Weighted)  # what CalibrateOptions.preconditioner("weighted") builds
-            encoder_sigma, _ = encoder_sigma_unit_variance(model, q_id, meas, he.T_board_base, he.T_flange_camera,
-                                                           pre_w, sel)
+            encoder_sigma, fit_w = encoder_sigma_unit_variance(model, q_id, meas, he.T_board_base,
+                                                               he.T_flange_camera, pre_w, sel)
+            x0_weighted = fit_w.x if fit_w.success else None
         if encoder_sigma > 0:
             JJt = encoder_covariance(model, q_id, he.T_board_base, he.T_flange_camera)
             meas_w = with_encoder_noise(meas, JJt, encoder_sigma)
@@ -380,7 +382,7 @@ def calibrate_dataset(
         else:
             pre = options.preconditioner(mode)
             res = identify(model, q_id, meas_w if mode in NEEDS_COVARIANCE else meas, he.T_board_base, he.T_flange_camera, preconditioner=pre, params=sel,
-                           options=SolverOptions())
+                           options=SolverOptions(), x0=x0_weighted if mode == "weighted" else None)
         if not res.success:
             raise CalibrationError(f"identification ({mode} preconditioning) failed: {res.message}")
         Tbb, Tfc = res.T_board_base, res.T_flange_camera

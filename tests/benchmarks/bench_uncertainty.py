@@ -10,6 +10,8 @@ estimator under the estimated noise model (PnP covariances + the encoder noise t
 mode estimates). Achieved / predicted = sqrt(mean |e|^2) / sqrt(mean sigma^2) over all seeds and
 views, for the model alone (predicted at the TRUE joint values) and for the prediction at the
 joint READINGS (which adds the reading's own encoder noise). Target: in [0.8, 1.25] for every mode.
+"z": the RMS over views of each view's model error in units of its own predicted sigma (the same
+check, weighing every view alike rather than the views with the largest errors).
 Cramér–Rao: the reprojection model's inverse Fisher information at its estimate with the TRUE
 noise levels: the pixel noise measured on the renders (detected minus true corner pixels) and the
 simulator's encoder noise (1e-5 rad). Target: reprojection within 10 % of it.
@@ -88,14 +90,15 @@ def main() -> int:
         crb["pred_p"] += list(up.position_m**2)
         crb["pred_r"] += list(up.rotation_rad**2)
         a = acc["reprojection"]
-        print(f"seed {seed}: reprojection model error {np.sqrt(np.mean(a['ep_m'][-30:])) * 1e6:.2f} µm rms, "
-              f"predicted {np.sqrt(np.mean(a['sp_m'][-30:])) * 1e6:.2f} µm; pixel noise {c.pixel_noise_px:.4f} px, "
+        print(f"seed {seed}: reprojection model error {np.sqrt(np.mean(a['ep_m'][-30:])) * 1e6:.2f} µm / "
+              f"{np.sqrt(np.mean(a['er_m'][-30:])) * 1e6:.1f} µrad rms, predicted {np.sqrt(np.mean(a['sp_m'][-30:])) * 1e6:.2f} "
+              f"µm / {np.sqrt(np.mean(a['sr_m'][-30:])) * 1e6:.1f} µrad; pixel noise {c.pixel_noise_px:.4f} px, "
               f"sigma_q {sq * 1e6:.2f} µrad", flush=True)
     rt = lambda v: float(np.sqrt(np.mean(v)))  # noqa: E731
     print(f"\nAchieved / predicted camera-pose error, {args.seeds} seeds x 30 independent verification views "
           f"({args.robot}, {args.shots} rendered identification shots):\n")
     print(f"{'mode':<14}{'model pos µm':>14}{'pred':>8}{'ratio':>7}{'model rot µrad':>16}{'pred':>8}{'ratio':>7}"
-          f"{'at reading pos':>16}{'pred':>8}{'ratio':>7}{'rot ratio':>10}")
+          f"{'at reading pos':>16}{'pred':>8}{'ratio':>7}{'rot ratio':>10}{'z pos':>7}{'z rot':>7}")
     ok = True
     for name in modes:
         a = acc[name]
@@ -103,9 +106,13 @@ def main() -> int:
                 (rt(a["er_r"]), rt(a["sr_r"]))]
         ratios = [e / p for e, p in rows]
         ok &= all(0.8 <= r <= 1.25 for r in ratios)
+        # z: each view's model error in units of its own predicted sigma, RMS over all views (1 when the
+        # stated uncertainty holds; views far from the identification's workspace do not dominate it)
+        zp = rt(np.array(a["ep_m"]) / np.array(a["sp_m"]))
+        zr = rt(np.array(a["er_m"]) / np.array(a["sr_m"]))
         print(f"{name:<14}{rows[0][0] * 1e6:>14.2f}{rows[0][1] * 1e6:>8.2f}{ratios[0]:>7.2f}{rows[1][0] * 1e6:>16.1f}"
               f"{rows[1][1] * 1e6:>8.1f}{ratios[1]:>7.2f}{rows[2][0] * 1e6:>16.2f}{rows[2][1] * 1e6:>8.2f}"
-              f"{ratios[2]:>7.2f}{ratios[3]:>10.2f}")
+              f"{ratios[2]:>7.2f}{ratios[3]:>10.2f}{zp:>7.2f}{zr:>7.2f}")
     a = acc["reprojection"]
     print(f"\nCramér–Rao bound (pixel noise measured on the renders {np.mean(px_noise):.4f} px per axis, "
           f"encoder 10 µrad; the reprojection mode estimated {np.mean(sig_q_est) * 1e6:.2f} µrad on average):")
