@@ -99,7 +99,7 @@ def main() -> int:
           f"({args.robot}, {args.shots} rendered identification shots):\n")
     print(f"{'mode':<14}{'model pos µm':>14}{'pred':>8}{'ratio':>7}{'model rot µrad':>16}{'pred':>8}{'ratio':>7}"
           f"{'at reading pos':>16}{'pred':>8}{'ratio':>7}{'rot ratio':>10}{'z pos':>7}{'z rot':>7}")
-    ok = True
+    ok = ok_z = True
     for name in modes:
         a = acc[name]
         rows = [(rt(a["ep_m"]), rt(a["sp_m"])), (rt(a["er_m"]), rt(a["sr_m"])), (rt(a["ep_r"]), rt(a["sp_r"])),
@@ -110,6 +110,7 @@ def main() -> int:
         # stated uncertainty holds; views far from the identification's workspace do not dominate it)
         zp = rt(np.array(a["ep_m"]) / np.array(a["sp_m"]))
         zr = rt(np.array(a["er_m"]) / np.array(a["sr_m"]))
+        ok_z &= 0.8 <= zp <= 1.25 and 0.8 <= zr <= 1.25
         print(f"{name:<14}{rows[0][0] * 1e6:>14.2f}{rows[0][1] * 1e6:>8.2f}{ratios[0]:>7.2f}{rows[1][0] * 1e6:>16.1f}"
               f"{rows[1][1] * 1e6:>8.1f}{ratios[1]:>7.2f}{rows[2][0] * 1e6:>16.2f}{rows[2][1] * 1e6:>8.2f}"
               f"{ratios[2]:>7.2f}{ratios[3]:>10.2f}{zp:>7.2f}{zr:>7.2f}")
@@ -123,7 +124,8 @@ def main() -> int:
           f"({rt(crb['pred_r']) / rt(crb['sr']):.3f}x), achieved {rt(a['er_m']) * 1e6:.1f} µrad "
           f"({rt(a['er_m']) / rt(crb['sr']):.3f}x)")
     within = abs(rt(crb["pred_p"]) / rt(crb["sp"]) - 1) <= 0.1 and abs(rt(a["ep_m"]) / rt(crb["sp"]) - 1) <= 0.1
-    print(f"targets: achieved/predicted in [0.8, 1.25] for every mode: {'met' if ok else 'NOT met'}; "
+    print(f"targets: achieved/predicted in [0.8, 1.25] for every mode: pooled RMS ratios {'met' if ok else 'NOT met'}, "
+          f"per-view z {'met' if ok_z else 'NOT met'}; "
           f"reprojection within 10 % of the CRB (predicted and achieved position): {'met' if within else 'NOT met'}")
     return 0
 
