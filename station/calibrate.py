@@ -351,7 +351,7 @@ def calibrate_dataset(
     ]
     meas_w = meas
     encoder_sigma = options.encoder_sigma_rad
-    x0_weighted = None  # the estimate's last weighted fit: a warm start for the weighted mode
+    fit_weighted = None  # the estimate's last fit: the weighted fit on meas_w itself
     if meas.cov is not None and "weighted" in modes:
         if encoder_sigma is None:
             # the same unit-variance estimate as estimate_encoder_sigma, in a few solves (calib.variance)
@@ -361,7 +361,7 @@ def calibrate_dataset(
             assert isinstance(pre_w, Weighted)  # what CalibrateOptions.preconditioner("weighted") builds
             encoder_sigma, fit_w = encoder_sigma_unit_variance(model, q_id, meas, he.T_board_base,
                                                                he.T_flange_camera, pre_w, sel)
-            x0_weighted = fit_w.x if fit_w.success else None
+            fit_weighted = fit_w if fit_w.success else None
         if encoder_sigma > 0:
             JJt = encoder_covariance(model, q_id, he.T_board_base, he.T_flange_camera)
             meas_w = with_encoder_noise(meas, JJt, encoder_sigma)
@@ -381,8 +381,12 @@ def calibrate_dataset(
                                           test_cov=meas_w.cov if meas_w is not meas else None)
         else:
             pre = options.preconditioner(mode)
-            res = identify(model, q_id, meas_w if mode in NEEDS_COVARIANCE else meas, he.T_board_base, he.T_flange_camera, preconditioner=pre, params=sel,
-                           options=SolverOptions(), x0=x0_weighted if mode == "weighted" else None)
+            if mode == "weighted" and fit_weighted is not None:
+                # the estimate ends with this very fit: PnP covariances (floored) + sigma^2 J_q J_q^T
+                res = fit_weighted
+            else:
+                res = identify(model, q_id, meas_w if mode in NEEDS_COVARIANCE else meas, he.T_board_base,
+                               he.T_flange_camera, preconditioner=pre, params=sel, options=SolverOptions())
         if not res.success:
             raise CalibrationError(f"identification ({mode} preconditioning) failed: {res.message}")
         Tbb, Tfc = res.T_board_base, res.T_flange_camera

@@ -58,7 +58,8 @@ def _fit_all(c, with_figaroh: bool):
     t = time.perf_counter()  # the station's weighted mode: encoder noise estimated, then the fit
     sw, fw = encoder_sigma_unit_variance(m, q, meas, Tbb, Tfc, weighted(), sel)
     mw = with_encoder_noise(meas, encoder_covariance(m, q, Tbb, Tfc), sw) if sw > 0 else meas
-    rw = identify(m, q, mw, Tbb, Tfc, preconditioner=weighted(), params=sel, x0=fw.x if fw.success else None)
+    # the station takes the estimate's last fit as the weighted fit (the same covariances)
+    rw = fw if fw.success else identify(m, q, mw, Tbb, Tfc, preconditioner=weighted(), params=sel)
     out["weighted"] = (rw.x, time.perf_counter() - t)
     out["_weighted_bisection"] = (None, _time(lambda: estimate_encoder_sigma(m, q, meas, Tbb, Tfc, weighted(), sel), reps=1))
     t = time.perf_counter()
