@@ -105,7 +105,7 @@ _HALF_RES_MIN_WIDTH = 1280
 _FALLBACK_BELOW = 12
 
 
-_BoardKey = tuple[tuple[int, ...], float, float, str, bool]
+_BoardKey = tuple[tuple[int, ...], float, float, str, bool, str, tuple[tuple[str, Any], ...]]
 
 
 @dataclass
@@ -120,7 +120,8 @@ _cache = threading.local()
 
 
 def _board_key(board: BoardSpec) -> _BoardKey:
-    return (tuple(board.squares), board.square_m, board.marker_m, board.dictionary, board.legacy)
+    return (tuple(board.squares), board.square_m, board.marker_m, board.dictionary, board.legacy, board.kind,
+            board.detection)
 
 
 def make_detector(board: BoardSpec) -> "cv2.aruco.CharucoDetector":
@@ -129,6 +130,7 @@ def make_detector(board: BoardSpec) -> "cv2.aruco.CharucoDetector":
     # Marker corners only seed the ChArUco interpolation and the chessboard corners are refined
     # afterwards, so the (costly) marker contour refinement is not needed.
     dp.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+    board.apply_detector_parameters(dp)  # the board's own detection parameters win
     return cv2.aruco.CharucoDetector(board.cv_board(), cv2.aruco.CharucoParameters(), dp)
 
 
@@ -140,6 +142,7 @@ def _detectors(board: BoardSpec) -> _Detectors:
         fp = cv2.aruco.DetectorParameters()
         fp.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
         fp.adaptiveThreshWinSizeMin = fp.adaptiveThreshWinSizeMax = 13  # one pass (half-res px)
+        board.apply_detector_parameters(fp)
         d = _Detectors(key, cv2.aruco.ArucoDetector(cb.getDictionary(), fp), make_detector(board))
         _cache.d = d
     return d
@@ -200,6 +203,14 @@ def detect(
     coordinates, where the lines are straight. Returns an empty Detection when nothing is found.
     """
     gray = _to_gray(image)
+    if board.is_chessboard:
+        pts = _chessboard(gray, board)
+        if pts is None:
+            return Detection(np.zeros(0, np.int32), np.zeros((0, 2)), 0)
+        ids = np.arange(len(pts), dtype=np.int32)
+        if refine:
+            pts = refine_corners(gray, board, ids, pts, camera)
+        return Detection(ids, pts, 0)
     cc, ci, n_markers = _charuco(gray, board, detector)
     if ci is None or len(ci) == 0:
         return Detection(np.zeros(0, np.int32), np.zeros((0, 2)), n_markers)
@@ -211,6 +222,73 @@ def detect(
     if refine and len(ids) >= 4:
         pts = refine_corners(gray, board, ids, pts, camera)
     return Detection(ids, pts, n_markers)
+
+
+def _chessboard(gray: NDArray[np.uint8], board: BoardSpec) -> F64 | None:
+    """All inner corners (N, 2) px of a plain chessboard in the board's id order, or None.
+
+    cv2.findChessboardCornersSB returns the corners row by row in an order of its own: possibly
+    mirrored (rows read right to left) and, the pattern being symmetric in shape, possibly turned
+    by half a turn. The mirror shows in the handedness of the corner grid in the image (a camera
+    in front of the printed face sees the board's x then y counter-clockwise... i.e. with a
+    positive image-plane cross product, y pointing down); the half turn in the colours: the
+    interior squares the order says are black must be darker than those it says are white.
+    """
+    cols, rows = board.squares
+    nx, ny = cols - 1, rows - 1
+    opts = board.chessboard_options()
+    half = opts["half_resolution"] and gray.shape[1] >= _HALF_RES_MIN_WIDTH
+    small = cv2.resize(gray, (gray.shape[1] // 2, gray.shape[0] // 2), interpolation=cv2.INTER_AREA) if half else gray
+    corners = None
+    try:
+        found, c = (False, None) if opts["sb"] else cv2.findChessboardCorners(small, (nx, ny), flags=board.chessboard_flags())
+        if not found and (opts["sb"] or opts["sb_fallback"]):
+            found, c = cv2.findChessboardCornersSB(small, (nx, ny), flags=0)
+        if found and c is not None and len(c) == nx * ny:
+            corners = c.reshape(-1, 2).astype(np.float64)
+    except cv2.error:
+        return None
+    if corners is None:
+        return None
+    if half:  # half-res pixel i covers full-res pixels 2i and 2i+1: its centre is at 2i + 0.5
+        corners = corners * 2.0 + 0.5
+    # OpenCV leaves a corner near the image border unrefined now and then (seen: 9 px off): corners
+    # far off the grid's homography restart from its prediction, then one sub-pixel pass at full
+    # resolution brings all of them within the line fit's reach.
+    j, i = np.mgrid[0:ny, 0:nx]
+    grid = np.column_stack([i.ravel(), j.ravel()]).astype(np.float64)
+    Hm, _ = cv2.findHomography(grid, corners, cv2.RANSAC, 2.0)
+    if Hm is not None:
+        pred = _apply_h(np.asarray(Hm, np.float64), grid)
+        off = np.linalg.norm(pred - corners, axis=1) > 3.0
+        corners[off] = pred[off]
+    spacing = float(np.min(np.linalg.norm(np.diff(corners.reshape(ny, nx, 2), axis=1), axis=2)))
+    win = int(np.clip(0.2 * spacing, 2, 12))
+    corners = cv2.cornerSubPix(gray, corners.astype(np.float32).reshape(-1, 1, 2), (win, win), (-1, -1),
+                               (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.01)).reshape(-1, 2).astype(np.float64)
+    grid_pts: F64 = corners.reshape(ny, nx, 2)
+    ex = grid_pts[:, -1].mean(axis=0) - grid_pts[:, 0].mean(axis=0)  # along the rows (board x)
+    ey = grid_pts[-1].mean(axis=0) - grid_pts[0].mean(axis=0)  # across the rows (board y)
+    if ex[0] * ey[1] - ex[1] * ey[0] < 0:
+        grid_pts = grid_pts[:, ::-1]
+    pts: F64 = grid_pts.reshape(-1, 2)
+    # Interior squares (i, j), 1 <= i <= cols - 2, 1 <= j <= rows - 2, lie between four inner corners:
+    # their centres are always in the image. Black when i + j is even.
+    def k(i: int, j: int) -> int:  # corner (i, j) of the square grid
+        return (j - 1) * nx + (i - 1)
+
+    dark: list[float] = []
+    light: list[float] = []
+    h, w = gray.shape
+    for j in range(1, rows - 1):
+        for i in range(1, cols - 1):
+            c = 0.25 * (pts[k(i, j)] + pts[k(i + 1, j)] + pts[k(i, j + 1)] + pts[k(i + 1, j + 1)])
+            x, y = int(round(c[0])), int(round(c[1]))
+            if 1 <= x < w - 1 and 1 <= y < h - 1:
+                (dark if (i + j) % 2 == 0 else light).append(float(gray[y - 1:y + 2, x - 1:x + 2].mean()))
+    if dark and light and np.mean(dark) > np.mean(light):
+        pts = pts[::-1].copy()  # half a turn: corner n -> N - 1 - n
+    return pts
 
 
 def _to_ideal_px(pts: F64, camera: CameraModel) -> F64:
@@ -330,7 +408,6 @@ def refine_corners(
     half = int(min(_MAX_HALF_PX, np.ceil(np.max(np.maximum(np.abs(ex), np.abs(ey))))))
     if half < 3:
         return pts
-    gx_img, gy_img = cv2.spatialGradient(gray)  # Sobel 3x3, int16
     Himg, Wimg = gray.shape
     off = np.arange(-half, half + 1, dtype=np.float32)
     ox, oy = np.meshgrid(off, off)
@@ -340,9 +417,7 @@ def refine_corners(
     px = c[:, 0:1] + ox.astype(np.int64)[None, :]  # (M, P)
     py = c[:, 1:2] + oy.astype(np.int64)[None, :]
     inside = (px >= 1) & (px < Wimg - 1) & (py >= 1) & (py < Himg - 1)
-    flat = np.clip(py, 0, Himg - 1) * Wimg + np.clip(px, 0, Wimg - 1)
-    Gx = gx_img.reshape(-1)[flat].astype(np.float32)
-    Gy = gy_img.reshape(-1)[flat].astype(np.float32)
+    Gx, Gy = _window_gradients(gray, c, half, ox, oy)
     if dcam is not None:
         # Ideal coordinates relative to the ideal image of the window centre: a cubic model per
         # corner, rel = basis(o) @ coef. The masks only need ~1 px, so they use its affine part;
@@ -407,6 +482,34 @@ def refine_corners(
     out = pts.copy()
     out[ok] = q[ok]
     return out
+
+
+def _window_gradients(
+    gray: NDArray[np.uint8], c: NDArray[np.int64], half: int, ox: NDArray[np.float32], oy: NDArray[np.float32]
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """The 3x3 Sobel gradients (cv2.spatialGradient's) at the pixels c[m] + (ox, oy) of every window:
+    (M, P) each. Only the windows are differentiated, not the whole image (the windows of ~50
+    corners are a sixth of a 1080p frame): their patches, one pixel wider on each side, are
+    stacked into one tall image for one spatialGradient call; a patch's first and last rows,
+    which the stacking mixes with its neighbours, lie outside the disc of offsets. Inside the
+    image the values equal the whole image's; pixels outside it (edge-replicated here) are the
+    ones the caller masks out."""
+    r = half + 1
+    S = 2 * r + 1
+    H, W = gray.shape
+    # Padding: r, and more for a window centre off the image (then its patch is still exact).
+    left, top = r + max(0, -int(c[:, 0].min())), r + max(0, -int(c[:, 1].min()))
+    right, bottom = r + max(0, int(c[:, 0].max()) - (W - 1)), r + max(0, int(c[:, 1].max()) - (H - 1))
+    padded = cv2.copyMakeBorder(gray, top, bottom, left, right, cv2.BORDER_REPLICATE)
+    # image rows c_y - r .. c_y + r are padded rows c_y - r + top ..
+    x0, y0 = c[:, 0] - r + left, c[:, 1] - r + top
+    tall = np.concatenate([padded[y : y + S, x : x + S] for x, y in zip(x0.tolist(), y0.tolist(), strict=True)])
+    gx, gy = cv2.spatialGradient(tall)
+    idx = (oy.astype(np.int64) + r) * S + (ox.astype(np.int64) + r)  # (P,) pixel index in a patch
+    M = len(c)
+    Gx = gx.reshape(M, S * S)[:, idx].astype(np.float32)
+    Gy = gy.reshape(M, S * S)[:, idx].astype(np.float32)
+    return Gx, Gy
 
 
 def _cubic_basis(x: F64, y: F64) -> F64:
@@ -610,6 +713,8 @@ def observe(
         )
     det = detect(img, board, camera=camera)
     n = len(det.ids)
+    if board.is_chessboard and n == 0:
+        return Rejection(shot_id, f"chessboard not found (all {len(board.corners_board())} inner corners must be in view)")
     if n < min_corners:
         return Rejection(shot_id, f"only {n} ChArUco corners detected (need {min_corners})")
     try:

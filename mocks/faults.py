@@ -121,12 +121,6 @@ def describe() -> str:
     return "\n".join(lines)
 
 
-def _direction(seed: int) -> np.ndarray:
-    """A horizontal unit vector (base frame) drawn from the world's seed: the way a bumped board slides."""
-    a = np.random.default_rng([int(seed), 311]).uniform(0.0, 2.0 * np.pi)
-    return np.array([np.cos(a), np.sin(a), 0.0])
-
-
 class FaultInjector:
     """Fires fault specs on a running simulated station (``mocks.sim_station.SimStation``) as the
     acquisition reaches their view. ``fired``: the specs that fired, in order."""
@@ -188,8 +182,8 @@ class FaultInjector:
         elif kind == "serial-disconnect":
             st.serial_sim.fail_next("disconnect")
         elif kind == "board-bump":
-            dp = _direction(st.world.seed) * arg * 1e-3
-            st.world = st.world.with_board_moved(dp)
+            bumps = sum(1 for f in self.fired if f.kind == "board-bump")  # each bump its own direction
+            st.world = st.world.with_board_moved(arg * 1e-3, k=bumps)
             st.camera.world = st.world
         else:  # pragma: no cover - KINDS and this table change together
             raise ValueError(f"fault kind {kind!r} has no injector")

@@ -12,6 +12,7 @@ files: ``station.report.write_outputs`` turns a run into ``corrected.urdf``, ``c
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -277,7 +278,7 @@ def calibrate_dataset(
     with ThreadPoolExecutor(2, "calibrate-side") as side:
         fingerprint_f = side.submit(ds.fingerprint)
         model_f = side.submit(KinematicModel.from_urdf, ds.urdf_text(), ds.robot.base_frame, ds.robot.flange_frame,
-                              ds.robot.joints)
+                              ds.robot.joints, ds.mount)
         used, excluded = observe_dataset(ds, options, progress)
         timings["observe"] = time.perf_counter() - t
         model = model_f.result()
@@ -300,9 +301,12 @@ def calibrate_dataset(
     if progress:
         progress("identify", 0, 1)
     q_all = np.stack([s.q for s in used])
-    check_motion_consistency(model.fk_base_flange(q_all), np.stack([s.T_board_camera for s in used]), [s.id for s in used],
-                             q=q_all, joint_names=model.joint_names)
-    he = shah(model.fk_base_flange(q_all), np.stack([s.T_board_camera for s in used]))
+    # Eye-to-hand: the board turns with the flange as the camera sees it (the chain's poses); the
+    # mounts below are then T_camera_base and T_flange_board (calib.model).
+    T_meas_all = np.stack([s.T_board_camera for s in used])
+    check_motion_consistency(model.fk_base_flange(q_all), model.chain_poses(T_meas_all), [s.id for s in used],
+                             q=q_all, joint_names=model.joint_names, mount=model.mount)
+    he = shah(model.fk_base_flange(q_all), T_meas_all, mount=model.mount)
     q_id = np.stack([s.q for s in ident])
     meas = _measurements(ident, ds)
     sel = select_identifiable(model, q_id, he.T_board_base, he.T_flange_camera, L=options.L)
@@ -405,6 +409,18 @@ def calibrate_dataset(
         if mode in results:
             methods.append(results[mode])
     chosen = results[options.preconditioning]
+    # Do no harm: export the simplest nested model the held-out evidence supports (station.modelselect).
+    from station.modelselect import select_for_run
+
+    selection = None
+    if options.preconditioning in ("standard", "spherical", "weighted"):  # the pose modes
+        chosen, selection = select_for_run(model, ds, ident, ver, meas_w if options.preconditioning in NEEDS_COVARIANCE
+                                           else meas, he, sel.kept, options, chosen)
+    else:  # the pixel-level and variance modes are not refitted on nested subsets (yet): say so
+        logging.getLogger("station.calibrate").info(
+            "model selection skipped: the %s mode exports its full identifiable set", options.preconditioning)
+    if chosen is not results[options.preconditioning]:
+        methods.append(chosen)
     timings["identify"] = time.perf_counter() - t
     uncertainty = _uncertainty(model, q_id, meas_w if options.preconditioning in NEEDS_COVARIANCE else meas, he, chosen,
                                options, encoder_sigma, results, ver)
@@ -415,6 +431,7 @@ def calibrate_dataset(
         ds, fingerprint, options, model, tuple(used), tuple(excluded), tuple(ident_ids), tuple(ver_ids),
         sel, tuple(methods), chosen, timings, encoder_sigma_rad=encoder_sigma if "weighted" in modes else None,
         uncertainty=uncertainty,
+        selection=selection,
     )
     timings["total"] = time.perf_counter() - t0
     return run

@@ -12,8 +12,8 @@ Layout (see fixtures/stations/ur5e_example.toml for a commented hardware example
                   joint_margin|joint_margin_deg, realtime_priority
     [camera]      address, exposure_us, iso, focus, [camera.intrinsics] (optional), [camera.mount]
     [instrument]  address, temperature_query                       (optional section)
-    [board]       file | (squares, square_m|square_mm, marker_m|marker_mm, dictionary, legacy),
-                  [board.pose]
+    [board]       file | (kind = "charuco" | "chessboard", squares, square_m|square_mm,
+                  marker_m|marker_mm, dictionary, legacy: ChArUco only), [board.detection], [board.pose]
     [plan]        views, standoff_m|standoff_mm, cone|cone_deg, seed, min_corners,
                   table_z_m|table_z_mm, order
     [workspace]   min_m, max_m, margin_m                (an axis-aligned box in the base frame)
@@ -23,6 +23,12 @@ Layout (see fixtures/stations/ur5e_example.toml for a commented hardware example
 ``[board.pose]`` (rough T_base_board) and ``[camera.mount]`` (rough T_flange_camera) take
 ``xyz_m`` (or ``xyz_mm``) and ``rpy_deg`` (or ``rpy``, rad): URDF convention, fixed-axis roll
 about x, then pitch about y, then yaw about z, i.e. R = Rz(yaw) Ry(pitch) Rx(roll).
+
+``[camera.mount] kind``: "eye-in-hand" (default: the camera on the flange, the board fixed in the
+cell) or "eye-to-hand" (the camera fixed in the cell, the board on the flange). Eye-to-hand, the
+two rough poses swap roles: ``[camera.mount]`` is the camera in the base frame (rough
+T_base_camera) and ``[board.pose]`` the board on the flange (rough T_flange_board; left out, the
+acquisition estimates it from a first detection at the start pose).
 """
 
 from __future__ import annotations
@@ -31,9 +37,9 @@ import json
 import math
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal, overload
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -45,9 +51,14 @@ from calib.se3 import R_to_rpy, make_T, rpy_to_R  # rpy: one home, re-exported h
 from drivers.protocols import CameraSettings
 from station.errors import ConfigError
 
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
 F64 = NDArray[np.float64]
+Vec3 = tuple[float, float, float]
 
 DEG = math.pi / 180.0
+MOUNT_KINDS = ("eye-in-hand", "eye-to-hand")  # [camera.mount] kind
 
 # Views planned when nothing says otherwise (the config's [plan] views, `--sim`, `station demo`):
 # the method's split of 15 identification and 5 held-out verification shots.
@@ -69,7 +80,8 @@ class Pose:
     @staticmethod
     def from_T(T: F64) -> "Pose":
         T = np.asarray(T, dtype=np.float64)
-        return Pose(tuple(float(v) for v in T[:3, 3]), R_to_rpy(T[:3, :3]))  # type: ignore[arg-type]
+        x, y, z = (float(v) for v in T[:3, 3])
+        return Pose((x, y, z), R_to_rpy(T[:3, :3]))
 
     def to_dict(self) -> dict[str, Any]:
         return {"xyz_m": list(self.xyz_m), "rpy_deg": [v / DEG for v in self.rpy]}
@@ -115,12 +127,18 @@ class RobotConfig:
 @dataclass(frozen=True)
 class CameraConfig:
     """address: driver address; settings: manual capture settings; intrinsics: overrides the
-    device's factory intrinsics when given; mount: rough T_flange_camera."""
+    device's factory intrinsics when given; mount: rough T_flange_camera (eye-to-hand: rough
+    T_base_camera); kind: "eye-in-hand" | "eye-to-hand" (``[camera.mount] kind``)."""
 
     address: str
     settings: CameraSettings
     intrinsics: CameraModel | None
     mount: Pose
+    kind: str = "eye-in-hand"
+
+    @property
+    def eye_to_hand(self) -> bool:
+        return self.kind == "eye-to-hand"
 
 
 @dataclass(frozen=True)
@@ -133,9 +151,10 @@ class InstrumentConfig:
 
 @dataclass(frozen=True)
 class BoardConfig:
-    """spec: the ChArUco board; source: "inline" or the board file's path; pose: rough T_base_board,
-    or None when the config leaves ``[board.pose]`` out: the acquisition then estimates it from a
-    first detection at the operator's start pose (and saves the estimate in the dataset)."""
+    """spec: the ChArUco board; source: "inline" or the board file's path; pose: rough T_base_board
+    (eye-to-hand: rough T_flange_board), or None when the config leaves ``[board.pose]`` out: the
+    acquisition then estimates it from a first detection at the operator's start pose (and saves
+    the estimate in the dataset)."""
 
     spec: BoardSpec
     source: str
@@ -193,6 +212,7 @@ class StationConfig:
     retries: RetryConfig = field(default_factory=RetryConfig)
     instrument: InstrumentConfig | None = None
     workspace_margin_m: float = 0.0
+    acceptance: "AcceptanceConfig" = field(default_factory=lambda: AcceptanceConfig())
 
     @property
     def simulated(self) -> bool:
@@ -203,6 +223,8 @@ class StationConfig:
         """A JSON/TOML-compatible dict in SI keys that ``parse_config`` reads back to an equal config
         (paths absolute). Stored in the dataset so ``--resume`` needs no config file."""
         cam: dict[str, Any] = {"address": self.camera.address, "mount": self.camera.mount.to_dict()}
+        if self.camera.eye_to_hand:
+            cam["mount"]["kind"] = self.camera.kind
         s = self.camera.settings
         for k in ("exposure_us", "iso", "focus"):
             if getattr(s, k) is not None:
@@ -233,7 +255,7 @@ class StationConfig:
             },
             "camera": cam,
             "board": {
-                **{k: v for k, v in b.to_dict().items() if k != "kind"},
+                **{k: v for k, v in b.to_dict().items() if not (k == "kind" and v == "charuco")},
                 **({"pose": self.board.pose.to_dict()} if self.board.pose is not None else {}),
             },
             "plan": {
@@ -263,6 +285,7 @@ class StationConfig:
                 "address": self.instrument.address,
                 "temperature_query": self.instrument.temperature_query,
             }
+        d["acceptance"] = self.acceptance.to_dict()  # a dataset carries the thresholds of its acquisition
         return d
 
 
@@ -270,9 +293,9 @@ class StationConfig:
 # Parsing
 
 
-def _default(cls: type, name: str) -> Any:
+def _default(cls: type[DataclassInstance], name: str) -> Any:
     """The dataclass default of cls.name: every config default is written once, on its dataclass."""
-    f = cls.__dataclass_fields__[name]  # type: ignore[attr-defined]
+    (f,) = [f for f in fields(cls) if f.name == name]
     return f.default
 
 
@@ -309,6 +332,14 @@ class _Section:
             return None
         return _Section(v, self.source, f"{self.name}.{key}" if self.name else key)
 
+    # The typed accessors: with a default, or required, the value is there (else ConfigError), so
+    # the overloads say it is not None; only an optional key without a default may be None.
+    @overload
+    def string(self, key: str, default: str, required: bool = False) -> str: ...
+    @overload
+    def string(self, key: str, default: None = None, *, required: Literal[True]) -> str: ...
+    @overload
+    def string(self, key: str, default: None = None, required: bool = False) -> str | None: ...
     def string(self, key: str, default: str | None = None, required: bool = False) -> str | None:
         v = self.raw(key, default, required)
         if v is not None and not isinstance(v, str):
@@ -322,6 +353,14 @@ class _Section:
             raise ConfigError(f"{self.where(key)}: expected a finite number, got {v!r}")
         return float(v)
 
+    @overload
+    def integer(self, key: str, default: int, required: bool = False, minimum: int | None = None) -> int: ...
+    @overload
+    def integer(self, key: str, default: None = None, *, required: Literal[True], minimum: int | None = None) -> int: ...
+    @overload
+    def integer(
+        self, key: str, default: None = None, required: bool = False, minimum: int | None = None
+    ) -> int | None: ...
     def integer(self, key: str, default: int | None = None, required: bool = False, minimum: int | None = None) -> int | None:
         v = self.raw(key, default, required)
         if v is None:
@@ -354,6 +393,21 @@ class _Section:
             return None
         return given[0]
 
+    @overload
+    def quantity(
+        self, key: str, units: Mapping[str, float], default: float, required: bool = False,
+        positive: bool = False, nonnegative: bool = False,
+    ) -> float: ...
+    @overload
+    def quantity(
+        self, key: str, units: Mapping[str, float], default: None = None, *, required: Literal[True],
+        positive: bool = False, nonnegative: bool = False,
+    ) -> float: ...
+    @overload
+    def quantity(
+        self, key: str, units: Mapping[str, float], default: None = None, required: bool = False,
+        positive: bool = False, nonnegative: bool = False,
+    ) -> float | None: ...
     def quantity(
         self,
         key: str,
@@ -375,15 +429,27 @@ class _Section:
             raise ConfigError(f"{self.where(k)}: must be >= 0, got {self.data[k]!r}")
         return v
 
-    def vector(self, key: str, units: Mapping[str, float], n: int, default: tuple | None = None, required: bool = False) -> tuple[float, ...] | None:
+    @overload
+    def vector3(self, key: str, units: Mapping[str, float], default: Vec3, required: bool = False) -> Vec3: ...
+    @overload
+    def vector3(self, key: str, units: Mapping[str, float], default: None = None, *, required: Literal[True]) -> Vec3: ...
+    @overload
+    def vector3(
+        self, key: str, units: Mapping[str, float], default: None = None, required: bool = False
+    ) -> Vec3 | None: ...
+    def vector3(
+        self, key: str, units: Mapping[str, float], default: Vec3 | None = None, required: bool = False
+    ) -> Vec3 | None:
+        """A list of 3 numbers under ``key`` or one suffixed key of ``units``, in SI."""
         picked = self._pick(key, units, required)
         if picked is None:
             return default
         k, factor = picked
         v = self.data[k]
-        if not isinstance(v, (list, tuple)) or len(v) != n:
-            raise ConfigError(f"{self.where(k)}: expected a list of {n} numbers, got {v!r}")
-        return tuple(self.number(k, x) * factor for x in v)
+        if not isinstance(v, (list, tuple)) or len(v) != 3:
+            raise ConfigError(f"{self.where(k)}: expected a list of 3 numbers, got {v!r}")
+        x, y, z = (self.number(k, c) * factor for c in v)
+        return (x, y, z)
 
     def finish(self) -> None:
         unknown = sorted(set(self.data) - self.known)
@@ -504,6 +570,10 @@ def _address(sec: _Section, key: str = "address") -> str:
     return a
 
 
+@overload
+def _path(sec: _Section, key: str, base_dir: Path, required: Literal[True] = True) -> Path: ...
+@overload
+def _path(sec: _Section, key: str, base_dir: Path, required: bool) -> Path | None: ...
 def _path(sec: _Section, key: str, base_dir: Path, required: bool = True) -> Path | None:
     s = sec.string(key, required=required)
     if s is None:
@@ -520,16 +590,20 @@ def _pose(sec: _Section | None, source: str, name: str, reach_m: float) -> Pose:
     """A rough pose; reach_m: the largest plausible distance of its origin (m)."""
     if sec is None:
         raise ConfigError(f"{source}: [{name}] missing (required: xyz_m and rpy_deg)")
-    xyz = sec.vector("xyz", _LENGTH, 3, required=True)
-    rpy = sec.vector("rpy", _ANGLE, 3, default=(0.0, 0.0, 0.0))
+    xyz = sec.vector3("xyz", _LENGTH, required=True)
+    rpy = sec.vector3("rpy", _ANGLE, default=(0.0, 0.0, 0.0))
     sec.finish()
-    assert xyz is not None and rpy is not None
     _suspect_length(sec, "xyz", _LENGTH, max(abs(v) for v in xyz), 0.0, reach_m, "offset")
     _suspect_rpy(sec, rpy)
-    return Pose(xyz, rpy)  # type: ignore[arg-type]
+    return Pose(xyz, rpy)
 
 
 def _board_fields(sec: _Section) -> BoardSpec:
+    kind = sec.string("kind", "charuco")
+    if kind not in ("charuco", "chessboard"):
+        raise ConfigError(f"{sec.where('kind')}: unknown board kind {kind!r} (charuco or chessboard)")
+    det = sec.sub("detection")
+    detection = dict(det.data) if det is not None else {}
     squares = sec.raw("squares", required=True)
     if (
         not isinstance(squares, (list, tuple))
@@ -538,15 +612,22 @@ def _board_fields(sec: _Section) -> BoardSpec:
     ):
         raise ConfigError(f"{sec.where('squares')}: expected [columns, rows] integers, got {squares!r}")
     square = sec.quantity("square", _LENGTH, required=True, positive=True)
+    where = f"{sec.source}: [{sec.name}.detection]" if det is not None else f"{sec.source}: [{sec.name}]"
+    if kind == "chessboard":
+        try:
+            return BoardSpec.chessboard((int(squares[0]), int(squares[1])), float(square), detection)
+        except ValueError as e:
+            raise ConfigError(f"{where if 'detection' in str(e) else f'{sec.source}: [{sec.name}]'} {e}") from e
     marker = sec.quantity("marker", _LENGTH, required=True, positive=True)
     _suspect_length(sec, "square", _LENGTH, float(square or 0), 0.001, 0.5, "ChArUco square size")
     _suspect_length(sec, "marker", _LENGTH, float(marker or 0), 0.001, 0.5, "ChArUco marker size")
     dictionary = sec.string("dictionary", required=True)
     legacy = sec.boolean("legacy", False)
     try:
-        return BoardSpec((int(squares[0]), int(squares[1])), float(square), float(marker), str(dictionary), legacy)  # type: ignore[arg-type]
+        return BoardSpec((int(squares[0]), int(squares[1])), square, marker, dictionary, legacy,
+                         detection=tuple(detection.items()))
     except ValueError as e:
-        raise ConfigError(f"{sec.source}: [{sec.name}] {e}") from e
+        raise ConfigError(f"{where if 'detection' in str(e) else f'{sec.source}: [{sec.name}]'} {e}") from e
 
 
 def _board_file(path: Path, where: str) -> BoardSpec:
@@ -577,7 +658,7 @@ def _intrinsics(sec: _Section) -> CameraModel:
     sec.finish()
     K = np.array([[vals["fx"], skew, vals["cx"]], [0.0, vals["fy"], vals["cy"]], [0.0, 0.0, 1.0]])
     try:
-        return CameraModel(int(w), int(h), K, np.array(d))  # type: ignore[arg-type]
+        return CameraModel(w, h, K, np.array(d))
     except ValueError as e:
         raise ConfigError(f"{sec.source}: [{sec.name}] {e}") from e
 
@@ -595,13 +676,13 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     assert rs is not None
     robot = RobotConfig(
         address=_address(rs),
-        urdf=_path(rs, "urdf", base_dir),  # type: ignore[arg-type]
+        urdf=_path(rs, "urdf", base_dir),
         base_frame=rs.string("base_frame", _default(RobotConfig, "base_frame")) or _default(RobotConfig, "base_frame"),
         flange_frame=rs.string("flange_frame", _default(RobotConfig, "flange_frame")) or _default(RobotConfig, "flange_frame"),
-        speed=rs.quantity("speed", _RATE, default=_default(RobotConfig, "speed"), positive=True),  # type: ignore[arg-type]
-        accel=rs.quantity("accel", _RATE, default=_default(RobotConfig, "accel"), positive=True),  # type: ignore[arg-type]
-        joint_margin=rs.quantity("joint_margin", _ANGLE, default=_default(RobotConfig, "joint_margin"), nonnegative=True),  # type: ignore[arg-type]
-        realtime_priority=rs.integer("realtime_priority", 0, minimum=0),  # type: ignore[arg-type]
+        speed=rs.quantity("speed", _RATE, default=_default(RobotConfig, "speed"), positive=True),
+        accel=rs.quantity("accel", _RATE, default=_default(RobotConfig, "accel"), positive=True),
+        joint_margin=rs.quantity("joint_margin", _ANGLE, default=_default(RobotConfig, "joint_margin"), nonnegative=True),
+        realtime_priority=rs.integer("realtime_priority", 0, minimum=0),
     )
     if robot.realtime_priority > 99:
         raise ConfigError(f"{rs.where('realtime_priority')}: {robot.realtime_priority} is above SCHED_FIFO's 99")
@@ -625,9 +706,15 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     )
     isec = cs.sub("intrinsics")
     intr = _intrinsics(isec) if isec is not None else None
-    mount = _pose(cs.sub("mount"), source, "camera.mount", reach_m=1.0)
+    msec = cs.sub("mount")
+    kind = (msec.string("kind", "eye-in-hand") if msec is not None else None) or "eye-in-hand"
+    if kind not in MOUNT_KINDS:
+        assert msec is not None
+        raise ConfigError(f"{msec.where('kind')}: unknown mount kind {kind!r} (choose from {', '.join(MOUNT_KINDS)})")
+    # Eye-to-hand the mount is the camera's place in the cell: as far as a board pose may be.
+    mount = _pose(msec, source, "camera.mount", reach_m=10.0 if kind == "eye-to-hand" else 1.0)
     cs.finish()
-    camera = CameraConfig(cam_address, settings, intr, mount)
+    camera = CameraConfig(cam_address, settings, intr, mount, kind)
 
     # [instrument] (optional)
     instrument = None
@@ -651,19 +738,21 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     else:
         spec = _board_fields(bs)
         bsource = "inline"
-    bpose = _pose(bs.sub("pose"), source, "board.pose", reach_m=10.0) if bs.has("pose") else None
+    # Eye-to-hand the board pose is its place on the flange: as near as a camera mount.
+    bpose = (_pose(bs.sub("pose"), source, "board.pose", reach_m=1.0 if camera.eye_to_hand else 10.0)
+             if bs.has("pose") else None)
     bs.finish()
     board = BoardConfig(spec, bsource, bpose)
 
     # [plan]
     ps = top.sub("plan") or _Section({}, source, "plan")
     plan = PlanConfig(
-        views=ps.integer("views", _default(PlanConfig, "views"), minimum=1),  # type: ignore[arg-type]
-        standoff_m=ps.quantity("standoff", _LENGTH_BARE, default=_default(PlanConfig, "standoff_m"), positive=True),  # type: ignore[arg-type]
-        cone=ps.quantity("cone", _ANGLE, default=_default(PlanConfig, "cone"), positive=True),  # type: ignore[arg-type]
-        seed=ps.integer("seed", _default(PlanConfig, "seed")),  # type: ignore[arg-type]
-        min_corners=ps.integer("min_corners", _default(PlanConfig, "min_corners"), minimum=4),  # type: ignore[arg-type]
-        table_z_m=ps.quantity("table_z", _LENGTH, default=_default(PlanConfig, "table_z_m")),  # type: ignore[arg-type]
+        views=ps.integer("views", _default(PlanConfig, "views"), minimum=1),
+        standoff_m=ps.quantity("standoff", _LENGTH_BARE, default=_default(PlanConfig, "standoff_m"), positive=True),
+        cone=ps.quantity("cone", _ANGLE, default=_default(PlanConfig, "cone"), positive=True),
+        seed=ps.integer("seed", _default(PlanConfig, "seed")),
+        min_corners=ps.integer("min_corners", _default(PlanConfig, "min_corners"), minimum=4),
+        table_z_m=ps.quantity("table_z", _LENGTH, default=_default(PlanConfig, "table_z_m")),
         order=ps.boolean("order", _default(PlanConfig, "order")),
     )
     _suspect_length(ps, "standoff", _LENGTH_BARE, plan.standoff_m, 0.02, 5.0, "camera-board distance")
@@ -677,36 +766,37 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
     # [workspace]
     ws = top.sub("workspace", required=True)
     assert ws is not None
-    lo = ws.vector("min", _LENGTH, 3, required=True)
-    hi = ws.vector("max", _LENGTH, 3, required=True)
+    lo = ws.vector3("min", _LENGTH, required=True)
+    hi = ws.vector3("max", _LENGTH, required=True)
     margin = ws.quantity("margin", _LENGTH, default=_default(StationConfig, "workspace_margin_m"), nonnegative=True)
     ws.finish()
     for key, v in (("min", lo), ("max", hi)):
-        _suspect_length(ws, key, _LENGTH, max(abs(x) for x in v), 0.0, 10.0, "workspace corner (base frame)")  # type: ignore[union-attr]
+        _suspect_length(ws, key, _LENGTH, max(abs(x) for x in v), 0.0, 10.0, "workspace corner (base frame)")
     _suspect_length(ws, "margin", _LENGTH, float(margin or 0.0), 0.0, 1.0, "workspace margin")
-    assert lo is not None and hi is not None
-    for ax, a, b in zip("xyz", lo, hi):
+    for ax, a, b in zip("xyz", lo, hi, strict=True):
         if not a < b:
             raise ConfigError(f"{source}: [workspace] min_m.{ax} = {a} must be below max_m.{ax} = {b}")
-    workspace = WorkspaceBox(lo, hi)  # type: ignore[arg-type]
+    workspace = WorkspaceBox(lo, hi)
 
     # [settle]
     ss = top.sub("settle") or _Section({}, source, "settle")
     settle = SettleConfig(
-        velocity_threshold=ss.quantity("velocity_threshold", _RATE, default=_default(SettleConfig, "velocity_threshold"), positive=True),  # type: ignore[arg-type]
-        dwell_s=ss.quantity("dwell", {"_s": 1.0, "_ms": 1e-3}, default=_default(SettleConfig, "dwell_s"), nonnegative=True),  # type: ignore[arg-type]
-        timeout_s=ss.quantity("timeout", {"_s": 1.0}, default=_default(SettleConfig, "timeout_s"), positive=True),  # type: ignore[arg-type]
+        velocity_threshold=ss.quantity("velocity_threshold", _RATE, default=_default(SettleConfig, "velocity_threshold"), positive=True),
+        dwell_s=ss.quantity("dwell", {"_s": 1.0, "_ms": 1e-3}, default=_default(SettleConfig, "dwell_s"), nonnegative=True),
+        timeout_s=ss.quantity("timeout", {"_s": 1.0}, default=_default(SettleConfig, "timeout_s"), positive=True),
     )
     ss.finish()
 
     # [retries]
     rt = top.sub("retries") or _Section({}, source, "retries")
     retries = RetryConfig(
-        capture=rt.integer("capture", _default(RetryConfig, "capture"), minimum=0),  # type: ignore[arg-type]
-        connect=rt.integer("connect", _default(RetryConfig, "connect"), minimum=0),  # type: ignore[arg-type]
-        instrument=rt.integer("instrument", _default(RetryConfig, "instrument"), minimum=0),  # type: ignore[arg-type]
+        capture=rt.integer("capture", _default(RetryConfig, "capture"), minimum=0),
+        connect=rt.integer("connect", _default(RetryConfig, "connect"), minimum=0),
+        instrument=rt.integer("instrument", _default(RetryConfig, "instrument"), minimum=0),
     )
     rt.finish()
+
+    acceptance = parse_acceptance(top.raw("acceptance", {}), source)
 
     top.finish()
     return StationConfig(
@@ -720,6 +810,7 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Pa
         retries=retries,
         instrument=instrument,
         workspace_margin_m=float(margin or 0.0),
+        acceptance=acceptance,
     )
 
 
@@ -747,3 +838,194 @@ def replace_addresses(cfg: StationConfig, robot: str | None = None, camera: str 
     if camera is not None:
         cfg = replace(cfg, camera=replace(cfg.camera, address=camera))
     return cfg
+
+
+# ----------------------------------------------------------------------------------------------
+# [acceptance]: the one place the station's thresholds live (station check / recalibrate gates, the
+# report's verdict). A dataset carries a copy from its acquisition (StationConfig.to_dict).
+
+_ACC_LENGTH = {"_m": 1.0, "_mm": 1e-3, "_um": 1e-6}
+_ACC_ANGLE = {"_rad": 1.0, "_mrad": 1e-3, "_urad": 1e-6, "_deg": DEG}
+
+
+@dataclass(frozen=True)
+class AcceptanceConfig:
+    """Thresholds (SI) of the check's verdict and of a new model's acceptance gates.
+
+    max_position_error_m / max_rotation_error_rad: mean held-out camera position / rotation error
+    (against PnP) a cell in tolerance may show (keys ``max_position_error_mm``,
+    ``max_rotation_error_mrad``; defaults 0.2 mm, 0.5 mrad).
+    check_alpha: significance of the check's consistency test: the errors against what the current
+    model's own uncertainty plus the measurement noise predicts (chi-square; default 0.01).
+    step_alpha: significance of the step-change test on a new model's residuals in acquisition
+    order (a board or mount that moved mid-acquisition; permutation test; default 0.01).
+    compare_alpha: significance of the paired test "the new model beats the current one" over the
+    held-out shots (one-sided, per position and rotation; default 0.05).
+    sigma2_band: (low, high) band of the normalised residual variance of the fit (default 0.2, 5).
+    max_encoder_sigma_rad: the joint-reading noise the weighted fit may estimate (default 0.2 mrad;
+    more means the data are inconsistent, e.g. something moved).
+    max_change_m / max_change_rad: largest change of board->base, flange->camera or any joint
+    origin from the current model (defaults 5 mm, 10 mrad).
+    min_shots: usable identification shots required on top of calibrate's rule (0: the rule alone).
+    """
+
+    max_position_error_m: float = 0.2e-3
+    max_rotation_error_rad: float = 0.5e-3
+    check_alpha: float = 0.01
+    step_alpha: float = 0.01
+    compare_alpha: float = 0.05
+    sigma2_band: tuple[float, float] = (0.2, 5.0)
+    max_encoder_sigma_rad: float = 0.2e-3
+    max_change_m: float = 5e-3
+    max_change_rad: float = 10e-3
+    min_shots: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        """SI keys ``parse_acceptance`` reads back to an equal config."""
+        return {
+            "max_position_error_m": self.max_position_error_m,
+            "max_rotation_error_rad": self.max_rotation_error_rad,
+            "check_alpha": self.check_alpha,
+            "step_alpha": self.step_alpha,
+            "compare_alpha": self.compare_alpha,
+            "sigma2_band": list(self.sigma2_band),
+            "max_encoder_sigma_rad": self.max_encoder_sigma_rad,
+            "max_change_m": self.max_change_m,
+            "max_change_rad": self.max_change_rad,
+            "min_shots": self.min_shots,
+        }
+
+    def to_toml_dict(self) -> dict[str, Any]:
+        """The same in the units an operator writes (mm, mrad), for station.toml."""
+        return {
+            "max_position_error_mm": self.max_position_error_m * 1e3,
+            "max_rotation_error_mrad": self.max_rotation_error_rad * 1e3,
+            "check_alpha": self.check_alpha,
+            "step_alpha": self.step_alpha,
+            "compare_alpha": self.compare_alpha,
+            "sigma2_band": list(self.sigma2_band),
+            "max_encoder_sigma_mrad": self.max_encoder_sigma_rad * 1e3,
+            "max_change_mm": self.max_change_m * 1e3,
+            "max_change_mrad": self.max_change_rad * 1e3,
+            "min_shots": self.min_shots,
+        }
+
+
+def parse_acceptance(data: Any, source: str = "<config>") -> AcceptanceConfig:
+    """Validate an [acceptance] table (TOML units or ``AcceptanceConfig.to_dict`` SI keys)."""
+    sec = _Section(data if data is not None else {}, source, "acceptance")
+    d = AcceptanceConfig()
+
+    def alpha(key: str, default: float) -> float:
+        v = sec.raw(key, default)
+        v = sec.number(key, v)
+        if not 0.0 < v < 0.5:
+            raise ConfigError(f"{sec.where(key)}: a significance level must be in (0, 0.5), got {v}")
+        return v
+
+    band = sec.raw("sigma2_band", list(d.sigma2_band))
+    if (not isinstance(band, (list, tuple)) or len(band) != 2
+            or not all(isinstance(b, (int, float)) and not isinstance(b, bool) for b in band)
+            or not 0.0 <= float(band[0]) < float(band[1])):
+        raise ConfigError(f"{sec.where('sigma2_band')}: expected [low, high] with 0 <= low < high, got {band!r}")
+    out = AcceptanceConfig(
+        max_position_error_m=sec.quantity("max_position_error", _ACC_LENGTH, d.max_position_error_m, positive=True),
+        max_rotation_error_rad=sec.quantity("max_rotation_error", _ACC_ANGLE, d.max_rotation_error_rad, positive=True),
+        check_alpha=alpha("check_alpha", d.check_alpha),
+        step_alpha=alpha("step_alpha", d.step_alpha),
+        compare_alpha=alpha("compare_alpha", d.compare_alpha),
+        sigma2_band=(float(band[0]), float(band[1])),
+        max_encoder_sigma_rad=sec.quantity("max_encoder_sigma", _ACC_ANGLE, d.max_encoder_sigma_rad, positive=True),
+        max_change_m=sec.quantity("max_change", _ACC_LENGTH, d.max_change_m, positive=True),
+        max_change_rad=sec.quantity("max_change", _ACC_ANGLE, d.max_change_rad, positive=True),
+        min_shots=sec.integer("min_shots", d.min_shots, minimum=0),
+    )
+    sec.finish()
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# [sim], [sim.drift], [sim.fault]: a simulated station folder (station init --sim)
+
+SIM_ROBOTS = ("sim", "ur", "kuka")
+
+
+@dataclass(frozen=True)
+class SimDrift:
+    """Drift of the simulated world on top of its seed (magnitudes; directions drawn from the seed).
+    mount_shift_m: camera mount translation, m; mount_tilt_rad: its rotation, rad; link_growth_ppm:
+    every joint origin's translation scaled by 1 + ppm 1e-6; joint_offset_rad: (joint name, rad)
+    added to those joints' offsets."""
+
+    mount_shift_m: float = 0.0
+    mount_tilt_rad: float = 0.0
+    link_growth_ppm: float = 0.0
+    joint_offset_rad: tuple[tuple[str, float], ...] = ()
+
+    @property
+    def any(self) -> bool:
+        return bool(self.mount_shift_m or self.mount_tilt_rad or self.link_growth_ppm
+                    or any(v for _, v in self.joint_offset_rad))
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """A simulated station: robot "sim" | "ur" | "kuka", arm (fixture robot; None: per robot),
+    seed of the world, time_scale (None: the simulator's default), drift, and faults (specs
+    "KIND@VIEW[:ARG]" applied to every acquisition of the folder, VIEW counted from 1)."""
+
+    robot: str = "sim"
+    arm: str | None = None
+    seed: int = 0
+    time_scale: float | None = None
+    drift: SimDrift = field(default_factory=SimDrift)
+    faults: tuple[str, ...] = ()
+
+
+def parse_sim(data: Any, source: str = "<config>") -> SimConfig:
+    """Validate a [sim] table with its optional [sim.drift] and [sim.fault] sub-tables."""
+    import re
+
+    sec = _Section(data if data is not None else {}, source, "sim")
+    robot = sec.string("robot", "sim") or "sim"
+    if robot not in SIM_ROBOTS:
+        raise ConfigError(f"{sec.where('robot')}: expected one of {', '.join(SIM_ROBOTS)}, got {robot!r}")
+    arm = sec.string("arm", None)
+    seed = sec.integer("seed", 0)
+    ts = sec.quantity("time_scale", {"": 1.0}, None, positive=True)
+    drift = SimDrift()
+    ds = sec.sub("drift")
+    if ds is not None:
+        offs = ds.raw("joint_offset_mrad", {})
+        if not isinstance(offs, Mapping):
+            raise ConfigError(f"{ds.where('joint_offset_mrad')}: expected a table {{ joint = mrad }}, got {offs!r}")
+        drift = SimDrift(
+            mount_shift_m=ds.quantity("mount_shift", _ACC_LENGTH, 0.0, nonnegative=True),
+            mount_tilt_rad=ds.quantity("mount_tilt", _ACC_ANGLE, 0.0, nonnegative=True),
+            link_growth_ppm=ds.number("link_growth_ppm", ds.raw("link_growth_ppm", 0.0)),
+            joint_offset_rad=tuple((str(k), ds.number(f"joint_offset_mrad.{k}", v) * 1e-3) for k, v in offs.items()),
+        )
+        ds.finish()
+    faults: tuple[str, ...] = ()
+    fs = sec.sub("fault")
+    if fs is not None:
+        lst = fs.raw("faults", [])
+        if not isinstance(lst, (list, tuple)) or not all(isinstance(f, str) for f in lst):
+            raise ConfigError(f"{fs.where('faults')}: expected a list of strings \"KIND@VIEW[:ARG]\", got {lst!r}")
+        for f in lst:
+            if not re.fullmatch(r"[a-z][a-z0-9-]*@[1-9][0-9]*(:[^\s]+)?", f):
+                raise ConfigError(f"{fs.where('faults')}: {f!r} is not a fault spec KIND@VIEW[:ARG] (VIEW from 1)")
+        faults = tuple(lst)
+        fs.finish()
+    sec.finish()
+    return SimConfig(robot, arm, int(seed or 0), ts, drift, faults)
+
+
+def dataset_acceptance(extra: Mapping[str, Any], source: str = "dataset.json") -> tuple[AcceptanceConfig, str]:
+    """The [acceptance] thresholds a dataset carries from its acquisition (its saved
+    station_config), or the defaults; and which ("acquisition" | "defaults")."""
+    sc = extra.get("station_config") if isinstance(extra, Mapping) else None
+    acc = sc.get("acceptance") if isinstance(sc, Mapping) else None
+    if isinstance(acc, Mapping):
+        return parse_acceptance(acc, f"{source} [station_config]"), "acquisition"
+    return AcceptanceConfig(), "defaults"
