@@ -519,11 +519,14 @@ def realtime_note(cfg: StationConfig, robot: Robot) -> str | None:
 
 
 def plan_acquisition(
-    cfg: StationConfig, camera: CameraModel, q_start: F64 | None, joint_limits: tuple[F64, F64] | None = None
+    cfg: StationConfig, camera: CameraModel, q_start: F64 | None, joint_limits: tuple[F64, F64] | None = None,
+    optimize: str | None = None, pool_size: int | None = None,
 ) -> Any:
     """The plan for this config (calib.planning on the nominal URDF, rough board pose and mount),
-    within joint_limits (rad) when the robot driver reaches less than the URDF allows."""
-    from calib.planning import PlanOptions, plan_views
+    within joint_limits (rad) when the robot driver reaches less than the URDF allows. optimize:
+    "d" | "o1" chooses the views from a large feasible pool (pool_size views; default
+    ``plan_optimal_views``'s) for the identification; None plans random non-overlapping views."""
+    from calib.planning import PlanOptions, plan_optimal_views, plan_views
 
     try:
         opts = PlanOptions(
@@ -542,6 +545,16 @@ def plan_acquisition(
                           "estimate it from a first detection)")
     # Eye-to-hand the fixed mount is the camera's place and the tool the board (calib.planning).
     e2h = cfg.camera.eye_to_hand
+    if optimize is not None:
+        if e2h:
+            raise ConfigError(f"{cfg.source}: --optimize plans eye-in-hand views only (this station is eye-to-hand)")
+        from calib.design import DesignOptions
+
+        return plan_optimal_views(
+            Path(cfg.robot.urdf).read_text(), cfg.robot.base_frame, cfg.robot.flange_frame, cfg.board.pose.T,
+            cfg.camera.mount.T, camera, cfg.board.spec, opts, DesignOptions(criterion=optimize, seed=cfg.plan.seed),
+            pool_size=pool_size, q_start=q_start, joint_limits=joint_limits,
+        )
     return plan_views(
         Path(cfg.robot.urdf).read_text(),
         cfg.robot.base_frame,
@@ -671,10 +684,12 @@ def acquire(
     progress: ProgressSink | None = None,
     stop: StopRequest | None = None,
     extra: Mapping[str, Any] | None = None,
+    optimize: str | None = None,
     preflight: bool = False,
     run_info: Callable[[], Mapping[str, Any]] | None = None,
 ) -> AcquireResult:
     """Plan and acquire a new dataset in ``out`` (see the module docstring).
+    optimize: "d" | "o1" to choose the views for the identification (``plan_acquisition``).
 
     The devices are given unconnected; acquire connects them (the caller closes them).
     simulated: skip the operator's confirmation (default: the robot address is sim://);
@@ -721,7 +736,7 @@ def acquire(
         )
         if cfg.camera.eye_to_hand:  # the guard checks the board's place on the flange too
             guard = SafetyGuard.from_config(cfg)
-    plan = plan_acquisition(cfg, model, q_start, _driver_envelope(robot, progress))
+    plan = plan_acquisition(cfg, model, q_start, _driver_envelope(robot, progress), optimize=optimize)
     if not plan.views:
         raise StationError(f"{cfg.source}: no view can be planned: {plan.message}")
     progress.note(f"plan: {plan.message} (tour {plan.tour_time_s:.1f} s at the URDF speed limits)")

@@ -94,8 +94,12 @@ def rebuild_run(out_dir: Path, dataset: Path | None = None, progress: Progress |
         verify_ids=None if o.get("verify_ids") is None else tuple(int(i) for i in o["verify_ids"]), L_m=o.get("L_m"),
         min_corners=int(o["min_corners"]), outlier_factor=float(o["outlier_factor"]), compare=bool(o["compare"]),
         sigma_floor_m=o.get("sigma_floor_m"), sigma_floor_rad=o.get("sigma_floor_rad"),
-        encoder_sigma_rad=o.get("encoder_sigma_rad"),
+        encoder_sigma_rad=o.get("encoder_sigma_rad"), refine_intrinsics=bool(o.get("refine_intrinsics", False)),
+        robust=bool(o.get("robust", False)),
     )
+    if options.refine_intrinsics:  # the refined intrinsics' report needs the fit's own objects
+        raise OutputFolderError(f"{out_dir / 'calibration.json'}: a --refine-intrinsics run; its report is rebuilt by "
+                                "running `station calibrate` again")
     model = KinematicModel.from_urdf(ds.urdf_text(), ds.robot.base_frame, ds.robot.flange_frame, ds.robot.joints,
                                      ds.mount)
     observed, _ = observe_dataset(ds, options, progress)
@@ -145,7 +149,8 @@ def rebuild_run(out_dir: Path, dataset: Path | None = None, progress: Progress |
                 str(sv.get("preconditioner") or ""), int(sv.get("n_equations") or 0),
                 float("nan") if sv.get("sigma2") is None else float(sv["sigma2"]))
         mr = MethodResult(m["name"], _split(m.get("identification")), _split(m.get("verification")),
-                          _split(m.get("truth")), Tbb, Tfc, x, res)
+                          _split(m.get("truth")), Tbb, Tfc, x, res,
+                          details=_details((cj.get("methods_details") or {}).get(m["name"])))
         methods.append(mr)
         if m["name"] == cj["exported_method"]:
             chosen = mr
@@ -164,7 +169,48 @@ def rebuild_run(out_dir: Path, dataset: Path | None = None, progress: Progress |
     excluded = tuple((int(e["id"]), str(e["reason"])) for e in shots.get("excluded", []))
     return CalibrationRun(ds, fp, options, model, used, excluded, ident_ids, ver_ids, ident, tuple(methods), chosen,
                           dict(cj.get("timings_s") or {}), encoder_sigma_rad=cj.get("encoder_sigma_rad"),
-                          selection=selection)
+                          selection=selection, uncertainty=_uncertainty(cj.get("uncertainty")))
+
+
+def _uncertainty(u: Any) -> Any:
+    """station.ml.VerificationUncertainty from calibration.json's "uncertainty" (None when absent)."""
+    if not u:
+        return None
+    from station.ml import VerificationUncertainty
+
+    shots = u["shots"]
+
+    def col(key: str) -> Any:
+        return np.array([float(s[key]) for s in shots], dtype=np.float64)
+
+    truth = bool(shots) and "truth_position_m" in shots[0]
+    return VerificationUncertainty(
+        tuple(int(s["id"]) for s in shots), col("predicted_position_m"), col("predicted_rotation_rad"),
+        col("model_position_m"), col("model_rotation_rad"), col("error_position_m"), col("error_rotation_rad"),
+        col("truth_position_m") if truth else None, col("truth_rotation_rad") if truth else None,
+        float(u["encoder_sigma_rad"]), str(u["source"]))
+
+
+def _details(d: Any) -> Any:
+    """station.ml.MethodDetails from calibration.json's "methods_details" entry (None when absent):
+    what the reports show (rejections, noise levels, the variance mode's noise model)."""
+    if not d:
+        return None
+    from calib.variance import PoseNoise
+    from station.ml import MethodDetails
+
+    pn = d.get("pose_noise")
+    pose_noise = None
+    if pn:
+        # describe() reads these fields only; redundancy and iterations are not in the report
+        pose_noise = PoseNoise(float(pn["sigma_position_m"]), float(pn["sigma_rotation_rad"]),
+                               float(pn["sigma_encoder_rad"]), (0.0, 0.0, 0.0), 0, str(pn.get("fallback") or ""),
+                               tuple(str(n) for n in pn.get("notes") or ()))
+    return MethodDetails(
+        tuple((int(r["shot"]), None if r.get("corner") is None else int(r["corner"]), str(r["reason"]))
+              for r in d.get("rejections", ())),
+        {str(k): float(v) for k, v in (d.get("noise") or {}).items()}, pose_noise,
+        covariance_source=str(d.get("covariance_source") or ""))
 
 
 __all__ = ["OutputFolderError", "dataset_folder_of", "read_calibration_json", "rebuild_run"]

@@ -14,6 +14,7 @@ from calib.export import T_to_urdf_origin, corrected_urdf
 from station.errors import StationError
 from station.fileio import atomic_write_text, dumps, to_jsonable
 from station.html_report import POSE_CONVENTION, board_pose_text, html_spec, mount_text, verdict
+from station.ml_report import ml_json, ml_markdown, plot_uncertainty_map
 from station.plotting import Plotter, render_errors, render_html
 from station.residuals import residuals_json
 from station.results import CalibrationRun, MethodResult, SplitMetrics
@@ -163,6 +164,7 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
         "model_selection": run.selection.to_dict() if run.selection is not None else None,
         "acceptance": _acceptance(run),
         "timings_s": run.timings_s,
+        **ml_json(run),  # uncertainty per verification shot, rejections, noise levels, refined intrinsics
     }
 
 
@@ -173,7 +175,7 @@ def _options(run: CalibrationRun) -> dict[str, Any]:
             "verify_ids": None if o.verify_ids is None else list(o.verify_ids), "L_m": o.L_m,
             "min_corners": o.min_corners, "outlier_factor": o.outlier_factor, "compare": o.compare,
             "sigma_floor_m": o.sigma_floor_m, "sigma_floor_rad": o.sigma_floor_rad,
-            "encoder_sigma_rad": o.encoder_sigma_rad}
+            "encoder_sigma_rad": o.encoder_sigma_rad, "refine_intrinsics": o.refine_intrinsics, "robust": o.robust}
 
 
 def _acceptance(run: CalibrationRun) -> dict[str, Any]:
@@ -284,6 +286,7 @@ def report_markdown(run: CalibrationRun, plot: bool = True) -> str:
     if run.excluded:
         out += ["", "## Excluded shots", "", "| shot | reason |", "|---|---|"]
         out += [f"| {i} | {why} |" for i, why in run.excluded]
+    out += ml_markdown(run)
     out += [
         "",
         "Fitness: mean over shots of Δᵀ·Δ, Δ = (P − P̃, L·MRP(R̃ᵀR)) in m. Position and rotation errors are "
@@ -368,6 +371,9 @@ def write_outputs(run: CalibrationRun, out_dir: Path | str, report: str = "all",
     if models:
         atomic_write_text(files["urdf"], corrected_urdf_text(run))
         atomic_write_text(files["json"], dumps(cj) + "\n")
+    if plot and run.uncertainty is not None:  # the workspace map of the predicted error (station.ml_report)
+        files["uncertainty_map"] = out_dir / "uncertainty.png"
+        plot_uncertainty_map(run, files["uncertainty_map"])
     if report in ("md", "all"):
         files["report"] = out_dir / "report.md"
         atomic_write_text(files["report"], report_markdown(run, plot=plot))

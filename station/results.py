@@ -25,13 +25,15 @@ from calib.precondition import (
     standard,
     weighted,
 )
+from calib.reprojection import ReprojectionResult
 from station.dataset import Dataset
 from station.errors import StationError
 
 F64 = NDArray[np.float64]
 
-PRECONDITIONINGS = ("standard", "spherical", "weighted")
+PRECONDITIONINGS = ("standard", "spherical", "weighted", "reprojection", "variance")
 NEEDS_COVARIANCE = frozenset({"weighted"})  # modes that need per-shot PnP covariances (image shots)
+# reprojection: corner pixels (image shots); variance: noise levels from the residuals (station.ml)
 
 Progress = Callable[[str, int, int], None]
 """progress(stage, done, total): stage "detect" | "identify"."""
@@ -57,6 +59,11 @@ class CalibrateOptions:
     joint Jacobian at that shot), to the PnP covariance. None: estimated from the data — the
     smallest sigma that makes the weighted fit's normalised residual variance 1 (0 if the PnP
     covariances alone already explain the residuals); see ``estimate_encoder_sigma``.
+    "reprojection" (image shots): maximum likelihood on the corner pixels, the joint readings as
+    errors in variables, pixel and encoder noise estimated (``station.ml``); refine_intrinsics: it
+    also refines the camera intrinsics, the dataset's as the prior. "variance" (any shots, compared
+    on measured-pose datasets): position, rotation and encoder noise estimated from the residuals.
+    robust: the robust loss with shot (and, in reprojection mode, corner) rejection, every mode.
     """
 
     preconditioning: str = "auto"
@@ -71,6 +78,8 @@ class CalibrateOptions:
     sigma_floor_m: float | None = None
     sigma_floor_rad: float | None = None
     encoder_sigma_rad: float | None = None
+    refine_intrinsics: bool = False
+    robust: bool = False
 
     def __post_init__(self) -> None:
         if self.preconditioning not in (*PRECONDITIONINGS, "auto"):
@@ -131,7 +140,8 @@ class MethodResult:
     T_board_base: F64
     T_flange_camera: F64
     x: F64
-    result: IdentificationResult | None = None
+    result: IdentificationResult | ReprojectionResult | None = None
+    details: Any = None  # station.ml.MethodDetails: rejections, noise levels, refined intrinsics, covariance
 
 
 @dataclass(frozen=True)
@@ -170,6 +180,8 @@ class CalibrationRun:
     # Joint-reading noise (rad) the weighted mode used: given, or estimated from the residuals;
     # None when the weighted mode did not run.
     encoder_sigma_rad: float | None = None
+    # station.ml.VerificationUncertainty of the exported model (None without verification shots)
+    uncertainty: Any = None
     # The do-no-harm choice among nested models (station.modelselect.Selection); None if not made.
     selection: Any = None
 
