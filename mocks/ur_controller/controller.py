@@ -18,13 +18,11 @@ from numpy.typing import NDArray
 
 from calib import se3
 from mocks.motion import CycleClock, JointMotion
+from mocks.ur_controller import dashboard as dashboard_server
 from mocks.ur_controller.config import (
-    CONTROLLER_VERSION,
     DASHBOARD_PORT,
-    ROBOT_MODEL,
     RTDE_PORT,
     SCRIPT_PORT,
-    SERIAL_NUMBER,
     SERVICE_PORTS,
     URSimConfig,
 )
@@ -715,135 +713,11 @@ class URController:
     # ------------------------------------------------------------------ dashboard
 
     def _serve_dashboard(self, conn: socket.socket) -> None:
-        conn.sendall(b"Connected: Universal Robots Dashboard Server\n")
-        buf = b""
-        while not self._stop.is_set():
-            data = conn.recv(4096)
-            if not data:
-                return
-            buf += data
-            while b"\n" in buf:
-                line, buf = buf.split(b"\n", 1)
-                cmd = line.decode(errors="replace").strip()
-                if not cmd:
-                    continue
-                reply = self.dashboard(cmd)
-                if self.faults.dashboard_delay_s > 0:
-                    time.sleep(self.faults.dashboard_delay_s)
-                conn.sendall(reply.encode() + b"\n")
-                if cmd.lower() == "quit":
-                    return
+        dashboard_server.serve(self, conn)
 
     def dashboard(self, cmd: str) -> str:
         """The reply line (without newline) to one dashboard command."""
-        low = cmd.lower()
-        with self._lock:
-            self._log(f"dashboard: {cmd}")
-            t = self.clock.now()
-            if low == "polyscopeversion":
-                return "URSoftware {}.{}.{}.{} (Mar 12 2024)".format(*CONTROLLER_VERSION)
-            if low == "version":
-                return "{}.{}.{}.{}".format(*CONTROLLER_VERSION)
-            if low == "get serial number":
-                return SERIAL_NUMBER
-            if low == "get robot model":
-                return ROBOT_MODEL
-            if low == "is in remote control":
-                return "true" if self.faults.remote_control else "false"
-            if low == "robotmode":
-                return f"Robotmode: {ROBOT_MODES.get(self.robot_mode)}"
-            if low == "safetymode":
-                return f"Safetymode: {SAFETY_MODES.get(self.safety_mode)}"
-            if low == "safetystatus":
-                return f"Safetystatus: {SAFETY_MODES.get(self.safety_mode)}"
-            if low == "programstate":
-                name = self.program.name if self.program else (self.loaded_urp or "<unnamed>")
-                return f"{RUNTIME_STATES.get(self.runtime_state)} {name}"
-            if low == "running":
-                return f"Program running: {'true' if self.runtime_state == PLAYING else 'false'}"
-            if low == "power on":
-                if self.robot_mode == POWER_OFF and self.safety_mode in (1, 2):
-                    self.robot_mode = POWER_ON
-                    self._mode_target = (IDLE, t + 0.5)
-                return "Powering on"
-            if low == "power off":
-                self._stop_program("power off")
-                self.motion.stop(20.0, reason="power off")
-                self.robot_mode = POWER_OFF
-                self._mode_target = None
-                return "Powering off"
-            if low == "brake release":
-                if self.safety_mode in (1, 2):
-                    if self.robot_mode == IDLE:
-                        self._mode_target = (RUNNING, t + 1.0)
-                    elif self.robot_mode in (POWER_OFF, POWER_ON):
-                        if self.robot_mode == POWER_OFF:
-                            self.robot_mode = POWER_ON
-                            self._mode_target = (IDLE, t + 0.5)
-                        self._release_after_power_on = True
-                return "Brake releasing"
-            if low == "unlock protective stop":
-                if self.safety_mode == PROTECTIVE_STOP:
-                    if t - self._safety_since < 5.0:
-                        return ("Cannot unlock protective stop until 5s after occurrence. "
-                                "Always inspect cause of protective stop before unlocking")
-                    self.safety_mode = NORMAL
-                    self._log("protective stop unlocked")
-                return "Protective stop releasing"
-            if low == "close safety popup":
-                return "closing safety popup"
-            if low == "close popup":
-                return "closing popup"
-            if low.startswith("popup "):
-                return "showing popup"
-            if low == "restart safety":
-                if self.safety_mode != NORMAL:
-                    self.safety_mode = NORMAL
-                    self.robot_mode = POWER_OFF
-                return "Restarting safety"
-            if low == "play":
-                if self.ready_to_move() is None:
-                    if self.program is not None and self.runtime_state == PAUSED:
-                        self._resume()
-                        return "Starting program"
-                    if self.program is None and self.loaded_urp:
-                        self.runtime_state = PLAYING
-                        return "Starting program"
-                return "Failed to execute: play"
-            if low == "stop":
-                self._stop_program("dashboard stop")
-                self.motion.stop(4.0, reason="program stopped")
-                self._move = None
-                return "Stopped"
-            if low == "pause":
-                if self.runtime_state == PLAYING:
-                    if self._move is not None and self.motion.moving():
-                        self._interrupted = (self._move[1], self._move[2], self._move[3])
-                    self.motion.stop(4.0, reason="program paused")
-                    self.runtime_state = PAUSED
-                    return "Pausing program"
-                return "Failed to execute: pause"
-            if low.startswith("load installation "):
-                return f"Loading installation: {cmd[18:].strip()}"
-            if low.startswith("load "):
-                path = cmd[5:].strip()
-                if path.endswith(".urp"):
-                    self.loaded_urp = path if path.startswith("/") else f"/programs/{path}"
-                    return f"Loading program: {self.loaded_urp}"
-                return f"File not found: {path}"
-            if low == "get loaded program":
-                return f"Loaded program: {self.loaded_urp}" if self.loaded_urp else "No program loaded"
-            if low == "isprogramsaved":
-                return f"true {self.loaded_urp or '<unnamed>'}"
-            if low.startswith("addtolog "):
-                return "Added log message"
-            if low.startswith("setuserrole "):
-                return f"Setting user role: {cmd[12:].strip()}"
-            if low == "quit":
-                return "Disconnected"
-            if low == "shutdown":
-                return "Shutting down"
-            return f"could not understand: '{cmd}'"
+        return dashboard_server.reply(self, cmd)
 
     # ------------------------------------------------------------------ RTDE
 

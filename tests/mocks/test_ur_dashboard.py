@@ -174,3 +174,16 @@ def test_safety(make):
         ("restart safety", "Restarting safety", (POWER_OFF, NORMAL, STOPPED, None, None)),
         ("power on", "Powering on", (POWER_ON, NORMAL, STOPPED, None, None)),
     ])
+
+
+def test_every_command_of_the_old_chain_is_in_the_table():
+    """The commands the dashboard's if-chain understood, in its order, are the table's, and each
+    prefixed one still wins over the ones after it ("load installation x" is not "load x")."""
+    from mocks.ur_controller.dashboard import COMMANDS, PREFIXED
+
+    assert set(COMMANDS) == {
+        "polyscopeversion", "version", "get serial number", "get robot model", "is in remote control", "robotmode",
+        "safetymode", "safetystatus", "programstate", "running", "power on", "power off", "brake release",
+        "unlock protective stop", "close safety popup", "close popup", "restart safety", "play", "stop", "pause",
+        "get loaded program", "isprogramsaved", "quit", "shutdown"}
+    assert [p for p, _ in PREFIXED] == ["popup ", "load installation ", "load ", "addtolog ", "setuserrole "]
