@@ -397,13 +397,13 @@ def line_fraction(T0: ArrayLike, T1: ArrayLike, T: ArrayLike) -> float:
     T0, T1, T = (np.asarray(x, dtype=np.float64) for x in (T0, T1, T))
     d = T1[:3, 3] - T0[:3, 3]
     length = float(np.linalg.norm(d))
-    angle = se3.rotation_angle(T0[:3, :3].T @ T1[:3, :3])
+    angle = float(se3.rotation_angle(T0[:3, :3].T @ T1[:3, :3]))
     if max(length, angle) < 1e-12:
         return 1.0
     if length >= angle:
         s = float((T[:3, 3] - T0[:3, 3]) @ d) / length**2
     else:
-        s = se3.rotation_angle(T0[:3, :3].T @ T[:3, :3]) / angle
+        s = float(se3.rotation_angle(T0[:3, :3].T @ T[:3, :3])) / angle
     return float(np.clip(s, 0.0, 1.0))
 
 

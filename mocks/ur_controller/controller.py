@@ -11,7 +11,7 @@ import socket
 import threading
 import time
 from collections import Counter, deque
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,27 +26,27 @@ from mocks.ur_controller.config import (
     SERVICE_PORTS,
     URSimConfig,
 )
+from mocks.ur_controller.faults import URFaults
 from mocks.ur_controller.modes import (
-    IDLE,
-    JOINT_MODE,
-    NORMAL,
-    PAUSED,
-    PLAYING,
-    POWER_OFF,
-    POWER_ON,
-    PROTECTIVE_STOP,
-    ROBOT_EMERGENCY_STOP,
-    ROBOT_MODES,
-    RUNNING,
-    RUNTIME_STATES,
+    EMERGENCY_STOPS,
+    JOINT_MODES,
+    MOVABLE,
+    POWERED,
     SAFETY_BITS,
-    SAFETY_MODES,
-    STOPPED,
+    JointMode,
+    ProgramState,
+    RobotMode,
+    SafetyMode,
+    name_of,
 )
 from mocks.ur_controller.motion import LinearPath, Line, TrapezoidProfile, install_trajectory, pose_T
 from mocks.ur_controller.net import hard_close
 from mocks.ur_controller.rtde import INPUT_TYPES, TYPE_FMT, RtdeSession
-from mocks.ur_controller.script import ControlScript, Program, ProgramKilled, ScriptError
+from mocks.ur_controller.script import OUT_HANDSHAKE, ControlScript, Handshake, Program, ProgramKilled, ScriptError
+
+if TYPE_CHECKING:
+    from calib.ik import Chain
+    from mocks.shared_state import SharedJointState
 
 F64 = NDArray[np.float64]
 
@@ -60,7 +60,7 @@ class URController:
         if not config.robot.startswith("ur"):
             raise ValueError(f"the UR simulator simulates UR robots, not {config.robot!r}")
         self.config = config
-        self.faults = config.faults
+        self.faults: URFaults = config.faults
         self.world = SimWorld.create(config.robot, config.seed)
         self.n = self.world.n_joints
         # RTDE timestamps count cycles, as a real controller's do: exactly one period apart.
@@ -79,14 +79,14 @@ class URController:
         self._down_until = 0.0
         self._stall_until = 0.0
         # Robot and safety state.
-        self.robot_mode = RUNNING if config.powered else POWER_OFF
+        self.robot_mode: int = RobotMode.RUNNING if config.powered else RobotMode.POWER_OFF
         self._mode_target: tuple[int, float] | None = None  # (mode, sim time) of a pending transition
         self._release_after_power_on = False
-        self._ik_chain = None
+        self._ik_chain: Chain | None = None
         self._ik_lock = threading.Lock()  # the Chain owns scratch data: one solver at a time
-        self.safety_mode = NORMAL
+        self.safety_mode: int = SafetyMode.NORMAL
         self._safety_since = 0.0
-        self.runtime_state = STOPPED
+        self.runtime_state: int = ProgramState.STOPPED
         self.program: Program | None = None
         self.loaded_urp: str | None = None
         self.last_error = ""
@@ -112,7 +112,7 @@ class URController:
         self.command_counts: Counter[str] = Counter()  # control-script commands processed, by name
         self.last_script = ""
         self.script_uploads = 0
-        self._shared = None
+        self._shared: SharedJointState | None = None
         self._last_snapshot: dict[str, Any] = {}
         self._prev_tcp: tuple[float, F64] | None = None
 
@@ -270,9 +270,9 @@ class URController:
             if self._mode_target is not None and t >= self._mode_target[1]:
                 self.robot_mode = self._mode_target[0]
                 self._mode_target = None
-                if self.robot_mode == IDLE and self._release_after_power_on:
+                if self.robot_mode == RobotMode.IDLE and self._release_after_power_on:
                     self._release_after_power_on = False
-                    self._mode_target = (RUNNING, t + 1.0)
+                    self._mode_target = (RobotMode.RUNNING, t + 1.0)
             q, qd = self.motion.state()
             moving = self.motion.moving()
             self._check_move_faults(q)
@@ -285,9 +285,11 @@ class URController:
         if self._shared is not None:
             from mocks import shared_state as ss
 
-            flags = (ss.FLAG_MOVING * moving) | (ss.FLAG_PROTECTIVE_STOP * (self.safety_mode == PROTECTIVE_STOP)) | (
-                ss.FLAG_EMERGENCY_STOP * (self.safety_mode in (6, 7))) | (
-                ss.FLAG_PROGRAM_RUNNING * (self.runtime_state == PLAYING)) | (ss.FLAG_POWERED * (self.robot_mode == RUNNING))
+            flags = ((ss.FLAG_MOVING * moving)
+                     | (ss.FLAG_PROTECTIVE_STOP * (self.safety_mode == SafetyMode.PROTECTIVE_STOP))
+                     | (ss.FLAG_EMERGENCY_STOP * (self.safety_mode in EMERGENCY_STOPS))
+                     | (ss.FLAG_PROGRAM_RUNNING * (self.runtime_state == ProgramState.PLAYING))
+                     | (ss.FLAG_POWERED * (self.robot_mode == RobotMode.RUNNING)))
             self._shared.write(q, qd, t, flags)
         return snap
 
@@ -306,9 +308,9 @@ class URController:
         if self._prev_tcp is not None and t > self._prev_tcp[0]:
             tcp_speed[:3] = (pose_tgt[:3] - self._prev_tcp[1][:3]) / (t - self._prev_tcp[0])
         self._prev_tcp = (t, pose_tgt)
-        running = self.robot_mode == RUNNING
-        powered = self.robot_mode in (POWER_ON, IDLE, RUNNING)
-        status_bits = (1 if powered else 0) | (2 if self.runtime_state == PLAYING else 0)
+        running = self.robot_mode == RobotMode.RUNNING
+        powered = self.robot_mode in POWERED
+        status_bits = (1 if powered else 0) | (2 if self.runtime_state == ProgramState.PLAYING else 0)
         return {
             "timestamp": t,
             "target_q": q, "target_qd": qd, "target_qdd": np.zeros(self.n), "actual_q": q_act, "actual_qd": qd,
@@ -318,14 +320,14 @@ class URController:
             "joint_temperatures": np.full(6, 31.5), "actual_joint_voltage": np.full(6, 47.9 if powered else 0.0),
             "ft_raw_wrench": np.zeros(6), "payload_inertia": np.zeros(6), "actual_current_as_torque": np.zeros(6),
             "actual_digital_input_bits": 0, "actual_digital_output_bits": 0, "actual_execution_time": 0.09,
-            "speed_scaling": 1.0 if (running and self.safety_mode == NORMAL) else 0.0,
+            "speed_scaling": 1.0 if (running and self.safety_mode == SafetyMode.NORMAL) else 0.0,
             "target_speed_fraction": self.speed_slider, "actual_momentum": 0.0, "actual_main_voltage": 48.1,
             "actual_robot_voltage": 47.9 if powered else 0.0, "actual_robot_current": 0.6 if powered else 0.0,
             "standard_analog_input0": 0.0, "standard_analog_input1": 0.0, "standard_analog_output0": 0.0,
             "standard_analog_output1": 0.0, "io_current": 0.0, "tool_analog_input0": 0.0, "tool_analog_input1": 0.0,
             "tool_output_current": 0.0, "tool_temperature": 33.0, "tcp_force_scalar": 0.0, "payload": 0.0,
             "robot_mode": self.robot_mode, "safety_mode": self.safety_mode, "safety_status": self.safety_mode,
-            "tool_output_voltage": 0, "joint_mode": [JOINT_MODE.get(self.robot_mode, 239)] * 6,
+            "tool_output_voltage": 0, "joint_mode": [JOINT_MODES.get(self.robot_mode, JointMode.POWER_OFF)] * 6,
             "actual_tool_accelerometer": np.array([0.0, 0.0, -9.81]), "elbow_position": np.zeros(3),
             "elbow_velocity": np.zeros(3), "payload_cog": np.zeros(3),
             "runtime_state": self.runtime_state, "robot_status_bits": status_bits,
@@ -367,7 +369,7 @@ class URController:
             os.kill(os.getpid(), signal.SIGKILL)
 
     def _check_watchdog(self) -> None:
-        if self._watchdog is None or self.runtime_state != PLAYING:
+        if self._watchdog is None or self.runtime_state != ProgramState.PLAYING:
             return
         reg, min_hz = self._watchdog
         last = self._in_update_wall.get(reg, 0.0)
@@ -379,7 +381,7 @@ class URController:
         """The program's sync(): wait for the next cycle; raise if killed; block while paused."""
         with self._lock:
             c = self._cycle
-            while not script.killed and (self._cycle == c or self.runtime_state == PAUSED):
+            while not script.killed and (self._cycle == c or self.runtime_state == ProgramState.PAUSED):
                 if self._stop.is_set():
                     script.killed = True
                     break
@@ -391,10 +393,10 @@ class URController:
 
     def ready_to_move(self) -> str | None:
         """None when the arm may move, else why not."""
-        if self.robot_mode != RUNNING:
-            return f"robot mode is {ROBOT_MODES.get(self.robot_mode)}"
-        if self.safety_mode not in (1, 2):
-            return f"safety mode is {SAFETY_MODES.get(self.safety_mode)}"
+        if self.robot_mode != RobotMode.RUNNING:
+            return f"robot mode is {name_of(RobotMode, self.robot_mode)}"
+        if self.safety_mode not in MOVABLE:
+            return f"safety mode is {name_of(SafetyMode, self.safety_mode)}"
         return None
 
     def start_move(self, q: F64, v: float, a: float) -> float:
@@ -436,26 +438,26 @@ class URController:
 
     def protective_stop(self, reason: str) -> None:
         with self._lock:
-            if self.safety_mode == PROTECTIVE_STOP:
+            if self.safety_mode == SafetyMode.PROTECTIVE_STOP:
                 return
             if self._move is not None and self.motion.moving():
                 self._interrupted = (self._move[1], self._move[2], self._move[3])
             self.motion.stop(10.0, reason="protective stop")
             self._move = None
-            self.safety_mode = PROTECTIVE_STOP
+            self.safety_mode = SafetyMode.PROTECTIVE_STOP
             self._safety_since = self.clock.now()
-            if self.runtime_state == PLAYING:
-                self.runtime_state = PAUSED
+            if self.runtime_state == ProgramState.PLAYING:
+                self.runtime_state = ProgramState.PAUSED
             self._log(f"PROTECTIVE STOP: {reason}")
 
     def emergency_stop(self, reason: str) -> None:
         with self._lock:
             self.motion.stop(20.0, reason="emergency stop")
             self._move = self._interrupted = None
-            self.safety_mode = ROBOT_EMERGENCY_STOP
+            self.safety_mode = SafetyMode.ROBOT_EMERGENCY_STOP
             self._safety_since = self.clock.now()
             self._stop_program("emergency stop")
-            self.robot_mode = POWER_OFF
+            self.robot_mode = RobotMode.POWER_OFF
             self._log(f"EMERGENCY STOP: {reason}")
 
     def _resume(self) -> None:
@@ -466,7 +468,7 @@ class URController:
                 cur, _ = self.motion.state()
                 self._move = (cur, q1, v, a)
                 self.motion.move_to(q1, v, a)
-            self.runtime_state = PLAYING
+            self.runtime_state = ProgramState.PLAYING
             self._cycle_cv.notify_all()
 
     def inverse_kinematics(self, pose: F64, q_near: F64 | None = None) -> F64:
@@ -595,7 +597,7 @@ class URController:
                 prog = Program(name, "rtde_control", text)
                 prog.script = ControlScript(self, name, off_i, off_f)
                 self.program = prog
-                self.runtime_state = PLAYING
+                self.runtime_state = ProgramState.PLAYING
                 self._watchdog = None
                 self._log(f"program {name} started ({len(text)} chars, register offsets int {off_i} float {off_f})")
                 prog.script.start()
@@ -603,8 +605,8 @@ class URController:
                 # Any other program (e.g. sendCustomScriptFunction): not interpreted. It is reported as
                 # having run to its end, with the start/done handshake ur_rtde's wrapper writes.
                 self.program = None
-                self.out_int[0] = 2
-                self.runtime_state = STOPPED
+                self.out_int[OUT_HANDSHAKE] = Handshake.DONE
+                self.runtime_state = ProgramState.STOPPED
                 self.last_error = f"program {name} not interpreted by the simulator (ran as a no-op)"
                 self._log(self.last_error)
 
@@ -616,8 +618,8 @@ class URController:
                 self._log(f"program {prog.name} stopped: {reason}")
             self.program = None
             self._watchdog = None
-            if self.runtime_state != STOPPED:
-                self.runtime_state = STOPPED
+            if self.runtime_state != ProgramState.STOPPED:
+                self.runtime_state = ProgramState.STOPPED
             self._interrupted = None
             if self.motion.moving():  # a program stop halts the arm (stop category 2)
                 self.motion.stop(4.0, reason=f"program stopped: {reason}")
@@ -637,7 +639,7 @@ class URController:
             else:
                 self._log(f"program {script.name} ended")
             self.program = None
-            self.runtime_state = STOPPED
+            self.runtime_state = ProgramState.STOPPED
             self._watchdog = None
 
     def _program_error(self, msg: str) -> None:
@@ -796,9 +798,9 @@ class URController:
                     "q": q.tolist(), "qd": qd.tolist(), "t_sim": self.clock.now(),
                     "actual_q": np.asarray(s.get("actual_q", q)).tolist(),
                     "actual_TCP_pose": np.asarray(s.get("actual_TCP_pose", np.zeros(6))).tolist(),
-                    "moving": self.motion.moving(), "robot_mode": ROBOT_MODES.get(self.robot_mode),
-                    "safety_mode": SAFETY_MODES.get(self.safety_mode),
-                    "runtime_state": RUNTIME_STATES.get(self.runtime_state),
+                    "moving": self.motion.moving(), "robot_mode": name_of(RobotMode, self.robot_mode),
+                    "safety_mode": name_of(SafetyMode, self.safety_mode),
+                    "runtime_state": name_of(ProgramState, self.runtime_state),
                     "program": self.program.name if self.program else None, "last_error": self.last_error,
                     "script_uploads": self.script_uploads, "rtde_sessions": len(self._rtde_sessions),
                     "clients": len(self._clients), "out_int": self.out_int[:4], "in_int": self.in_int[:4],
@@ -813,8 +815,8 @@ class URController:
             self.emergency_stop(req.get("reason", "requested over the control channel"))
         elif op == "release_emergency_stop":
             with self._lock:
-                if self.safety_mode in (6, 7):
-                    self.safety_mode = NORMAL
+                if self.safety_mode in EMERGENCY_STOPS:
+                    self.safety_mode = SafetyMode.NORMAL
         elif op == "drop":
             threading.Thread(target=self.drop_connections, args=(float(req.get("down_for_s", 0.0)),),
                              daemon=True).start()

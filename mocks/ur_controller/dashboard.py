@@ -13,19 +13,7 @@ import time
 from typing import TYPE_CHECKING, Callable
 
 from mocks.ur_controller.config import CONTROLLER_VERSION, ROBOT_MODEL, SERIAL_NUMBER
-from mocks.ur_controller.modes import (
-    IDLE,
-    NORMAL,
-    PAUSED,
-    PLAYING,
-    POWER_OFF,
-    POWER_ON,
-    PROTECTIVE_STOP,
-    ROBOT_MODES,
-    RUNNING,
-    RUNTIME_STATES,
-    SAFETY_MODES,
-)
+from mocks.ur_controller.modes import MOVABLE, ProgramState, RobotMode, SafetyMode, name_of
 
 if TYPE_CHECKING:
     from mocks.ur_controller.controller import URController
@@ -41,65 +29,65 @@ Handler = Callable[["URController", str, float], str]
 
 
 def _movable(c: URController) -> bool:
-    return c.safety_mode in (1, 2)
+    return c.safety_mode in MOVABLE
 
 
 def _program_state(c: URController, arg: str, t: float) -> str:
     name = c.program.name if c.program else (c.loaded_urp or "<unnamed>")
-    return f"{RUNTIME_STATES.get(c.runtime_state)} {name}"
+    return f"{name_of(ProgramState, c.runtime_state)} {name}"
 
 
 def _power_on(c: URController, arg: str, t: float) -> str:
-    if c.robot_mode == POWER_OFF and _movable(c):
-        c.robot_mode = POWER_ON
-        c._mode_target = (IDLE, t + 0.5)
+    if c.robot_mode == RobotMode.POWER_OFF and _movable(c):
+        c.robot_mode = RobotMode.POWER_ON
+        c._mode_target = (RobotMode.IDLE, t + 0.5)
     return "Powering on"
 
 
 def _power_off(c: URController, arg: str, t: float) -> str:
     c._stop_program("power off")
     c.motion.stop(20.0, reason="power off")
-    c.robot_mode = POWER_OFF
+    c.robot_mode = RobotMode.POWER_OFF
     c._mode_target = None
     return "Powering off"
 
 
 def _brake_release(c: URController, arg: str, t: float) -> str:
     if _movable(c):
-        if c.robot_mode == IDLE:
-            c._mode_target = (RUNNING, t + 1.0)
-        elif c.robot_mode in (POWER_OFF, POWER_ON):
-            if c.robot_mode == POWER_OFF:
-                c.robot_mode = POWER_ON
-                c._mode_target = (IDLE, t + 0.5)
+        if c.robot_mode == RobotMode.IDLE:
+            c._mode_target = (RobotMode.RUNNING, t + 1.0)
+        elif c.robot_mode in (RobotMode.POWER_OFF, RobotMode.POWER_ON):
+            if c.robot_mode == RobotMode.POWER_OFF:
+                c.robot_mode = RobotMode.POWER_ON
+                c._mode_target = (RobotMode.IDLE, t + 0.5)
             c._release_after_power_on = True
     return "Brake releasing"
 
 
 def _unlock_protective_stop(c: URController, arg: str, t: float) -> str:
-    if c.safety_mode == PROTECTIVE_STOP:
+    if c.safety_mode == SafetyMode.PROTECTIVE_STOP:
         if t - c._safety_since < UNLOCK_AFTER_S:
             return ("Cannot unlock protective stop until 5s after occurrence. "
                     "Always inspect cause of protective stop before unlocking")
-        c.safety_mode = NORMAL
+        c.safety_mode = SafetyMode.NORMAL
         c._log("protective stop unlocked")
     return "Protective stop releasing"
 
 
 def _restart_safety(c: URController, arg: str, t: float) -> str:
-    if c.safety_mode != NORMAL:
-        c.safety_mode = NORMAL
-        c.robot_mode = POWER_OFF
+    if c.safety_mode != SafetyMode.NORMAL:
+        c.safety_mode = SafetyMode.NORMAL
+        c.robot_mode = RobotMode.POWER_OFF
     return "Restarting safety"
 
 
 def _play(c: URController, arg: str, t: float) -> str:
     if c.ready_to_move() is None:
-        if c.program is not None and c.runtime_state == PAUSED:
+        if c.program is not None and c.runtime_state == ProgramState.PAUSED:
             c._resume()
             return "Starting program"
         if c.program is None and c.loaded_urp:
-            c.runtime_state = PLAYING
+            c.runtime_state = ProgramState.PLAYING
             return "Starting program"
     return "Failed to execute: play"
 
@@ -112,11 +100,11 @@ def _stop(c: URController, arg: str, t: float) -> str:
 
 
 def _pause(c: URController, arg: str, t: float) -> str:
-    if c.runtime_state == PLAYING:
+    if c.runtime_state == ProgramState.PLAYING:
         if c._move is not None and c.motion.moving():
             c._interrupted = (c._move[1], c._move[2], c._move[3])
         c.motion.stop(4.0, reason="program paused")
-        c.runtime_state = PAUSED
+        c.runtime_state = ProgramState.PAUSED
         return "Pausing program"
     return "Failed to execute: pause"
 
@@ -142,11 +130,11 @@ COMMANDS: dict[str, Handler] = {
     "get serial number": _fixed(SERIAL_NUMBER),
     "get robot model": _fixed(ROBOT_MODEL),
     "is in remote control": lambda c, arg, t: "true" if c.faults.remote_control else "false",
-    "robotmode": lambda c, arg, t: f"Robotmode: {ROBOT_MODES.get(c.robot_mode)}",
-    "safetymode": lambda c, arg, t: f"Safetymode: {SAFETY_MODES.get(c.safety_mode)}",
-    "safetystatus": lambda c, arg, t: f"Safetystatus: {SAFETY_MODES.get(c.safety_mode)}",
+    "robotmode": lambda c, arg, t: f"Robotmode: {name_of(RobotMode, c.robot_mode)}",
+    "safetymode": lambda c, arg, t: f"Safetymode: {name_of(SafetyMode, c.safety_mode)}",
+    "safetystatus": lambda c, arg, t: f"Safetystatus: {name_of(SafetyMode, c.safety_mode)}",
     "programstate": _program_state,
-    "running": lambda c, arg, t: f"Program running: {'true' if c.runtime_state == PLAYING else 'false'}",
+    "running": lambda c, arg, t: f"Program running: {'true' if c.runtime_state == ProgramState.PLAYING else 'false'}",
     "power on": _power_on,
     "power off": _power_off,
     "brake release": _brake_release,

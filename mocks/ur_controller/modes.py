@@ -1,19 +1,109 @@
-"""Robot, safety and program states of the simulated controller, as RTDE and the dashboard report them."""
+"""Robot, safety and program states of the simulated controller, as RTDE and the dashboard report them.
+
+The simulator's own names for the numbers of the UR RTDE guide (written here, not shared with
+the driver: the simulator is an independent implementation of the controller's side).
+"""
 
 from __future__ import annotations
 
-ROBOT_MODES = {-1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTING", 3: "POWER_OFF",
-               4: "POWER_ON", 5: "IDLE", 6: "BACKDRIVE", 7: "RUNNING", 8: "UPDATING_FIRMWARE"}
-POWER_OFF, POWER_ON, IDLE, RUNNING = 3, 4, 5, 7
-SAFETY_MODES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
-                6: "SYSTEM_EMERGENCY_STOP", 7: "ROBOT_EMERGENCY_STOP", 8: "VIOLATION", 9: "FAULT",
-                10: "VALIDATE_JOINT_ID", 11: "UNDEFINED_SAFETY_MODE", 12: "AUTOMATIC_MODE_SAFEGUARD_STOP",
-                13: "SYSTEM_THREE_POSITION_ENABLING_STOP"}
-NORMAL, PROTECTIVE_STOP, ROBOT_EMERGENCY_STOP = 1, 3, 7
-RUNTIME_STATES = {0: "STOPPING", 1: "STOPPED", 2: "PLAYING", 3: "PAUSING", 4: "PAUSED", 5: "RESUMING"}
-STOPPED, PLAYING, PAUSED = 1, 2, 4
-# safety_status_bits per safety mode (bit 10: "stopped due to safety").
-SAFETY_BITS = {1: 1 << 0, 2: 1 << 1, 3: (1 << 2) | (1 << 10), 4: 1 << 3, 5: (1 << 4) | (1 << 10),
-                6: (1 << 5) | (1 << 7) | (1 << 10), 7: (1 << 6) | (1 << 7) | (1 << 10),
-                8: (1 << 8) | (1 << 10), 9: (1 << 9) | (1 << 10)}
-JOINT_MODE = {RUNNING: 254, IDLE: 255, POWER_ON: 246, POWER_OFF: 239}  # JOINT_RUNNING_MODE etc.
+from enum import IntEnum, IntFlag
+
+
+class RobotMode(IntEnum):
+    """RTDE ``robot_mode``; the dashboard's "Robotmode: <name>"."""
+
+    NO_CONTROLLER = -1
+    DISCONNECTED = 0
+    CONFIRM_SAFETY = 1
+    BOOTING = 2
+    POWER_OFF = 3
+    POWER_ON = 4
+    IDLE = 5
+    BACKDRIVE = 6
+    RUNNING = 7
+    UPDATING_FIRMWARE = 8
+
+
+class SafetyMode(IntEnum):
+    """RTDE ``safety_mode`` (and ``safety_status``); the dashboard's "Safetymode: <name>"."""
+
+    NORMAL = 1
+    REDUCED = 2
+    PROTECTIVE_STOP = 3
+    RECOVERY = 4
+    SAFEGUARD_STOP = 5
+    SYSTEM_EMERGENCY_STOP = 6
+    ROBOT_EMERGENCY_STOP = 7
+    VIOLATION = 8
+    FAULT = 9
+    VALIDATE_JOINT_ID = 10
+    UNDEFINED_SAFETY_MODE = 11
+    AUTOMATIC_MODE_SAFEGUARD_STOP = 12
+    SYSTEM_THREE_POSITION_ENABLING_STOP = 13
+
+
+class ProgramState(IntEnum):
+    """RTDE ``runtime_state``; the first word of the dashboard's "programState" reply."""
+
+    STOPPING = 0
+    STOPPED = 1
+    PLAYING = 2
+    PAUSING = 3
+    PAUSED = 4
+    RESUMING = 5
+
+
+class SafetyBit(IntFlag):
+    """RTDE ``safety_status_bits``."""
+
+    NORMAL = 1 << 0
+    REDUCED = 1 << 1
+    PROTECTIVE_STOPPED = 1 << 2
+    RECOVERY = 1 << 3
+    SAFEGUARD_STOPPED = 1 << 4
+    SYSTEM_EMERGENCY_STOPPED = 1 << 5
+    ROBOT_EMERGENCY_STOPPED = 1 << 6
+    EMERGENCY_STOPPED = 1 << 7
+    VIOLATION = 1 << 8
+    FAULT = 1 << 9
+    STOPPED_DUE_TO_SAFETY = 1 << 10
+
+
+class JointMode(IntEnum):
+    """RTDE ``joint_mode`` (every joint alike) in each robot mode the simulator reports it for."""
+
+    POWER_OFF = 239
+    POWER_ON = 246
+    RUNNING = 254
+    IDLE = 255
+
+
+# The safety modes in which the arm may move, and the emergency stops.
+MOVABLE = frozenset({SafetyMode.NORMAL, SafetyMode.REDUCED})
+EMERGENCY_STOPS = frozenset({SafetyMode.SYSTEM_EMERGENCY_STOP, SafetyMode.ROBOT_EMERGENCY_STOP})
+POWERED = frozenset({RobotMode.POWER_ON, RobotMode.IDLE, RobotMode.RUNNING})
+
+# safety_status_bits in each safety mode (0 for the modes not listed).
+_STOP = SafetyBit.STOPPED_DUE_TO_SAFETY
+SAFETY_BITS: dict[int, int] = {
+    SafetyMode.NORMAL: SafetyBit.NORMAL,
+    SafetyMode.REDUCED: SafetyBit.REDUCED,
+    SafetyMode.PROTECTIVE_STOP: SafetyBit.PROTECTIVE_STOPPED | _STOP,
+    SafetyMode.RECOVERY: SafetyBit.RECOVERY,
+    SafetyMode.SAFEGUARD_STOP: SafetyBit.SAFEGUARD_STOPPED | _STOP,
+    SafetyMode.SYSTEM_EMERGENCY_STOP: SafetyBit.SYSTEM_EMERGENCY_STOPPED | SafetyBit.EMERGENCY_STOPPED | _STOP,
+    SafetyMode.ROBOT_EMERGENCY_STOP: SafetyBit.ROBOT_EMERGENCY_STOPPED | SafetyBit.EMERGENCY_STOPPED | _STOP,
+    SafetyMode.VIOLATION: SafetyBit.VIOLATION | _STOP,
+    SafetyMode.FAULT: SafetyBit.FAULT | _STOP,
+}
+# joint_mode in each robot mode (POWER_OFF's for the others).
+JOINT_MODES: dict[int, JointMode] = {RobotMode.RUNNING: JointMode.RUNNING, RobotMode.IDLE: JointMode.IDLE,
+                                     RobotMode.POWER_ON: JointMode.POWER_ON, RobotMode.POWER_OFF: JointMode.POWER_OFF}
+
+
+def name_of(enum: type[IntEnum], value: int) -> str | None:
+    """The name of a state value (None for a number the enum does not define)."""
+    try:
+        return enum(value).name
+    except ValueError:
+        return None

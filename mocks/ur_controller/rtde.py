@@ -10,6 +10,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from enum import IntEnum
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -20,15 +21,20 @@ from mocks.ur_controller.net import hard_close
 if TYPE_CHECKING:
     from mocks.ur_controller.controller import URController
 
-# RTDE package types (ASCII letters).
-RTDE_REQUEST_PROTOCOL_VERSION = 86  # V
-RTDE_GET_URCONTROL_VERSION = 118  # v
-RTDE_TEXT_MESSAGE = 77  # M
-RTDE_DATA_PACKAGE = 85  # U
-RTDE_CONTROL_PACKAGE_SETUP_OUTPUTS = 79  # O
-RTDE_CONTROL_PACKAGE_SETUP_INPUTS = 73  # I
-RTDE_CONTROL_PACKAGE_START = 83  # S
-RTDE_CONTROL_PACKAGE_PAUSE = 80  # P
+
+class PackageType(IntEnum):
+    """RTDE package types: the ASCII letter of each request (the reply carries the same type)."""
+
+    REQUEST_PROTOCOL_VERSION = ord("V")
+    GET_URCONTROL_VERSION = ord("v")
+    TEXT_MESSAGE = ord("M")
+    DATA_PACKAGE = ord("U")
+    CONTROL_PACKAGE_SETUP_OUTPUTS = ord("O")
+    CONTROL_PACKAGE_SETUP_INPUTS = ord("I")
+    CONTROL_PACKAGE_START = ord("S")
+    CONTROL_PACKAGE_PAUSE = ord("P")
+
+
 HEADER = struct.Struct(">HB")
 MAX_FREQUENCY_HZ = 500.0
 MAX_PENDING_BYTES = 1 << 20  # unread output beyond this: the controller hangs up
@@ -209,32 +215,32 @@ class RtdeSession:
                     rec.next_cycle = cycle + rec.every
                     payload = rec.fmt.pack(rec.rid, *_flatten(snap, rec.names))
                     with self._lock:
-                        self._queue.append((wall + self.ctrl.faults.package_delay_s, frame(RTDE_DATA_PACKAGE, payload)))
+                        self._queue.append((wall + self.ctrl.faults.package_delay_s, frame(PackageType.DATA_PACKAGE, payload)))
         self.flush(wall)
 
     def text(self, message: str, level: int = 1) -> None:
         if self.protocol_version >= 2:
-            self.send(RTDE_TEXT_MESSAGE, text_message(message, "RTDE", level))
+            self.send(PackageType.TEXT_MESSAGE, text_message(message, "RTDE", level))
         else:
-            self.send(RTDE_TEXT_MESSAGE, bytes([level]) + message.encode())
+            self.send(PackageType.TEXT_MESSAGE, bytes([level]) + message.encode())
 
     def handle(self, kind: int, payload: bytes) -> None:
         ctrl = self.ctrl
-        if kind == RTDE_REQUEST_PROTOCOL_VERSION:
+        if kind == PackageType.REQUEST_PROTOCOL_VERSION:
             (version,) = struct.unpack_from(">H", payload)
             ok = version in (1, 2)
             if ok:
                 self.protocol_version = version
             self.send(kind, bytes([1 if ok else 0]))
-        elif kind == RTDE_GET_URCONTROL_VERSION:
+        elif kind == PackageType.GET_URCONTROL_VERSION:
             self.send(kind, struct.pack(">IIII", *CONTROLLER_VERSION))
-        elif kind == RTDE_TEXT_MESSAGE:
+        elif kind == PackageType.TEXT_MESSAGE:
             if self.protocol_version >= 2 and payload:
                 n = payload[0]
                 ctrl._log(f"RTDE text from client: {payload[1:1 + n].decode(errors='replace')}")
             else:
                 ctrl._log(f"RTDE text from client: {payload[1:].decode(errors='replace')}")
-        elif kind == RTDE_CONTROL_PACKAGE_SETUP_OUTPUTS:
+        elif kind == PackageType.CONTROL_PACKAGE_SETUP_OUTPUTS:
             if self.protocol_version >= 2:
                 (freq,) = struct.unpack_from(">d", payload)
                 names_raw = payload[8:]
@@ -253,7 +259,7 @@ class RtdeSession:
                       + ("" if valid else f" (invalid: {[n for n, t in zip(names, types) if t not in TYPE_FMT]})"))
             body = ",".join(types).encode()
             self.send(kind, (bytes([rid]) + body) if self.protocol_version >= 2 else body)
-        elif kind == RTDE_CONTROL_PACKAGE_SETUP_INPUTS:
+        elif kind == PackageType.CONTROL_PACKAGE_SETUP_INPUTS:
             names = [n for n in payload.decode(errors="replace").split(",") if n]
             types = ctrl.claim_inputs(self, names)
             ctrl._log(f"RTDE input recipe: {len(names)} fields" + (f" ({sorted(set(t for t in types if t not in TYPE_FMT))})"
@@ -264,7 +270,7 @@ class RtdeSession:
                 self._next_input_id += 1
                 self.inputs[rid] = (names, recipe_struct(types, with_id=False))
             self.send(kind, bytes([rid]) + ",".join(types).encode())
-        elif kind == RTDE_CONTROL_PACKAGE_START:
+        elif kind == PackageType.CONTROL_PACKAGE_START:
             ok = bool(self.outputs) or bool(self.inputs)
             ctrl._log(f"RTDE start: {'ok' if ok else 'refused'}")
             if ok:
@@ -272,16 +278,16 @@ class RtdeSession:
                     rec.next_cycle = 0  # from the next cycle on
                 self.started = True
             self.send(kind, bytes([1 if ok else 0]))
-        elif kind == RTDE_CONTROL_PACKAGE_PAUSE:
+        elif kind == PackageType.CONTROL_PACKAGE_PAUSE:
             self.started = False
             self.send(kind, bytes([1]))
-        elif kind == RTDE_DATA_PACKAGE:
+        elif kind == PackageType.DATA_PACKAGE:
             rid = payload[0] if payload else 0
-            rec = self.inputs.get(rid)
-            if rec is None:
+            inp = self.inputs.get(rid)
+            if inp is None:
                 self.text(f"data package for unknown input recipe {rid}")
                 return
-            names, fmt = rec
+            names, fmt = inp
             if len(payload) - 1 != fmt.size:
                 self.text(f"input recipe {rid}: {len(payload) - 1} bytes, expected {fmt.size}")
                 return

@@ -6,6 +6,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass
+from enum import IntEnum
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -19,32 +20,112 @@ if TYPE_CHECKING:
 
 F64 = NDArray[np.float64]
 
-# ur_rtde's command codes (RTDE::RobotCommand::Type) -> names used in logs and refusal faults.
-COMMAND_NAMES = {
-    0: "no_cmd", 1: "movej", 2: "movej_ik", 3: "movel", 4: "movel_fk", 6: "force_mode", 7: "force_mode_stop",
-    8: "zero_ft_sensor", 9: "speedj", 10: "speedl", 11: "servoj", 12: "servoc", 13: "set_std_digital_out",
-    14: "set_tool_digital_out", 15: "speed_stop", 16: "servo_stop", 17: "set_payload", 18: "teach_mode",
-    19: "end_teach_mode", 20: "force_mode_set_damping", 21: "force_mode_set_gain_scaling", 22: "set_speed_slider",
-    23: "set_std_analog_out", 24: "servol", 25: "tool_contact", 26: "get_steptime",
-    27: "get_actual_joint_positions_history", 28: "get_target_waypoint", 29: "set_tcp",
-    30: "get_inverse_kinematics_args", 31: "protective_stop", 33: "stopl", 34: "stopj", 35: "set_watchdog",
-    36: "is_pose_within_safety_limits", 37: "is_joints_within_safety_limits", 38: "get_joint_torques",
-    39: "pose_trans", 40: "get_tcp_offset", 41: "jog_start", 42: "jog_stop", 43: "get_forward_kinematics_default",
-    44: "get_forward_kinematics_args", 45: "move_path", 46: "get_inverse_kinematics_default", 47: "is_steady",
-    48: "set_conf_digital_out", 51: "move_until_contact", 52: "freedrive_mode", 53: "end_freedrive_mode",
-    54: "get_freedrive_status", 55: "set_external_force_torque", 56: "ft_rtde_input_enable",
-    57: "enable_external_ft_sensor", 58: "get_actual_tool_flange_pose", 59: "set_gravity",
-    60: "get_inverse_kinematics_has_solution_default", 61: "get_inverse_kinematics_has_solution_args",
-    62: "start_contact_detection", 63: "stop_contact_detection", 64: "read_contact_detection",
-    65: "set_target_payload", 66: "direct_torque", 67: "get_mass_matrix",
-    68: "get_coriolis_and_centrifugal_torques", 69: "get_target_joint_accelerations", 70: "get_jacobian",
-    71: "get_jacobian_time_derivative", 254: "internal", 255: "stop_script",
-}
+class Command(IntEnum):
+    """ur_rtde's command codes (RTDE::RobotCommand::Type), read from input_int_register_0; the
+    lower-case names are the ones logs and the refuse_commands fault use ("movej")."""
+
+    NO_CMD = 0
+    MOVEJ = 1
+    MOVEJ_IK = 2
+    MOVEL = 3
+    MOVEL_FK = 4
+    FORCE_MODE = 6
+    FORCE_MODE_STOP = 7
+    ZERO_FT_SENSOR = 8
+    SPEEDJ = 9
+    SPEEDL = 10
+    SERVOJ = 11
+    SERVOC = 12
+    SET_STD_DIGITAL_OUT = 13
+    SET_TOOL_DIGITAL_OUT = 14
+    SPEED_STOP = 15
+    SERVO_STOP = 16
+    SET_PAYLOAD = 17
+    TEACH_MODE = 18
+    END_TEACH_MODE = 19
+    FORCE_MODE_SET_DAMPING = 20
+    FORCE_MODE_SET_GAIN_SCALING = 21
+    SET_SPEED_SLIDER = 22
+    SET_STD_ANALOG_OUT = 23
+    SERVOL = 24
+    TOOL_CONTACT = 25
+    GET_STEPTIME = 26
+    GET_ACTUAL_JOINT_POSITIONS_HISTORY = 27
+    GET_TARGET_WAYPOINT = 28
+    SET_TCP = 29
+    GET_INVERSE_KINEMATICS_ARGS = 30
+    PROTECTIVE_STOP = 31
+    STOPL = 33
+    STOPJ = 34
+    SET_WATCHDOG = 35
+    IS_POSE_WITHIN_SAFETY_LIMITS = 36
+    IS_JOINTS_WITHIN_SAFETY_LIMITS = 37
+    GET_JOINT_TORQUES = 38
+    POSE_TRANS = 39
+    GET_TCP_OFFSET = 40
+    JOG_START = 41
+    JOG_STOP = 42
+    GET_FORWARD_KINEMATICS_DEFAULT = 43
+    GET_FORWARD_KINEMATICS_ARGS = 44
+    MOVE_PATH = 45
+    GET_INVERSE_KINEMATICS_DEFAULT = 46
+    IS_STEADY = 47
+    SET_CONF_DIGITAL_OUT = 48
+    MOVE_UNTIL_CONTACT = 51
+    FREEDRIVE_MODE = 52
+    END_FREEDRIVE_MODE = 53
+    GET_FREEDRIVE_STATUS = 54
+    SET_EXTERNAL_FORCE_TORQUE = 55
+    FT_RTDE_INPUT_ENABLE = 56
+    ENABLE_EXTERNAL_FT_SENSOR = 57
+    GET_ACTUAL_TOOL_FLANGE_POSE = 58
+    SET_GRAVITY = 59
+    GET_INVERSE_KINEMATICS_HAS_SOLUTION_DEFAULT = 60
+    GET_INVERSE_KINEMATICS_HAS_SOLUTION_ARGS = 61
+    START_CONTACT_DETECTION = 62
+    STOP_CONTACT_DETECTION = 63
+    READ_CONTACT_DETECTION = 64
+    SET_TARGET_PAYLOAD = 65
+    DIRECT_TORQUE = 66
+    GET_MASS_MATRIX = 67
+    GET_CORIOLIS_AND_CENTRIFUGAL_TORQUES = 68
+    GET_TARGET_JOINT_ACCELERATIONS = 69
+    GET_JACOBIAN = 70
+    GET_JACOBIAN_TIME_DERIVATIVE = 71
+    INTERNAL = 254
+    STOP_SCRIPT = 255
+
+
+# code -> lower-case name
+COMMAND_NAMES = {c.value: c.name.lower() for c in Command}
+_C = Command
 # The control script's "realtime" commands: processed and answered with ready, never with done.
-_REALTIME_COMMANDS = {24, 11, 9, 10, 6, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71}
-# Commands the emulation accepts without effect on the simulated arm (66-71 are placeholders in
-# the 1.6.5 script too: ur_rtde computes those itself).
-_ACCEPTED_NOOPS = {8, 17, 20, 21, 59, 65, 66, 67, 68, 69, 70, 71}
+_REALTIME_COMMANDS = frozenset({_C.SERVOL, _C.SERVOJ, _C.SPEEDJ, _C.SPEEDL, _C.FORCE_MODE, _C.TOOL_CONTACT,
+                                _C.GET_STEPTIME, _C.GET_ACTUAL_JOINT_POSITIONS_HISTORY, _C.GET_JOINT_TORQUES,
+                                _C.GET_ACTUAL_TOOL_FLANGE_POSE, _C.DIRECT_TORQUE, _C.GET_MASS_MATRIX,
+                                _C.GET_CORIOLIS_AND_CENTRIFUGAL_TORQUES, _C.GET_TARGET_JOINT_ACCELERATIONS,
+                                _C.GET_JACOBIAN, _C.GET_JACOBIAN_TIME_DERIVATIVE})
+# Commands the emulation accepts without effect on the simulated arm (direct_torque .. jacobian
+# are placeholders in the 1.6.5 script too: ur_rtde computes those itself).
+_ACCEPTED_NOOPS = frozenset({_C.ZERO_FT_SENSOR, _C.SET_PAYLOAD, _C.FORCE_MODE_SET_DAMPING,
+                             _C.FORCE_MODE_SET_GAIN_SCALING, _C.SET_GRAVITY, _C.SET_TARGET_PAYLOAD, _C.DIRECT_TORQUE,
+                             _C.GET_MASS_MATRIX, _C.GET_CORIOLIS_AND_CENTRIFUGAL_TORQUES,
+                             _C.GET_TARGET_JOINT_ACCELERATIONS, _C.GET_JACOBIAN, _C.GET_JACOBIAN_TIME_DERIVATIVE})
+
+
+class Handshake(IntEnum):
+    """What the script writes to output_int_register_0 (its signal_ready / signal_done_with_cmd)."""
+
+    READY = 1
+    DONE = 2
+
+
+# The script's registers (int registers, from the program's int offset).
+IN_COMMAND = 0  # input: the command code
+IN_ASYNC = 1  # input: 1 = run the move asynchronously
+OUT_HANDSHAKE = 0  # output: Handshake
+OUT_RESULT = 1  # output: an int answer (is_steady)
+OUT_ASYNC_PROGRESS = 2  # output: the async progress register
 
 
 class ProgramKilled(Exception):
@@ -129,22 +210,22 @@ class ControlScript:
         reg = self.async_wr_count * 65536 + self.async_op_id * 16777216
         if value >= 0:
             reg += min(value, 32767) + 32768
-        self.wout(2, reg)
+        self.wout(OUT_ASYNC_PROGRESS, reg)
 
     def _main(self) -> None:
         try:
             self.write_async(-1)  # reset_async_progress
-            self.wout(0, 1)  # signal_ready
+            self.wout(OUT_HANDSHAKE, Handshake.READY)  # signal_ready
             executing = False
             keep_running = True
             while keep_running:
-                cmd = self.rin(0)
+                cmd = self.rin(IN_COMMAND)
                 if cmd in _REALTIME_COMMANDS:
                     keep_running = self.process(cmd)
-                    self.wout(0, 1)
-                elif cmd == 0:
+                    self.wout(OUT_HANDSHAKE, Handshake.READY)
+                elif cmd == Command.NO_CMD:
                     executing = False
-                    self.wout(0, 1)
+                    self.wout(OUT_HANDSHAKE, Handshake.READY)
                 else:
                     if not executing:
                         keep_running = self.process(cmd)
@@ -187,14 +268,14 @@ class ControlScript:
                 self.sync()
         if name in ctrl.faults.refuse_commands:
             raise ScriptError(f"{name}: refused by the controller (injected fault)")
-        if cmd == 255:
+        if cmd == Command.STOP_SCRIPT:
             return False
-        if cmd in (1, 2):
-            if cmd == 1:
+        if cmd in (Command.MOVEJ, Command.MOVEJ_IK):
+            if cmd == Command.MOVEJ:
                 q = self._q(0)
             else:
                 q = ctrl.inverse_kinematics(self._q(0))
-            v, a, asynchronous = self.fin(6), self.fin(7), self.rin(1)
+            v, a, asynchronous = self.fin(6), self.fin(7), self.rin(IN_ASYNC)
             self._stop_async_move()
             ctrl.start_move(q, v, a)
             if asynchronous == 1:
@@ -202,9 +283,9 @@ class ControlScript:
                 self.write_async(0)  # the move thread's signal_async_operation_started
             else:
                 self._wait_until_still()
-        elif cmd in (3, 4):
-            pose = self._q(0) if cmd == 3 else ctrl._pose(self._q(0))  # movel_fk: the pose of joints q
-            v, a, asynchronous = self.fin(6), self.fin(7), self.rin(1)
+        elif cmd in (Command.MOVEL, Command.MOVEL_FK):
+            pose = self._q(0) if cmd == Command.MOVEL else ctrl._pose(self._q(0))  # movel_fk: the pose of joints q
+            v, a, asynchronous = self.fin(6), self.fin(7), self.rin(IN_ASYNC)
             self._stop_async_move()
             if ctrl.moving():  # a new move interrupts the one under way: come to rest first
                 ctrl.brake(4.0, reason="movel")
@@ -217,8 +298,8 @@ class ControlScript:
                 self.write_async(0)
             else:
                 self._wait_until_still()
-        elif cmd in (33, 34):
-            decel, asynchronous = self.fin(0), self.rin(1)
+        elif cmd in (Command.STOPL, Command.STOPJ):
+            decel, asynchronous = self.fin(0), self.rin(IN_ASYNC)
             stop_move = True
             if self.async_stop:
                 stop_move = False
@@ -232,34 +313,34 @@ class ControlScript:
                 self.write_async(0)
             else:
                 self._wait_until_still()
-        elif cmd == 31:
+        elif cmd == Command.PROTECTIVE_STOP:
             ctrl.protective_stop("protective_stop() called by the control script")
-        elif cmd == 35:
+        elif cmd == Command.SET_WATCHDOG:
             reg = f"input_int_register_{self.io}"
             min_hz = self.fin(0)
             if min_hz > 0:
                 with ctrl._lock:
                     ctrl._in_update_wall.setdefault(reg, time.monotonic())
                     ctrl._watchdog = (reg, min_hz)
-        elif cmd == 29:
+        elif cmd == Command.SET_TCP:
             ctrl.tcp_offset = self._q(0)
-        elif cmd == 40:
+        elif cmd == Command.GET_TCP_OFFSET:
             self._pose_out(ctrl.tcp_offset)
-        elif cmd == 43:
+        elif cmd == Command.GET_FORWARD_KINEMATICS_DEFAULT:
             self._pose_out(ctrl._pose(ctrl.motion.state()[0]))
-        elif cmd == 44:
+        elif cmd == Command.GET_FORWARD_KINEMATICS_ARGS:
             self._pose_out(ctrl._pose(self._q(0), self._q(6)))
-        elif cmd == 58:
+        elif cmd == Command.GET_ACTUAL_TOOL_FLANGE_POSE:
             self._pose_out(ctrl._pose(ctrl.motion.state()[0], np.zeros(6)))
-        elif cmd == 47:
-            self.wout(1, 0 if ctrl.moving() else 1)
-        elif cmd == 26:
+        elif cmd == Command.IS_STEADY:
+            self.wout(OUT_RESULT, 0 if ctrl.moving() else 1)
+        elif cmd == Command.GET_STEPTIME:
             self.fout(0, 1.0 / ctrl.config.frequency_hz)
-        elif cmd in (30, 46):
-            q = ctrl.inverse_kinematics(self._q(0), self._q(6) if cmd == 30 else None)
+        elif cmd in (Command.GET_INVERSE_KINEMATICS_ARGS, Command.GET_INVERSE_KINEMATICS_DEFAULT):
+            q = ctrl.inverse_kinematics(self._q(0), self._q(6) if cmd == Command.GET_INVERSE_KINEMATICS_ARGS else None)
             for i in range(6):
                 self.fout(i, q[i])
-        elif cmd == 39:
+        elif cmd == Command.POSE_TRANS:
             T = pose_T(self._q(0)) @ pose_T(self._q(6))
             self._pose_out(np.concatenate([T[:3, 3], se3.R_to_rotvec(T[:3, :3])]))
         elif cmd in _ACCEPTED_NOOPS:
@@ -269,5 +350,5 @@ class ControlScript:
                                "kinematics queries and setters are)")
         # an unknown code: the real script has no branch for it and just signals done
         if cmd not in _REALTIME_COMMANDS:
-            self.wout(0, 2)  # signal_done_with_cmd
+            self.wout(OUT_HANDSHAKE, Handshake.DONE)  # signal_done_with_cmd
         return True
