@@ -400,7 +400,7 @@ def _build_ur(world, arm, seed, clock, cam_address, views, plan_seed, host) -> S
         from drivers.ur import URRobot
         from mocks.ur_controller import start_ur_simulator
     except ImportError as e:
-        raise DriverError(f"the UR simulated station needs drivers/ur.py and mocks/ur_controller.py: {e}") from e
+        raise DriverError(f"the UR simulated station needs drivers/ur.py and mocks/ur_controller/: {e}") from e
     if host in (None, "", "127.0.0.1"):
         host = _free_ur_host()
     try:

@@ -30,6 +30,12 @@ optional ``mocks.shared_state.SharedJointState`` so a simulated camera can rende
 
 Run it in its own process (ur_rtde's constructors hold the GIL while they wait for the
 controller): ``start_ur_simulator(host, ...)`` or ``python -m mocks.ur_controller --host ...``.
+
+Modules: ``controller`` (state, cycle, servers, motion and safety, programs), ``rtde`` (framing,
+recipes, sessions), ``dashboard`` (its dispatch table), ``script`` (the emulated control script,
+its command codes and register handshake), ``motion`` (moveL paths), ``modes`` (robot, safety and
+program states), ``faults``, ``config``, ``process`` (the simulator's own process). They share no
+codec, enum or conversion with drivers/ur.py: the simulator is an independent implementation.
 """
 
 from mocks.ur_controller.config import (
