@@ -100,6 +100,8 @@ _COMMANDS = (
     "station.commands.recalibrate",
     "station.commands.models",
     "station.commands.schedule",
+    "station.commands.plan",
+    "station.commands.intrinsics",
 )
 for _name in _COMMANDS:
     import_module(_name).register(app)

@@ -50,6 +50,8 @@ Examples:
   station acquire --sim --robot ur --sim-fault drop@3:1 --out /tmp/sim-drop
   station acquire --sim --robot kuka --sim-fault rsi-late@2 --out /tmp/rsi
   station acquire --resume runs/2024-04-04        # go on where it stopped
+  station acquire --config station.toml --out runs/opt --optimize d
+  station acquire --sim --out /tmp/sim-opt --views 12 --optimize d
   station acquire --resume runs/2024-04-04 --config new-ip.toml
 """
 
@@ -88,6 +90,7 @@ def register(app: typer.Typer) -> None:
         time_scale: Optional[float] = typer.Option(None, "--time-scale", help="With --sim: simulated seconds per wall second (default 20; 2 for kuka)."),
         yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before the first motion (hardware)."),
         fault: Optional[list[str]] = typer.Option(None, "--sim-fault", help="With --sim: fire a fault KIND@VIEW[:ARG] (repeatable; kinds below)."),
+        optimize: Optional[str] = typer.Option(None, "--optimize", help="Choose the views for the identification from a large feasible pool: d (D-optimal) or o1 (observability index); default random views."),
         mount: str = typer.Option("eye-in-hand", "--mount", help="With --sim: eye-in-hand (camera on the flange) | eye-to-hand (camera fixed, board on the flange; --robot sim)."),
     ) -> None:
         from station.errors import StationError
@@ -110,6 +113,10 @@ def register(app: typer.Typer) -> None:
             raise StationError("--out DATASET is required for a new acquisition")
         if views is not None and views < 1:
             raise StationError(f"--views must be >= 1, got {views}")
+        if optimize is not None and optimize not in ("d", "o1"):
+            raise StationError(f"--optimize must be d or o1, got {optimize!r}")
+        if optimize is not None and resume_dir is not None:
+            raise StationError("--optimize plans a new acquisition; a resumed one keeps the plan saved in its dataset")
         if time_scale is not None and not time_scale > 0:
             raise StationError(f"--time-scale must be > 0, got {time_scale}")
         if resume_dir is not None:  # checked first: --resume DATASET --config FILE is a resume
@@ -132,10 +139,10 @@ def register(app: typer.Typer) -> None:
 
             ts = time_scale or DEFAULT_TIME_SCALE.get(robot, 20.0)
             run_sim(out, robot=robot, arm=arm, views=views or DEFAULT_VIEWS, seed=seed, time_scale=ts, faults=specs,
-                    mount=mount)
+                    optimize=optimize, mount=mount)
         else:
             assert config is not None
-            run_config(config, out, views=views, yes=yes)
+            run_config(config, out, views=views, yes=yes, optimize=optimize)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -249,7 +256,7 @@ def warn_if_too_few_views(views: int, urdf: Path, base_frame: str, flange_frame:
 
 
 def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, time_scale: float,
-            faults: Any = (), mount: str = "eye-in-hand") -> None:
+            faults: Any = (), optimize: str | None = None, mount: str = "eye-in-hand") -> None:
     """`station acquire --sim`: build the simulated station and acquire into out (faults: specs)."""
     from station.simulated import DEFAULT_ARM, acquire_simulated, world_for
 
@@ -260,7 +267,8 @@ def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, ti
 
     def go(stop: Any) -> Any:
         return acquire_simulated(out, robot=robot, arm=arm, seed=seed, views=views, time_scale=time_scale,
-                                 progress=progress, stop=stop, faults=faults, preflight=_unattended(), mount=mount)
+                                 progress=progress, stop=stop, faults=faults, preflight=_unattended(),
+                                 optimize=optimize, mount=mount)
 
     _finish(go, _ByStopRequest())
 
@@ -308,7 +316,7 @@ def _clock_for(robot: Any) -> Any:
     return clock if clock is not None and hasattr(clock, "now") and hasattr(clock, "sleep") else RealClock()
 
 
-def run_config(config: Path, out: Path, *, views: int | None, yes: bool) -> None:
+def run_config(config: Path, out: Path, *, views: int | None, yes: bool, optimize: str | None = None) -> None:
     """`station acquire --config FILE --out DATASET`."""
     from dataclasses import replace
 
@@ -325,7 +333,7 @@ def run_config(config: Path, out: Path, *, views: int | None, yes: bool) -> None
         _finish(
             lambda stop: acquire(
                 cfg, robot, camera, out, instrument=instrument, clock=_clock_for(robot), yes=yes, prompt=_prompt(),
-                progress=progress, stop=stop, preflight=_unattended(),
+                progress=progress, stop=stop, preflight=_unattended(), optimize=optimize,
             ),
             robot,
         )

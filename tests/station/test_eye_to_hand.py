@@ -193,8 +193,9 @@ def test_station_acquire_sim_eye_to_hand_then_calibrate(tmp_path, capsys):
     rc = cli.run(["calibrate", str(ds), "--report", "md"])
     assert rc == 0, capsys.readouterr().err
     cal = json.loads((ds / "calibration" / "calibration.json").read_text())
-    shah, comb = cal["methods"][0]["truth"], cal["methods"][-1]["truth"]
-    assert cal["mount"] == E2H and cal["methods"][-1]["name"] == "combined weighted"
+    exported = next(m for m in cal["methods"] if m["name"] == cal["exported_method"])
+    shah, comb = cal["methods"][0]["truth"], exported["truth"]
+    assert cal["mount"] == E2H and exported["name"].startswith("combined weighted")
     assert comb["position_m"] < 30e-6 and comb["rotation_rad"] < 150e-6, comb
     assert shah["position_m"] / comb["position_m"] >= 20, (shah, comb)
 
