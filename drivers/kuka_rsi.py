@@ -843,7 +843,10 @@ class _MoveHandle:
 
     def _status(self) -> tuple[bool, float, bool, tuple[str, str] | None]:
         if self._final is None:
-            st = self._robot._core.move_status(self.mid)
+            core = self._robot._core
+            if core is None:  # closed while the move was under way
+                raise DriverError(f"KUKA RSI move on {self._robot.address}: the driver was closed during the move")
+            st = core.move_status(self.mid)
             if st[0]:
                 self._final = st
             return st

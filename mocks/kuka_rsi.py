@@ -126,14 +126,17 @@ class SerialChain:
             T = np.eye(4)
             T[:3, :3] = _rpy(*rpy)
             T[:3, 3] = xyz
-            joints[j.find("child").get("link")] = (j.find("parent").get("link"), j.get("type"), T, np.array(axis))
+            child, parent = j.find("child"), j.find("parent")
+            if child is None or parent is None:
+                raise ValueError(f"URDF joint {j.get('name')!r} lacks a <child> or <parent>")
+            joints[str(child.get("link"))] = (str(parent.get("link")), j.get("type"), T, np.array(axis))
         children = set(joints)
         if tip_link is None:
             tip_link = next((n for n in ("tool0", "flange") if n in children), None)
             if tip_link is None:
                 parents = {v[0] for v in joints.values()}
                 leaves = [c for c in children if c not in parents]
-                tip_link = max(leaves, key=lambda c: _depth(joints, c))
+                tip_link = str(max(leaves, key=lambda c: _depth(joints, c)))
         chain = []
         link = tip_link
         while link in joints:
@@ -143,10 +146,10 @@ class SerialChain:
         origins: list[F64] = []
         axes: list[F64] = []
         pending = np.eye(4)
-        for _, jtype, T, axis in chain:
+        for _, jtype, T, joint_axis in chain:
             if jtype in ("revolute", "continuous"):
                 origins.append(pending @ T)
-                axes.append(axis / np.linalg.norm(axis))
+                axes.append(joint_axis / np.linalg.norm(joint_axis))
                 pending = np.eye(4)
             else:
                 pending = pending @ T
@@ -629,7 +632,8 @@ def _child_main(fd: int, spec: str) -> None:
             conn.send(None)
             break
         if cmd == "set_faults":
-            conn.send(h.set_faults(RsiFaults(**args[0])))
+            h.set_faults(RsiFaults(**args[0]))
+            conn.send(None)
         else:
             conn.send(getattr(h, cmd)(*args))
     h.close()

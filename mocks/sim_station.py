@@ -244,7 +244,7 @@ def station_config(
     b = world.board
     if world.eye_to_hand:
         assert world.T_base_camera_rough is not None and world.T_flange_board_rough is not None
-        cam_mount = {"kind": "eye-to-hand", **_pose_dict(world.T_base_camera_rough)}
+        cam_mount: dict[str, Any] = {"kind": "eye-to-hand", **_pose_dict(world.T_base_camera_rough)}
         board_pose = _pose_dict(world.T_flange_board_rough)
     else:
         cam_mount, board_pose = _pose_dict(world.T_flange_camera_rough), _pose_dict(world.T_base_board_rough)
@@ -344,10 +344,15 @@ def build_sim_station(
         with _LOCK:
             _LIVE[(arm, seed, mount)] = sim
         camera = SimCamera(cam_address, world, sim.true_joints, clock=clock, seed=seed)
-        standoff = {"standoff_m": E2H_STANDOFF_M} if world.eye_to_hand else {}
-        cfg = station_config(world, address, cam_address, views=views, plan_seed=plan_seed, **standoff)
+        standoff = E2H_STANDOFF_M if world.eye_to_hand else 0.2
+        cfg = station_config(world, address, cam_address, views=views, plan_seed=plan_seed, standoff_m=standoff)
         st = SimStation("sim", world, sim, camera, clock, cfg, address, sim_robot=sim)
-        st._closers.append(lambda: _LIVE.pop((arm, seed, mount), None))
+        key = (arm, seed, mount)
+
+        def forget() -> None:
+            _LIVE.pop(key, None)
+
+        st._closers.append(forget)
     elif robot == "ur":
         st = _build_ur(world, arm, seed, clock, cam_address, views, plan_seed, host)
     else:
