@@ -5,9 +5,12 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import typer
+
+if TYPE_CHECKING:
+    from station.plotting import Plotter
 
 HELP = """Calibrate a dataset and export the corrected model.
 
@@ -79,56 +82,74 @@ def register(app: typer.Typer) -> None:
             None, "--encoder-sigma-rad", help="Weighted mode: the robot's joint-reading noise (rad, 1 sigma) added to each shot's covariance (default: estimated from the residuals)."
         ),
     ) -> None:
-        import logging
         import time
 
-        from station.calibrate import CalibrateOptions, calibrate_dataset
-        from station.dataset import load_dataset
         from station.errors import StationError
-        from station.log import open_log
         from station.plotting import Plotter
-        from station.report import REPORTS, write_outputs
 
-        if report not in REPORTS:
-            raise StationError(f"--report must be one of {', '.join(REPORTS)}, got {report!r}")
-        ids = None
-        if verify_ids:
-            try:
-                ids = tuple(int(v) for v in verify_ids.split(",") if v.strip())
-            except ValueError as e:
-                raise StationError(f"--verify-ids must be comma-separated integers, got {verify_ids!r}") from e
-        opts = CalibrateOptions(
-            preconditioning=preconditioning,
-            verify_fraction=verify_fraction,
-            verify_ids=ids,
-            seed=seed,
-            L_m=lever_m,
-            workers=workers,
-            compare=compare,
-            encoder_sigma_rad=encoder_sigma_rad,
-        )
-        if workers is not None and workers < 1:
-            raise StationError(f"--workers must be >= 1, got {workers}")
         t0 = time.perf_counter()
-        # Inputs and outputs before any work: the dataset loads, OUT can be written.
-        ds = load_dataset(dataset, check_images=False)
-        open_log(dataset)
-        out = out if out is not None else dataset / "calibration"
-        check_output_folder(out)
-        for w in ds.warnings:  # e.g. a truncated last line of shots.jsonl (skipped)
-            logging.getLogger("station.calibrate").warning("%s", w)
-            typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
-        before = {n for n in OUTPUT_NAMES if (out / n).exists()}
-        # The plot's process starts first: its matplotlib import overlaps the detection.
-        with Plotter() if report in ("html", "all") else contextlib.nullcontext() as plotter:
-            with stage_progress() as progress:
-                run = calibrate_dataset(ds, opts, progress)
-            files = write_outputs(run, out, report, plotter)
-        print_summary(run, files=files, elapsed_s=time.perf_counter() - t0)
-        replaced = sorted(n for n in before if any(Path(f).name == n for f in files.values()))
-        if replaced:
-            typer.echo(f"replaced the previous run's {', '.join(replaced)} in {out}")
-        logging.getLogger("station.calibrate").info("calibrated %s into %s", dataset, out)
+        if report not in ("md", "html", "all"):  # station.report.REPORTS, checked before importing it
+            raise StationError(f"--report must be one of md, html, all, got {report!r}")
+        stack = contextlib.ExitStack()
+        # The plot's process starts first, before this one imports the pipeline: its matplotlib
+        # import overlaps ours and the detection. Leaving the stack ends it.
+        plotter = stack.enter_context(Plotter()) if report in ("html", "all") else None
+        with stack:
+            _calibrate_with(dataset, out, report, plotter, t0, preconditioning=preconditioning,
+                            verify_fraction=verify_fraction, verify_ids=verify_ids, seed=seed, lever_m=lever_m,
+                            workers=workers, compare=compare, encoder_sigma_rad=encoder_sigma_rad)
+
+
+def _calibrate_with(dataset: Path, out: Optional[Path], report: str, plotter: Plotter | None, t0: float, *,
+                    preconditioning: str, verify_fraction: float, verify_ids: Optional[str], seed: int,
+                    lever_m: Optional[float], workers: Optional[int], compare: bool,
+                    encoder_sigma_rad: Optional[float]) -> None:
+    """``station calibrate`` once its plotting process (``plotter``, None for --report md) is
+    started: load, calibrate, write, print. t0: when the command started (for the summary)."""
+    import logging
+    import time
+
+    from station.calibrate import CalibrateOptions, calibrate_dataset
+    from station.dataset import load_dataset
+    from station.errors import StationError
+    from station.log import open_log
+    from station.report import write_outputs
+
+    ids = None
+    if verify_ids:
+        try:
+            ids = tuple(int(v) for v in verify_ids.split(",") if v.strip())
+        except ValueError as e:
+            raise StationError(f"--verify-ids must be comma-separated integers, got {verify_ids!r}") from e
+    opts = CalibrateOptions(
+        preconditioning=preconditioning,
+        verify_fraction=verify_fraction,
+        verify_ids=ids,
+        seed=seed,
+        L_m=lever_m,
+        workers=workers,
+        compare=compare,
+        encoder_sigma_rad=encoder_sigma_rad,
+    )
+    if workers is not None and workers < 1:
+        raise StationError(f"--workers must be >= 1, got {workers}")
+    # Inputs and outputs before any work: the dataset loads, OUT can be written.
+    ds = load_dataset(dataset, check_images=False)
+    open_log(dataset)
+    out = out if out is not None else dataset / "calibration"
+    check_output_folder(out)
+    for w in ds.warnings:  # e.g. a truncated last line of shots.jsonl (skipped)
+        logging.getLogger("station.calibrate").warning("%s", w)
+        typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
+    before = {n for n in OUTPUT_NAMES if (out / n).exists()}
+    with stage_progress() as progress:
+        run = calibrate_dataset(ds, opts, progress)
+    files = write_outputs(run, out, report, plotter)
+    print_summary(run, files=files, elapsed_s=time.perf_counter() - t0)
+    replaced = sorted(n for n in before if any(Path(f).name == n for f in files.values()))
+    if replaced:
+        typer.echo(f"replaced the previous run's {', '.join(replaced)} in {out}")
+    logging.getLogger("station.calibrate").info("calibrated %s into %s", dataset, out)
 
 
 STAGE_LABELS = {"detect": "detecting ChArUco", "identify": "identifying"}

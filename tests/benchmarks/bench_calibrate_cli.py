@@ -120,7 +120,12 @@ def main() -> int:
             "md": [*station, "calibrate", str(ds), "--out", str(tmp / "out_md"), "--report", "md"],
             "help": [*station, "--help"],
         }
-        for c in cmds.values():  # warm the page cache and the bytecode
+        # The project's bytecode compiled first, as an installed package has it: an editable
+        # checkout run with PYTHONDONTWRITEBYTECODE=1 would otherwise recompile ~50 of its modules
+        # in every timed run (the floor script has no such cost).
+        subprocess.run([py, "-m", "compileall", "-q", "calib", "drivers", "station", "mocks"], cwd=ROOT,
+                       check=True, capture_output=True)
+        for c in cmds.values():  # warm the page cache
             run(c)
         t: dict[str, list[float]] = {k: [] for k in cmds}
         load0 = os.getloadavg()[0]
