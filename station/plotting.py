@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -39,9 +40,25 @@ def _figure(w_in: float, h_in: float) -> Any:
     return fig
 
 
+def _log_y(ax: Any) -> None:
+    """A log y axis, cheap to draw: labels as plain numbers (0.01, 10, 1000; the default's 10^n
+    labels go through mathtext) and no minor ticks (each tick is several artists; together they
+    were a quarter of the figures' drawing time)."""
+    from matplotlib.ticker import FuncFormatter, NullLocator
+
+    ax.set_yscale("log")
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
+    ax.yaxis.set_minor_locator(NullLocator())
+
+
 def _png(fig: Any, dpi: int = 110) -> bytes:
+    import matplotlib
+
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
+    # Unhinted glyphs (~10% less drawing time, no visible change at this size) and zlib level 1
+    # (~10% larger files, ~40% less encoding time than the default 6).
+    with matplotlib.rc_context({"text.hinting": "none"}):
+        fig.savefig(buf, format="png", dpi=dpi, pil_kwargs={"compress_level": 1})
     return buf.getvalue()
 
 
@@ -66,8 +83,8 @@ def render_errors(spec: dict[str, Any], path: Path) -> None:
     axes[1].set_ylabel("rotation error (µrad)")
     axes[1].set_xlabel("shot id")
     for ax in axes:
-        ax.set_yscale("log")
-        ax.grid(True, which="both", alpha=0.3)
+        _log_y(ax)
+        ax.grid(True, which="major", alpha=0.3)
     axes[1].xaxis.get_major_locator().set_params(integer=True)
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, fontsize=7, ncol=4, loc="lower center", frameon=False)
@@ -99,7 +116,7 @@ def fig_residuals(d: dict[str, Any]) -> bytes:
         if shah is not None:
             ax.plot(x, [float("nan") if v is None else v for v in shah], "_", color=SHAH_COLOUR, ms=14, mew=2)
         ax.set_ylabel(label)
-        ax.set_yscale("log")
+        _log_y(ax)
         ax.grid(True, axis="y", which="major", alpha=0.3)
     axes[-1].set_xticks(x, [str(i) for i in d["ids"]], fontsize=7)
     axes[-1].set_xlabel("shot id")
@@ -223,7 +240,7 @@ def fig_history(d: dict[str, Any]) -> bytes:
                     mfc=(IDENT_COLOUR if acc else "white"), mew=1.5)
         ax.axhline(thr, color="#c0392b", ls="--", lw=1)
         ax.set_ylabel(label, fontsize=8)
-        ax.set_yscale("log")
+        _log_y(ax)
         ax.set_xticks(x, d["labels"], rotation=30, ha="right", fontsize=7)
         ax.grid(True, axis="y", alpha=0.3)
         ax.tick_params(axis="y", labelsize=7)
@@ -238,16 +255,21 @@ def render_html(spec: dict[str, Any], path: Path) -> None:
     """report.html from ``spec`` = {"html": page text, "figures": {name: {"kind", "data", "alt"}}}: each
     figure drawn and put where the page says ``@@FIGURE:name@@``, as an <img> with a base64 PNG
     data: URI (the page stays one offline file). Written atomically."""
+    pngs = {name: FIGURES[fig["kind"]](fig["data"]) for name, fig in spec["figures"].items()}
+    atomic_write_bytes(path, _html_page(spec, pngs).encode("utf-8"))
+
+
+def _html_page(spec: dict[str, Any], pngs: dict[str, bytes]) -> str:
+    """report.html's text: ``spec["html"]`` with each ``@@FIGURE:name@@`` replaced by its PNG."""
     import base64
     import html as _html
 
-    page = spec["html"]
+    page: str = spec["html"]
     for name, fig in spec["figures"].items():
-        png = FIGURES[fig["kind"]](fig["data"])
-        tag = (f'<img src="data:image/png;base64,{base64.b64encode(png).decode("ascii")}" '
+        tag = (f'<img src="data:image/png;base64,{base64.b64encode(pngs[name]).decode("ascii")}" '
                f'alt="{_html.escape(fig.get("alt", name))}">')
         page = page.replace(f"@@FIGURE:{name}@@", tag)
-    atomic_write_bytes(path, page.encode("utf-8"))
+    return page
 
 
 RENDERERS = {"errors": render_errors, "html": render_html}
@@ -325,15 +347,172 @@ class Plotter:
         self._stop()
 
 
+def _worker_count() -> int:
+    """Rendering processes to run at once: one per usable core (affinity-aware)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _run_task(task: tuple[str, Any, Any]) -> bytes:
+    """One unit of a request: ("errors", spec, path) writes errors.png (returns b""); ("figure",
+    kind, data) returns one report.html figure's PNG."""
+    what, a, b = task
+    if what == "errors":
+        render_errors(a, Path(b))
+        return b""
+    return FIGURES[a](b)
+
+
+class _Request:
+    """A request being served: its tasks' results as they come, or the first error."""
+
+    def __init__(self, line: str) -> None:
+        self.error: str | None = None
+        self.results: dict[str, bytes] = {}
+        self.tasks: dict[str, tuple[str, Any, Any]] = {}
+        try:
+            req = json.loads(line)
+            self.kind, self.path, self.spec = req["kind"], Path(req["path"]), req["spec"]
+            if self.kind == "errors":
+                self.tasks["errors"] = ("errors", self.spec, str(self.path))
+            elif self.kind == "html":
+                self.tasks = {name: ("figure", f["kind"], f["data"]) for name, f in self.spec["figures"].items()}
+            else:
+                raise StationError(f"unknown plot {self.kind!r}")
+        except Exception as e:
+            self.error = f"{type(e).__name__}: {e}"
+        self.left = set(self.tasks)
+
+    def done(self, name: str, ok: bool, payload: bytes) -> None:
+        self.left.discard(name)
+        if ok:
+            self.results[name] = payload
+        elif self.error is None:
+            self.error = payload.decode("utf-8", "replace")
+
+    def finish(self) -> str:
+        """Write what only the whole request can (the page); the answer line."""
+        if self.error is None and self.kind == "html":
+            try:
+                atomic_write_bytes(self.path, _html_page(self.spec, self.results).encode("utf-8"))
+            except Exception as e:
+                self.error = f"{type(e).__name__}: {e}"
+        return "ok" if self.error is None else f"error: {self.error}"
+
+
+def _fork_task(task: tuple[str, Any, Any]) -> tuple[int, int]:
+    """Run ``task`` in a forked child (matplotlib is imported already: the fork copies it for
+    free); returns (pid, read end of the pipe carrying b"ok" + PNG or b"er" + the error)."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: never returns
+        status = 0
+        try:
+            os.close(r)
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, 1)  # the parent's answers stay the worker's own; its EOF is not held up
+            try:
+                payload = b"ok" + _run_task(task)
+            except Exception as e:
+                payload = b"er" + f"{type(e).__name__}: {e}".encode()
+            view = memoryview(payload)
+            while view:
+                view = view[os.write(w, view):]
+        except BaseException:
+            status = 1
+        finally:
+            os._exit(status)
+    os.close(w)
+    return pid, r
+
+
+def _serve(workers: int) -> int:
+    """Serve the requests on stdin: every figure of every request rendered in its own forked
+    child, up to ``workers`` at once (so the figures of report.html and errors.png are drawn on
+    every core), each request answered in order once its figures are done."""
+    import selectors
+    from collections import deque
+
+    sel = selectors.DefaultSelector()
+    sel.register(0, selectors.EVENT_READ, None)
+    requests: list[_Request] = []
+    queue: deque[tuple[_Request, str]] = deque()
+    running: dict[int, tuple[int, _Request, str, bytearray]] = {}  # fd -> (pid, request, task, data)
+    buf, eof, answered, status = b"", False, 0, 0
+    while not eof or queue or running:
+        while queue and len(running) < workers:
+            req, name = queue.popleft()
+            pid, fd = _fork_task(req.tasks[name])
+            running[fd] = (pid, req, name, bytearray())
+            sel.register(fd, selectors.EVENT_READ, fd)
+        for key, _ in sel.select():
+            if key.data is None:  # stdin: requests, one JSON line each
+                chunk = os.read(0, 1 << 16)
+                if not chunk:
+                    eof = True
+                    sel.unregister(0)
+                    chunk = b"\n"
+                buf += chunk
+                *lines, buf = buf.split(b"\n")
+                for line in lines:
+                    if line.strip():
+                        req = _Request(line.decode("utf-8", "replace"))
+                        requests.append(req)
+                        queue.extend((req, name) for name in req.tasks if req.error is None)
+                continue
+            fd = key.data
+            data = os.read(fd, 1 << 16)
+            if data:
+                running[fd][3].extend(data)
+                continue
+            sel.unregister(fd)
+            os.close(fd)
+            pid, req, name, payload = running.pop(fd)
+            _, code = os.waitpid(pid, 0)
+            if code == 0 and payload[:2] in (b"ok", b"er"):
+                req.done(name, payload[:2] == b"ok", bytes(payload[2:]))
+            else:
+                req.done(name, False, f"the process drawing {name} ended with wait status {code}".encode())
+        while answered < len(requests) and (requests[answered].error is not None or not requests[answered].left):
+            answer = requests[answered].finish()
+            status = status or int(answer != "ok")
+            print(answer, flush=True)
+            answered += 1
+    return status
+
+
+def _warm_up() -> None:
+    """Draw a throw-away figure with the report's elements (text, a log axis, markers, a PNG),
+    while the caller is still detecting: the font cache, the mathtext parser of log-axis labels
+    and the PNG encoder are then loaded once, here, and every forked child inherits them instead
+    of loading them again for each figure (~0.15 s of CPU in all)."""
+    try:
+        fig = _figure(2, 1.5)
+        ax = fig.subplots()
+        ax.plot([1, 2], [1.0, 100.0], "o-", label="µm")
+        _log_y(ax)
+        ax.set_xlabel("shot id")
+        fig.legend(fontsize=7)
+        _png(fig, dpi=30)
+    except Exception:  # the real requests will say what is wrong
+        pass
+
+
 def _worker() -> int:
     """The plotting process: import the plotting library first, then serve the requests, one
-    answer line each, until the end of the input."""
+    answer line each, until the end of the input; in forked children on every core where the
+    system can fork, else one after the other here."""
     try:
         import matplotlib.backends.backend_agg  # noqa: F401  (the import is the point: done before the request)
         import matplotlib.figure  # noqa: F401
     except Exception as e:  # the parent renders in-process and reports the error itself
         print(f"error: {e}", flush=True)
         return 1
+    if hasattr(os, "fork"):
+        _warm_up()
+        return _serve(_worker_count())
     status = 0
     for line in sys.stdin:
         if not line.strip():

@@ -346,13 +346,13 @@ def write_outputs(run: CalibrationRun, out_dir: Path | str, report: str = "all",
     if report in ("md", "all"):
         files["report"] = out_dir / "report.md"
         atomic_write_text(files["report"], report_markdown(run, plot=plot))
-    if plotter is not None:
-        plotter.wait()
-    else:
-        for kind, spec, path in requests:
-            (render_errors if kind == "errors" else render_html)(spec, path)
     if models:
         from station.exports import write_exports  # ROS exports next to corrected.urdf (issue 11)
 
         files.update(write_exports(run, out_dir))
+    if plotter is not None:  # last: the figures are drawn while this process writes the rest
+        plotter.wait()
+    else:
+        for kind, spec, path in requests:
+            (render_errors if kind == "errors" else render_html)(spec, path)
     return files
