@@ -162,13 +162,23 @@ def fig_cameras(d: dict[str, Any]) -> bytes:
     w, h = d["board_size_m"]
     ax.plot_trisurf([0, w, w, 0], [0, 0, h, h], [0, 0, 0, 0], color="#bbbbbb", alpha=0.6)
     ax.plot([0, w, w, 0, 0], [0, 0, h, h, 0], [0, 0, 0, 0, 0], color="#333", lw=1.2)
+    import numpy as np
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection  # type: ignore[import-untyped]
+
     pts = [d["board_origin_m"]]
+    L = d["axis_length_m"]
+    # One scatter and one line collection per split, not an artist per camera (a third of the
+    # figure's time went into 20 scatters' and 20 lines' set-up and 3D projection).
+    for verification, col in ((False, IDENT_COLOUR), (True, VER_COLOUR)):
+        group = [c for c in d["cameras"] if bool(c["verification"]) == verification]
+        if not group:
+            continue
+        P = np.array([c["position_m"] for c in group], dtype=float)
+        A = np.array([c["axis"] for c in group], dtype=float)
+        ax.scatter(P[:, 0], P[:, 1], P[:, 2], color=col, s=18, depthshade=False)
+        ax.add_collection3d(Line3DCollection(np.stack([P, P + L * A], axis=1), colors=col, linewidths=0.9, alpha=0.8))
     for c in d["cameras"]:
-        p, a = c["position_m"], c["axis"]
-        col = VER_COLOUR if c["verification"] else IDENT_COLOUR
-        ax.scatter(*[[v] for v in p], color=col, s=18, depthshade=False)
-        L = d["axis_length_m"]
-        ax.plot([p[0], p[0] + L * a[0]], [p[1], p[1] + L * a[1]], [p[2], p[2] + L * a[2]], color=col, lw=0.9, alpha=0.8)
+        p = c["position_m"]
         ax.text(p[0], p[1], p[2], f" {c['id']}", fontsize=6, color="#333")
         pts.append(p)
     base = d.get("base_m")
@@ -176,8 +186,6 @@ def fig_cameras(d: dict[str, Any]) -> bytes:
         ax.scatter([base[0]], [base[1]], [base[2]], color="#2e8b57", marker="^", s=50, depthshade=False)
         ax.text(base[0], base[1], base[2], "  robot base", fontsize=7, color="#2e8b57")
         pts.append(base)
-    import numpy as np
-
     P = np.array(pts + [[w, h, 0.0]], dtype=float)
     lo, hi = P.min(axis=0), P.max(axis=0)
     mid, half = (lo + hi) / 2, max(float((hi - lo).max()) / 2, 1e-3) * 1.05
