@@ -77,20 +77,21 @@ def min_identification_shots(n_params: int, equations_per_shot: int = 6) -> int:
     return n_params // equations_per_shot + 1
 
 
-def calibrate_into(dataset: Path, out_dir: Path | None, *, seed: int = 0, progress: Any = None) -> tuple[Any, dict[str, Path]]:
-    """Calibrate ``dataset`` with the station's defaults (the do-no-harm choice included) and
-    write the outputs to out_dir (when given). Returns (the calibration run, the files written);
-    ``facts`` reads them."""
+def calibrate_into(dataset: Path, out_dir: Path | None, *, seed: int = 0, progress: Any = None,
+                   min_nested: int = 0) -> tuple[Any, dict[str, Path]]:
+    """Calibrate ``dataset`` with the station's defaults (the do-no-harm choice included, never
+    simpler than nested class ``min_nested``, see CalibrateOptions) and write the outputs to
+    out_dir (when given). Returns (the calibration run, the files written); ``facts`` reads them."""
     from station.calibrate import calibrate_dataset
     from station.report import write_outputs
     from station.results import CalibrateOptions
 
     if out_dir is None:
-        return calibrate_dataset(dataset, CalibrateOptions(seed=seed), progress), {}
+        return calibrate_dataset(dataset, CalibrateOptions(seed=seed, min_nested=min_nested), progress), {}
     from station.plotting import Plotter
 
     with Plotter() as plotter:  # the reports' figures in a second process, its import overlapping the detection
-        run = calibrate_dataset(dataset, CalibrateOptions(seed=seed), progress)
+        run = calibrate_dataset(dataset, CalibrateOptions(seed=seed, min_nested=min_nested), progress)
         files = write_outputs(run, Path(out_dir), plotter=plotter)
     return run, dict(files)
 

@@ -20,6 +20,7 @@ and ``current`` switched atomically; rejected: published as rejected with the fa
 
 from __future__ import annotations
 
+import json
 import secrets
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -469,6 +470,19 @@ def kinematics_of(f: RunFacts) -> ModelKinematics:
                            float(f.encoder_sigma_rad or 0.0), f.sigma_floor_m, f.sigma_floor_rad, f.L, f.residual_dof)
 
 
+def _nested_class(model: StoredModel | None) -> int:
+    """The do-no-harm class (index of its nested candidates, simplest first) of a stored model's
+    export, from its calibration.json; 0 when there is none or it cannot be read."""
+    if model is None:
+        return 0
+    try:
+        sel = json.loads((model.folder / "calibration.json").read_text()).get("model_selection") or {}
+        names = [c["name"] for c in sel.get("candidates", [])]
+        return names.index(sel["chosen"]) if sel.get("chosen") in names else 0
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
+
+
 def evaluate_gates(f: RunFacts, acc: AcceptanceConfig, current: StoredModel | None,
                    check: CheckResult | None) -> list[dict[str, Any]]:
     """Every acceptance gate of a new model (see the module docstring), in order."""
@@ -700,7 +714,7 @@ def _recalibrate(sd: StationDir, setup: StationSetup, cur: StoredModel | None, r
                   purpose="recalibration")
     calib_dir = run.path / "calibration"
     try:
-        cal, files = calibrate_into(acq, calib_dir, progress=calib_progress)
+        cal, files = calibrate_into(acq, calib_dir, progress=calib_progress, min_nested=_nested_class(cur))
     except CalibrationError as e:
         return Outcome("failed", cur.id if cur else None, run=str(run.path), reason=f"calibration failed: {e}",
                        check=check_d, exit_code=int(ExitCode.ATTENTION))

@@ -149,6 +149,7 @@ def choose_model(
     fit: Callable[[str, tuple[int, ...]], Any | None],
     *,
     seed: int = 0,
+    floor: int = 0,
 ) -> tuple[Any, Selection]:
     """Choose the exported model (see the module docstring).
 
@@ -177,6 +178,9 @@ def choose_model(
 
     steps = list(choice.steps)
     j = choice.index
+    if j < min(floor, len(sets) - 1):
+        j = min(floor, len(sets) - 1)
+        steps.append(f"{names[j]}: the class of the model in use; a recalibration does not export a simpler one")
     hew = result(0)
     if hew is not None and hew.verification is not None:
         while j > 0:
@@ -240,4 +244,5 @@ def select_for_run(model: KinematicModel, ds: Any, ident: Sequence[Any], ver: Se
             r.T_board_base, r.T_flange_camera, r.x, r,
         )
 
-    return choose_model(model, q_id, meas, Tbb, Tfc, pre, kept, full, fit, seed=options.seed)
+    return choose_model(model, q_id, meas, Tbb, Tfc, pre, kept, full, fit, seed=options.seed,
+                        floor=int(getattr(options, "min_nested", 0)))

@@ -95,7 +95,7 @@ def rebuild_run(out_dir: Path, dataset: Path | None = None, progress: Progress |
         min_corners=int(o["min_corners"]), outlier_factor=float(o["outlier_factor"]), compare=bool(o["compare"]),
         sigma_floor_m=o.get("sigma_floor_m"), sigma_floor_rad=o.get("sigma_floor_rad"),
         encoder_sigma_rad=o.get("encoder_sigma_rad"), refine_intrinsics=bool(o.get("refine_intrinsics", False)),
-        robust=bool(o.get("robust", False)),
+        robust=bool(o.get("robust", False)), min_nested=int(o.get("min_nested", 0)),
     )
     if options.refine_intrinsics:  # the refined intrinsics' report needs the fit's own objects
         raise OutputFolderError(f"{out_dir / 'calibration.json'}: a --refine-intrinsics run; its report is rebuilt by "

@@ -175,7 +175,8 @@ def _options(run: CalibrationRun) -> dict[str, Any]:
             "verify_ids": None if o.verify_ids is None else list(o.verify_ids), "L_m": o.L_m,
             "min_corners": o.min_corners, "outlier_factor": o.outlier_factor, "compare": o.compare,
             "sigma_floor_m": o.sigma_floor_m, "sigma_floor_rad": o.sigma_floor_rad,
-            "encoder_sigma_rad": o.encoder_sigma_rad, "refine_intrinsics": o.refine_intrinsics, "robust": o.robust}
+            "encoder_sigma_rad": o.encoder_sigma_rad, "refine_intrinsics": o.refine_intrinsics, "robust": o.robust,
+            "min_nested": o.min_nested}
 
 
 def _acceptance(run: CalibrationRun) -> dict[str, Any]:

@@ -80,6 +80,9 @@ class CalibrateOptions:
     encoder_sigma_rad: float | None = None
     refine_intrinsics: bool = False
     robust: bool = False
+    # The simplest nested model class the do-no-harm choice may export (0 hand-eye-world, 1 + joint
+    # offsets, 2 the full identifiable set): a recalibration does not fall below the model in use's.
+    min_nested: int = 0
 
     def __post_init__(self) -> None:
         if self.preconditioning not in (*PRECONDITIONINGS, "auto"):

@@ -71,3 +71,20 @@ def test_kfold_and_choose_nested():
     assert ch.index == 2 and "not supported" in ch.steps[0]
     with pytest.raises(Exception):
         choose_nested(["hew"], [None], [None])
+
+
+def test_a_recalibration_does_not_export_a_simpler_class_than_the_model_in_use(tmp_path):
+    """CalibrateOptions.min_nested (what `station recalibrate` passes: the class of the current
+    model): with 8 shots the do-no-harm choice alone falls back to hand-eye-world; held to the
+    full class it exports the full identifiable set, and says why."""
+    from station.calibrate import calibrate_dataset
+    from station.results import CalibrateOptions
+    from station.simdata import make_sim_dataset
+
+    make_sim_dataset(tmp_path / "ds", seed=1, n_shots=8, images=False)
+    free = calibrate_dataset(tmp_path / "ds", CalibrateOptions(compare=False))
+    held = calibrate_dataset(tmp_path / "ds", CalibrateOptions(compare=False, min_nested=2))
+    assert free.selection is not None and free.selection.chosen == 0
+    assert held.selection is not None and held.selection.chosen == 2
+    assert len(held.chosen.result.params) > len(free.chosen.result.params)
+    assert any("does not export a simpler one" in s for s in held.selection.steps)
