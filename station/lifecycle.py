@@ -202,15 +202,16 @@ class _Preflighted:
 
 def acquire_views(setup: StationSetup, out: Path, views: int, *, plan_seed: int, yes: bool = False,
                   prompt: Callable[[str], bool] | None = None, progress: Any = None, stop: Any = None,
-                  purpose: str = "") -> Any:
-    """Acquire ``views`` fresh views (plan seed ``plan_seed``) on the folder's station into ``out``.
+                  purpose: str = "", optimize: str | None = None) -> Any:
+    """Acquire ``views`` fresh views (plan seed ``plan_seed``) on the folder's station into ``out``;
+    optimize: "d" | "o1" picks them for the identification from a feasible pool (calib.design).
     An interrupted or failed acquisition raises as ``station.acquire`` does, but its message says
     the run is not resumed (the next run starts afresh) instead of how to resume the dataset."""
     from station.acquire import AcquisitionFailed, AcquisitionInterrupted
 
     try:
         return _acquire_views(setup, out, views, plan_seed=plan_seed, yes=yes, prompt=prompt, progress=progress,
-                              stop=stop, purpose=purpose)
+                              stop=stop, purpose=purpose, optimize=optimize)
     except AcquisitionInterrupted as e:
         raise AcquisitionInterrupted(_not_resumed(str(e)), e.result) from e
     except AcquisitionFailed as e:
@@ -223,7 +224,8 @@ def _not_resumed(message: str) -> str:
 
 
 def _acquire_views(setup: StationSetup, out: Path, views: int, *, plan_seed: int, yes: bool,
-                   prompt: Callable[[str], bool] | None, progress: Any, stop: Any, purpose: str) -> Any:
+                   prompt: Callable[[str], bool] | None, progress: Any, stop: Any, purpose: str,
+                   optimize: str | None = None) -> Any:
     from station.acquire import acquire
 
     extra = {"station_folder": {"root": str(setup.dir.root), "purpose": purpose, "plan_seed": int(plan_seed)}}
@@ -241,7 +243,7 @@ def _acquire_views(setup: StationSetup, out: Path, views: int, *, plan_seed: int
                             "time_scale": float(st.clock.time_scale), "views": int(views),
                             "drift": {k: v for k, v in sim.drift.__dict__.items()}, "faults": list(sim.faults)}
             return acquire(cfg, _Preflighted(st.robot), st.camera, out, clock=st.clock, simulated=True, progress=prog,
-                           stop=stop, extra=extra, instrument=st.instrument)
+                           stop=stop, extra=extra, instrument=st.instrument, optimize=optimize)
     from station.commands.acquire import _clock_for, _close, open_devices
 
     assert setup.config is not None
@@ -250,7 +252,7 @@ def _acquire_views(setup: StationSetup, out: Path, views: int, *, plan_seed: int
     robot, camera, instrument = open_devices(cfg)
     try:
         return acquire(cfg, _Preflighted(robot), camera, out, instrument=instrument, clock=_clock_for(robot), yes=yes,
-                       prompt=prompt, progress=progress, stop=stop, extra=extra)
+                       prompt=prompt, progress=progress, stop=stop, extra=extra, optimize=optimize)
     finally:
         _close(instrument, camera, robot)
 
@@ -666,8 +668,10 @@ def run_check(sd: StationDir, *, views: int = CHECK_VIEWS, yes: bool = False, pr
 
 def run_recalibrate(sd: StationDir, *, views: int = FULL_VIEWS, check_views: int = CHECK_VIEWS, force: bool = False,
                     yes: bool = False, prompt: Any = None, progress: Any = None, stop: Any = None,
-                    calib_progress: Any = None, note: Callable[[str], None] | None = None) -> Outcome:
-    """``station recalibrate`` (see the module docstring)."""
+                    calib_progress: Any = None, note: Callable[[str], None] | None = None,
+                    optimize: str | None = None) -> Outcome:
+    """``station recalibrate`` (see the module docstring); optimize: "d" | "o1" chooses the full
+    acquisition's views for the identification (the check's stay random fresh views)."""
     t0 = time.monotonic()
     say = note or (lambda s: None)
     with sd.lock("station recalibrate") as lock:
@@ -679,7 +683,7 @@ def run_recalibrate(sd: StationDir, *, views: int = FULL_VIEWS, check_views: int
         run = sd.new_run("recalibrate")
         try:
             out = _recalibrate(sd, setup, cur, run, views, check_views, force, yes, prompt, progress, stop,
-                               calib_progress, say)
+                               calib_progress, say, optimize)
         except BaseException as e:
             run.update(status="failed", ended=iso(), error=str(e) or type(e).__name__)
             raise
@@ -692,7 +696,7 @@ def run_recalibrate(sd: StationDir, *, views: int = FULL_VIEWS, check_views: int
 
 def _recalibrate(sd: StationDir, setup: StationSetup, cur: StoredModel | None, run: RunFolder, views: int,
                  check_views: int, force: bool, yes: bool, prompt: Any, progress: Any, stop: Any, calib_progress: Any,
-                 say: Callable[[str], None]) -> Outcome:
+                 say: Callable[[str], None], optimize: str | None = None) -> Outcome:
     acc = setup.acceptance
     check = None
     check_d = None
@@ -711,7 +715,7 @@ def _recalibrate(sd: StationDir, setup: StationSetup, cur: StoredModel | None, r
     seed = secrets.randbits(31)
     run.update(plan_seed=seed)
     acquire_views(setup, acq, views, plan_seed=seed, yes=yes, prompt=prompt, progress=progress, stop=stop,
-                  purpose="recalibration")
+                  purpose="recalibration", optimize=optimize)
     calib_dir = run.path / "calibration"
     try:
         cal, files = calibrate_into(acq, calib_dir, progress=calib_progress, min_nested=_nested_class(cur))

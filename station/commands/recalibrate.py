@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -22,6 +23,7 @@ Examples:
   station recalibrate --station cells/ur5e-1
   station recalibrate --station cells/ur5e-1 --yes --json   # unattended
   station recalibrate --station /tmp/simcell --force --views 30
+  station recalibrate --station /tmp/simcell --force --optimize d
 
 {EXIT_CODES_HELP}
 """
@@ -36,9 +38,14 @@ def register(app: typer.Typer) -> None:
         check_views: int = typer.Option(8, "--check-views", min=1, help="Views of the check."),
         yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before the first motion (hardware; needed without a terminal)."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout, nothing else."),
+        optimize: Optional[str] = typer.Option(None, "--optimize", help="Choose the full acquisition's views for the identification from a large feasible pool: d (D-optimal) or o1 (observability index); default random views."),
     ) -> None:
         from station.lifecycle_cli import emit_json, note_fn, outcome_handling, print_outcome, prompt_or_none
 
+        if optimize is not None and optimize not in ("d", "o1"):
+            from station.errors import StationError
+
+            raise StationError(f"--optimize must be d or o1, got {optimize!r}")
         sd = None
         with outcome_handling(as_json, None):  # Ctrl-C while loading: one line, and the --json object
             from station.acquire import RichProgress
@@ -48,7 +55,8 @@ def register(app: typer.Typer) -> None:
             sd = StationDir.open(station)
         with outcome_handling(as_json, sd), stage_progress() as calib_progress:
             o = run_recalibrate(sd, views=views, check_views=check_views, force=force, yes=yes, prompt=prompt_or_none(),
-                                progress=RichProgress(), calib_progress=calib_progress, note=note_fn(as_json))
+                                progress=RichProgress(), calib_progress=calib_progress, note=note_fn(as_json),
+                                optimize=optimize)
         if as_json:
             emit_json(o.to_json())
         else:

@@ -83,3 +83,21 @@ def test_init_sim_writes_the_sim_table(tmp_path):
     assert doc["sim"] == {"robot": "ur", "arm": "ur5e", "seed": 3, "time_scale": 40.0}
     setup = load_setup(StationDir.open(root))
     assert setup.sim is not None and setup.sim.seed == 3 and setup.config is None
+
+
+def test_recalibrate_optimize_plans_the_full_acquisition_d_optimally(tmp_path):
+    """`station recalibrate --optimize d`: the full acquisition's plan is chosen from a feasible
+    pool (its design record in dataset.json, its index above the random plans'); a bad criterion
+    is refused in one line before anything runs."""
+    import json
+
+    from station import cli
+
+    root = tmp_path / "cell"
+    assert cli.run(["init", str(root), "--sim", "--seed", "3", "--time-scale", "100"]) == 0
+    assert cli.run(["recalibrate", "--station", str(root), "--optimize", "x"]) == 2
+    assert not any((root / "runs").iterdir())
+    assert cli.run(["recalibrate", "--station", str(root), "--optimize", "d", "--views", "16", "--json"]) in (0, 3)
+    (run,) = [p for p in (root / "runs").iterdir() if p.name.endswith("recalibrate")]
+    design = json.loads((run / "acquisition" / "dataset.json").read_text())["plan"]["design"]
+    assert design["criterion"] == "d" and design["index"] > design["random_median"]
