@@ -65,7 +65,7 @@ class BoardSpec:
 
     @classmethod
     def chessboard(cls, squares: tuple[int, int], square_m: float,
-                   detection: Mapping[str, Any] | None = None) -> "BoardSpec":
+                   detection: Mapping[str, Any] | None = None) -> BoardSpec:
         """A plain chessboard of squares (columns, rows), square_m m each."""
         return cls((int(squares[0]), int(squares[1])), square_m, 0.0, "", False, "chessboard",
                    tuple((detection or {}).items()))
@@ -130,7 +130,7 @@ class BoardSpec:
             d["detection"] = dict(self.detection)
         return d
 
-    def apply_detector_parameters(self, dp: "cv2.aruco.DetectorParameters") -> "cv2.aruco.DetectorParameters":
+    def apply_detector_parameters(self, dp: cv2.aruco.DetectorParameters) -> cv2.aruco.DetectorParameters:
         """Set this ChArUco board's detection overrides on OpenCV DetectorParameters (returned)."""
         for k, v in self.detection:
             cur = getattr(dp, k)
@@ -150,7 +150,7 @@ class BoardSpec:
                 flags |= flag
         return flags
 
-    def cv_board(self) -> "cv2.aruco.CharucoBoard":
+    def cv_board(self) -> cv2.aruco.CharucoBoard:
         """A fresh OpenCV CharucoBoard (its object frame is the station's ``board`` frame)."""
         if self.is_chessboard:
             raise ValueError("a plain chessboard has no OpenCV CharucoBoard")

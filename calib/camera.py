@@ -40,7 +40,7 @@ class CameraModel:
         return float(self.K[0, 0])
 
     @classmethod
-    def ideal(cls, width: int = 1920, height: int = 1080, hfov_deg: float = 60.0) -> "CameraModel":
+    def ideal(cls, width: int = 1920, height: int = 1080, hfov_deg: float = 60.0) -> CameraModel:
         """A distortion-free camera with the given horizontal field of view (for tests and sims)."""
         f = width / 2.0 / np.tan(np.deg2rad(hfov_deg) / 2.0)
         K = np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])

@@ -162,7 +162,7 @@ class CommandModel:
         flange_frame: str | None = None,
         board_link: str = BOARD_LINK,
         camera_link: str = CAMERA_LINK,
-    ) -> "CommandModel":
+    ) -> CommandModel:
         """The corrected model from the text ``calib.export.corrected_urdf`` wrote.
 
         base_frame: default the child of the board's joint (the nominal URDF's root);

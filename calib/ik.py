@@ -99,7 +99,7 @@ class Chain:
         base_frame: str | None = None,
         tip_frame: str | None = None,
         **kw: Any,
-    ) -> "Chain":
+    ) -> Chain:
         """Build from URDF text. base_frame / tip_frame default to the root link and the last link."""
         model = model_from_urdf(urdf_text)
         b, t = default_frames(model)
@@ -109,7 +109,7 @@ class Chain:
     def nq(self) -> int:
         return int(self.model.nq)
 
-    def with_tool(self, T_tip_tool: ArrayLike) -> "Chain":
+    def with_tool(self, T_tip_tool: ArrayLike) -> Chain:
         """The same chain with another tool offset (e.g. the camera mount)."""
         return Chain(self.source_model, self.base_frame, self.tip_frame, T_tip_tool=T_tip_tool, q_offset=self.q_offset)
 

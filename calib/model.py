@@ -113,7 +113,7 @@ class KinematicModel:
         flange_frame: str,
         joints: Sequence[str] | None = None,
         mount: str = EYE_IN_HAND,
-    ) -> "KinematicModel":
+    ) -> KinematicModel:
         """Build from URDF text. base_frame/flange_frame: link (or frame) names; base_frame need not
         be the URDF root. joints: if given, must equal the chain's movable joints, in order.
         mount: "eye-in-hand" | "eye-to-hand" (see the module docstring).
@@ -524,7 +524,7 @@ class PoseEvaluator:
     Attributes: model; q (N, n) joint values; T0_board_base, T0_flange_camera (4, 4); cols
     (k,) the candidate indices the Jacobian columns stand for, in that order."""
 
-    __slots__ = ("model", "q", "T0_board_base", "T0_flange_camera", "cols", "_idx")
+    __slots__ = ("T0_board_base", "T0_flange_camera", "_idx", "cols", "model", "q")
 
     def __init__(self, model: KinematicModel, q: ArrayLike, T0_board_base: ArrayLike, T0_flange_camera: ArrayLike,
                  cols: Sequence[int] | None = None) -> None:

@@ -111,8 +111,8 @@ _BoardKey = tuple[tuple[int, ...], float, float, str, bool, str, tuple[tuple[str
 @dataclass
 class _Detectors:
     key: _BoardKey
-    fast_markers: "cv2.aruco.ArucoDetector"
-    charuco: "cv2.aruco.CharucoDetector"  # interpolation from given markers / thorough search
+    fast_markers: cv2.aruco.ArucoDetector
+    charuco: cv2.aruco.CharucoDetector  # interpolation from given markers / thorough search
 
 
 # OpenCV detector objects are not safe to share between threads: one set per thread.
@@ -124,7 +124,7 @@ def _board_key(board: BoardSpec) -> _BoardKey:
             board.detection)
 
 
-def make_detector(board: BoardSpec) -> "cv2.aruco.CharucoDetector":
+def make_detector(board: BoardSpec) -> cv2.aruco.CharucoDetector:
     """A thorough ChArUco detector for ``board`` (OpenCV's default marker search)."""
     dp = cv2.aruco.DetectorParameters()
     # Marker corners only seed the ChArUco interpolation and the chessboard corners are refined
@@ -190,7 +190,7 @@ def detect(
     board: BoardSpec,
     *,
     camera: CameraModel | None = None,
-    detector: "cv2.aruco.CharucoDetector | None" = None,
+    detector: cv2.aruco.CharucoDetector | None = None,
     refine: bool = True,
 ) -> Detection:
     """Find the ChArUco corners of ``board`` in ``image`` ((H, W) uint8 grey, or BGR).

@@ -251,7 +251,7 @@ class PlanOptions:
         return d
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "PlanOptions":
+    def from_dict(cls, d: Mapping[str, Any]) -> PlanOptions:
         d = dict(d)
         d["roll_range_deg"] = tuple(d["roll_range_deg"])
         d["camera_body_m"] = tuple(d["camera_body_m"])
@@ -284,7 +284,7 @@ class PlannedView:
         }
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "PlannedView":
+    def from_dict(cls, d: Mapping[str, Any]) -> PlannedView:
         return cls(
             q=np.asarray(d["q"], dtype=np.float64),
             T_base_camera=np.asarray(d["T_base_camera"], dtype=np.float64).reshape(4, 4),
@@ -341,7 +341,7 @@ class Plan:
         }
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "Plan":
+    def from_dict(cls, d: Mapping[str, Any]) -> Plan:
         try:
             return cls(
                 views=tuple(PlannedView.from_dict(v) for v in d["views"]),
@@ -363,7 +363,7 @@ class Plan:
         return json.dumps(self.to_dict(), indent=indent)
 
     @classmethod
-    def from_json(cls, text: str) -> "Plan":
+    def from_json(cls, text: str) -> Plan:
         try:
             d = json.loads(text)
         except json.JSONDecodeError as e:

@@ -101,7 +101,7 @@ class Measurements:
     def n_shots(self) -> int:
         return int(self.T_board_camera.shape[0])
 
-    def take(self, idx: ArrayLike) -> "Measurements":
+    def take(self, idx: ArrayLike) -> Measurements:
         """The measurements of a subset of shots (e.g. identification vs verification)."""
         idx = np.asarray(idx, dtype=int).reshape(-1)
         return Measurements(

@@ -96,7 +96,7 @@ class Corners:
         return int(self.px.shape[0])
 
     @classmethod
-    def from_measurements(cls, meas: Measurements, min_corners: int = 4) -> "Corners":
+    def from_measurements(cls, meas: Measurements, min_corners: int = 4) -> Corners:
         """Pack ``meas.corners`` with ``meas.board_points``. Every shot needs >= min_corners."""
         if meas.corners is None or meas.board_points is None:
             raise CalibrationError(
@@ -254,7 +254,7 @@ class ReprojectionResult:
     rms_px: float = float("nan")
     shot_rms_px: F64 = field(default_factory=lambda: np.zeros(0))
     vce_iterations: int = 0
-    intrinsics_identifiability: "IntrinsicsIdentifiability | None" = None
+    intrinsics_identifiability: IntrinsicsIdentifiability | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -629,7 +629,7 @@ def _kind_of(name: str, related: Sequence[str]) -> str:
     return ""
 
 
-def analyse_intrinsics(pb: "_Problem", x: F64, sig_px: float, sig_q: float) -> IntrinsicsIdentifiability:
+def analyse_intrinsics(pb: _Problem, x: F64, sig_px: float, sig_q: float) -> IntrinsicsIdentifiability:
     """Geometric redundancies and statistical support of the refined intrinsics of ``pb`` at the
     model state x and the nominal intrinsics (see ``IntrinsicStatus``)."""
     m, k, p = pb.model, pb.k, pb.p

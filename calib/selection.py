@@ -14,10 +14,9 @@ of nested models do the data support. Pure math on arrays; no I/O.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-
-import math
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray

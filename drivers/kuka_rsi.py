@@ -526,7 +526,7 @@ class _RsiCore:
         while not self._closing:
             try:
                 n, peer = recv(buf)
-            except socket.timeout:
+            except TimeoutError:
                 self._on_silence()
                 continue
             except OSError:
@@ -835,7 +835,7 @@ class _CoreProcess:
 class _MoveHandle:
     """MotionHandle of one move (progress from the core's cycle count)."""
 
-    def __init__(self, robot: "KukaRsiRobot", mid: int, q_target: F64) -> None:
+    def __init__(self, robot: KukaRsiRobot, mid: int, q_target: F64) -> None:
         self._robot = robot
         self.mid = mid
         self.q_target = q_target
@@ -960,7 +960,7 @@ class KukaRsiRobot:
             self._core.close()
             self._core = None
 
-    def __enter__(self) -> "KukaRsiRobot":
+    def __enter__(self) -> KukaRsiRobot:
         self.connect()
         return self
 

@@ -112,7 +112,7 @@ class OakOptions:
             raise ValueError(f"fps must be > 0, got {self.fps}")
 
     @property
-    def board_socket(self) -> "dai.CameraBoardSocket":
+    def board_socket(self) -> dai.CameraBoardSocket:
         return dai.CameraBoardSocket.__members__[self.socket]
 
 
@@ -171,16 +171,16 @@ def _env(**values: str | None) -> Iterator[None]:
 
 
 # --- pure conversions (tested without hardware) ---------------------------------------------
-def timestamp_s(frame: "dai.ImgFrame") -> float:
+def timestamp_s(frame: dai.ImgFrame) -> float:
     """Middle of the frame's exposure on the host monotonic clock, s."""
     return frame.getTimestamp(dai.CameraExposureOffset.MIDDLE).total_seconds()
 
 
-def exposure_start_s(frame: "dai.ImgFrame") -> float:
+def exposure_start_s(frame: dai.ImgFrame) -> float:
     return frame.getTimestamp(dai.CameraExposureOffset.START).total_seconds()
 
 
-def frame_settings(frame: "dai.ImgFrame") -> CameraSettings:
+def frame_settings(frame: dai.ImgFrame) -> CameraSettings:
     """The settings a frame was taken with, from its metadata (exposure us, ISO, lens position)."""
     exp_us = round(frame.getExposureTime().total_seconds() * 1e6)
     return CameraSettings(exposure_us=int(exp_us), iso=int(frame.getSensitivity()), focus=int(frame.getLensPosition()))
@@ -209,7 +209,7 @@ def _plane(data: NDArray[np.uint8], offset: int, rows: int, stride: int, width: 
     return np.lib.stride_tricks.as_strided(data[offset:], shape=(rows, width), strides=(stride, 1))
 
 
-def frame_to_image(frame: "dai.ImgFrame") -> NDArray[np.uint8]:
+def frame_to_image(frame: dai.ImgFrame) -> NDArray[np.uint8]:
     """A depthai frame as an OpenCV image: (H, W, 3) uint8 BGR, or (H, W) uint8 for grey/raw8.
 
     Handles NV12, NV21, YUV420p, BGR/RGB interleaved and planar, GRAY8, YUV400p and RAW8, with
@@ -280,7 +280,7 @@ def trim_distortion(coeffs: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def camera_model_from_calibration(
-    calib: "dai.CalibrationHandler", socket: "dai.CameraBoardSocket", width: int, height: int, source: str = "device"
+    calib: dai.CalibrationHandler, socket: dai.CameraBoardSocket, width: int, height: int, source: str = "device"
 ) -> CameraModel:
     """The factory intrinsics of one camera as the station's CameraModel at width x height px.
 
@@ -350,7 +350,7 @@ def _describe_search(target: str | None, opts: OakOptions) -> str:
     return f"{what} over {via} within {opts.search_timeout:g} s"
 
 
-def _find_device(address: str, target: str | None, opts: OakOptions) -> "dai.Device":
+def _find_device(address: str, target: str | None, opts: OakOptions) -> dai.Device:
     """Connect to the device, failing with a DriverError within about the search timeout."""
     proto = _PROTOCOLS[opts.protocol]
     env = {
@@ -461,7 +461,7 @@ class OakCamera:
             if link is not None:
                 link.close()
 
-    def __enter__(self) -> "OakCamera":
+    def __enter__(self) -> OakCamera:
         self.open()
         return self
 
@@ -525,7 +525,7 @@ class OakCamera:
                 meta=self._frame_meta(frame),
             )
 
-    def _frame_meta(self, frame: "dai.ImgFrame") -> dict[str, Any]:
+    def _frame_meta(self, frame: dai.ImgFrame) -> dict[str, Any]:
         """JSON-friendly per-frame facts for the shot record."""
         link = self._require()
         meta: dict[str, Any] = {
@@ -564,7 +564,7 @@ class OakCamera:
         except _LINK_ERRORS as e:
             raise ConnectionLostError(f"camera {self.address}: sending {what} failed (device gone?): {e}") from e
 
-    def _wait_frame(self, want: CameraSettings, timeout_s: float) -> "dai.ImgFrame":
+    def _wait_frame(self, want: CameraSettings, timeout_s: float) -> dai.ImgFrame:
         """The first frame exposed after now whose metadata matches ``want``; bounded by timeout_s."""
         link = self._require()
         # (a static method; depthai's stub declares it as an instance method)

@@ -40,7 +40,7 @@ class RealtimeStatus:
                 "detail": self.detail}
 
     @classmethod
-    def from_dict(cls, d: dict[str, object]) -> "RealtimeStatus":
+    def from_dict(cls, d: dict[str, object]) -> RealtimeStatus:
         priority = d["priority"]
         if not isinstance(priority, (int, float, str)):
             raise ValueError(f"realtime status: priority {priority!r} is not a number")

@@ -272,7 +272,7 @@ class ReplayCamera:
                 raise DriverError(f"replay folder {self.folder}: no image {index} (holds {n})")
             self._index = index
 
-    def __enter__(self) -> "ReplayCamera":
+    def __enter__(self) -> ReplayCamera:
         self.open()
         return self
 

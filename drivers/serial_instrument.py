@@ -207,7 +207,7 @@ class SerialInstrument:
     def is_open(self) -> bool:
         return self._ser is not None and self._ser.is_open
 
-    def __enter__(self) -> "SerialInstrument":
+    def __enter__(self) -> SerialInstrument:
         self.open()
         return self
 
@@ -443,7 +443,7 @@ class LabInstrument:
             ) from e
 
     @contextlib.contextmanager
-    def lit_for_capture(self, level: float | None = None, settle_s: float = 0.0) -> Iterator["LabInstrument"]:
+    def lit_for_capture(self, level: float | None = None, settle_s: float = 0.0) -> Iterator[LabInstrument]:
         """Lights on (at level, after settle_s for the lamp to stabilise) for the block, off after.
 
         The lights go off even when the block raises; if switching off then fails too, the
@@ -466,7 +466,7 @@ class LabInstrument:
     def close(self) -> None:
         self.instrument.close()
 
-    def __enter__(self) -> "LabInstrument":
+    def __enter__(self) -> LabInstrument:
         return self
 
     def __exit__(self, *exc: object) -> None:

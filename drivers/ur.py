@@ -35,9 +35,10 @@ import logging
 import threading
 import time
 import weakref
+from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
 from enum import IntEnum, IntFlag
-from typing import Any, Callable
+from typing import Any
 from urllib.parse import parse_qsl, urlsplit
 
 import numpy as np
@@ -188,7 +189,7 @@ class URConfig:
     rt_priority: int = 0
 
     @classmethod
-    def from_options(cls, base: "URConfig | None" = None, **options: Any) -> "URConfig":
+    def from_options(cls, base: URConfig | None = None, **options: Any) -> URConfig:
         """A config from keyword/query-string options (strings are converted to the field type)."""
         cfg = base or cls()
         known = {f.name: f for f in fields(cls)}
@@ -271,7 +272,7 @@ class URMotion:
 
     linear = False
 
-    def __init__(self, robot: "URRobot", q_start: F64, q_target: F64, op_id: int, t0_ctrl: float) -> None:
+    def __init__(self, robot: URRobot, q_start: F64, q_target: F64, op_id: int, t0_ctrl: float) -> None:
         self.robot = robot
         self.q_start = q_start
         self.q_target = q_target
@@ -377,7 +378,7 @@ class URLinearMotion(URMotion):
 
     linear = True
 
-    def __init__(self, robot: "URRobot", T_start: F64, T_target: F64, q_start: F64, op_id: int,
+    def __init__(self, robot: URRobot, T_start: F64, T_target: F64, q_start: F64, op_id: int,
                  t0_ctrl: float) -> None:
         super().__init__(robot, q_start, q_start, op_id, t0_ctrl)
         self.T_start, self.T_target = T_start, T_target
@@ -803,7 +804,7 @@ class URRobot:
             self._raise_if_safety_stop(context)  # a stop the first read just missed is the cause
             raise DriverError(f"UR {self.address}: the control program stopped {context} ({self._state_text()})")
 
-    def realtime_status(self) -> "realtime.RealtimeStatus":
+    def realtime_status(self) -> realtime.RealtimeStatus:
         """Whether the SCHED_FIFO priority asked for (``rt_priority``) can be given to ur_rtde's
         receive and control threads (they run in the ur_rtde process, under this user; ur_rtde
         sets it; memory is not locked)."""
@@ -1046,7 +1047,7 @@ class URRobot:
             self._rtde = None
         _LIVE_ROBOTS.discard(self)
 
-    def __enter__(self) -> "URRobot":
+    def __enter__(self) -> URRobot:
         self.connect()
         return self
 
@@ -1057,7 +1058,7 @@ class URRobot:
         return f"URRobot({self.address!r}, motion_enabled={self._ctrl is not None})"
 
 
-_LIVE_ROBOTS: "weakref.WeakSet[URRobot]" = weakref.WeakSet()
+_LIVE_ROBOTS: weakref.WeakSet[URRobot] = weakref.WeakSet()
 @atexit.register
 def _close_live_robots() -> None:
     """A robot left open at exit is closed: its control program stopped, its ur_rtde process ended."""

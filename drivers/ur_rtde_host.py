@@ -51,10 +51,10 @@ class _AsyncStatus:
     def __init__(self, running: bool, op_id: int, value: int) -> None:
         self._running, self._op_id, self._value = running, op_id, value
 
-    def isAsyncOperationRunning(self) -> bool:  # noqa: N802 - ur_rtde's names
+    def isAsyncOperationRunning(self) -> bool:
         return self._running
 
-    def operationId(self) -> int:  # noqa: N802
+    def operationId(self) -> int:
         return self._op_id
 
     def value(self) -> int:
@@ -123,7 +123,7 @@ def _serve(fd: int) -> None:
 class Remote:
     """A proxy of one object in the child: ``proxy.method(*args)`` runs it there."""
 
-    def __init__(self, host: "RtdeHost", oid: int, what: str) -> None:
+    def __init__(self, host: RtdeHost, oid: int, what: str) -> None:
         self._host, self._oid, self._what = host, oid, what
 
     def __getattr__(self, name: str) -> Callable[..., Any]:

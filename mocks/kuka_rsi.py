@@ -32,10 +32,11 @@ import threading
 import time
 import xml.etree.ElementTree as ET
 from collections import deque
-from multiprocessing.connection import Connection
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
+from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -102,7 +103,7 @@ class SerialChain:
         return T @ self.tip
 
     @staticmethod
-    def kr6_nominal() -> "SerialChain":
+    def kr6_nominal() -> SerialChain:
         origins = []
         for xyz, _ in _KR6_CHAIN:
             T = np.eye(4)
@@ -113,7 +114,7 @@ class SerialChain:
         return SerialChain(tuple(origins), tuple(np.array(a) for _, a in _KR6_CHAIN), tip)
 
     @staticmethod
-    def from_urdf(path: str | Path, tip_link: str | None = None) -> "SerialChain":
+    def from_urdf(path: str | Path, tip_link: str | None = None) -> SerialChain:
         """Chain of revolute joints from the URDF root to ``tip_link`` (default tool0/flange/last link)."""
         root = ET.parse(str(path)).getroot()
         joints = {}
@@ -437,7 +438,7 @@ class KukaRsiSimulator:
                 sock.settimeout(rem)
                 try:
                     data = sock.recv(65536)
-                except (socket.timeout, BlockingIOError):
+                except (TimeoutError, BlockingIOError):
                     break
                 except ConnectionRefusedError:  # ICMP port unreachable: nobody listens yet
                     continue
@@ -599,7 +600,7 @@ class KukaSimHandle:
         self._sim.close()
         self._thread.join(timeout=2.0)
 
-    def __enter__(self) -> "KukaSimHandle":
+    def __enter__(self) -> KukaSimHandle:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -725,7 +726,7 @@ class KukaSimProcess:
                 self._proc.wait()
         self._conn.close()
 
-    def __enter__(self) -> "KukaSimProcess":
+    def __enter__(self) -> KukaSimProcess:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -81,7 +81,7 @@ class Trapezoid:
     t_total: float
 
     @staticmethod
-    def plan(q0: F64, q1: F64, t0: float, vmax: float, amax: float) -> "Trapezoid":
+    def plan(q0: F64, q1: F64, t0: float, vmax: float, amax: float) -> Trapezoid:
         """Time-optimal synchronised profile for the joint that travels furthest."""
         d = float(np.max(np.abs(q1 - q0))) if q0.size else 0.0
         if d < 1e-15:

@@ -82,7 +82,7 @@ class _Texture:
 
 _textures: OrderedDict[Any, _Texture] = OrderedDict()
 _levels: OrderedDict[Any, NDArray[np.float32]] = OrderedDict()
-_cameras: OrderedDict[Any, "_Rays"] = OrderedDict()
+_cameras: OrderedDict[Any, _Rays] = OrderedDict()
 
 
 def _lru_get(cache: OrderedDict, key: Any) -> Any:

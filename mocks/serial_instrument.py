@@ -90,7 +90,7 @@ class SerialSimulator:
         self.connected = True
 
     # --- control from tests -----------------------------------------------------------------
-    def start(self) -> "SerialSimulator":
+    def start(self) -> SerialSimulator:
         self._thread.start()
         return self
 
@@ -113,7 +113,7 @@ class SerialSimulator:
         with self.lock:
             self._close_fds()
 
-    def __enter__(self) -> "SerialSimulator":
+    def __enter__(self) -> SerialSimulator:
         return self
 
     def __exit__(self, *exc: object) -> None:

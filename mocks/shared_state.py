@@ -97,7 +97,7 @@ class SharedJointState:
     # ------------------------------------------------------------------ construction
 
     @classmethod
-    def create(cls, name: str, n: int, q0: ArrayLike | None = None) -> "SharedJointState":
+    def create(cls, name: str, n: int, q0: ArrayLike | None = None) -> SharedJointState:
         """Create the named block for n joints (FileExistsError if it exists); q0 (n,) rad initial."""
         if n <= 0:
             raise ValueError(f"n must be > 0, got {n}")
@@ -110,7 +110,7 @@ class SharedJointState:
         return self
 
     @classmethod
-    def attach(cls, name: str, timeout_s: float = 0.0) -> "SharedJointState":
+    def attach(cls, name: str, timeout_s: float = 0.0) -> SharedJointState:
         """Attach to an existing block (waits up to timeout_s for it to appear).
 
         Attaching maps the block directly instead of through ``multiprocessing.shared_memory``,
@@ -198,7 +198,7 @@ class SharedJointState:
             except FileNotFoundError:
                 pass
 
-    def __enter__(self) -> "SharedJointState":
+    def __enter__(self) -> SharedJointState:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -67,7 +67,7 @@ class Ringing:
 class SimMove:
     """MotionHandle of one simulated move (times in simulated seconds)."""
 
-    def __init__(self, robot: "SimRobot", seq: int, t0: float, duration: float, target: F64) -> None:
+    def __init__(self, robot: SimRobot, seq: int, t0: float, duration: float, target: F64) -> None:
         self._robot = robot
         self.seq = seq
         self.t0 = t0

@@ -84,7 +84,7 @@ class SimStation:
                 pass
         self._closers.clear()
 
-    def __enter__(self) -> "SimStation":
+    def __enter__(self) -> SimStation:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -148,8 +148,8 @@ class StandaloneSimCamera(SimCamera):
         return START_HINT[self.kind].format(key=self.key, host=host, port=port or 49152)
 
     def open(self) -> None:
-        from mocks.sim_station import world_for
         from mocks.shared_state import SharedJointState
+        from mocks.sim_station import world_for
 
         rec = find_simulator(self.kind, self.key)
         if rec is None:
@@ -165,7 +165,7 @@ class StandaloneSimCamera(SimCamera):
                          seed=int(rec["seed"]), **self._kw)
         self._open = True
 
-    def intrinsics(self):  # noqa: ANN201 - CameraModel
+    def intrinsics(self):
         if not hasattr(self, "world"):
             raise DriverError(f"camera {self.address}: not open; call open() first")
         return self.world.camera

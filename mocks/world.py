@@ -196,7 +196,7 @@ class SimWorld:
         rough_sigma_rad: float = np.deg2rad(1.0),
         table_z_m: float = 0.0,
         mount: str = EYE_IN_HAND,
-    ) -> "SimWorld":
+    ) -> SimWorld:
         """Build the world of (robot, seed) deterministically.
 
         robot: a fixture name (fixtures/robots/<robot>.urdf). camera / board: default
@@ -316,7 +316,7 @@ class SimWorld:
                             flange_frame: str, camera: CameraModel, board: BoardSpec, table_z_m: float,
                             encoder_noise_rad: float, twists: F64, offsets: F64, nominal: pin.Model,
                             true: pin.Model, true_flange: Chain, nominal_flange: Chain, stream: Any,
-                            rough_sigma_m: float, rough_sigma_rad: float) -> "SimWorld":
+                            rough_sigma_m: float, rough_sigma_rad: float) -> SimWorld:
         """The eye-to-hand world: the same true robot, a fixed camera and the board on the flange."""
         # Camera: looking at a point in front of the robot from further out and a little above,
         # the top of the image up (camera -y along base +z).
@@ -530,8 +530,8 @@ class SimWorld:
         mount_shift_m: float = 0.0,
         mount_tilt_rad: float = 0.0,
         link_growth_ppm: float = 0.0,
-        joint_offset_rad: "dict[str, float] | None" = None,
-    ) -> "SimWorld":
+        joint_offset_rad: dict[str, float] | None = None,
+    ) -> SimWorld:
         """The same world after months on the shop floor: the camera mount shifted by
         mount_shift_m (m) and tilted by mount_tilt_rad (rad), every joint origin's translation grown
         by link_growth_ppm (1e-6), and joint_offset_rad {joint name: rad} added to those joints'
@@ -561,7 +561,7 @@ class SimWorld:
         return replace(self, T_flange_camera=T_fc, true_model=true, joint_offsets_rad=offsets,
                        _true_flange=flange, _true_camera=flange.with_tool(T_fc), _lock=threading.Lock())
 
-    def with_board_moved(self, shift_m: float, k: int = 0) -> "SimWorld":
+    def with_board_moved(self, shift_m: float, k: int = 0) -> SimWorld:
         """The same world with the board slid by shift_m (m) on the table, in a horizontal direction
         drawn from the seed (k: which bump, for several). Eye-in-hand only (eye-to-hand the board
         is on the flange)."""

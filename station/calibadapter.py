@@ -136,8 +136,8 @@ def facts(run: Any, files: dict[str, Path] | None = None) -> RunFacts:
 def observe(dataset: Path | Any) -> tuple[Any, list[Shot], list[tuple[int, str]]]:
     """(dataset, usable shots, excluded (id, reason)) of a dataset's images, as calibrate sees them."""
     from station.calibrate import observe_dataset
-    from station.results import CalibrateOptions
     from station.dataset import Dataset, load_dataset
+    from station.results import CalibrateOptions
 
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset, check_images=False)
     used, excluded = observe_dataset(ds, CalibrateOptions())

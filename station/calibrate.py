@@ -437,7 +437,7 @@ def calibrate_dataset(
     return run
 
 
-def _uncertainty(model, q_id, meas, he, chosen, options, encoder_sigma, results, ver):  # noqa: ANN001, ANN202
+def _uncertainty(model, q_id, meas, he, chosen, options, encoder_sigma, results, ver):
     """Predicted vs achieved errors of the exported model on the verification shots (station.ml).
     The joint-reading noise comes from the chosen mode, else from the weighted or reprojection
     estimate of this run."""

@@ -21,7 +21,7 @@ from __future__ import annotations
 import sys
 import traceback
 from importlib import import_module
-from typing import Any, Optional
+from typing import Any
 
 import typer
 
@@ -64,7 +64,7 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _root(
-    version: Optional[bool] = typer.Option(
+    version: bool | None = typer.Option(
         None, "--version", callback=_version, is_eager=True, help="Print the station's version and exit."
     ),
 ) -> None:

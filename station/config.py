@@ -78,7 +78,7 @@ class Pose:
         return make_T(rpy_to_R(self.rpy), self.xyz_m)
 
     @staticmethod
-    def from_T(T: F64) -> "Pose":
+    def from_T(T: F64) -> Pose:
         T = np.asarray(T, dtype=np.float64)
         x, y, z = (float(v) for v in T[:3, 3])
         return Pose((x, y, z), R_to_rpy(T[:3, :3]))
@@ -212,7 +212,7 @@ class StationConfig:
     retries: RetryConfig = field(default_factory=RetryConfig)
     instrument: InstrumentConfig | None = None
     workspace_margin_m: float = 0.0
-    acceptance: "AcceptanceConfig" = field(default_factory=lambda: AcceptanceConfig())
+    acceptance: AcceptanceConfig = field(default_factory=lambda: AcceptanceConfig())
 
     @property
     def simulated(self) -> bool:
@@ -326,7 +326,7 @@ class _Section:
             return default
         return self.data[key]
 
-    def sub(self, key: str, required: bool = False) -> "_Section | None":
+    def sub(self, key: str, required: bool = False) -> _Section | None:
         v = self.raw(key, required=required)
         if v is None:
             return None

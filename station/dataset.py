@@ -814,7 +814,7 @@ class DatasetWriter:
             os.close(self._fd)  # releases the lock
             self._fd = None
 
-    def __enter__(self) -> "DatasetWriter":
+    def __enter__(self) -> DatasetWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -15,13 +15,13 @@ class ConfigError(StationError):
 
 
 __all__ = [
-    "StationError",
     "CalibrationError",
-    "ModelError",
-    "DriverError",
-    "ProtectiveStopError",
-    "ConnectionLostError",
-    "DriverTimeoutError",
-    "DatasetError",
     "ConfigError",
+    "ConnectionLostError",
+    "DatasetError",
+    "DriverError",
+    "DriverTimeoutError",
+    "ModelError",
+    "ProtectiveStopError",
+    "StationError",
 ]

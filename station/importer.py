@@ -350,4 +350,4 @@ def import_poses(
     return ImportResult(out, len(shots), base_frame, flange_frame, jcols)
 
 
-__all__ = ["ImportOptions", "ImportResult", "POSES", "ROTATIONS", "import_poses"]
+__all__ = ["POSES", "ROTATIONS", "ImportOptions", "ImportResult", "import_poses"]

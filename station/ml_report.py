@@ -149,7 +149,7 @@ def _map_configurations(run: CalibrationRun, n: int, seed: int = 0) -> np.ndarra
     return np.concatenate([Q, (1 - t) * Q[a] + t * Q[b]])
 
 
-def uncertainty_map(run: CalibrationRun):  # noqa: ANN201 - (Q, P, PoseUncertainty, n_shots)
+def uncertainty_map(run: CalibrationRun):
     """The exported model's predicted model error at MAP_POINTS configurations spread over the
     workspace of the shots (``_map_configurations``): (joint values (M, n), camera positions in
     the board frame (M, 3), calib.uncertainty.PoseUncertainty, number of leading rows that are the

@@ -40,7 +40,7 @@ def default_workers() -> int:
 
 
 def _read_and_observe(
-    shot_id: ShotId, path: "str | os.PathLike[str]", camera: CameraModel, board: BoardSpec, min_corners: int
+    shot_id: ShotId, path: str | os.PathLike[str], camera: CameraModel, board: BoardSpec, min_corners: int
 ) -> Result:
     p = Path(path)
     img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)

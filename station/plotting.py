@@ -329,7 +329,7 @@ def _worker() -> int:
     """The plotting process: import the plotting library first, then serve the requests, one
     answer line each, until the end of the input."""
     try:
-        import matplotlib.backends.backend_agg  # noqa: F401  (the import is the point: done before the request)
+        import matplotlib.backends.backend_agg
         import matplotlib.figure  # noqa: F401
     except Exception as e:  # the parent renders in-process and reports the error itself
         print(f"error: {e}", flush=True)

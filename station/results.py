@@ -14,7 +14,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.identify import Identifiability, IdentificationResult
-from drivers.protocols import TRUTH_KEY  # the shot extra a simulated camera puts its truth in
 from calib.model import KinematicModel
 from calib.precondition import (
     DEFAULT_L,
@@ -26,6 +25,7 @@ from calib.precondition import (
     weighted,
 )
 from calib.reprojection import ReprojectionResult
+from drivers.protocols import TRUTH_KEY  # the shot extra a simulated camera puts its truth in
 from station.dataset import Dataset
 from station.errors import StationError
 

@@ -79,7 +79,7 @@ class SafetyGuard:
         self.where = where
 
     @classmethod
-    def from_config(cls, cfg: StationConfig) -> "SafetyGuard":
+    def from_config(cls, cfg: StationConfig) -> SafetyGuard:
         """Nominal URDF chain base_frame -> flange_frame, limits shrunk by joint_margin, the box
         shrunk by margin_m, the config's speed and acceleration as caps."""
         from calib.ik import Chain

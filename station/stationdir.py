@@ -54,7 +54,7 @@ class StationLockedError(StationDirError):
 
 
 def utc_now() -> _dt.datetime:
-    return _dt.datetime.now(_dt.timezone.utc)
+    return _dt.datetime.now(_dt.UTC)
 
 
 def iso(t: _dt.datetime | None = None) -> str:
@@ -159,7 +159,7 @@ class LockInfo:
     since: str
 
     @staticmethod
-    def mine(command: str) -> "LockInfo":
+    def mine(command: str) -> LockInfo:
         return LockInfo(os.getpid(), process_start(os.getpid()), command, socket.gethostname(), iso())
 
     def describe(self) -> str:
@@ -188,7 +188,7 @@ class StationLock:
         except (OSError, ValueError, KeyError, TypeError):
             return None
 
-    def acquire(self) -> "StationLock":
+    def acquire(self) -> StationLock:
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -224,7 +224,7 @@ class StationLock:
         os.close(self._fd)
         self._fd = None
 
-    def __enter__(self) -> "StationLock":
+    def __enter__(self) -> StationLock:
         return self.acquire()
 
     def __exit__(self, *exc: object) -> None:
@@ -299,7 +299,7 @@ class StationDir:
         return self.root / HISTORY
 
     @staticmethod
-    def open(root: str | Path) -> "StationDir":
+    def open(root: str | Path) -> StationDir:
         root = Path(root)
         if not (root / STATION_TOML).is_file():
             hint = "create it with `station init DIR --config FILE` (or --sim)"

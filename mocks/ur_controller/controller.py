@@ -11,7 +11,8 @@ import socket
 import threading
 import time
 from collections import Counter, deque
-from typing import TYPE_CHECKING, Any, Callable
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,7 +40,7 @@ from mocks.ur_controller.modes import (
     SafetyMode,
     name_of,
 )
-from mocks.ur_controller.motion import LinearPath, Line, TrapezoidProfile, install_trajectory, pose_T
+from mocks.ur_controller.motion import Line, LinearPath, TrapezoidProfile, install_trajectory, pose_T
 from mocks.ur_controller.net import hard_close
 from mocks.ur_controller.rtde import INPUT_TYPES, TYPE_FMT, RtdeSession
 from mocks.ur_controller.script import OUT_HANDSHAKE, ControlScript, Handshake, Program, ProgramKilled, ScriptError
@@ -101,7 +102,7 @@ class URController:
         self.out_bits = 0
         self._in_update_wall: dict[str, float] = {}
         self._watchdog: tuple[str, float] | None = None
-        self._claimed_inputs: dict[str, "RtdeSession"] = {}
+        self._claimed_inputs: dict[str, RtdeSession] = {}
         # Moves, for progress-triggered faults and resume after a pause.
         self._move: tuple[F64, F64, float, float] | None = None  # (q0, q1, v, a)
         self._interrupted: tuple[F64, float, float] | None = None
@@ -209,7 +210,7 @@ class URController:
                 continue
             try:
                 conn, _addr = s.accept()
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 if self._listeners.get(port) is s:
@@ -377,7 +378,7 @@ class URController:
             self._watchdog = None
             self._program_error(f"RTDE watchdog: {reg} not updated at {min_hz:g} Hz; program stopped")
 
-    def wait_cycle(self, script: "ControlScript") -> None:
+    def wait_cycle(self, script: ControlScript) -> None:
         """The program's sync(): wait for the next cycle; raise if killed; block while paused."""
         with self._lock:
             c = self._cycle
@@ -496,7 +497,7 @@ class URController:
             self._ik_chain = Chain(w.nominal_model, w.base_frame, w.flange_frame)
         return self._ik_chain
 
-    def plan_linear(self, pose: F64, v: float, a: float, what: str = "movel") -> "LinearPath | None":
+    def plan_linear(self, pose: F64, v: float, a: float, what: str = "movel") -> LinearPath | None:
         """Plan a moveL from the arm's current joints to the TCP pose (6,) (m, axis-angle rad).
 
         The TCP runs a straight line (orientation slerped with the same fraction) on a trapezoid
@@ -551,7 +552,7 @@ class URController:
                 q_grid[k] = q_prev = res.q
         return LinearPath(line, s_grid, q_grid, prof, 0.0, pose.copy())
 
-    def start_linear_move(self, path: "LinearPath", v: float, a: float) -> float:
+    def start_linear_move(self, path: LinearPath, v: float, a: float) -> float:
         """Start a planned moveL now (the arm must still be where it was planned from)."""
         with self._lock:
             why = self.ready_to_move()
@@ -626,7 +627,7 @@ class URController:
                 self._move = None
             self._cycle_cv.notify_all()
 
-    def program_finished(self, script: "ControlScript", error: str | None) -> None:
+    def program_finished(self, script: ControlScript, error: str | None) -> None:
         with self._lock:
             if self.program is None or self.program.script is not script:
                 return
@@ -671,7 +672,7 @@ class URController:
                     self.speed_slider = float(v)
                 # other inputs (digital/analog outputs, external wrench) have no simulated effect
 
-    def claim_inputs(self, sess: "RtdeSession", names: list[str]) -> list[str]:
+    def claim_inputs(self, sess: RtdeSession, names: list[str]) -> list[str]:
         """Types for an input recipe; registers another live session holds answer IN_USE."""
         with self._lock:
             types = []
@@ -686,7 +687,7 @@ class URController:
                     self._claimed_inputs[n] = sess
             return types
 
-    def release_inputs(self, sess: "RtdeSession") -> None:
+    def release_inputs(self, sess: RtdeSession) -> None:
         with self._lock:
             for n in [n for n, s in self._claimed_inputs.items() if s is sess]:
                 del self._claimed_inputs[n]

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import socket
 import time
-from typing import TYPE_CHECKING, Callable
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 from mocks.ur_controller.config import CONTROLLER_VERSION, ROBOT_MODEL, SERIAL_NUMBER
 from mocks.ur_controller.modes import MOVABLE, ProgramState, RobotMode, SafetyMode, name_of

@@ -41,7 +41,7 @@ class URFaults:
     remote_control: bool = True
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "URFaults":
+    def from_dict(cls, d: dict[str, Any]) -> URFaults:
         d = dict(d)
         if "refuse_commands" in d:
             d["refuse_commands"] = tuple(d["refuse_commands"])

@@ -76,7 +76,7 @@ class LinearPath:
     def __init__(self, line: Line, s_grid: F64, q_grid: F64, profile: Any, t0: float, target: F64) -> None:
         self.line, self.s_grid, self.q_grid, self.profile, self.t0, self.target = line, s_grid, q_grid, profile, t0, target
 
-    def started(self, t0: float) -> "LinearPath":
+    def started(self, t0: float) -> LinearPath:
         return LinearPath(self.line, self.s_grid, self.q_grid, self.profile, t0, self.target)
 
     def fraction(self, t: float) -> float:
@@ -99,7 +99,7 @@ class LinearPath:
     def end_time(self) -> float:
         return self.t0 + self.profile.duration
 
-    def braking(self, t: float, decel: float) -> "LinearPath":
+    def braking(self, t: float, decel: float) -> LinearPath:
         """This line from time t on, decelerating at decel (m/s^2, or rad/s^2 when the rotation
         paces the move) to rest; never beyond the line's end (then it brakes harder, to stop there)."""
         s, sd = self.profile.at(t - self.t0)

@@ -13,7 +13,8 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from mocks.ur_controller.config import CONTROL_PORT, SERVICE_PORTS, URSimConfig
 from mocks.ur_controller.controller import URController
@@ -104,7 +105,7 @@ class URSimHandle:
             self.shared_state = None
         _LIVE.discard(self)
 
-    def __enter__(self) -> "URSimHandle":
+    def __enter__(self) -> URSimHandle:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -141,7 +141,7 @@ class Program:
     name: str
     kind: str  # "rtde_control" (emulated) or "other"
     text: str
-    script: "ControlScript | None" = None
+    script: ControlScript | None = None
 
 
 def _int32(v: int) -> int:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 from urllib.parse import urlsplit
 
 import typer
@@ -79,18 +79,18 @@ class _LazyHelp(TyperCommand):
 def register(app: typer.Typer) -> None:
     @app.command("acquire", cls=_LazyHelp, help=HELP, short_help="Plan views, move the robot through them and record a dataset (--config, --sim or --resume).")
     def acquire_cmd(
-        config: Optional[Path] = typer.Option(None, "--config", "-c", help="Station config (TOML)."),
-        out: Optional[Path] = typer.Option(None, "--out", "-o", help="New dataset folder."),
-        resume_dir: Optional[Path] = typer.Option(None, "--resume", help="Continue the dataset in this folder."),
+        config: Path | None = typer.Option(None, "--config", "-c", help="Station config (TOML)."),
+        out: Path | None = typer.Option(None, "--out", "-o", help="New dataset folder."),
+        resume_dir: Path | None = typer.Option(None, "--resume", help="Continue the dataset in this folder."),
         sim: bool = typer.Option(False, "--sim", help="Use the simulated station (no config needed)."),
         robot: str = typer.Option("sim", "--robot", help="With --sim: sim (in-process) | ur (UR RTDE simulator) | kuka (KUKA RSI simulator)."),
-        arm: Optional[str] = typer.Option(None, "--arm", help="With --sim: fixture robot ur5e | kr6_r900 | iiwa7 (default per --robot)."),
-        views: Optional[int] = typer.Option(None, "--views", "-n", help="Views to plan (default: the config's [plan] views; 20 with --sim)."),
+        arm: str | None = typer.Option(None, "--arm", help="With --sim: fixture robot ur5e | kr6_r900 | iiwa7 (default per --robot)."),
+        views: int | None = typer.Option(None, "--views", "-n", help="Views to plan (default: the config's [plan] views; 20 with --sim)."),
         seed: int = typer.Option(0, "--seed", help="With --sim: seed of the simulated world."),
-        time_scale: Optional[float] = typer.Option(None, "--time-scale", help="With --sim: simulated seconds per wall second (default 20; 2 for kuka)."),
+        time_scale: float | None = typer.Option(None, "--time-scale", help="With --sim: simulated seconds per wall second (default 20; 2 for kuka)."),
         yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before the first motion (hardware)."),
-        fault: Optional[list[str]] = typer.Option(None, "--sim-fault", help="With --sim: fire a fault KIND@VIEW[:ARG] (repeatable; kinds below)."),
-        optimize: Optional[str] = typer.Option(None, "--optimize", help="Choose the views for the identification from a large feasible pool: d (D-optimal) or o1 (observability index); default random views."),
+        fault: list[str] | None = typer.Option(None, "--sim-fault", help="With --sim: fire a fault KIND@VIEW[:ARG] (repeatable; kinds below)."),
+        optimize: str | None = typer.Option(None, "--optimize", help="Choose the views for the identification from a large feasible pool: d (D-optimal) or o1 (observability index); default random views."),
         mount: str = typer.Option("eye-in-hand", "--mount", help="With --sim: eye-in-hand (camera on the flange) | eye-to-hand (camera fixed, board on the flange; --robot sim)."),
     ) -> None:
         from station.errors import StationError

@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -59,7 +58,7 @@ def register(app: typer.Typer) -> None:
                  short_help="Identify the combined model from a dataset and export corrected.urdf and a report.")
     def calibrate(
         dataset: Path = typer.Argument(..., metavar="DATASET", help="Dataset folder (station.dataset/1)."),
-        out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output folder (default: DATASET/calibration)."),
+        out: Path | None = typer.Option(None, "--out", "-o", help="Output folder (default: DATASET/calibration)."),
         preconditioning: str = typer.Option(
             "auto", "--preconditioning", "-p",
             help="auto | standard | spherical | weighted (by the PnP pose covariances and the estimated encoder noise) | "
@@ -68,17 +67,17 @@ def register(app: typer.Typer) -> None:
             "are reported beside it.",
         ),
         verify_fraction: float = typer.Option(0.25, "--verify-fraction", help="Share of shots held out for verification."),
-        verify_ids: Optional[str] = typer.Option(None, "--verify-ids", help="Comma-separated shot ids to hold out instead."),
+        verify_ids: str | None = typer.Option(None, "--verify-ids", help="Comma-separated shot ids to hold out instead."),
         seed: int = typer.Option(0, "--seed", help="Seed of the identification/verification split."),
-        lever_m: Optional[float] = typer.Option(None, "--lever-m", help="L of the rotation term, m (default 0.8)."),
-        workers: Optional[int] = typer.Option(None, "--workers", help="Detection processes (default: one per core)."),
+        lever_m: float | None = typer.Option(None, "--lever-m", help="L of the rotation term, m (default 0.8)."),
+        workers: int | None = typer.Option(None, "--workers", help="Detection processes (default: one per core)."),
         compare: bool = typer.Option(True, "--compare/--no-compare", help="Also run the other preconditionings."),
         report: str = typer.Option(
             "all", "--report",
             help="md (report.md alone: text, no plot, no HTML; fastest) | html (report.html alone, figures "
             "embedded) | all (report.md + errors.png + report.html).",
         ),
-        encoder_sigma_rad: Optional[float] = typer.Option(
+        encoder_sigma_rad: float | None = typer.Option(
             None, "--encoder-sigma-rad", help="Weighted mode: the robot's joint-reading noise (rad, 1 sigma) added to each shot's covariance (default: estimated from the residuals)."
         ),
         refine_intrinsics: bool = typer.Option(
@@ -167,7 +166,7 @@ def stage_progress() -> Iterator[Callable[[str, int, int], None]]:
         yield progress
 
 
-def stdout_console():  # noqa: ANN201 - rich.console.Console, imported lazily
+def stdout_console():
     """A rich console on stdout; in logs and pipes 150 columns wide so table rows stay on one line."""
     from rich.console import Console
 
@@ -175,7 +174,7 @@ def stdout_console():  # noqa: ANN201 - rich.console.Console, imported lazily
     return console if console.is_terminal else Console(width=150)
 
 
-def print_summary(run, console=None, files=None, elapsed_s=None) -> None:  # noqa: ANN001 - lazily imported types
+def print_summary(run, console=None, files=None, elapsed_s=None) -> None:
     """The seed-style table on stdout, then where the files are. run: CalibrationRun; files: what
     ``station.report.write_outputs`` wrote; elapsed_s: the wall time to report (default: the
     pipeline's own)."""

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -36,8 +35,8 @@ def register(app: typer.Typer) -> None:
     @camera_app.command("capture", help=CAPTURE_HELP, epilog=EXIT_CODES_HELP, short_help="Take one still, save it, and report whether the board shows.")
     def capture(
         out: Path = typer.Option(..., "--out", "-o", help="Image file to write."),
-        config: Optional[Path] = typer.Option(None, "--config", "-c", help="Station config (TOML)."),
-        address: Optional[str] = typer.Option(None, "--address", "-a", help="Camera address (overrides the config's)."),
+        config: Path | None = typer.Option(None, "--config", "-c", help="Station config (TOML)."),
+        address: str | None = typer.Option(None, "--address", "-a", help="Camera address (overrides the config's)."),
     ) -> None:
         from urllib.parse import urlsplit
 

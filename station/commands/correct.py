@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, List, Optional, Tuple
+from typing import TYPE_CHECKING, Any
 
 import typer
 from typer.core import TyperCommand
@@ -106,7 +106,7 @@ def load_models(path: Path, *, need_nominal: bool = False) -> Models:
     return Models(corrected, nominal, path)
 
 
-def pose_to_T(values: Tuple[float, ...], mm: bool, deg: bool) -> np.ndarray:
+def pose_to_T(values: tuple[float, ...], mm: bool, deg: bool) -> np.ndarray:
     """(x, y, z, rx, ry, rz) in m|mm and rad|deg (rotation vector) -> (4, 4)."""
     import numpy as np
 
@@ -206,17 +206,17 @@ def register(app: typer.Typer) -> None:
     @app.command("correct", help=HELP, cls=_SixValuePose)
     def correct(
         model: Path = typer.Option(..., "--model", "-m", help="Calibration output folder, or its corrected.urdf."),
-        pose: Optional[List[str]] = typer.Option(
+        pose: list[str] | None = typer.Option(
             None, "--pose", metavar="X Y Z RX RY RZ",
             help="Target pose in --frame: position (m) and rotation vector (rad); see --mm/--deg. Repeatable.",
         ),
-        joints: Optional[List[str]] = typer.Option(
+        joints: list[str] | None = typer.Option(
             None, "--joints", help='Comma-separated joint values (rad; deg with --deg): print the predicted pose instead. Repeatable.'
         ),
-        frame: Optional[str] = typer.Option(None, "--frame", help="Frame of the poses: board | base (eye-to-hand: camera | base); default the first."),
-        target: Optional[str] = typer.Option(None, "--target", help="camera (optical frame; eye-to-hand: board, the default) or any link of the corrected URDF, e.g. tool0."),
+        frame: str | None = typer.Option(None, "--frame", help="Frame of the poses: board | base (eye-to-hand: camera | base); default the first."),
+        target: str | None = typer.Option(None, "--target", help="camera (optical frame; eye-to-hand: board, the default) or any link of the corrected URDF, e.g. tool0."),
         nominal: bool = typer.Option(False, "--nominal", help="Also print the baseline: nominal kinematics + Shah hand-eye/world."),
-        near: Optional[str] = typer.Option(None, "--near", help="Comma-separated joint values to start the IK branch from (e.g. the current position)."),
+        near: str | None = typer.Option(None, "--near", help="Comma-separated joint values to start the IK branch from (e.g. the current position)."),
         path: bool = typer.Option(True, "--path/--each", help="--path: one continuous IK branch through the poses, in order; --each: every pose on its own, nearest --near."),
         mm: bool = typer.Option(False, "--mm", help="Positions in mm (input and output)."),
         deg: bool = typer.Option(False, "--deg", help="Rotation vectors and joint values in deg (input and output)."),

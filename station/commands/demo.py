@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -35,27 +34,26 @@ def register(app: typer.Typer) -> None:
     @app.command("demo", help=HELP, epilog=EXIT_CODES_HELP,
                  short_help="The whole simulated station: acquire, calibrate, report, with the error against the truth.")
     def demo(
-        directory: Optional[Path] = typer.Option(None, "--dir", help="Where to put the dataset and results (default: a temporary folder)."),
+        directory: Path | None = typer.Option(None, "--dir", help="Where to put the dataset and results (default: a temporary folder)."),
         views: int = typer.Option(20, "--views", "-n", help="Number of views to acquire."),
         seed: int = typer.Option(0, "--seed", help="Seed of the simulated world."),
         robot: str = typer.Option("sim", "--robot", help="sim (in-process controller) | ur (real ur_rtde driver + UR simulator) | kuka (RSI driver + RSI simulator)."),
-        arm: Optional[str] = typer.Option(None, "--arm", help="Fixture robot ur5e | kr6_r900 | iiwa7 (default per --robot)."),
-        time_scale: Optional[float] = typer.Option(None, "--time-scale", help="Simulated seconds per wall second (default 20; 2 for kuka, whose RSI cycle is real time)."),
+        arm: str | None = typer.Option(None, "--arm", help="Fixture robot ur5e | kr6_r900 | iiwa7 (default per --robot)."),
+        time_scale: float | None = typer.Option(None, "--time-scale", help="Simulated seconds per wall second (default 20; 2 for kuka, whose RSI cycle is real time)."),
         preconditioning: str = typer.Option("auto", "--preconditioning", "-p", help="auto | standard | spherical | weighted."),
     ) -> None:
         import tempfile
         import time
 
-        from station.commands.acquire import logged_progress
-        from station.simulated import DEFAULT_TIME_SCALE, ROBOT_KINDS, acquire_simulated
         from station.calibrate import CalibrateOptions, calibrate_dataset
+        from station.commands.acquire import logged_progress
         from station.commands.calibrate import print_summary, stage_progress, stdout_console
-        from station.plotting import Plotter
-        from station.report import write_outputs
-
         from station.dataset import check_new_dataset_folder
         from station.errors import StationError
         from station.log import open_log
+        from station.plotting import Plotter
+        from station.report import write_outputs
+        from station.simulated import DEFAULT_TIME_SCALE, ROBOT_KINDS, acquire_simulated
 
         # Every option and the output folder before anything is built or started.
         if robot not in ROBOT_KINDS:

@@ -4,7 +4,6 @@ station.dataset/1 folder that ``station calibrate`` takes like any other."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -37,15 +36,15 @@ def register(app: typer.Typer) -> None:
         source: Path = typer.Argument(..., help="CSV or JSON file of joint values and poses."),
         out: Path = typer.Option(..., "--out", "-o", help="Dataset folder to create."),
         urdf: Path = typer.Option(..., "--urdf", help="The robot's nominal URDF (copied into the dataset)."),
-        base_frame: Optional[str] = typer.Option(None, "--base-frame", help="Base link (default: the URDF's root)."),
-        flange_frame: Optional[str] = typer.Option(None, "--flange-frame", help="Flange link (default: flange or tool0)."),
+        base_frame: str | None = typer.Option(None, "--base-frame", help="Base link (default: the URDF's root)."),
+        flange_frame: str | None = typer.Option(None, "--flange-frame", help="Flange link (default: flange or tool0)."),
         rotation: str = typer.Option("quat-wxyz", "--rotation", help="quat-wxyz | quat-xyzw | rotvec | rpy | matrix."),
         pose: str = typer.Option("T_board_camera", "--pose", help="T_board_camera (camera in board) | T_camera_board (board/marker in camera)."),
         length_unit: str = typer.Option("m", "--length-unit", help="m | mm (positions)."),
         angle_unit: str = typer.Option("rad", "--angle-unit", help="rad | deg (rotvec, rpy angles)."),
-        joint_unit: Optional[str] = typer.Option(None, "--joint-unit", help="rad | deg (joint values; default: --angle-unit)."),
-        fmt: Optional[str] = typer.Option(None, "--format", help="csv | json (default: by the file's suffix)."),
-        joint_columns: Optional[str] = typer.Option(None, "--joint-columns", help="Comma-separated joint column names, in chain order."),
+        joint_unit: str | None = typer.Option(None, "--joint-unit", help="rad | deg (joint values; default: --angle-unit)."),
+        fmt: str | None = typer.Option(None, "--format", help="csv | json (default: by the file's suffix)."),
+        joint_columns: str | None = typer.Option(None, "--joint-columns", help="Comma-separated joint column names, in chain order."),
         overwrite: bool = typer.Option(False, "--overwrite", help="Replace a dataset already in --out."),
         mount: str = typer.Option("eye-in-hand", "--mount", help="eye-in-hand (camera on the flange) | eye-to-hand (camera fixed, board/marker on the flange)."),
     ) -> None:

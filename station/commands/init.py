@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -28,12 +27,12 @@ def register(app: typer.Typer) -> None:
     @app.command("init", help=HELP, short_help="Create a station folder (--config FILE or --sim).")
     def init_cmd(
         directory: Path = typer.Argument(..., help="The station folder to create."),
-        config: Optional[Path] = typer.Option(None, "--config", "-c", help="Station config (TOML) to copy in."),
+        config: Path | None = typer.Option(None, "--config", "-c", help="Station config (TOML) to copy in."),
         sim: bool = typer.Option(False, "--sim", help="A simulated station folder."),
         robot: str = typer.Option("sim", "--robot", help="With --sim: sim | ur | kuka."),
-        arm: Optional[str] = typer.Option(None, "--arm", help="With --sim: fixture robot ur5e | kr6_r900 | iiwa7."),
+        arm: str | None = typer.Option(None, "--arm", help="With --sim: fixture robot ur5e | kr6_r900 | iiwa7."),
         seed: int = typer.Option(0, "--seed", help="With --sim: seed of the simulated world."),
-        time_scale: Optional[float] = typer.Option(None, "--time-scale", help="With --sim: simulated seconds per wall second."),
+        time_scale: float | None = typer.Option(None, "--time-scale", help="With --sim: simulated seconds per wall second."),
     ) -> None:
         from station.config import SIM_ROBOTS, SimConfig
         from station.errors import StationError

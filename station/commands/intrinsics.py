@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -39,10 +38,10 @@ def register(app: typer.Typer) -> None:
     @app.command("intrinsics", help=HELP, short_help="Camera intrinsics from ChArUco images: a [camera.intrinsics] block and its uncertainties.")
     def intrinsics_cmd(
         images: list[Path] = typer.Option(..., "--images", "-i", help="Image folder, image file or dataset folder (repeatable)."),
-        board: Optional[Path] = typer.Option(None, "--board", "-b", help="Board file (JSON), e.g. fixtures/boards/charuco_a4.json."),
-        config: Optional[Path] = typer.Option(None, "--config", "-c", help="Station config whose [board] is used."),
-        out: Optional[Path] = typer.Option(None, "--out", "-o", help="Write the [camera.intrinsics] block to this new file."),
-        json_out: Optional[Path] = typer.Option(None, "--json", help="Uncertainty/coverage JSON (default: beside --out)."),
+        board: Path | None = typer.Option(None, "--board", "-b", help="Board file (JSON), e.g. fixtures/boards/charuco_a4.json."),
+        config: Path | None = typer.Option(None, "--config", "-c", help="Station config whose [board] is used."),
+        out: Path | None = typer.Option(None, "--out", "-o", help="Write the [camera.intrinsics] block to this new file."),
+        json_out: Path | None = typer.Option(None, "--json", help="Uncertainty/coverage JSON (default: beside --out)."),
         force: bool = typer.Option(False, "--force", help="Overwrite existing output files."),
     ) -> None:
         run_intrinsics(images, board=board, config=config, out=out, json_out=json_out, force=force)

@@ -27,7 +27,7 @@ StationOpt = typer.Option(..., "--station", "-s", help="Station folder (station 
 JsonOpt = typer.Option(False, "--json", help="Print one JSON object on stdout, nothing else.")
 
 
-def _open(station: Path, as_json: bool):  # noqa: ANN202 - StationDir
+def _open(station: Path, as_json: bool):
     from station.lifecycle_cli import outcome_handling
     from station.stationdir import StationDir
 
@@ -154,7 +154,7 @@ def diff_cmd(a: str = typer.Argument(..., help="Model id A (from)."), b: str = t
                    f"(max {c['max_rotation_rad'] * 1e3:.4f})")
 
 
-def _check_views(sd, model):  # noqa: ANN001, ANN202
+def _check_views(sd, model):
     """Joint readings of the latest check's shots (else of model's own dataset), and where from."""
     import numpy as np
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Optional
+from typing import TYPE_CHECKING
 
 import typer
 
@@ -41,9 +41,9 @@ def register(app: typer.Typer) -> None:
     def plan_cmd(
         config: Path = typer.Option(..., "--config", "-c", help="Station config (TOML)."),
         out: Path = typer.Option(..., "--out", "-o", help="Plan file to write (JSON)."),
-        views: Optional[int] = typer.Option(None, "--views", "-n", help="Views to plan (default: the config's [plan] views)."),
-        optimize: Optional[str] = typer.Option(None, "--optimize", help="d (D-optimal) or o1 (observability index); default random views."),
-        pool: Optional[int] = typer.Option(None, "--pool", help="With --optimize: feasible views to choose from (default max(150, 6 x views))."),
+        views: int | None = typer.Option(None, "--views", "-n", help="Views to plan (default: the config's [plan] views)."),
+        optimize: str | None = typer.Option(None, "--optimize", help="d (D-optimal) or o1 (observability index); default random views."),
+        pool: int | None = typer.Option(None, "--pool", help="With --optimize: feasible views to choose from (default max(150, 6 x views))."),
         force: bool = typer.Option(False, "--force", help="Overwrite an existing PLAN.json."),
     ) -> None:
         from station.errors import StationError

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -37,8 +36,8 @@ def register(app: typer.Typer) -> None:
                  short_help="Write report.md and report.html again from an existing calibration (or make one).")
     def report(
         target: Path = typer.Argument(..., metavar="TARGET", help="An output folder (calibration.json) or a dataset folder."),
-        out: Optional[Path] = typer.Option(None, "--out", "-o", help="Where the reports go (default: the output folder)."),
-        dataset: Optional[Path] = typer.Option(None, "--dataset", help="The dataset, when it is no longer where calibration.json says."),
+        out: Path | None = typer.Option(None, "--out", "-o", help="Where the reports go (default: the output folder)."),
+        dataset: Path | None = typer.Option(None, "--dataset", help="The dataset, when it is no longer where calibration.json says."),
         report_kind: str = typer.Option("all", "--report", help="md (report.md) | html (report.html) | all (both, and errors.png)."),
     ) -> None:
         import logging

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Optional
+from typing import TYPE_CHECKING, Any
 
 import typer
 
@@ -45,7 +46,7 @@ Examples:
 """
 
 
-def _config_and_address(config: Optional[Path], address: Optional[str], need_config: bool) -> tuple[Any, str]:
+def _config_and_address(config: Path | None, address: str | None, need_config: bool) -> tuple[Any, str]:
     from station.config import load_config, replace_addresses
     from station.errors import StationError
 
@@ -160,8 +161,8 @@ def register(app: typer.Typer) -> None:
 
     @robot_app.command("status", help=STATUS_HELP, epilog=EXIT_CODES_HELP, short_help="Print the robot's state, joints and flange pose (read-only).")
     def status(
-        config: Optional[Path] = typer.Option(None, "--config", "-c", help="Station config (TOML)."),
-        address: Optional[str] = typer.Option(None, "--address", "-a", help="Robot address (overrides the config's)."),
+        config: Path | None = typer.Option(None, "--config", "-c", help="Station config (TOML)."),
+        address: str | None = typer.Option(None, "--address", "-a", help="Robot address (overrides the config's)."),
     ) -> None:
         import numpy as np
 
@@ -190,11 +191,11 @@ def register(app: typer.Typer) -> None:
     @robot_app.command("move", help=MOVE_HELP, epilog=EXIT_CODES_HELP, short_help="Move to a joint position with the acquisition's safety checks.")
     def move(
         joints: str = typer.Option(..., "--joints", "-j", help='Target joints "j1,j2,...": rad, or deg with --deg.'),
-        config: Optional[Path] = typer.Option(None, "--config", "-c", help="Station config (TOML): URDF, limits, box, caps."),
-        address: Optional[str] = typer.Option(None, "--address", "-a", help="Robot address (overrides the config's)."),
+        config: Path | None = typer.Option(None, "--config", "-c", help="Station config (TOML): URDF, limits, box, caps."),
+        address: str | None = typer.Option(None, "--address", "-a", help="Robot address (overrides the config's)."),
         deg: bool = typer.Option(False, "--deg", help="--joints in degrees, --speed in deg/s and --accel in deg/s^2."),
-        speed: Optional[float] = typer.Option(None, "--speed", help="Joint speed, rad/s (deg/s with --deg); default: the config's cap."),
-        accel: Optional[float] = typer.Option(None, "--accel", help="Joint acceleration, rad/s^2 (deg/s^2 with --deg); default: the cap."),
+        speed: float | None = typer.Option(None, "--speed", help="Joint speed, rad/s (deg/s with --deg); default: the config's cap."),
+        accel: float | None = typer.Option(None, "--accel", help="Joint acceleration, rad/s^2 (deg/s^2 with --deg); default: the cap."),
         yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before moving (hardware)."),
     ) -> None:
         from station.acquire import StopRequest, sigint_stops

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -46,7 +45,7 @@ def install_cmd(
     user: bool = typer.Option(False, "--user", help="A user timer (~/.config/systemd/user), not a system one."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print what would be written and run; change nothing."),
     backend: str = typer.Option("auto", "--backend", help="auto | systemd | cron (auto: systemd when it runs)."),
-    units_in: Optional[Path] = typer.Option(None, "--unit-dir", hidden=True, help="Write the units here and run no systemctl."),
+    units_in: Path | None = typer.Option(None, "--unit-dir", hidden=True, help="Write the units here and run no systemctl."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout, nothing else."),
 ) -> None:
     from station.lifecycle_cli import emit_json, outcome_handling

@@ -15,7 +15,6 @@ import contextlib
 import signal
 import sys
 from collections.abc import Iterator
-from typing import Optional
 
 import typer
 
@@ -138,7 +137,7 @@ def _say(text: str) -> None:
                  short_help="Run the UR e-Series controller simulator, with a camera on its arm.")
 def ur(
     host: str = typer.Option("127.0.0.2", "--host", help="Loopback address to bind (the robot address is ur://HOST)."),
-    port: Optional[int] = typer.Option(None, "--port", hidden=True, help="Refused: a UR controller's ports are fixed."),
+    port: int | None = typer.Option(None, "--port", hidden=True, help="Refused: a UR controller's ports are fixed."),
     arm: str = typer.Option("ur5e", "--arm", help="Fixture robot of the simulated world (ur5e, iiwa7, kr6_r900)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the simulated world (the fixture configs are for seed 0)."),
     time_scale: float = typer.Option(1.0, "--time-scale", help="Simulated seconds per wall second (10: ten times faster than life)."),

@@ -21,10 +21,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from mocks.sim_station import build_sim_station  # noqa: E402
-from station.acquire import acquire  # noqa: E402
-from station.config import parse_config  # noqa: E402
-from station.dataset import load_dataset  # noqa: E402
+from mocks.sim_station import build_sim_station
+from station.acquire import acquire
+from station.config import parse_config
+from station.dataset import load_dataset
 
 
 def run(order: bool, views: int, seed: int, time_scale: float, folder: Path) -> dict[str, float]:

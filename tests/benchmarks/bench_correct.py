@@ -27,9 +27,9 @@ import numpy as np
 def main() -> int:
     from calib.correct import pose_errors
     from station.calibrate import CalibrateOptions, calibrate_dataset
-    from station.report import write_outputs
     from station.commands.correct import load_models
     from station.errors import DatasetError
+    from station.report import write_outputs
     from station.simdata import make_sim_dataset
 
     ap = argparse.ArgumentParser()

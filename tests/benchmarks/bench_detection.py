@@ -26,12 +26,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+import station.observe as so  # noqa: E402
 from calib import se3  # noqa: E402
 from calib.board import BoardSpec  # noqa: E402
 from calib.camera import CameraModel  # noqa: E402
 from calib.observations import Observation, detect, estimate_pose, observe, single_thread_blas  # noqa: E402
 from mocks.render import look_at_board, render_board  # noqa: E402
-import station.observe as so  # noqa: E402
 
 OBSERVE_TARGET_MS = 60.0
 RENDER_TARGET_MS = 80.0

@@ -53,7 +53,7 @@ def main() -> None:
                     from station.config import parse_config
 
                     parse_config(st.config)
-            except Exception as e:  # noqa: BLE001 - a seed the simulated station cannot run is skipped, said
+            except Exception as e:
                 print(f"seed {seed}: skipped: {e}")
                 continue
             if seed == 0:  # baseline: the plain acquisition + calibration of 20 views

@@ -35,7 +35,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _simbench import errors, make_case  # noqa: E402
+from _simbench import errors, make_case
 
 
 def _fit_all(c, with_figaroh: bool):
@@ -249,11 +249,11 @@ def intrinsics_block(seeds: int, shots: int, render: bool) -> list[str]:
 def timing_block() -> list[str]:
     from calib.handeye import shah
     from calib.identify import select_identifiable
+    from calib.model import KinematicModel
     from calib.precondition import Measurements
     from calib.reprojection import identify_reprojection
     from mocks.corners import simulate_shots
     from mocks.world import SimWorld
-    from calib.model import KinematicModel
 
     w = SimWorld.create("ur5e", 0)
     m = KinematicModel.from_urdf(w.urdf_text, w.base_frame, w.flange_frame)

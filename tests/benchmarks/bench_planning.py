@@ -15,9 +15,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from calib.ik import solve_ik  # noqa: E402
-from calib.planning import PlanningScene, PlanOptions, plan_views  # noqa: E402
-from mocks.world import SimWorld  # noqa: E402
+from calib.ik import solve_ik
+from calib.planning import PlanningScene, PlanOptions, plan_views
+from mocks.world import SimWorld
 
 ROBOTS = ["ur5e", "kr6_r900", "iiwa7"]
 SEEDS = [0, 1, 2]

@@ -29,7 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _simbench import errors, make_case  # noqa: E402
+from _simbench import errors, make_case
 
 
 def main() -> int:

@@ -8,7 +8,7 @@ values, optionally with encoder and pose noise.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +28,7 @@ def urdf_text(name: str) -> str:
     return (FIXTURES / f"{name}.urdf").read_text()
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_model(name: str) -> KinematicModel:
     base, flange = ROBOTS[name]
     return KinematicModel.from_urdf(urdf_text(name), base, flange)

@@ -3,7 +3,7 @@ same feasible pool in the criterion and in the predicted error at independent vi
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
@@ -18,7 +18,7 @@ from calib.uncertainty import predict_pose_uncertainty
 from mocks.world import SimWorld
 
 
-@lru_cache(maxsize=None)
+@cache
 def _pool(seed=0, n=80):
     w = SimWorld.create("ur5e", seed)
     model = KinematicModel.from_urdf(w.urdf_text, w.base_frame, w.flange_frame)

@@ -3,7 +3,7 @@ their stated uncertainty, and the refusals of poor image sets."""
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
@@ -25,7 +25,7 @@ def small_camera() -> CameraModel:
     return CameraModel(960, 540, K, c.dist)
 
 
-@lru_cache(maxsize=None)
+@cache
 def rendered_set(n: int = 12, seed: int = 0, tilt_deg: float = 40.0, standoff=(0.22, 0.35)):
     """n renders of the default board from varied poses: (camera, [(name, image)])."""
     cam, board = small_camera(), default_board()

@@ -3,7 +3,7 @@ finite differences, recovery of a simulated world's truth, the noise levels it e
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import cv2
 import numpy as np
@@ -56,7 +56,7 @@ def test_projection_refuses_tilt_and_points_behind():
         project(np.r_[500.0, 500, 320, 240, np.zeros(5)], np.array([[0.0, 0.0, -1.0]]))
 
 
-@lru_cache(maxsize=None)
+@cache
 def _world(robot: str, seed: int, n: int, n_ver: int = 20, sigma_px: float = 0.0033, encoder: bool = True):
     w = SimWorld.create(robot, seed)
     model = KinematicModel.from_urdf(w.urdf_text, w.base_frame, w.flange_frame)

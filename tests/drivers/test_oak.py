@@ -22,9 +22,9 @@ import pytest
 # No device search in these tests may leave this machine: restrict depthai to USB (set before import).
 os.environ.setdefault("DEPTHAI_PROTOCOL", "usb")
 
-from drivers import oak  # noqa: E402  (sets depthai's offline environment, then imports depthai)
-from drivers.errors import ConnectionLostError, DriverError, DriverTimeoutError  # noqa: E402
-from drivers.oak import (  # noqa: E402
+from drivers import oak
+from drivers.errors import ConnectionLostError, DriverError, DriverTimeoutError
+from drivers.oak import (
     OakCamera,
     OakLink,
     camera_model_from_calibration,
@@ -36,8 +36,8 @@ from drivers.oak import (  # noqa: E402
     timestamp_s,
     trim_distortion,
 )
-from drivers.protocols import Camera, CameraSettings  # noqa: E402
-from drivers.registry import open_camera  # noqa: E402
+from drivers.protocols import Camera, CameraSettings
+from drivers.registry import open_camera
 
 REPO = Path(__file__).resolve().parents[2]
 FIXTURE = REPO / "fixtures" / "oak" / "calib_cam_a_imx378_4056x3040.json"

@@ -228,8 +228,8 @@ def test_unknown_kinds_are_refused():
 def test_acquisition_over_the_real_drivers_and_wire_protocols(tmp_path, kind, time_scale):
     """--robot ur|kuka: the station's own drivers (ur_rtde; RSI over UDP) drive the protocol
     simulators; the camera renders the simulators' TRUE joints, which the recorded q matches."""
-    from station.simulated import acquire_simulated, resume_simulated
     from station.dataset import load_dataset
+    from station.simulated import acquire_simulated, resume_simulated
 
     r = acquire_simulated(tmp_path / "ds", robot=kind, views=2, time_scale=time_scale)
     assert r.new_shots == 2

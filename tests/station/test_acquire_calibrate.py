@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import json
 
-from station.simulated import acquire_simulated
 from station.calibrate import CalibrateOptions, calibrate_dataset
 from station.dataset import load_dataset
 from station.report import write_outputs
+from station.simulated import acquire_simulated
 
 
 def test_acquire_then_calibrate_beats_shah_twentyfold(tmp_path):

@@ -14,8 +14,8 @@ from typer.testing import CliRunner
 
 from calib.correct import pose_errors
 from station.calibrate import CalibrateOptions, calibrate_dataset
-from station.report import write_outputs
 from station.commands.correct import load_models
+from station.report import write_outputs
 from station.simdata import make_sim_dataset
 
 STATION = [sys.executable, "-m", "station.cli"]

@@ -33,7 +33,7 @@ def cli(*args: str) -> tuple[int, str, str]:
     return r.exit_code, r.stdout, r.stderr
 
 
-def truth_error(sd: StationDir, model_id: str, world) -> float:  # noqa: ANN001 - mocks.world.SimWorld
+def truth_error(sd: StationDir, model_id: str, world) -> float:
     """Mean camera position error (m) of a stored model against the world's truth at 30 fixed
     configurations (the same for every model: a far steadier yardstick than 5 held-out shots)."""
     from station.history import load_model

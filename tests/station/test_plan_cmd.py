@@ -65,8 +65,8 @@ def test_acquire_sim_optimize_records_the_design_and_resume_refuses_it(tmp_path)
 def test_acquire_optimize_plans_from_the_pool(tmp_path, monkeypatch):
     """The acquisition's planning step with optimize: the saved plan carries the design record."""
     from station.acquire import plan_acquisition
-    from station.config import load_config
     from station.commands.plan import camera_model_of
+    from station.config import load_config
 
     cfg = load_config(SIM)
     from dataclasses import replace

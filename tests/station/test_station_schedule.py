@@ -10,8 +10,8 @@ import pytest
 from typer.testing import CliRunner
 
 from station.cli import app
-from station.schedule import cron_schedule, on_calendar, parse_at, parse_every
 from station.errors import StationError
+from station.schedule import cron_schedule, on_calendar, parse_at, parse_every
 from station.stationdir import StationDir, init_station
 
 
