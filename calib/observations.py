@@ -177,7 +177,7 @@ def _charuco(
             cc, ci, _, _ = d.charuco.detectBoard(gray, markerCorners=mc, markerIds=mi)
             n_markers = len(mi)
     if ci is None or len(ci) < _FALLBACK_BELOW:
-        cc2, ci2, mc2, mi2 = d.charuco.detectBoard(gray)
+        cc2, ci2, _mc2, mi2 = d.charuco.detectBoard(gray)
         if ci2 is not None and (ci is None or len(ci2) > len(ci)):
             cc, ci, n_markers = cc2, ci2, 0 if mi2 is None else len(mi2)
         elif ci is None:

@@ -27,6 +27,7 @@ unit viewing direction (camera -> target) in the board frame, so d . z_board > 0
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -667,7 +668,7 @@ class PlanningScene:
     def tour_time(self, qs: Sequence[ArrayLike], q_start: ArrayLike | None = None) -> float:
         Q = [np.asarray(q) for q in qs]
         t = 0.0 if q_start is None or not Q else self.move_time(q_start, Q[0])
-        return t + sum(self.move_time(a, b) for a, b in zip(Q[:-1], Q[1:]))
+        return t + sum(self.move_time(a, b) for a, b in itertools.pairwise(Q))
 
     # ---- planning
 
@@ -846,7 +847,7 @@ def order_tour(cost: F64, start_cost: F64 | None = None) -> list[int]:
         return path
 
     def length(p: list[int]) -> float:
-        return float(s[p[0]] + sum(cost[a, b] for a, b in zip(p[:-1], p[1:])))
+        return float(s[p[0]] + sum(cost[a, b] for a, b in itertools.pairwise(p)))
 
     firsts = [int(np.argmin(s))] if start_cost is not None else range(n)
     path = min((greedy(f) for f in firsts), key=length)

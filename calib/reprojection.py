@@ -473,7 +473,7 @@ def _schur(ev: _EvalJ, lam: float, Dy: F64, eiv: bool) -> tuple[F64, F64, F64, F
 
 def _solve_step(ev: _EvalJ, lam: float, Dy: F64, eiv: bool) -> tuple[F64, F64]:
     """Damped Gauss-Newton step (dy (m,), dq step (N, n)) of the reduced system."""
-    S, b, Ainv, K = _schur(ev, lam, Dy, eiv)
+    S, b, Ainv, _K = _schur(ev, lam, Dy, eiv)
     if lam > 0:
         S = S + lam * np.diag(np.diag(S).clip(min=1e-300))
     dz = -np.linalg.solve(S, b)

@@ -667,7 +667,7 @@ class KukaSimProcess:
         if not self._conn.poll(30.0):
             self._proc.kill()
             raise RuntimeError("KUKA RSI simulator process did not start")
-        tag, self.address = self._conn.recv()
+        _tag, self.address = self._conn.recv()
         self._plock = threading.Lock()
 
     def _call(self, cmd: str, *args: Any) -> Any:

@@ -131,7 +131,7 @@ class SerialSimulator:
     def _line_ok(self) -> bool:
         """Do the tty's current settings (set by whoever opened it) match the instrument's?"""
         try:
-            iflag, oflag, cflag, lflag, ispeed, ospeed, cc = termios.tcgetattr(self._slave)
+            _iflag, _oflag, cflag, _lflag, _ispeed, ospeed, _cc = termios.tcgetattr(self._slave)
         except (termios.error, OSError):
             return False
         size = {5: termios.CS5, 6: termios.CS6, 7: termios.CS7, 8: termios.CS8}[self.bytesize]

@@ -365,7 +365,7 @@ class SimRobot:
 
     def _halt(self, reason: str, decel: float) -> None:
         with self._lock:
-            q, qd = self.motion.state()
+            _q, qd = self.motion.state()
             v = float(np.max(np.abs(qd))) if qd.size else 0.0
             moving = self.motion.moving()
             t = self.clock.now()

@@ -218,7 +218,7 @@ def report_markdown(run: CalibrationRun, plot: bool = True) -> str:
         f"(L = {run.options.L:g} m) → `corrected.urdf`",
         f"- Parameters: {len(run.identifiability.kept)} identified of {run.model.n_candidates} candidates",
     ]
-    status, sentence = verdict(calibration_json_light(run))
+    _status, sentence = verdict(calibration_json_light(run))
     out.insert(2, f"**{sentence}**")
     out.insert(3, "")
     r = run.chosen.result

@@ -39,6 +39,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+import itertools
+
 from drivers.kuka_rsi import KukaRsiRobot, RsiConfig, _attr_floats, _RsiCore  # noqa: E402
 from mocks.kuka_rsi import start_kuka_simulator  # noqa: E402
 
@@ -220,7 +222,7 @@ def main() -> None:
     print()
     print("reply latency (controller: send -> matching reply)")
     print(f"  {'bin (ms)':<16}{'replies':>10}{'share':>10}")
-    for lo, hi in zip(edges[:-1], edges[1:]):
+    for lo, hi in itertools.pairwise(edges):
         c = int(((ok >= lo) & (ok < hi)).sum())
         label = f"{lo:g} - {hi:g}" if hi < math.inf else f">= {lo:g} (sim overrun)"
         print(f"  {label:<16}{c:>10}{c / len(lat):>10.2%}")

@@ -80,7 +80,7 @@ def test_nominal_rebuilt_from_corrected_urdf_is_the_nominal_kinematics(robot):
 
 
 def test_refusals_name_the_joint_or_the_miss():
-    nominal, text, km, x, T_bb, T_fc = _corrected("ur5e")
+    _nominal, text, _km, _x, _T_bb, _T_fc = _corrected("ur5e")
     m = CommandModel.from_corrected_urdf(text)
     with pytest.raises(UnreachablePoseError, match=r"out of reach of the corrected model \(closest found: [\d.]+ mm"):
         m.ik(make_T(np.eye(3), [0.0, 0.0, 3.0]), frame="base")
@@ -101,7 +101,7 @@ def test_refusals_name_the_joint_or_the_miss():
 
 
 def test_path_stays_on_one_branch():
-    _, text, km, x, T_bb, T_fc = _corrected("ur5e", seed=5)
+    _, text, _km, _x, _T_bb, _T_fc = _corrected("ur5e", seed=5)
     m = CommandModel.from_corrected_urdf(text)
     q0 = np.array([0.2, -1.3, 1.6, -1.9, -1.5, 0.3])  # elbow up, wrist_2 negative: one of 8 branches
     T0 = m.fk(q0)

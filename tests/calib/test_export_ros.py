@@ -104,7 +104,7 @@ def _check_ur_yaml_fk(corrected: str, base: str, dh_base_in_corrected: str, join
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_ur_yaml_built_like_ur_macro_equals_the_corrected_urdf(seed):
     nominal = (ROBOTS / "ur5e.urdf").read_text()
-    text, km, x = _corrected(nominal, "base_link", "tool0", seed)
+    text, km, _x = _corrected(nominal, "base_link", "tool0", seed)
     doc = _check_ur_yaml_fk(text, "base_link", "base_link", km.joint_names, seed)
     # The joint offsets are in the entries: the YAML of the nominal URDF differs from it by them.
     nom = yaml.safe_load(ur_kinematics_yaml(ur_kinematics(nominal, "base_link", km.joint_names)))["kinematics"]
@@ -121,7 +121,7 @@ def test_ur_yaml_of_a_ur_description_style_urdf_with_prefix_and_base_link_inerti
     ur_style = _ur_macro_urdf(base_kin, prefix="left_")
     joints = tuple("left_" + j for j in UR_JOINTS)
     assert is_ur_chain(joints) and not is_ur_chain(UR_JOINTS[:5]) and not is_ur_chain(("a",) * 6)
-    text, km, x = _corrected(ur_style, "left_base_link", "left_tool0", 7)
+    text, km, _x = _corrected(ur_style, "left_base_link", "left_tool0", 7)
     _check_ur_yaml_fk(text, "left_base_link", "left_base_link_inertia", km.joint_names, 7, prefix="left_")
 
 
@@ -153,7 +153,7 @@ def test_ur_yaml_rotates_joint_axes_that_are_not_z():
         q = rng.uniform(-3, 3, 6)
         np.testing.assert_allclose(_fk(rotated, UR_JOINTS, q, "base_link", "tool0"),
                                    _fk(nominal, UR_JOINTS, q, "base_link", "tool0"), atol=1e-12)
-    text, km, x = _corrected(rotated, "base_link", "tool0", 4)
+    text, km, _x = _corrected(rotated, "base_link", "tool0", 4)
     _check_ur_yaml_fk(text, "base_link", "base_link", km.joint_names, 4)
 
 
@@ -240,7 +240,7 @@ CHECK_URDF = shutil.which("check_urdf")
 def test_corrected_urdf_passes_check_urdf(robot, tmp_path):
     assert CHECK_URDF is not None, "check_urdf missing: install liburdfdom-tools"
     base, flange = CASES[robot]
-    text, km, x = _corrected((ROBOTS / f"{robot}.urdf").read_text(), base, flange, 11)
+    text, _km, _x = _corrected((ROBOTS / f"{robot}.urdf").read_text(), base, flange, 11)
     path = tmp_path / "corrected.urdf"
     path.write_text(text)
     r = subprocess.run([CHECK_URDF, str(path)], capture_output=True, text=True)

@@ -130,7 +130,7 @@ def test_identification_recovers_the_eye_to_hand_truth(make):
     assert res.success, res.message
     truth = _by_hand(m, q_test, x, Tcb, Tfb)
     dp, dr = pose_error(m.predict(q_test, res.x, he.T_board_base, he.T_flange_camera), truth)
-    dp0, dr0 = pose_error(m.predict(q_test, None, he.T_board_base, he.T_flange_camera), truth)
+    dp0, _dr0 = pose_error(m.predict(q_test, None, he.T_board_base, he.T_flange_camera), truth)
     assert dp < 2e-5 and dr < 5e-5, (dp, dr)
     assert dp0 / dp > 20, (dp0, dp)
 

@@ -58,13 +58,13 @@ def test_recovers_the_true_intrinsics_within_the_stated_uncertainty():
 
 
 def test_too_few_images_are_refused_with_what_to_add():
-    cam, ims = rendered_set()
+    _cam, ims = rendered_set()
     with pytest.raises(CalibrationError, match=r"usable images \(need 10\): add \d+ more"):
         calibrate_intrinsics(list(ims[:5]), default_board())
 
 
 def test_fronto_parallel_views_are_refused_for_tilted_ones():
-    cam, ims = rendered_set(n=10, seed=1, tilt_deg=4.0)
+    _cam, ims = rendered_set(n=10, seed=1, tilt_deg=4.0)
     r = calibrate_intrinsics(list(ims), default_board(), strict=False)
     assert any("tilted" in p for p in r.problems)
 

@@ -62,7 +62,7 @@ def test_refined_intrinsics_match_the_true_intrinsics_accuracy():
 
 
 def test_analysis_names_the_principal_point_against_mount_rotation():
-    w, model, ident, ver, q, meas, he = _setup(seed=0, n=20)
+    w, model, _ident, _ver, q, meas, he = _setup(seed=0, n=20)
     r = identify_reprojection(model, q, meas, he.T_board_base, he.T_flange_camera,
                               options=ReprojectionOptions(intrinsics=_prior(w.camera)))
     ia = r.intrinsics_identifiability
@@ -74,7 +74,7 @@ def test_analysis_names_the_principal_point_against_mount_rotation():
 
 
 def test_a_prior_tighter_than_the_data_fixes_the_parameter_and_says_why():
-    w, model, ident, ver, q, meas, he = _setup(seed=0, n=12)
+    w, model, _ident, _ver, q, meas, he = _setup(seed=0, n=12)
     prior = IntrinsicsPrior(("fx", "cx", "cy"), (30.0, 1e-4, 10.0))
     r = identify_reprojection(model, q, meas, he.T_board_base, he.T_flange_camera,
                               options=ReprojectionOptions(intrinsics=prior))
@@ -88,7 +88,7 @@ def test_a_prior_tighter_than_the_data_fixes_the_parameter_and_says_why():
 def test_unknown_intrinsic_names_are_refused():
     from calib.errors import CalibrationError
 
-    w, model, ident, ver, q, meas, he = _setup(seed=0, n=8)
+    _w, model, _ident, _ver, q, meas, he = _setup(seed=0, n=8)
     with pytest.raises(CalibrationError, match="cannot refine"):
         identify_reprojection(model, q, meas, he.T_board_base, he.T_flange_camera,
                               options=ReprojectionOptions(intrinsics=IntrinsicsPrior(("k6",), (0.1,))))

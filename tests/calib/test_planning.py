@@ -5,6 +5,7 @@ shortens the tour; impossible requests report why; plans round-trip through JSON
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import coal
@@ -144,7 +145,7 @@ class IndependentChecker:
 
 
 def test_plan_is_complete_and_fast_enough(planned):
-    w, plan = planned
+    _w, plan = planned
     assert plan.complete and len(plan.views) == 20 and plan.requested == 20
     assert "planned 20 of 20" in plan.message
     assert set(plan.rejected) <= set(REASONS)
@@ -189,7 +190,7 @@ def test_every_view_honours_every_constraint(planned):
 
 def _tour(Q, vmax, q0):
     Q = [q0, *Q]
-    return sum(np.max(np.abs(b - a) / vmax) for a, b in zip(Q[:-1], Q[1:]))
+    return sum(np.max(np.abs(b - a) / vmax) for a, b in itertools.pairwise(Q))
 
 
 def test_ordering_shortens_the_tour(planned):
@@ -285,7 +286,7 @@ def test_collision_and_line_of_sight_checks_catch_obvious_cases():
 
 
 def test_plan_round_trips_through_plain_json(planned):
-    w, plan = planned
+    _w, plan = planned
     text = plan.to_json()
     d = json.loads(text)  # plain JSON
     assert d["requested"] == 20 and len(d["views"]) == 20

@@ -102,7 +102,7 @@ def _residual_vector(pb: _Problem, z, sig_px, sig_q, base: _State):
 def test_normal_equation_blocks_match_finite_differences():
     """The structured (Schur-ready) blocks equal J^T J and J^T r of the finite-difference Jacobian
     of the full whitened residual vector (pixels, encoder prior, intrinsics prior)."""
-    w, model, ident, ver, q, meas, he = _setup(n=5)
+    w, model, _ident, _ver, q, meas, he = _setup(n=5)
     sel = select_identifiable(model, q, he.T_board_base, he.T_flange_camera)
     cols = list(sel.kept)[:12]
     c = Corners.from_measurements(meas)
@@ -142,7 +142,7 @@ def test_normal_equation_blocks_match_finite_differences():
 
 
 def test_noise_free_data_recovers_the_truth_exactly():
-    w, model, ident, ver, q, meas, he = _setup(seed=1, n=12, sigma_px=0.0, encoder=False)
+    _w, model, _ident, ver, q, meas, he = _setup(seed=1, n=12, sigma_px=0.0, encoder=False)
     r = identify_reprojection(model, q, meas, he.T_board_base, he.T_flange_camera,
                               options=ReprojectionOptions(pixel_sigma_px=1e-3, encoder_sigma_rad=0.0))
     assert r.success, r.message
@@ -156,7 +156,7 @@ def test_estimates_the_simulated_noise_levels_and_beats_the_pose_modes():
     weighted mode's on the same shots, over three worlds."""
     errs = {"weighted": [], "reprojection": []}
     for seed in (0, 2, 3):
-        w, model, ident, ver, q, meas, he = _setup(seed=seed, n=20)
+        _w, model, _ident, ver, q, meas, he = _setup(seed=seed, n=20)
         sel = select_identifiable(model, q, he.T_board_base, he.T_flange_camera)
         r = identify_reprojection(model, q, meas, he.T_board_base, he.T_flange_camera, params=sel)
         assert r.success, r.message
@@ -179,7 +179,7 @@ def test_stated_uncertainty_covers_the_error():
     achieved RMS error is within a factor 2 of it (the benchmark checks [0.8, 1.25] on 30 seeds)."""
     ach, pred = [], []
     for seed in (0, 2):
-        w, model, ident, ver, q, meas, he = _setup(seed=seed, n=20)
+        _w, model, _ident, ver, q, meas, he = _setup(seed=seed, n=20)
         r = identify_reprojection(model, q, meas, he.T_board_base, he.T_flange_camera)
         qv = np.stack([s.q_true for s in ver])
         Tp, J = model.jacobian(qv, r.x, he.T_board_base, he.T_flange_camera, cols=list(r.params))
@@ -191,7 +191,7 @@ def test_stated_uncertainty_covers_the_error():
 
 
 def test_given_noise_levels_are_used_and_exact_readings_skip_the_joint_unknowns():
-    w, model, ident, ver, q, meas, he = _setup(n=12)
+    _w, model, _ident, _ver, q, meas, he = _setup(n=12)
     r = identify_reprojection(model, q, meas, he.T_board_base, he.T_flange_camera,
                               options=ReprojectionOptions(pixel_sigma_px=0.005, encoder_sigma_rad=0.0))
     assert r.success and r.estimated == () and r.encoder_sigma_rad == 0.0 and r.dq.shape == (12, 0)
@@ -201,12 +201,12 @@ def test_given_noise_levels_are_used_and_exact_readings_skip_the_joint_unknowns(
 
 
 def test_pooled_pixel_sigma_from_the_pnp_residuals():
-    w, model, ident, ver, q, meas, he = _setup(n=15)
+    _w, _model, _ident, _ver, _q, meas, _he = _setup(n=15)
     assert pooled_pixel_sigma(meas) == pytest.approx(0.0033, rel=0.1)
 
 
 def test_refuses_pose_only_measurements_and_bad_weights():
-    w, model, ident, ver, q, meas, he = _setup(n=8)
+    _w, model, _ident, _ver, q, meas, he = _setup(n=8)
     with pytest.raises(CalibrationError, match="corners"):
         identify_reprojection(model, q, Measurements(meas.T_board_camera), he.T_board_base, he.T_flange_camera)
     with pytest.raises(CalibrationError, match="corner_weights"):

@@ -29,7 +29,7 @@ def _shift_in_sigma(model, x_new, x_ref, cov, cols, T0bb, T0fc, q_views):
 
 @pytest.fixture(scope="module")
 def clean():
-    w, model, ident, ver, q, meas, he = _setup(seed=0, n=20)
+    w, model, _ident, ver, q, meas, he = _setup(seed=0, n=20)
     sel = select_identifiable(model, q, he.T_board_base, he.T_flange_camera)
     ref = identify_reprojection(model, q, meas, he.T_board_base, he.T_flange_camera, params=sel)
     qv = np.stack([s.q_true for s in ver])
@@ -37,7 +37,7 @@ def clean():
 
 
 def test_wrong_joint_reading_is_rejected_and_does_not_move_the_model(clean):
-    w, model, q, meas, he, cols, ref, qv = clean
+    _w, model, q, meas, he, cols, ref, qv = clean
     qb = q.copy()
     qb[7, 2] += 0.01  # the elbow reading of shot 7 is 10 mrad off
     plain = identify_reprojection(model, qb, meas, he.T_board_base, he.T_flange_camera, params=cols)
@@ -51,7 +51,7 @@ def test_wrong_joint_reading_is_rejected_and_does_not_move_the_model(clean):
 
 
 def test_mis_detected_corners_are_rejected_one_by_one(clean):
-    w, model, q, meas, he, cols, ref, qv = clean
+    _w, model, q, meas, he, cols, ref, qv = clean
     cs = list(meas.corners)
     ids, px = cs[4]
     px = px.copy()
@@ -69,7 +69,7 @@ def test_mis_detected_corners_are_rejected_one_by_one(clean):
 
 
 def test_clean_data_rejects_nothing_and_keeps_the_fit(clean):
-    w, model, q, meas, he, cols, ref, qv = clean
+    _w, model, q, meas, he, cols, ref, qv = clean
     rob = robust_reprojection(model, q, meas, he.T_board_base, he.T_flange_camera, params=cols)
     assert rob.rejections == ()
     args = (ref.x, ref.covariance, list(ref.params), he.T_board_base, he.T_flange_camera, qv)
@@ -77,7 +77,7 @@ def test_clean_data_rejects_nothing_and_keeps_the_fit(clean):
 
 
 def test_pose_mode_rejects_a_wrong_joint_reading(clean):
-    w, model, q, meas, he, cols, ref, qv = clean
+    _w, model, q, meas, he, cols, _ref, qv = clean
     offsets = [i for i, p in enumerate(model.candidates) if p.kind == "offset"]
     _, Jq = model.jacobian(q, None, he.T_board_base, he.T_flange_camera, cols=offsets)
     mw = Measurements(meas.T_board_camera, cov=meas.cov + 1e-10 * Jq @ np.swapaxes(Jq, 1, 2))
@@ -98,7 +98,7 @@ def test_pose_modes_reject_no_clean_shot_whatever_the_fit_metric(seed):
     standard fit tested in the PnP + encoder metric leaves the shots it over-trusts larger
     residuals; the test whitens each residual by its covariance after the fit, so nothing is
     rejected (these seeds lost a clean shot each when the residuals were taken as chi^2_6)."""
-    w, model, ident, ver, q, meas, he = _setup(seed=seed, n=15)
+    _w, model, _ident, _ver, q, meas, he = _setup(seed=seed, n=15)
     cols = list(select_identifiable(model, q, he.T_board_base, he.T_flange_camera).kept)
     offsets = [i for i, p in enumerate(model.candidates) if p.kind == "offset"]
     _, Jq = model.jacobian(q, None, he.T_board_base, he.T_flange_camera, cols=offsets)
@@ -170,7 +170,7 @@ def test_fast_encoder_sigma_matches_the_bisection():
     from calib.variance import encoder_sigma_unit_variance
     from station.calibrate import estimate_encoder_sigma
 
-    w, model, ident, ver, q, meas, he = _setup(seed=0, n=20)
+    _w, model, _ident, _ver, q, meas, he = _setup(seed=0, n=20)
     sel = select_identifiable(model, q, he.T_board_base, he.T_flange_camera)
     slow = estimate_encoder_sigma(model, q, meas, he.T_board_base, he.T_flange_camera, weighted(), sel)
     fast, res = encoder_sigma_unit_variance(model, q, meas, he.T_board_base, he.T_flange_camera, weighted(), sel)

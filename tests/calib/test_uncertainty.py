@@ -31,7 +31,7 @@ def _model_errors(model, x, he, ver):
 def test_achieved_over_predicted_is_near_one_for_reprojection_and_standard():
     acc = {m: {"ep": [], "sp": [], "er": [], "sr": []} for m in ("reprojection", "standard")}
     for seed in range(6):
-        w, model, ident, ver, q, meas, he = _setup(seed=seed, n=20)
+        _w, model, _ident, ver, q, meas, he = _setup(seed=seed, n=20)
         sel = select_identifiable(model, q, he.T_board_base, he.T_flange_camera)
         cols = list(sel.kept)
         qv = np.stack([s.q_true for s in ver])
@@ -57,7 +57,7 @@ def test_achieved_over_predicted_is_near_one_for_reprojection_and_standard():
 
 
 def test_prediction_inputs_are_checked():
-    w, model, ident, ver, q, meas, he = _setup(seed=0, n=20)
+    _w, model, _ident, _ver, q, _meas, he = _setup(seed=0, n=20)
     cols = list(select_identifiable(model, q, he.T_board_base, he.T_flange_camera).kept)
     with pytest.raises(CalibrationError, match="covariance"):
         predict_pose_uncertainty(model, q, None, he.T_board_base, he.T_flange_camera, cols, np.eye(3))

@@ -167,7 +167,7 @@ def test_move_arrives_with_all_axes_finishing_together(rig):
 
 
 def test_async_move_reports_progress_and_state(rig):
-    robot, sim = rig
+    robot, _sim = rig
     target = (HOME_DEG + [0.0, 0.0, 0.0, 0.0, 0.0, 30.0]) * DEG
     h = robot.move_joints_async(target, speed=1.0, accel=4.0)  # 0.65 s
     seen = []
@@ -342,7 +342,7 @@ def test_late_replies_are_counted_and_the_controller_stops_after_n(monkeypatch):
 
 
 def test_joint_envelope_is_the_start_pose_plus_the_correction_limits(rig):
-    robot, sim = rig
+    robot, _sim = rig
     lo, hi = robot.joint_envelope()
     cfg = robot.config
     ref = HOME_DEG  # the simulator's RSI start pose

@@ -84,7 +84,7 @@ def test_bytes_on_the_wire_exact_terminators():
         # A blind send writes exactly one line.
         with SerialInstrument(f"serial://{path}") as inst:
             inst.send("LIGHT OFF")
-            r, _, _ = select.select([master], [], [], 2.0)
+            _r, _, _ = select.select([master], [], [], 2.0)
             assert os.read(master, 100) == b"LIGHT OFF\n"
             with pytest.raises(ValueError, match="one line"):
                 inst.send("A\nB")

@@ -143,7 +143,7 @@ def test_horizon_masks_rays_that_never_meet_the_board(camera, board):
 
 
 def test_photometry_background_and_illumination(camera, board):
-    w, h = board.size_m
+    _w, _h = board.size_m
     T = look_at_board(board, (0.0, 0.0), 0.3)  # aim at the board's corner: a quarter of the view
     img = render_board(camera, board, T, noise_std=0.0, background=40, illumination=0.8)
     assert img[camera.height // 4, camera.width // 4] == 40  # off the board (top-left quadrant)
@@ -172,7 +172,7 @@ def test_rejects_bad_pose(camera, board):
 def test_dim_board_keeps_the_background_exact(camera, board):
     """Below ~1/10 illumination the background no longer fits the texture's border value: the
     renderer must still show it exactly and scale the board."""
-    w, h = board.size_m
+    _w, _h = board.size_m
     T = look_at_board(board, (0.0, 0.0), 0.3)
     img = render_board(camera, board, T, noise_std=0.0, background=200, illumination=0.05)
     assert img[camera.height // 4, camera.width // 4] == 200

@@ -61,7 +61,7 @@ def test_noise_free_poses_recover_the_truth(tmp_path):
 
 
 def test_rendered_images_combined_beats_shah_twentyfold(image_run):
-    _, world, run = image_run
+    _, _world, run = image_run
     names = [m.name for m in run.methods]
     assert names == ["Shah HEW (nominal)", "combined standard", "combined spherical", "combined weighted",
                      "combined reprojection"]
@@ -163,7 +163,7 @@ def test_cli_bad_input_is_one_line(tmp_path):
 
 
 def test_weighted_mode_on_images_and_refused_without_covariances(image_run, tmp_path):
-    root, world, run = image_run
+    root, _world, run = image_run
     w = run.methods[3]
     assert w.name == "combined weighted" and w.result.success and w.result.preconditioner == "weighted"
     # By default the encoder noise is estimated so that the whitened residuals have unit variance;

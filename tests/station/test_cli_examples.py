@@ -152,7 +152,7 @@ def test_every_example_parses_fits_and_the_safe_ones_run(tmp_path, capsys, monke
             continue
         done.add(tuple(run))
         rc = cli.run(run[1:])
-        out, err = capsys.readouterr()
+        _out, err = capsys.readouterr()
         # A --sim-fault example rehearses a fault: it ends with the fault's exit code (4: the
         # arm's stop confirmed) and one error line, and leaves a dataset that can be resumed.
         want = 4 if "--sim-fault" in run else 0

@@ -209,7 +209,7 @@ def test_station_report_misuse_is_one_line(tmp_path, capsys, argv_of, words):
 
 
 def test_station_report_refuses_a_changed_dataset_and_an_old_output(calibrated, tmp_path, capsys):
-    ds, out = calibrated
+    ds, _out = calibrated
     copy = tmp_path / "ds"
     shutil.copytree(ds, copy)
     img = next((copy / "images").iterdir())

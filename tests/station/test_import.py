@@ -100,7 +100,7 @@ def test_every_convention_imports_the_same_shots(original, tmp_path, fmt, rotati
 
 @pytest.mark.parametrize("rotation", ROTATIONS)
 def test_imported_poses_calibrate_to_the_same_result(original, tmp_path, rotation):
-    root, ds = original
+    _root, ds = original
     pose, mm = (POSES[ROTATIONS.index(rotation) % 2], rotation in ("rpy", "matrix"))
     src = tmp_path / "poses.csv"
     _export(ds, src, fmt="csv", rotation=rotation, pose=pose, mm=mm, deg=mm, names=True)

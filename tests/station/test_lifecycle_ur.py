@@ -27,7 +27,7 @@ def test_lifecycle_through_ur_rtde(tmp_path):
     root = tmp_path / "ur-cell"
     assert cli("init", str(root), "--sim", "--robot", "ur", "--seed", "2", "--time-scale", "40")[0] == 0
     sd = StationDir.open(root)
-    code, out, err = cli("recalibrate", "--station", str(root), "--views", "12", "--check-views", "5", "--json")
+    code, out, _err = cli("recalibrate", "--station", str(root), "--views", "12", "--check-views", "5", "--json")
     first = json.loads(out)
     assert code == 0 and first["verdict"] == "recalibrated", first["reason"]
     ds = json.loads((root / "runs").joinpath(first["run"].split("/runs/")[1], "acquisition", "dataset.json").read_text())

@@ -77,6 +77,6 @@ def test_cron_line_where_systemd_is_absent_and_dry_run(tmp_path):
 
 
 def test_schedule_refuses_a_missing_folder(tmp_path):
-    code, out, err = cli("schedule", "install", "--station", str(tmp_path / "none"), "--every", "7d")
+    code, _out, err = cli("schedule", "install", "--station", str(tmp_path / "none"), "--every", "7d")
     assert code == 2 and "no such station folder" in err
     assert StationDir  # the folder API the command uses
