@@ -245,7 +245,7 @@ def calibrate_intrinsics(
         else:
             reports.append(ImageReport(name, len(d.ids), float("nan"), float("nan"), False,
                                        f"only {len(d.ids)} corners (need {options.min_corners})"))
-    stds = {n: float(v) for n, v in zip(NAMES, std[:9])}
+    stds = {n: float(v) for n, v in zip(NAMES, std[:9], strict=True)}
     cov, grid, empty = _coverage([px[i] for i in used], w, h)
     # -- quality gates: say what to add
     if len(used) < options.min_images:

@@ -148,7 +148,7 @@ class KinematicModel:
                 f"no movable joint between base_frame {base_frame!r} and flange_frame {flange_frame!r}"
             )
         chain_names = [full.names[j] for j in chain_ids]
-        for j, nm in zip(chain_ids, chain_names):
+        for j, nm in zip(chain_ids, chain_names, strict=True):
             jm = full.joints[j]
             if jm.nv != 1 or jm.nq not in (1, 2):
                 raise ModelError(

@@ -646,7 +646,7 @@ def estimate_pose(det: Detection, camera: CameraModel, board: BoardSpec) -> Pose
     if not n:
         raise CalibrationError(f"IPPE found no solution for {M} corners")
     sols = []
-    for rv, tv in zip(rvecs, tvecs):
+    for rv, tv in zip(rvecs, tvecs, strict=True):
         rv, tv = cv2.solvePnPRefineLM(obj, img, camera.K, camera.dist, rv.copy(), tv.copy(), criteria=_LM_CRITERIA)
         r, _ = _residuals(obj, img, rv, tv, camera)
         if not np.all(np.isfinite(r)):

@@ -560,10 +560,10 @@ class PlanningScene:
             pin.computeCollisions(self.gmodel, self.gdata, False)
             hits += [r.isCollision() for r in self.gdata.collisionResults]
         droppable = ("collision_self", self._tool_reason)
-        keep = [p for p, h in zip(self.pairs, hits) if not (p[2] in droppable and h >= 0.95 * n_samples)]
+        keep = [p for p, h in zip(self.pairs, hits, strict=True) if not (p[2] in droppable and h >= 0.95 * n_samples)]
         self.dropped_pairs = [
             (self.gmodel.geometryObjects[a].name, self.gmodel.geometryObjects[b].name)
-            for (a, b, r), h in zip(self.pairs, hits)
+            for (a, b, r), h in zip(self.pairs, hits, strict=True)
             if r in droppable and h >= 0.95 * n_samples
         ]
         self._set_pairs(keep, self.margin)
@@ -590,7 +590,7 @@ class PlanningScene:
         objs = self.gmodel.geometryObjects
         return [
             (objs[a].name, objs[b].name)
-            for (a, b, _), r in zip(self.pairs, self.gdata.collisionResults)
+            for (a, b, _), r in zip(self.pairs, self.gdata.collisionResults, strict=True)
             if r.isCollision()
         ]
 

@@ -76,7 +76,7 @@ def is_ur_chain(joint_names: Sequence[str]) -> bool:
     if len(joint_names) != 6:
         return False
     prefix = joint_names[0][: len(joint_names[0]) - len(UR_JOINTS[0])]
-    return all(j == prefix + u for j, u in zip(joint_names, UR_JOINTS))
+    return all(j == prefix + u for j, u in zip(joint_names, UR_JOINTS, strict=True))
 
 
 def _z_to(a: F64) -> F64:
@@ -179,9 +179,9 @@ def ur_kinematics_yaml(kin: URKinematics, *, comment: str | None = None) -> str:
     if comment:
         lines += [f"# {c}" if c else "#" for c in comment.splitlines()]
     lines.append("kinematics:")
-    for name, (xyz, rpy) in zip(UR_ENTRIES, kin.entries):
+    for name, (xyz, rpy) in zip(UR_ENTRIES, kin.entries, strict=True):
         lines.append(f"  {name}:")
-        for k, v in zip(("x", "y", "z", "roll", "pitch", "yaw"), (*xyz, *rpy)):
+        for k, v in zip(("x", "y", "z", "roll", "pitch", "yaw"), (*xyz, *rpy), strict=True):
             lines.append(f"    {k}: {float(v) + 0.0!r}")
     lines.append(f"  hash: {kin.hash()}")
     return "\n".join(lines) + "\n"

@@ -207,7 +207,7 @@ class _Move:
     def __init__(self, mid: int, c0: list[float], c1: list[float], ta: float, T: float):
         self.mid = mid
         self.c0 = c0
-        self.dc = [b - a for a, b in zip(c0, c1)]
+        self.dc = [b - a for a, b in zip(c0, c1, strict=True)]
         self.ta, self.T = ta, T
         self.vn = 1.0 / (T - ta) if T > 0 else 0.0  # normalised peak speed, per cycle
         self.an = self.vn / ta if ta > 0 else 0.0  # normalised acceleration, per cycle^2
@@ -408,7 +408,7 @@ class _RsiCore:
                     )
             c0 = list(self._sent)
             dt = cfg.cycle_s
-            d = max(abs(b - a) for a, b in zip(c0, c1))
+            d = max(abs(b - a) for a, b in zip(c0, c1, strict=True))
             vmax = speed / DEG * dt  # deg per cycle
             amax = accel / DEG * dt * dt  # deg per cycle^2
             if d < self._half_quantum:
@@ -602,31 +602,31 @@ class _RsiCore:
             s = mv.law(tau)
             mv.s = s
             sc = self._scale
-            want = [c + s * d for c, d in zip(mv.c0, mv.dc)]
+            want = [c + s * d for c, d in zip(mv.c0, mv.dc, strict=True)]
             # Per-cycle change is measured from what the controller holds (after a late reply it
             # lags the profile); an over-long step is shortened as a whole, so the axes stay on
             # the move's straight joint-space path and keep finishing together while catching up.
-            r = max([abs(w - p) / m for w, p, m in zip(want, applied, self._steps)])
+            r = max([abs(w - p) / m for w, p, m in zip(want, applied, self._steps, strict=True)])
             if r > 1.0:
-                want = [p + (w - p) / r for w, p in zip(want, applied)]
+                want = [p + (w - p) / r for w, p in zip(want, applied, strict=True)]
             # Clamp to the total-correction limits and quantise to the wire's decimals: floor(.)/sc
             # is the double the controller parses from the '%.<d>f' text, so tracking stays exact.
             sent[:] = [
                 _floor((lo if w < lo else hi if w > hi else w) * sc + 0.5) / sc
-                for w, lo, hi in zip(want, self._clo, self._chi)
+                for w, lo, hi in zip(want, self._clo, self._chi, strict=True)
             ]
             if mv.law_done and r <= 1.0:
                 hq = self._half_quantum
-                if all([abs(x - p) <= hq for x, p in zip(sent, applied)]):
+                if all([abs(x - p) <= hq for x, p in zip(sent, applied, strict=True)]):
                     self._move = None  # the controller holds the final correction: done
                     mv.finish()
         else:
             sent[:] = applied
         if self._relative:
             sc = self._scale
-            vals = tuple([_floor((x - p) * sc + 0.5) / sc for x, p in zip(sent, applied)])
+            vals = tuple([_floor((x - p) * sc + 0.5) / sc for x, p in zip(sent, applied, strict=True)])
             # The controller adds the quantised increment: track exactly what it will hold.
-            sent[:] = [p + v for p, v in zip(applied, vals)]
+            sent[:] = [p + v for p, v in zip(applied, vals, strict=True)]
         else:
             vals = tuple(sent)
         return self._tmpl % (*vals, ipoc_b)

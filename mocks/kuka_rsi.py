@@ -96,7 +96,7 @@ class SerialChain:
 
     def fk(self, q: F64) -> F64:
         T = np.eye(4)
-        for Tj, ax, th in zip(self.origins, self.axes, q):
+        for Tj, ax, th in zip(self.origins, self.axes, q, strict=True):
             J = Tj.copy()
             J[:3, :3] = Tj[:3, :3] @ _rot(ax, float(th))
             T = T @ J

@@ -586,7 +586,7 @@ def _driver_envelope(robot: Robot, progress: ProgressSink) -> tuple[F64, F64] | 
     lo, hi = envelope()
     progress.note(
         f"planning within the range {robot.address} reaches this session: "
-        + ", ".join(f"[{math.degrees(a):.0f}, {math.degrees(b):.0f}]" for a, b in zip(lo, hi)) + " deg"
+        + ", ".join(f"[{math.degrees(a):.0f}, {math.degrees(b):.0f}]" for a, b in zip(lo, hi, strict=True)) + " deg"
     )
     return np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
 

@@ -335,7 +335,7 @@ def _check_listed_joints(listed: tuple[str, ...], chain: _Chain, file: Path, urd
         if n not in seen:
             raise _err(file, "robot.joints", f"lacks {n!r} of the {base} -> {flange} chain ({', '.join(chain.joints)})")
     if tuple(listed) != chain.joints:
-        i = next(k for k, (a, b) in enumerate(zip(listed, chain.joints)) if a != b)
+        i = next(k for k, (a, b) in enumerate(zip(listed, chain.joints, strict=True)) if a != b)
         raise _err(
             file,
             f"robot.joints[{i}]",

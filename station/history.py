@@ -356,8 +356,8 @@ def diff_models(a: StoredModel, b: StoredModel, q_views: F64 | None = None) -> d
     ka, kb = a.kinematics(), b.kinematics()
     if ka.model.candidates != kb.model.candidates:
         raise ModelStoreError(f"models {a.id} and {b.id} are of different robots: cannot compare their parameters")
-    sa = dict(zip(ka.params, np.sqrt(np.maximum(np.diag(ka.cov), 0.0))))
-    sb = dict(zip(kb.params, np.sqrt(np.maximum(np.diag(kb.cov), 0.0))))
+    sa = dict(zip(ka.params, np.sqrt(np.maximum(np.diag(ka.cov), 0.0)), strict=True))
+    sb = dict(zip(kb.params, np.sqrt(np.maximum(np.diag(kb.cov), 0.0)), strict=True))
     rows = []
     cand = ka.model.candidates
     # base and camera twists are relative to each run's own Shah guess: compare the transforms

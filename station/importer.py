@@ -165,7 +165,7 @@ def _read_rows(path: Path, fmt: str) -> list[_Row]:
         n = len(rows) + 1
         if len(cells) != len(header):
             raise DatasetError(f"{path} row {n} (line {line_no}): {len(cells)} values for {len(header)} columns")
-        rows.append(_Row(n, line_no, {h: c.strip() for h, c in zip(header, cells)}))
+        rows.append(_Row(n, line_no, {h: c.strip() for h, c in zip(header, cells, strict=True)}))
     return rows
 
 

@@ -351,7 +351,7 @@ class CheckResult:
                     {"id": i, "position_m": float(p), "rotation_rad": float(r), "reprojection_px": float(x),
                      **({"chi2": float(c)} if sc.consistency is not None else {})}
                     for i, p, r, x, c in zip(sc.ids, sc.position_m, sc.rotation_rad, sc.reprojection_px,
-                                             sc.consistency.per_shot if sc.consistency is not None else sc.position_m)
+                                             sc.consistency.per_shot if sc.consistency is not None else sc.position_m, strict=True)
                 ],
             },
             "tests": self.tests,

@@ -151,8 +151,8 @@ def _reprojection_mode(
     intr = None
     if prior is not None and res.success:
         ia = res.intrinsics_identifiability
-        std_by = dict(zip(res.intrinsics_names, res.intrinsics_std))
-        pri_by = dict(zip(prior.refine, prior.std))
+        std_by = dict(zip(res.intrinsics_names, res.intrinsics_std, strict=True))
+        pri_by = dict(zip(prior.refine, prior.std, strict=True))
         intr = IntrinsicsRefinement(res.camera or given, given, res.intrinsics_names,
                                     tuple(float(std_by[n]) for n in res.intrinsics_names),
                                     tuple(float(pri_by[n]) for n in res.intrinsics_names),

@@ -67,7 +67,7 @@ def ml_json(run: CalibrationRun) -> dict[str, Any]:
                 "width": it.camera.width, "height": it.camera.height,
                 "fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
                 "dist": [float(v) for v in it.camera.dist],
-                "refined": list(it.names), "std": dict(zip(it.names, it.std)), "prior_std": dict(zip(it.names, it.prior_std)),
+                "refined": list(it.names), "std": dict(zip(it.names, it.std, strict=True)), "prior_std": dict(zip(it.names, it.prior_std, strict=True)),
                 "fixed": list(it.fixed), "analysis": list(it.lines),
             }
         det[m.name] = rec
@@ -124,10 +124,10 @@ def ml_markdown(run: CalibrationRun) -> list[str]:
 
         names = theta_names(it.given.dist.size)
         g, r = camera_theta(it.given), camera_theta(it.camera)
-        std = dict(zip(it.names, it.std))
+        std = dict(zip(it.names, it.std, strict=True))
         out += ["", f"## Refined intrinsics ({m.name})", "",
                 "| intrinsic | given | refined | 1σ | prior 1σ |", "|---|---|---|---|---|"]
-        pri = dict(zip(it.names, it.prior_std))
+        pri = dict(zip(it.names, it.prior_std, strict=True))
         for j, n in enumerate(names):
             if n.startswith("tau"):
                 continue

@@ -92,7 +92,7 @@ def nested_sets(model: KinematicModel, kept: Sequence[int]) -> list[tuple[str, t
     hew = tuple(i for i in kept if model.candidates[i].group in ("base", "camera"))
     off = tuple(i for i in kept if model.candidates[i].group in ("base", "camera") or model.candidates[i].kind == "offset")
     out: list[tuple[str, tuple[int, ...]]] = []
-    for name, cols in zip(NAMES, (hew, off, tuple(kept))):
+    for name, cols in zip(NAMES, (hew, off, tuple(kept)), strict=True):
         if cols and all(cols != c for _, c in out):
             out.append((name, cols))
     return out

@@ -145,7 +145,7 @@ class SafetyGuard:
         smallest clearance to the box boundary, m."""
         clear = math.inf
         lo, hi = np.asarray(self.box.min_m), np.asarray(self.box.max_m)
-        for name, p in zip(("flange", self.tool_name), self.points(q)):
+        for name, p in zip(("flange", self.tool_name), self.points(q), strict=True):
             if not self.box.contains(p):
                 raise SafetyError(
                     f"{what}: the {name} would be at {_fmt(p)} m, "

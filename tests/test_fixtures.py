@@ -60,7 +60,7 @@ def _fk(model, frame: str, q) -> np.ndarray:
 def _dh(rows, q) -> np.ndarray:
     """Standard DH: prod_i Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i); rows of (d, a, alpha)."""
     T = np.eye(4)
-    for (d, a, al), th in zip(rows, q):
+    for (d, a, al), th in zip(rows, q, strict=True):
         ct, st, ca, sa = np.cos(th), np.sin(th), np.cos(al), np.sin(al)
         T = T @ np.array(
             [[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st], [0, sa, ca, d], [0, 0, 0, 1]]

@@ -655,7 +655,7 @@ class URController:
     def apply_inputs(self, names: list[str], values: list[Any]) -> None:
         wall = time.monotonic()
         with self._lock:
-            for n, v in zip(names, values):
+            for n, v in zip(names, values, strict=True):
                 self._in_update_wall[n] = wall
                 if n.startswith("input_int_register_"):
                     self.in_int[int(n.rsplit("_", 1)[1])] = int(v)

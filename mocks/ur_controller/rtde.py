@@ -256,7 +256,7 @@ class RtdeSession:
                 every = max(1, round(ctrl.config.frequency_hz / freq))
                 self.outputs.append(_OutputRecipe(rid, names, types, recipe_struct(types), every))
             ctrl._log(f"RTDE output recipe {rid} at {freq:g} Hz: {len(names)} fields"
-                      + ("" if valid else f" (invalid: {[n for n, t in zip(names, types) if t not in TYPE_FMT]})"))
+                      + ("" if valid else f" (invalid: {[n for n, t in zip(names, types, strict=True) if t not in TYPE_FMT]})"))
             body = ",".join(types).encode()
             self.send(kind, (bytes([rid]) + body) if self.protocol_version >= 2 else body)
         elif kind == PackageType.CONTROL_PACKAGE_SETUP_INPUTS:

@@ -125,7 +125,7 @@ def run_intrinsics(images: list[Path], *, board: Path | None, config: Path | Non
     typer.echo(f"{res.n_used} of {len(loaded)} images used, reprojection RMS {res.rms_px:.4f} px, corners cover "
                f"{res.coverage:.0%} of the image")
     typer.echo("  " + "  ".join(f"{n} {v:.6g} ± {res.std[n]:.2g}" for n, v in zip(
-        NAMES, [cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2], *cam.dist[:5]])))
+        NAMES, [cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2], *cam.dist[:5]], strict=True)))
     worst = sorted((i for i in res.images if i.used), key=lambda i: -i.rms_px)[:3]
     typer.echo("  worst images: " + ", ".join(f"{i.name} {i.rms_px:.4f} px" for i in worst))
     for i in res.images:

@@ -178,7 +178,7 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"robot {addr}")
             flags = [k for k in ("connected", "moving", "protective_stop", "emergency_stop", "motion_enabled") if getattr(st, k)]
             typer.echo(f"  state: {', '.join(flags) or 'idle'}" + (f" ({st.detail})" if st.detail else ""))
-            for name, v in zip(names, q):
+            for name, v in zip(names, q, strict=True):
                 typer.echo(f"  {name:>22s} {math.degrees(v):10.4f} deg  {v: .6f} rad")
             try:
                 T = np.asarray(robot.read_flange_pose(), dtype=np.float64)

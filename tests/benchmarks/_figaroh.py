@@ -103,7 +103,7 @@ class FigarohFit:
         pin = self.pin
         cols = ["x1", "y1", "z1", "phix1", "phiy1", "phiz1"] + self.joint_names
         rows = []
-        for qi, Ti in zip(q, T):
+        for qi, Ti in zip(q, T, strict=True):
             rpy = pin.rpy.matrixToRpy(Ti[:3, :3])
             rows.append(list(Ti[:3, 3]) + list(rpy) + list(qi))
         path.write_text(",".join(cols) + "\n" + "\n".join(",".join(f"{v:.17g}" for v in r) for r in rows) + "\n")

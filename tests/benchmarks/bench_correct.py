@@ -60,9 +60,9 @@ def main() -> int:
             q_c = np.stack([models.corrected.ik(T, world.q_home).q for T in targets])
             t_ik = (time.perf_counter() - t) / len(targets)
             # The baseline on the same IK branch: started at the corrected answer.
-            q_n = np.stack([models.nominal.ik(T, q).q for T, q in zip(targets, q_c)])
-            e_c = np.array([pose_errors(world.true_T_board_camera(q), T) for q, T in zip(q_c, targets)])
-            e_n = np.array([pose_errors(world.true_T_board_camera(q), T) for q, T in zip(q_n, targets)])
+            q_n = np.stack([models.nominal.ik(T, q).q for T, q in zip(targets, q_c, strict=True)])
+            e_c = np.array([pose_errors(world.true_T_board_camera(q), T) for q, T in zip(q_c, targets, strict=True)])
+            e_n = np.array([pose_errors(world.true_T_board_camera(q), T) for q, T in zip(q_n, targets, strict=True)])
             (pc, rc), (pn, rn) = e_c.mean(axis=0), e_n.mean(axis=0)
             rows.append((pc, rc, pn, rn))
             print(f"{robot:<10}{seed:>5}{len(targets):>6}{pc * 1e6:>14.2f}{rc * 1e6:>8.1f}{pn * 1e6:>17.1f}{rn * 1e6:>8.1f}"

@@ -33,7 +33,7 @@ def bench_ik(w: SimWorld, n: int = 300) -> tuple[float, float, float]:
     Q = rng.uniform(np.maximum(c.lower, -np.pi), np.minimum(c.upper, np.pi), (n, c.nq))
     Ts = [c.fk(q) for q in Q]
     t = time.perf_counter()
-    for q, T in zip(Q, Ts):
+    for q, T in zip(Q, Ts, strict=True):
         solve_ik(c, T, c.clamp(q + rng.normal(0, 0.2, c.nq)), rng=rng)
     near = (time.perf_counter() - t) / n * 1e3
     mid = 0.5 * (c.lower + c.upper)

@@ -68,7 +68,7 @@ def naive_cycle(pkt: bytes) -> bytes:
     _d = int(root.find("Delay").get("D"))
     ipoc = root.find("IPOC").text
     sen = ET.Element("Sen", Type="ImFree")
-    ET.SubElement(sen, "AK", {f"A{i}": f"{v - h:.4f}" for i, (v, h) in enumerate(zip(q, HOME), 1)})
+    ET.SubElement(sen, "AK", {f"A{i}": f"{v - h:.4f}" for i, (v, h) in enumerate(zip(q, HOME, strict=True), 1)})
     ET.SubElement(sen, "IPOC").text = ipoc
     return ET.tostring(sen)
 
@@ -127,14 +127,14 @@ def micro_benchmark(n: int) -> list[tuple[str, float]]:
 
 
 def cpu_idle_share(t0: list[int], t1: list[int]) -> float:
-    d = [b - a for a, b in zip(t0, t1)]
+    d = [b - a for a, b in zip(t0, t1, strict=True)]
     return (d[3] + d[4]) / max(1, sum(d))  # idle + iowait over all
 
 
 def cpu_steal_share(t0: list[int], t1: list[int]) -> float:
     """Share of the CPU time the hypervisor gave to others (steal): in a VM, time when no priority
     inside it can run anything."""
-    d = [b - a for a, b in zip(t0, t1)]
+    d = [b - a for a, b in zip(t0, t1, strict=True)]
     return d[7] / max(1, sum(d)) if len(d) > 7 else 0.0
 
 

@@ -67,7 +67,7 @@ def test_corrected_model_matches_calibrated_prediction_and_ik_inverts_it(robot):
 def test_nominal_rebuilt_from_corrected_urdf_is_the_nominal_kinematics(robot):
     nominal, text, km, x, T_bb, T_fc = _corrected(robot, seed=3)
     base, flange = CASES[robot]
-    params = dict(zip(km.names, x.tolist()))
+    params = dict(zip(km.names, x.tolist(), strict=True))
     m = nominal_from_corrected(text, base, flange, params, T_bb, T_fc)
     ref = Chain.from_urdf(nominal, base, flange, T_tip_tool=T_fc)
     rng = np.random.default_rng(2)
@@ -110,7 +110,7 @@ def test_path_stays_on_one_branch():
              for t in np.linspace(0, 2 * np.pi, 24)]
     sol = m.solve_path(np.stack(poses), q0)
     assert sol.q.shape == (24, 6) and np.all(sol.pos_error_m < 1e-9) and np.all(sol.rot_error_rad < 1e-9)
-    for q, T in zip(sol.q, poses):
+    for q, T in zip(sol.q, poses, strict=True):
         assert max(pose_errors(m.fk(q), T)) < 1e-9
     assert np.all(np.sign(sol.q[:, 2]) == np.sign(q0[2])) and np.all(np.sign(sol.q[:, 4]) == np.sign(q0[4]))
     assert np.max(np.abs(np.diff(sol.q, axis=0))) < 0.3, "a joint jumped between neighbouring poses"

@@ -62,7 +62,7 @@ def _ur_macro_urdf(kin: dict, prefix: str = "") -> str:
     out = ['<robot name="ur_from_yaml">'] + [f'<link name="{prefix}{n}"/>' for n in links]
     out.append(f'<joint name="{prefix}base_link-base_link_inertia" type="fixed"><parent link="{prefix}base_link"/>'
                f'<child link="{prefix}base_link_inertia"/><origin xyz="0 0 0" rpy="0 0 {PI}"/></joint>')
-    for k, (entry, joint) in enumerate(zip(UR_ENTRIES, UR_JOINTS)):
+    for k, (entry, joint) in enumerate(zip(UR_ENTRIES, UR_JOINTS, strict=True)):
         e = kin[entry]
         out.append(
             f'<joint name="{prefix}{joint}" type="revolute"><parent link="{prefix}{links[k + 1]}"/>'
@@ -81,7 +81,7 @@ def _fk(urdf: str, joints, q, a: str, b: str) -> np.ndarray:
     model = pin.buildModelFromXML(urdf)
     data = model.createData()
     qv = pin.neutral(model)
-    for name, v in zip(joints, q):
+    for name, v in zip(joints, q, strict=True):
         qv[model.joints[model.getJointId(name)].idx_q] = v
     pin.framesForwardKinematics(model, data, qv)
     return inv(data.oMf[model.getFrameId(a)].homogeneous) @ data.oMf[model.getFrameId(b)].homogeneous
@@ -210,7 +210,7 @@ def test_tf_yaml_and_static_transform_commands_reproduce_the_transforms():
     rng = np.random.default_rng(9)
     tfs = [("board", "base_link", _random_T(rng, 0.5)), ("tool0", "camera_optical", _random_T(rng, 0.05))]
     doc = yaml.safe_load(tf_yaml(tfs, comment="x"))
-    for e, (parent, child, T) in zip(doc["transforms"], tfs):
+    for e, (parent, child, T) in zip(doc["transforms"], tfs, strict=True):
         assert e["header"]["frame_id"] == parent and e["child_frame_id"] == child
         t, r = e["transform"]["translation"], e["transform"]["rotation"]
         R = Rotation.from_quat([r["x"], r["y"], r["z"], r["w"]]).as_matrix()
@@ -220,7 +220,7 @@ def test_tf_yaml_and_static_transform_commands_reproduce_the_transforms():
     assert sh.startswith("#!/bin/sh\n")
     cmds = [ln for ln in sh.splitlines() if ln.startswith("ros2 run tf2_ros static_transform_publisher")]
     assert len(cmds) == 2
-    for cmd, (parent, child, T) in zip(cmds, tfs):
+    for cmd, (parent, child, T) in zip(cmds, tfs, strict=True):
         a = dict(re.findall(r"--([a-z-]+) (\S+)", cmd))
         assert a["frame-id"] == parent and a["child-frame-id"] == child and cmd.endswith(" &")
         R = Rotation.from_quat([float(a[k]) for k in ("qx", "qy", "qz", "qw")]).as_matrix()

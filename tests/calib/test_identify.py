@@ -3,6 +3,8 @@ status/messages on rank-deficient or diverging problems, input validation."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -130,7 +132,7 @@ def test_noise_free_recovery_from_nominal_plus_shah(name, make):
     assert res.success, res.message
     assert len(res.params) == EXPECTED[name] and res.names == tuple(m.candidates[i].name for i in res.params)
     assert res.cost < 1e-20 and res.cost_history[0] > 1e-8
-    assert all(b <= a for a, b in zip(res.cost_history, res.cost_history[1:]))
+    assert all(b <= a for a, b in itertools.pairwise(res.cost_history))
     T = m.predict(P.q_test, res.x, he.T_board_base, he.T_flange_camera)
     dp, dr = pose_error(T, P.truth(P.q_test))
     assert dp < 1e-9 and dr < 1e-9

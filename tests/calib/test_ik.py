@@ -142,7 +142,7 @@ def test_speed_near_seed():
     Ts = [c.fk(q) for q in Q]
     seeds = [c.clamp(q + rng.normal(0, 0.2, 6)) for q in Q]
     t = time.perf_counter()
-    ok = sum(solve_ik(c, T, s, rng=rng).success for T, s in zip(Ts, seeds))
+    ok = sum(solve_ik(c, T, s, rng=rng).success for T, s in zip(Ts, seeds, strict=True))
     dt = (time.perf_counter() - t) / len(Q)
     assert ok == len(Q)
     assert dt < 3e-3, f"{dt * 1e3:.2f} ms per IK"  # ~0.3 ms measured; loose for a shared CPU

@@ -45,7 +45,7 @@ def test_recovers_the_true_intrinsics_within_the_stated_uncertainty():
     assert r.problems == () and r.n_used >= 10
     est = [r.camera.K[0, 0], r.camera.K[1, 1], r.camera.K[0, 2], r.camera.K[1, 2]]
     true = [cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]]
-    for n, e, t in zip(("fx", "fy", "cx", "cy"), est, true):
+    for n, e, t in zip(("fx", "fy", "cx", "cy"), est, true, strict=True):
         assert abs(e - t) < 4 * r.std[n] + 0.01, (n, e, t, r.std[n])
         assert r.std[n] < 0.1  # px
     for j, n in enumerate(("k1", "k2", "p1", "p2", "k3")):

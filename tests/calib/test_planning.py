@@ -294,7 +294,7 @@ def test_plan_round_trips_through_plain_json(planned):
     assert back.message == plan.message and dict(back.rejected) == dict(plan.rejected)
     assert back.options == plan.options and back.tour_time_s == plan.tour_time_s
     assert np.array_equal(back.q_start, plan.q_start)
-    for a, b in zip(plan.views, back.views):
+    for a, b in zip(plan.views, back.views, strict=True):
         assert np.array_equal(a.q, b.q) and np.array_equal(a.T_base_camera, b.T_base_camera)
         assert np.array_equal(a.target_board, b.target_board) and np.array_equal(a.direction, b.direction)
         assert a.roll_rad == b.roll_rad and a.n_corners == b.n_corners

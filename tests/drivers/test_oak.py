@@ -424,7 +424,7 @@ def test_no_device_fails_fast_and_clearly():
     assert "devices []" in out.stdout, out.stdout + out.stderr
     lines = [ln.split("|", 2) for ln in out.stdout.splitlines() if "|" in ln]
     assert len(lines) == 2, out.stdout + out.stderr
-    for (kind, seconds, msg), what in zip(lines, ("any OAK device", "OAK device '14442C108144F1D000'")):
+    for (kind, seconds, msg), what in zip(lines, ("any OAK device", "OAK device '14442C108144F1D000'"), strict=True):
         assert kind == "ConnectionLostError"
         assert float(seconds) < 5.0
         assert f"could not find {what} over USB" in msg or f"could not connect to {what} over USB" in msg

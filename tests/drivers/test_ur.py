@@ -446,7 +446,7 @@ def test_movel_arrives_on_a_straight_line(sim, robot):
     assert s[0] < 0.3 and s[-1] > 0.7 and np.all(np.diff(s) > -1e-3)  # sampled along it, forwards
     # the orientation is slerped with the same fraction
     w = se3.R_to_rotvec(T0[:3, :3].T @ target[:3, :3])
-    for T, si in zip(samples, s):
+    for T, si in zip(samples, s, strict=True):
         R_line = T0[:3, :3] @ se3.rotvec_to_R(np.clip(si, 0, 1) * w)
         assert se3.rotation_angle(R_line.T @ T[:3, :3]) < 2e-3
     T = robot.read_flange_pose()

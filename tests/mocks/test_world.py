@@ -58,7 +58,7 @@ def test_perturbation_magnitudes_match_the_requested_sigmas():
     assert 1.2e-3 < off.std() < 1.8e-3
     w = worlds[0]
     # True joint origins are the nominal ones times the recorded twists.
-    for Tn, Tt, xi in zip(w.nominal_joint_placements(), w.true_joint_placements(), w.joint_origin_twists):
+    for Tn, Tt, xi in zip(w.nominal_joint_placements(), w.true_joint_placements(), w.joint_origin_twists, strict=True):
         assert np.allclose(Tn @ se3.exp6(xi), Tt, atol=1e-12)
         assert 1e-5 < np.linalg.norm(xi) < 5e-3
     # Flange error: mm / mrad level, never zero.
@@ -86,7 +86,7 @@ def test_true_kinematics_equal_a_hand_built_chain(ur):
     for _ in range(5):
         q = rng.uniform(-3, 3, 6)
         T = np.eye(4)
-        for Tn, xi, qj, oj in zip(w.nominal_joint_placements(), w.joint_origin_twists, q, w.joint_offsets_rad):
+        for Tn, xi, qj, oj in zip(w.nominal_joint_placements(), w.joint_origin_twists, q, w.joint_offsets_rad, strict=True):
             T = T @ Tn @ se3.exp6(xi) @ rz(qj + oj)
         assert np.allclose(T @ T_6_tool, w.true_T_base_flange(q), atol=1e-12)
         assert np.allclose(w.true_T_base_flange(q) @ w.T_flange_camera, w.true_T_base_camera(q), atol=1e-12)

@@ -84,9 +84,9 @@ def test_corrected_urdf_reproduces_the_calibrated_poses(image_run):
     bid = model.getFrameId("board")
     _, _, T_pred, q_read = _truth_error(run, world, n=8, seed=5)
     names = run.model.joint_names
-    for q, Tp in zip(q_read, T_pred):
+    for q, Tp in zip(q_read, T_pred, strict=True):
         qp = pin.neutral(model)
-        for name, v in zip(names, q):
+        for name, v in zip(names, q, strict=True):
             j = model.getJointId(name)
             qp[model.idx_qs[j]] = v
         pin.framesForwardKinematics(model, data, qp)

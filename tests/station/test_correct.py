@@ -38,8 +38,8 @@ def test_commanding_through_the_correction_beats_the_nominal_twentyfold(calibrat
     sol_n = models.nominal.solve_path(targets, world.q_home)
     # What the arm really does: the controller moves the joints to the values sent; the camera lands
     # where the TRUE kinematics put it.
-    err_c = np.array([pose_errors(world.true_T_board_camera(q), T) for q, T in zip(sol_c.q, targets)])
-    err_n = np.array([pose_errors(world.true_T_board_camera(q), T) for q, T in zip(sol_n.q, targets)])
+    err_c = np.array([pose_errors(world.true_T_board_camera(q), T) for q, T in zip(sol_c.q, targets, strict=True)])
+    err_n = np.array([pose_errors(world.true_T_board_camera(q), T) for q, T in zip(sol_n.q, targets, strict=True)])
     pos_c, rot_c = err_c.mean(axis=0)
     pos_n, rot_n = err_n.mean(axis=0)
     assert pos_n / pos_c >= 20 and rot_n / rot_c >= 20, (pos_c, pos_n, rot_c, rot_n)
@@ -63,7 +63,7 @@ def test_cli_poses_in_joint_values_out_and_back(calibrated):
     assert r.exit_code == 0, r.output
     out = json.loads(r.output)
     assert out["joint_names"] == list(world.joint_names) and len(out["results"]) == 3
-    for res, T in zip(out["results"], Ts):
+    for res, T in zip(out["results"], Ts, strict=True):
         q = np.array(res["corrected"]["q_rad"])
         assert max(pose_errors(corr.fk(q), T)) < 1e-8
         assert 1e-5 < np.max(np.abs(np.array(res["nominal"]["q_rad"]) - q)) < 0.05  # the baseline differs

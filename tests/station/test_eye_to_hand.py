@@ -113,9 +113,9 @@ def test_corrected_urdf_has_the_fixed_camera_and_the_board_on_the_flange(e2h):
     rng = np.random.default_rng(5)
     q = world.views(6, rng, standoff_m=0.3)
     T_pred = run.model.predict(q, run.chosen.x, run.methods[0].T_board_base, run.methods[0].T_flange_camera)
-    for qi, Tp in zip(q, T_pred):
+    for qi, Tp in zip(q, T_pred, strict=True):
         qp = pin.neutral(model)
-        for name, v in zip(run.model.joint_names, qi):
+        for name, v in zip(run.model.joint_names, qi, strict=True):
             qp[model.idx_qs[model.getJointId(name)]] = v
         pin.framesForwardKinematics(model, data, qp)
         T = se3.inv(data.oMf[board].homogeneous) @ data.oMf[cam].homogeneous

@@ -57,8 +57,8 @@ def _export(ds, path: Path, *, fmt: str, rotation: str, pose: str, mm: bool, deg
             r = T[:3, :3].reshape(-1)
         if rotation in ("rotvec", "rpy") and deg:
             r = np.degrees(r)
-        rows.append({"id": s.id, **dict(zip(joints, map(float, q))), **dict(zip("xyz", map(float, xyz))),
-                     **dict(zip(rot_cols, map(float, r))), "note": f"shot {s.id}"})
+        rows.append({"id": s.id, **dict(zip(joints, map(float, q), strict=True)), **dict(zip("xyz", map(float, xyz), strict=True)),
+                     **dict(zip(rot_cols, map(float, r), strict=True)), "note": f"shot {s.id}"})
     if fmt == "csv":
         with open(path, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -89,7 +89,7 @@ def test_every_convention_imports_the_same_shots(original, tmp_path, fmt, rotati
     assert res.n_shots == len(ds.shots) == len(imp.shots) and imp.robot.joints == ds.robot.joints
     # Default frames: the URDF's root and its `flange` link (calib.ik.default_frames).
     assert (imp.robot.base_frame, imp.robot.flange_frame) == ("base_link", "flange")
-    for a, b in zip(ds.shots, imp.shots):
+    for a, b in zip(ds.shots, imp.shots, strict=True):
         assert a.id == b.id
         np.testing.assert_allclose(b.q, a.q, atol=1e-12, rtol=0)
         np.testing.assert_allclose(b.T_board_camera, a.T_board_camera, atol=1e-12, rtol=0)
@@ -183,7 +183,7 @@ def test_cli_imports_the_fixture_and_refuses_in_one_line(tmp_path):
                                   "--rotation", "rpy", "--angle-unit", "deg"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     a, b = load_dataset(tmp_path / "a"), load_dataset(tmp_path / "b")
-    for sa, sb in zip(a.shots, b.shots):  # the two example files hold the same shots
+    for sa, sb in zip(a.shots, b.shots, strict=True):  # the two example files hold the same shots
         np.testing.assert_allclose(sa.T_board_camera, sb.T_board_camera, atol=1e-9)
         np.testing.assert_allclose(sa.q, sb.q, atol=1e-12)
     # Quaternion columns read as a rotation vector: refused, naming the missing column.
