@@ -333,13 +333,13 @@ def joint_origins_yaml(
         if name not in joints:
             raise ModelError(f"origin correction for unknown joint {name!r}")
         j = joints[name]
-        O = _origin_T(j, f"joint {name!r}")
+        T_nom = _origin_T(j, f"joint {name!r}")
         C = _check_T(C, f"origin correction of joint {name!r}")
         parent, child = j.find("parent"), j.find("child")
         if parent is None or child is None:
             raise ModelError(f"URDF joint {name!r} lacks a <parent> or <child>")
         lines += [f"  {name}:", f"    parent: {parent.get('link')}", f"    child: {child.get('link')}"]
-        for key, T in (("origin", O @ C), ("nominal", O), ("correction", C)):
+        for key, T in (("origin", T_nom @ C), ("nominal", T_nom), ("correction", C)):
             xyz, rpy = T_to_urdf_origin(T)
             lines += [f"    {key}:", f"      xyz: {_yaml_list(xyz)}", f"      rpy: {_yaml_list(rpy)}"]
         if offsets_rad is not None and name in offsets_rad:

@@ -646,7 +646,7 @@ class PlanningScene:
         pts = coal.StdVec_Vec3s()
         pts.extend([p for p in np.vstack([near, far])])
         frustum = coal.Convex.convexHull(pts, False, "")
-        I = coal.Transform3s()
+        identity = coal.Transform3s()
         m, d = self.chain.model, self.chain.data
         self.chain.fk_frames(q)
         pin.updateGeometryPlacements(m, d, self.gmodel, self.gdata)
@@ -655,7 +655,7 @@ class PlanningScene:
         objs = self.gmodel.geometryObjects
         for g in self.robot_geoms:
             res.clear()
-            if coal.collide(frustum, I, objs[g].geometry, _tf(self.gdata.oMg[g]), req, res):
+            if coal.collide(frustum, identity, objs[g].geometry, _tf(self.gdata.oMg[g]), req, res):
                 return False
         return True
 

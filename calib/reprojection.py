@@ -804,7 +804,7 @@ def identify_reprojection(
         s, ev, it, status, message = _inner_solve(pb, s, sig_px, sig_q, opt, lim, hist)
         total_it += it
         if status >= 0 and estimated:
-            for n_vce in range(1, opt.vce_max_iter + 1):
+            for n_vce in range(1, opt.vce_max_iter + 1):  # noqa: B007 -- the count is reported after the loop
                 st = _statistics(pb, ev)
                 n_par = k + refine.size + q.shape[0] * pb.nq
                 h_q = st.h_q / sig_q**2 if eiv else 0.0

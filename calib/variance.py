@@ -151,7 +151,7 @@ def identify_variance_components(
     x = r0.x
     total = float(np.mean(np.einsum("k,knii->n", th, Q)))  # typical total variance per shot
     neg = np.zeros(3, dtype=int)
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):  # noqa: B007 -- the count is reported after the loop
         Sig = np.einsum("k,knij->nij", th * active, Q) / w[:, None, None]
         mk = Measurements(Tm, cov=Sig)
         res = identify(model, q, mk, T0bb, T0fc, preconditioner=Weighted(0.0, 0.0, 1e-12), params=params, x0=x)
@@ -201,7 +201,7 @@ def identify_variance_components(
         neg[act[bad]] += 1
         neg[act[~bad]] = 0
         new[act[bad]] = 0.1 * th[act[bad]]
-        for a, c in enumerate(act):
+        for _a, c in enumerate(act):
             if red[c] < min_redundancy or neg[c] >= 3 or new[c] * np.trace(Q[c, 0]) < 1e-8 * total:
                 active[c] = False
                 new[c] = 0.0
@@ -295,7 +295,7 @@ def encoder_sigma_unit_variance(
         Tm = meas.T_board_camera
         e = np.concatenate([T[:, :3, 3] - Tm[:, :3, 3], _rotvec(T[:, :3, :3] @ np.swapaxes(Tm[:, :3, :3], 1, 2))], axis=1)
 
-        def g(log_s: float) -> float:
+        def g(log_s: float, e: F64 = e) -> float:  # e bound now: g belongs to this iteration
             S = C + np.exp(2.0 * log_s) * Q
             return float(np.einsum("ni,ni->", e, np.linalg.solve(S, e[:, :, None])[:, :, 0])) / dof - 1.0
 

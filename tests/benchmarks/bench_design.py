@@ -108,7 +108,7 @@ def main() -> int:
                 Tp = model.predict(qq, x, he.T_board_base, he.T_flange_camera)
                 e = np.linalg.norm(Tp[:, :3, 3] - Tv[:, :3, 3], axis=1)
                 vals += [float(e.mean()), float(e.max())]
-            key = "random, %d views" % N if name.startswith("random") else name
+            key = f"random, {N} views" if name.startswith("random") else name
             res.setdefault(key, []).append(tuple(vals))
             line.append(f"{name.split(',')[0]} {vals[0] * 1e6:.1f}")
         print(f"  seed {seed}: pool {len(Q)} views ({t_plan[-1]:.1f} s to plan and choose); mean position µm: "

@@ -133,7 +133,8 @@ def main() -> int:
     for N, runs in ((20, 21), (200, 11), (2000, 5)):
         qN, mN, bN, cN = make(model, N, 2)
         selN = select_identifiable(model, qN, bN, cN)
-        fn = lambda: identify(model, qN, mN, bN, cN, preconditioner=standard(), params=selN)  # noqa: E731
+        # called only within this iteration
+        fn = lambda: identify(model, qN, mN, bN, cN, preconditioner=standard(), params=selN)  # noqa: E731, B023
         fn()
         t, r = timed(fn, runs)
         scale.append((N, t, runs, r.n_iter, len(selN.kept)))

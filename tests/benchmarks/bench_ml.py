@@ -267,7 +267,8 @@ def timing_block() -> list[str]:
         meas = Measurements(T, corners=tuple((s.ids, s.px) for s in sh), camera=w.camera, board_points=w.board.corners_board())
         he = shah(m.fk_base_flange(q), T)
         sel = select_identifiable(m, q, he.T_board_base, he.T_flange_camera)
-        t = _time(lambda: identify_reprojection(m, q, meas, he.T_board_base, he.T_flange_camera, params=sel), reps=5)
+        # the lambda is timed within this iteration
+        t = _time(lambda: identify_reprojection(m, q, meas, he.T_board_base, he.T_flange_camera, params=sel), reps=5)  # noqa: B023
         ncorn = np.mean([len(s.ids) for s in sh])
         out.append(f"reprojection identification, {N} shots x {ncorn:.0f} corners: {t:.3f} s median of 5 "
                    f"(target <= {target:g} s: {'met' if t <= target else 'NOT met'})")

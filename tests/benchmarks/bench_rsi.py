@@ -24,6 +24,7 @@ runs real-time), and ends with a two-row table of the replies later than 1 ms.
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import os
 import statistics
@@ -38,8 +39,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
-
-import itertools
 
 from drivers.kuka_rsi import KukaRsiRobot, RsiConfig, _attr_floats, _RsiCore  # noqa: E402
 from mocks.kuka_rsi import start_kuka_simulator  # noqa: E402

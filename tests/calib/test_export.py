@@ -149,8 +149,8 @@ def test_corrected_urdf_keeps_everything_else():
         comment="calibrated -- test",
     )
     a, b = ET.fromstring(nominal), ET.fromstring(out)  # plain ElementTree parses it
-    links_a = [l.get("name") for l in a.iter("link")]
-    links_b = [l.get("name") for l in b.iter("link")]
+    links_a = [lk.get("name") for lk in a.iter("link")]
+    links_b = [lk.get("name") for lk in b.iter("link")]
     assert sorted(links_b) == sorted(links_a + ["board", "camera_optical"])
     joints_a = {j.get("name"): j for j in a.iter("joint")}
     joints_b = {j.get("name"): j for j in b.iter("joint")}
@@ -166,7 +166,7 @@ def test_corrected_urdf_keeps_everything_else():
         if name not in corr:  # untouched origins keep their exact text
             assert ja.find("origin").attrib == jb.find("origin").attrib
     for link in a.iter("link"):
-        lb = next(l for l in b.iter("link") if l.get("name") == link.get("name"))
+        lb = next(lk for lk in b.iter("link") if lk.get("name") == link.get("name"))
         assert [ET.tostring(c) for c in link.iter("collision")] == [ET.tostring(c) for c in lb.iter("collision")]
     assert not list(b.iter("calibration"))
     assert "<!-- calibrated - - test -->" in out
@@ -222,7 +222,7 @@ def test_gimbal_lock_origin_survives_the_round_trip(pitch):
 def _wrap_with_world(nominal: str, T_world_pedestal, T_pedestal_base) -> str:
     """The nominal URDF mounted on a pedestal: world -> pedestal -> base_link (two fixed joints)."""
     robot = ET.fromstring(nominal)
-    for k, (parent, child, T) in enumerate(
+    for _k, (parent, child, T) in enumerate(
         [("world", "pedestal", T_world_pedestal), ("pedestal", "base_link", T_pedestal_base)]
     ):
         xyz, rpy = T_to_urdf_origin(T)

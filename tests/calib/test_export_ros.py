@@ -191,10 +191,10 @@ def test_joint_origins_yaml_gives_the_corrected_origins():
     # A xacro user substitutes the origins into the nominal file: the kinematics become the corrected ones.
     subst = {}
     for name, e in doc["joints"].items():
-        O = urdf_origin_to_T(e["origin"]["xyz"], e["origin"]["rpy"])
+        T_orig = urdf_origin_to_T(e["origin"]["xyz"], e["origin"]["rpy"])
         N = urdf_origin_to_T(e["nominal"]["xyz"], e["nominal"]["rpy"])
-        np.testing.assert_allclose(O, N @ urdf_origin_to_T(e["correction"]["xyz"], e["correction"]["rpy"]), atol=1e-12)
-        subst[name] = inv(N) @ O
+        np.testing.assert_allclose(T_orig, N @ urdf_origin_to_T(e["correction"]["xyz"], e["correction"]["rpy"]), atol=1e-12)
+        subst[name] = inv(N) @ T_orig
         assert e["offset_rad"] == offsets[name]
     rebuilt = right_multiply_origins(nominal, subst)
     rng = np.random.default_rng(0)

@@ -55,7 +55,7 @@ def test_the_chain_is_camera_base_flange_board_and_names_say_so():
 
 def test_unknown_mount_is_refused_naming_the_choices():
     base, flange = ROBOTS["ur5e"]
-    with pytest.raises(ModelError, match="unknown mount 'eye-on-base'.*eye-in-hand, eye-to-hand"):
+    with pytest.raises(ModelError, match=r"unknown mount 'eye-on-base'.*eye-in-hand, eye-to-hand"):
         KinematicModel.from_urdf(urdf_text("ur5e"), base, flange, mount="eye-on-base")
     with pytest.raises(CalibrationError, match="unknown mount"):
         shah(np.tile(np.eye(4), (3, 1, 1)), np.tile(np.eye(4), (3, 1, 1)), mount="hand-in-eye")
@@ -113,7 +113,7 @@ def test_motion_check_passes_on_the_chain_poses_and_catches_a_board_not_on_this_
     ok = check_motion_consistency(m.fk_base_flange(q), m.chain_poses(T), mount=EYE_TO_HAND)
     assert "the board turns as the flange does" in ok.message
     # the joint readings of another arm's shots (shuffled): the board does not follow this flange
-    with pytest.raises(CalibrationError, match="the board does not move with the arm.*seen from the camera"):
+    with pytest.raises(CalibrationError, match=r"the board does not move with the arm.*seen from the camera"):
         check_motion_consistency(m.fk_base_flange(q[::-1]), m.chain_poses(T), mount=EYE_TO_HAND)
 
 

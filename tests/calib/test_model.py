@@ -134,12 +134,12 @@ def test_joints_argument_must_match_chain():
 
 def test_frames_that_are_not_joined_raise_naming_both():
     text = urdf_text("ur5e")
-    with pytest.raises(ModelError, match="'tool0'.*'base_link'|'base_link'.*'tool0'"):
+    with pytest.raises(ModelError, match=r"'tool0'.*'base_link'|'base_link'.*'tool0'"):
         KinematicModel.from_urdf(text, "tool0", "base_link")  # reversed: flange upstream of base
     with pytest.raises(ModelError, match="'no_such_link'"):
         KinematicModel.from_urdf(text, "base_link", "no_such_link")
     # two branches of one tree: the finger is not downstream of the arm
-    with pytest.raises(ModelError, match="'arm'.*'finger'"):
+    with pytest.raises(ModelError, match=r"'arm'.*'finger'"):
         KinematicModel.from_urdf(ODD_URDF, "arm", "finger")
     with pytest.raises(ModelError, match="cannot parse URDF"):
         KinematicModel.from_urdf("<robot name='x'><link", "a", "b")

@@ -53,7 +53,7 @@ def test_good_data_passes_with_noise_and_model_errors():
 def test_frozen_camera_is_said_in_words():
     prob = make_problem("ur5e", 12, seed=2)
     frozen = np.repeat(prob.T_meas[:1], 12, axis=0)
-    with pytest.raises(CalibrationError, match="the camera does not move with the arm.*frozen or stale camera"):
+    with pytest.raises(CalibrationError, match=r"the camera does not move with the arm.*frozen or stale camera"):
         check_motion_consistency(_flange(prob, prob.q), frozen, ids=range(100, 112))
 
 

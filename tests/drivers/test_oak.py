@@ -372,7 +372,7 @@ def test_focus_on_fixed_focus_camera_refused():
         cam = _camera(s)
         with pytest.raises(DriverError, match="fixed focus"):
             cam.configure(CameraSettings(focus=100))
-        with pytest.raises(DriverError, match="lens position must be 0..255"):
+        with pytest.raises(DriverError, match=r"lens position must be 0\.\.255"):
             cam.configure(CameraSettings(focus=300))
         cam.close()
     finally:

@@ -328,7 +328,7 @@ def test_move_slower_than_its_timeout_is_stopped(sim, robot):
     q0 = robot.read_joints()
     target = q0.copy()
     target[0] += 1.5
-    with pytest.raises(DriverTimeoutError, match="did not finish within 0.2 s"):
+    with pytest.raises(DriverTimeoutError, match=r"did not finish within 0\.2 s"):
         robot.move_joints(target, 1.0, 1.4, timeout_s=0.2)  # needs ~0.43 s wall
     st = sim.control.status()
     assert not st["moving"] and abs(np.asarray(st["q"])[0] - target[0]) > 0.1

@@ -85,7 +85,7 @@ def test_controller_refuses_targets_outside_its_limits(world):
     r.enable_motion()
     q = world.q_home.copy()
     q[2] = world.upper[2] + 0.1
-    with pytest.raises(DriverError, match="elbow_joint.*outside the controller limits"):
+    with pytest.raises(DriverError, match=r"elbow_joint.*outside the controller limits"):
         r.move_joints_async(q, 1.0, 1.0)
     assert r.commands == []
 
@@ -123,7 +123,7 @@ def test_protective_stop_mid_move(world):
     r.enable_motion()
     r.inject_protective_stop(at_fraction=0.4)
     target = world.q_home + np.r_[0.8, 0, 0, 0, 0, 0]
-    with pytest.raises(ProtectiveStopError, match="sim://ur5e.*protective stop"):
+    with pytest.raises(ProtectiveStopError, match=r"sim://ur5e.*protective stop"):
         r.move_joints(target, 1.0, 1.4, 10.0)
     assert r.state().protective_stop
     q = r.true_joints()

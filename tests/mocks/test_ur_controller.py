@@ -291,8 +291,8 @@ def test_shared_state_across_processes():
     name = f"sjs_test_{_rng.randint(0, 10**9)}"
     with SharedJointState.create(name, 6, np.arange(6.0)) as owner:
         owner.write(np.linspace(0.1, 0.6, 6), np.full(6, 0.5), 12.5, FLAG_POWERED)
-        code = ("from mocks.shared_state import SharedJointState as S; s = S.attach(%r); x = s.sample(); "
-                "print(x.q.tolist(), x.qd.tolist(), x.t_sim, x.flags); s.close()") % name
+        code = (f"from mocks.shared_state import SharedJointState as S; s = S.attach({name!r}); x = s.sample(); "
+                "print(x.q.tolist(), x.qd.tolist(), x.t_sim, x.flags); s.close()")
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
         assert out.returncode == 0, out.stderr
         assert out.stdout.strip() == f"{np.linspace(0.1, 0.6, 6).tolist()} {[0.5] * 6} 12.5 {FLAG_POWERED}"

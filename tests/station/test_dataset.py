@@ -66,7 +66,7 @@ def _write_meta(folder: Path, meta: dict) -> None:
 
 
 def _lines(folder: Path) -> list[dict]:
-    return [json.loads(l) for l in (folder / "shots.jsonl").read_text().splitlines() if l.strip()]
+    return [json.loads(ln) for ln in (folder / "shots.jsonl").read_text().splitlines() if ln.strip()]
 
 
 def _write_lines(folder: Path, objs: list) -> None:

@@ -94,7 +94,7 @@ def test_caps(guard, cfg):
     assert guard.caps(0.5, 1.0) == (0.5, 1.0)
     with pytest.raises(SafetyError, match="exceeds the config cap"):
         guard.caps(cfg.robot.speed * 1.5)
-    with pytest.raises(SafetyError, match="acceleration .* exceeds"):
+    with pytest.raises(SafetyError, match=r"acceleration .* exceeds"):
         guard.caps(None, cfg.robot.accel * 2)
     with pytest.raises(SafetyError, match="must be > 0"):
         guard.caps(-1.0)

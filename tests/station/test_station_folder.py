@@ -128,7 +128,7 @@ def test_corrupted_model_folders_are_named_and_do_not_hide_the_others(tmp_path):
     assert rows[2][1] is None and "missing" in rows[2][2]
     with pytest.raises(ModelStoreError, match="no such model"):
         load_model(sd, "nope")
-    with pytest.raises(ModelStoreError, match="field .robot. missing"):
+    with pytest.raises(ModelStoreError, match=r"field .robot. missing"):
         rows[0][1].kinematics()
 
 
@@ -137,7 +137,7 @@ def test_station_folder_open_errors(tmp_path):
 
     with pytest.raises(StationDirError, match="no such station folder"):
         StationDir.open(tmp_path / "none")
-    with pytest.raises(StationDirError, match="station.toml missing"):
+    with pytest.raises(StationDirError, match=r"station\.toml missing"):
         StationDir.open(tmp_path)
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from calib.errors import CalibrationError
 from calib.selection import choose_nested, consistency, kfold, paired_improvement, step_change
 
 
@@ -69,5 +70,5 @@ def test_kfold_and_choose_nested():
     assert ch.index == 1 and "kept the simpler" in ch.steps[1]
     ch = choose_nested(["hew", "offsets", "full"], [base, None, base * 0.01], [base, None, base * 0.01])
     assert ch.index == 2 and "not supported" in ch.steps[0]
-    with pytest.raises(Exception):
+    with pytest.raises(CalibrationError, match="no cross-validated errors"):
         choose_nested(["hew"], [None], [None])
