@@ -101,7 +101,8 @@ def ur_kinematics(urdf_text: str, base_frame: str, joint_names: Sequence[str], t
     base_frame: the chain's base link. dh_base_frame: the controller's (DH) base, the YAML's base;
     default ``<prefix>base_link_inertia`` when the URDF has it, else base_frame (the station's UR
     fixture's ``base_link`` is the controller's base). joint_names: the six moving joints, base to
-    tip (``<prefix>shoulder_pan_joint`` ...). tool_frame: the URDF's tool0 (default ``<prefix>tool0``). tol: largest allowed non-screw part (m, rad) of the wrist_3 ->
+    tip (``<prefix>shoulder_pan_joint`` ...). tool_frame: the URDF's tool0 (default ``<prefix>tool0``).
+    tol: largest allowed non-screw part (m, rad) of the wrist_3 ->
     tool0 difference from ur_description's. Raises ModelError when the chain cannot be expressed.
     """
     if not is_ur_chain(joint_names):

@@ -755,7 +755,8 @@ def acquire(
             unsafe[i] = str(e)
     if len(unsafe) == len(plan.views):
         first = next(iter(unsafe.values()))
-        raise SafetyError(f"{cfg.source}: none of the {len(plan.views)} planned views passes the safety checks; nothing moved. First: {first}")
+        raise SafetyError(f"{cfg.source}: none of the {len(plan.views)} planned views passes the safety checks; "
+                          f"nothing moved. First: {first}")
 
     info = RobotInfo(Path(Path(cfg.robot.urdf).name), cfg.robot.base_frame, cfg.robot.flange_frame, tuple(guard.joint_names))
     meta: dict[str, Any] = {

@@ -301,7 +301,8 @@ def tolerance_tests(sc: Score, acc: AcceptanceConfig) -> list[dict[str, Any]]:
     c = sc.consistency
     if c is not None:
         crit = c.critical_ratio(acc.check_alpha)
-        law = f"F({c.dof}, {c.scale_dof}): the noise level is known from {c.scale_dof} residual dof" if c.scale_dof else f"chi-square on {c.dof} dof"
+        law = (f"F({c.dof}, {c.scale_dof}): the noise level is known from {c.scale_dof} residual dof" if c.scale_dof
+               else f"chi-square on {c.dof} dof")
         tests.append(_gate(
             "consistency", c.p_value >= acc.check_alpha, c.ratio, crit,
             f"errors {c.ratio:.2f}x the variance the model's uncertainty and the measurement noise predict "
@@ -404,7 +405,8 @@ def _step_inputs(f: RunFacts, shots: Sequence[Shot], encoder_sigma: float) -> tu
     e[:, :3] = T[:, :3, 3] - T_meas[:, :3, 3]
     e[:, 3:] = _rotvec(T[:, :3, :3] @ np.swapaxes(T_meas[:, :3, :3], 1, 2))
     if all(s.cov is not None for s in shots):
-        C = Weighted(f.sigma_floor_m, f.sigma_floor_rad).covariance(Measurements(T_meas, np.stack([s.cov for s in shots if s.cov is not None])))
+        shot_cov = np.stack([s.cov for s in shots if s.cov is not None])
+        C = Weighted(f.sigma_floor_m, f.sigma_floor_rad).covariance(Measurements(T_meas, shot_cov))
         if encoder_sigma > 0:
             offsets = [c for c, pp in enumerate(f.model.candidates) if pp.kind == "offset"]
             _, Jq = f.model.jacobian(q, f.x, f.T0_board_base, f.T0_flange_camera, cols=offsets)

@@ -67,7 +67,8 @@ def ml_json(run: CalibrationRun) -> dict[str, Any]:
                 "width": it.camera.width, "height": it.camera.height,
                 "fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
                 "dist": [float(v) for v in it.camera.dist],
-                "refined": list(it.names), "std": dict(zip(it.names, it.std, strict=True)), "prior_std": dict(zip(it.names, it.prior_std, strict=True)),
+                "refined": list(it.names), "std": dict(zip(it.names, it.std, strict=True)),
+                "prior_std": dict(zip(it.names, it.prior_std, strict=True)),
                 "fixed": list(it.fixed), "analysis": list(it.lines),
             }
         det[m.name] = rec

@@ -166,7 +166,8 @@ def choose_model(
     if cv[0] is None:
         # Too few shots to cross-validate even hand-eye-world: no evidence for anything richer than
         # what the fit itself did; keep the full model (the acceptance gates judge it).
-        return full, Selection(tuple(Candidate(nm, cols, None, None) for nm, cols in sets), len(sets) - 1, ("too few identification shots to cross-validate",), k)
+        return full, Selection(tuple(Candidate(nm, cols, None, None) for nm, cols in sets), len(sets) - 1,
+                               ("too few identification shots to cross-validate",), k)
     choice = choose_nested(names, [c[0] if c else None for c in cv], [c[1] if c else None for c in cv], ALPHA)
     fitted: dict[int, Any] = {len(sets) - 1: full}
 

@@ -1,5 +1,6 @@
 """What ``station calibrate`` writes: corrected.urdf, calibration.json, report.md, errors.png,
-report.html (``station.html_report``), and the summary table the CLI prints. Units are converted here (µm, µrad, px, mm, deg) and nowhere else.
+report.html (``station.html_report``), and the summary table the CLI prints. Units are converted here
+(µm, µrad, px, mm, deg) and nowhere else.
 
 Works on a ``station.results.CalibrationRun``; never imports the pipeline (``station.calibrate``)."""
 
@@ -275,7 +276,8 @@ def report_markdown(run: CalibrationRun, plot: bool = True) -> str:
         out += ["", "## Model choice (do no harm)", "", f"Exported: **{sel.chosen_name}**. "
                 f"{sel.folds}-fold cross-validation over the identification shots, then never worse than "
                 "hand-eye-world on the verification shots.", "",
-                "| candidate | parameters | CV position (µm) | CV rotation (µrad) | verification position (µm) | verification rotation (µrad) |",
+                "| candidate | parameters | CV position (µm) | CV rotation (µrad) | verification position (µm) "
+                "| verification rotation (µrad) |",
                 "|---|---|---|---|---|---|"]
         for c in sel.candidates:
             def f(v: float | None) -> str:

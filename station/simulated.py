@@ -177,7 +177,8 @@ def acquire_simulated(
         return acquire(
             cfg, st.robot, st.camera, out, clock=st.clock, simulated=True,
             progress=_FaultTrigger(progress or NullProgress(), injector), stop=stop, extra=extra,
-            instrument=st.instrument, preflight=preflight, optimize=optimize, run_info=lambda: {FIRED_KEY: [str(s) for s in injector.fired]},
+            instrument=st.instrument, preflight=preflight, optimize=optimize,
+            run_info=lambda: {FIRED_KEY: [str(s) for s in injector.fired]},
         )
     finally:
         st.close()

@@ -191,7 +191,8 @@ def start_ur_simulator(
     if shared_state:
         from mocks.shared_state import SharedJointState
 
-        name = shared_state if isinstance(shared_state, str) else f"ursim_{host.replace('.', '_')}_{os.getpid()}_{time.monotonic_ns() % 10**9}"
+        name = (shared_state if isinstance(shared_state, str)
+                else f"ursim_{host.replace('.', '_')}_{os.getpid()}_{time.monotonic_ns() % 10**9}")
         shm = SharedJointState.create(name, 6)
     config = URSimConfig(host=host, time_scale=time_scale, robot=robot, seed=seed, faults=faults or URFaults(),
                          powered=powered, q0=None if q0 is None else tuple(float(x) for x in q0),

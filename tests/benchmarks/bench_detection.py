@@ -135,7 +135,8 @@ def main() -> int:
     med = lambda x: float(np.median(x))  # noqa: E731
     print(f"camera 1920x1080 HFOV 60 deg, dist={np.round(dist, 4).tolist()}; board {board.squares} "
           f"{board.square_m * 1e3:g} mm; {len(imgs)} views 0.2-0.3 m, tilt <= 35 deg; cores {os.cpu_count()}")
-    print(f"default_workers() now: {so.default_workers()}; load average at start {load[0]:.2f} (1 min), {load[1]:.2f} (5 min): wall times include "
+    print(f"default_workers() now: {so.default_workers()}; load average at start {load[0]:.2f} (1 min), "
+          f"{load[1]:.2f} (5 min): wall times include "
           "other processes' use of the cores; CPU times are this process's own (all threads)")
     print(f"{'measure':44s} {'median':>10s} {'max':>10s}")
     rows = [

@@ -193,7 +193,8 @@ def test_written_numbers_are_full_precision():
     np.testing.assert_allclose(parsed(joints["tool0-camera_optical"]), T_fc, atol=2e-15, rtol=0)
     for name, C in corr.items():
         np.testing.assert_allclose(parsed(joints[name]), parsed(nominal_joints[name]) @ C, atol=2e-15, rtol=0)
-    digits = [len(t.lstrip("-").replace(".", "").lstrip("0").split("e")[0]) for t in joints["board-base_link"].find("origin").get("xyz").split()]
+    xyz_text = joints["board-base_link"].find("origin").get("xyz")
+    digits = [len(t.lstrip("-").replace(".", "").lstrip("0").split("e")[0]) for t in xyz_text.split()]
     assert max(digits) >= 15  # random doubles need 15-17 significant digits; nothing was rounded
 
 

@@ -194,7 +194,8 @@ def test_dataset_errors(tmp_path):
     d3 = _dataset(tmp_path / "c", [{"id": 0, "q": [0.0], "T_board_camera": np.eye(4).tolist()}])
     with pytest.raises(DriverError, match=r"holds no image shots in shots.jsonl"):
         ReplayCamera(f"replay://{d3}").open()
-    d4 = _dataset(tmp_path / "d", [{"id": 0, "q": [0.0], "image": "images/a.png"}], camera={"width": W, "height": H, "K": [[1, 0]], "dist": [0.0] * 5})
+    d4 = _dataset(tmp_path / "d", [{"id": 0, "q": [0.0], "image": "images/a.png"}],
+                  camera={"width": W, "height": H, "K": [[1, 0]], "dist": [0.0] * 5})
     with pytest.raises(DriverError, match=r"dataset.json: bad camera block"):
         ReplayCamera(f"replay://{d4}").open()
     d5 = _dataset(tmp_path / "e", [{"id": 0, "q": [0.0], "image": "images/a.png"}], camera={**CAMERA_BLOCK, "width": 16})

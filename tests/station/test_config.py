@@ -143,7 +143,8 @@ def test_board_file_relative_to_the_config(tmp_path):
 
 
 def test_inline_intrinsics(tmp_path):
-    text = BASE.replace("[camera.mount]", "[camera.intrinsics]\nwidth = 640\nheight = 480\nfx = 500\nfy = 501\ncx = 319.5\ncy = 239.5\ndist = [0.1, 0, 0, 0, 0]\n[camera.mount]")
+    text = BASE.replace("[camera.mount]", "[camera.intrinsics]\nwidth = 640\nheight = 480\nfx = 500\nfy = 501\n"
+                                          "cx = 319.5\ncy = 239.5\ndist = [0.1, 0, 0, 0, 0]\n[camera.mount]")
     c = load_config(_write(tmp_path, text))
     m = c.camera.intrinsics
     assert m is not None and m.width == 640 and m.K[1, 1] == 501 and m.dist[0] == 0.1
