@@ -78,22 +78,28 @@ class BoardSpec:
         items = list(det.items()) if isinstance(det, Mapping) else [tuple(p) for p in det]
         object.__setattr__(self, "detection", tuple(sorted((str(k), v) for k, v in items)))
         if self.kind == "chessboard":
-            if cols < 3 or rows < 3:
-                raise ValueError(f"a chessboard needs at least 3x3 squares, got {cols}x{rows}")
-            if (cols + rows) % 2 == 0:
-                raise ValueError(f"a chessboard needs an odd number of squares along one side and an even number along "
-                                 f"the other, so that its orientation is unambiguous; got {cols}x{rows}")
-            if not self.square_m > 0:
-                raise ValueError(f"need square_m > 0, got {self.square_m}")
-            if self.marker_m != 0 or self.dictionary or self.legacy:
-                raise ValueError("a chessboard has no markers: marker_m 0, no dictionary, legacy false")
-            for k, v in self.detection:
-                if k not in CHESSBOARD_OPTIONS:
-                    raise ValueError(f"unknown chessboard detection option {k!r} (choose from "
-                                     f"{', '.join(CHESSBOARD_OPTIONS)})")
-                if not isinstance(v, bool):
-                    raise ValueError(f"chessboard detection option {k}: expected true or false, got {v!r}")
-            return
+            self._check_chessboard(cols, rows)
+        else:
+            self._check_charuco(cols, rows)
+
+    def _check_chessboard(self, cols: int, rows: int) -> None:
+        if cols < 3 or rows < 3:
+            raise ValueError(f"a chessboard needs at least 3x3 squares, got {cols}x{rows}")
+        if (cols + rows) % 2 == 0:
+            raise ValueError(f"a chessboard needs an odd number of squares along one side and an even number along "
+                             f"the other, so that its orientation is unambiguous; got {cols}x{rows}")
+        if not self.square_m > 0:
+            raise ValueError(f"need square_m > 0, got {self.square_m}")
+        if self.marker_m != 0 or self.dictionary or self.legacy:
+            raise ValueError("a chessboard has no markers: marker_m 0, no dictionary, legacy false")
+        for k, v in self.detection:
+            if k not in CHESSBOARD_OPTIONS:
+                raise ValueError(f"unknown chessboard detection option {k!r} (choose from "
+                                 f"{', '.join(CHESSBOARD_OPTIONS)})")
+            if not isinstance(v, bool):
+                raise ValueError(f"chessboard detection option {k}: expected true or false, got {v!r}")
+
+    def _check_charuco(self, cols: int, rows: int) -> None:
         if cols < 2 or rows < 2:
             raise ValueError(f"a ChArUco board needs at least 2x2 squares, got {cols}x{rows}")
         if not (0 < self.marker_m < self.square_m):

@@ -90,7 +90,7 @@ def _check_T(T: ArrayLike, what: str) -> F64:
     return A
 
 
-def corrected_urdf(
+def corrected_urdf(  # noqa: C901 -- one pass of checks and edits over the URDF; split into named steps pending (issue 10)
     nominal_urdf: str,
     *,
     base_frame: str,

@@ -158,7 +158,7 @@ def _coverage(points: Sequence[F64], width: int, height: int) -> tuple[float, ND
     return float(np.count_nonzero(grid)) / grid.size, grid, empty
 
 
-def calibrate_intrinsics(
+def calibrate_intrinsics(  # noqa: C901 -- detection, two solves and the quality gates in sequence; split pending (issue 10)
     images: Sequence[tuple[str, NDArray[Any]]],
     board: BoardSpec,
     options: IntrinsicsOptions = IntrinsicsOptions(),

@@ -395,7 +395,7 @@ class PlanningScene:
     Not thread-safe (shared pinocchio/coal scratch data).
     """
 
-    def __init__(
+    def __init__(  # noqa: C901 -- scene set-up step by step (chain, geometry, pairs); split pending (issue 10)
         self,
         urdf_text: str,
         base_frame: str,
@@ -722,7 +722,7 @@ def plan_views(
 # --------------------------------------------------------------------------------------------
 
 
-def _plan(scene: PlanningScene, o: PlanOptions, q_start: F64 | None) -> Plan:
+def _plan(scene: PlanningScene, o: PlanOptions, q_start: F64 | None) -> Plan:  # noqa: C901 -- the planning loop with its fallbacks; split pending (issue 10)
     rng = np.random.default_rng(o.seed)
     chain = scene.chain
     corners = scene.corners

@@ -718,7 +718,7 @@ def _resolve_refine(theta0: F64, prior: IntrinsicsPrior | None) -> tuple[NDArray
     return idx[order], np.asarray(prior.std, dtype=np.float64)[order]
 
 
-def identify_reprojection(
+def identify_reprojection(  # noqa: C901 -- the solver in one place; named steps pending, as for identify() (issue 10)
     model: KinematicModel,
     q: ArrayLike,
     meas: Measurements,

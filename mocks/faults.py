@@ -142,7 +142,7 @@ class FaultInjector:
                 with self._lock:
                     self.fired.append(spec)
 
-    def _fire(self, s: FaultSpec) -> None:
+    def _fire(self, s: FaultSpec) -> None:  # noqa: C901 -- one branch per fault kind; a dispatch table pending (issue 10)
         st = self.station
         arg = 0.0 if s.arg is None else float(s.arg)  # parse_fault_specs gives every kind needing one its ARG
         kind = s.kind

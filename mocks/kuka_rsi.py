@@ -363,7 +363,7 @@ class KukaRsiSimulator:
                 if self._shm_owner:
                     self._shm.unlink()
 
-    def _session(self, sock: socket.socket, perf: Callable[[], float], wall: float) -> None:
+    def _session(self, sock: socket.socket, perf: Callable[[], float], wall: float) -> None:  # noqa: C901 -- the RSI session loop with its timing branches; split pending (issue 10)
         """RSI_ON ... until stopped (late packets, a fault, a limit or stop_rsi())."""
         cfg = self.cfg
         n = self.n

@@ -247,7 +247,7 @@ def split_metrics(
 # The run
 
 
-def calibrate_dataset(
+def calibrate_dataset(  # noqa: C901 -- the calibration pipeline; being split by the calibrate/report item of issue 10
     dataset: Path | str | Dataset,
     options: CalibrateOptions | None = None,
     progress: Progress | None = None,

@@ -504,7 +504,7 @@ def _parse_meta(folder: Path) -> tuple[dict, bytes, RobotInfo, _Chain, CameraMod
 # shots.jsonl
 
 
-def _parse_shot(
+def _parse_shot(  # noqa: C901 -- one check per shot field, each with its own message; split pending (issue 10)
     obj: Any,
     line: int,
     folder: Path,

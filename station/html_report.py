@@ -367,7 +367,7 @@ def _table(head: list[str], rows: list[list[str]], cls: list[str] | None = None,
     return f'<div class="scroll"><table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table></div>'
 
 
-def build_page(run: CalibrationRun, cj: dict[str, Any]) -> tuple[str, dict[str, dict[str, Any]]]:
+def build_page(run: CalibrationRun, cj: dict[str, Any]) -> tuple[str, dict[str, dict[str, Any]]]:  # noqa: C901 -- one section per optional result; split pending (issue 10)
     """(page text with @@FIGURE:name@@ placeholders, {name: {"kind", "data", "alt"}}) for report.html."""
     from station import __version__
 

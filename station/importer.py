@@ -254,7 +254,7 @@ def _chain(urdf_text: str, base: str, flange: str) -> tuple[tuple[str, ...], F64
     return km.joint_names, lo, hi
 
 
-def import_poses(
+def import_poses(  # noqa: C901 -- one check per input column kind; split pending (issue 10)
     source: Path | str,
     out: Path | str,
     urdf: Path | str,

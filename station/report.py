@@ -201,7 +201,7 @@ def calibration_json_light(run: CalibrationRun) -> dict[str, Any]:
             "exported_method": run.chosen.name, "acceptance": _acceptance(run)}
 
 
-def report_markdown(run: CalibrationRun, plot: bool = True) -> str:
+def report_markdown(run: CalibrationRun, plot: bool = True) -> str:  # noqa: C901 -- one section per optional result; split pending (issue 10)
     """An operator-readable report: what was used, the seed's table, parameters, exclusions;
     plot: link errors.png (written beside it by ``write_outputs``)."""
     ds = run.dataset

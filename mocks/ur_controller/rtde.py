@@ -224,7 +224,7 @@ class RtdeSession:
         else:
             self.send(PackageType.TEXT_MESSAGE, bytes([level]) + message.encode())
 
-    def handle(self, kind: int, payload: bytes) -> None:
+    def handle(self, kind: int, payload: bytes) -> None:  # noqa: C901 -- one branch per RTDE package type; a dispatch table pending (issue 10)
         ctrl = self.ctrl
         if kind == PackageType.REQUEST_PROTOCOL_VERSION:
             (version,) = struct.unpack_from(">H", payload)

@@ -255,7 +255,7 @@ class ControlScript:
         for i in range(6):
             self.fout(i, pose[i])
 
-    def process(self, cmd: int) -> bool:
+    def process(self, cmd: int) -> bool:  # noqa: C901 -- one branch per script command; a dispatch table pending (issue 10)
         """One command; returns False for stop script (which ends the program)."""
         ctrl = self.ctrl
         name = COMMAND_NAMES.get(cmd, f"command {cmd}")

@@ -76,9 +76,9 @@ class _LazyHelp(TyperCommand):
         super().format_help(ctx, formatter)
 
 
-def register(app: typer.Typer) -> None:
+def register(app: typer.Typer) -> None:  # noqa: C901 -- only through the nested acquire_cmd below
     @app.command("acquire", cls=_LazyHelp, help=HELP, short_help="Plan views, move the robot through them and record a dataset (--config, --sim or --resume).")
-    def acquire_cmd(
+    def acquire_cmd(  # noqa: C901 -- one branch per mode (--config, --sim, --resume) and option check; split pending (issue 10)
         config: Path | None = typer.Option(None, "--config", "-c", help="Station config (TOML)."),
         out: Path | None = typer.Option(None, "--out", "-o", help="New dataset folder."),
         resume_dir: Path | None = typer.Option(None, "--resume", help="Continue the dataset in this folder."),

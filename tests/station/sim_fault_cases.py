@@ -165,7 +165,7 @@ def _told_after(folder: Path) -> float | None:
     return t(told) - t(armed)
 
 
-def run_case(kind: str, robot: str, folder: Path, *, time_scale: float | None = None, spec: str | None = None,
+def run_case(kind: str, robot: str, folder: Path, *, time_scale: float | None = None, spec: str | None = None,  # noqa: C901 -- one expectation branch per fault kind and robot; split pending (issue 10)
              calibrate: bool = True) -> CaseResult:
     """Rehearse one fault kind on one simulated robot into folder/ds and check everything the issue
     asks (see the module docstring); the failed checks are in ``problems``."""

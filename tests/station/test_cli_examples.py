@@ -98,7 +98,7 @@ def _parse(argv: list[str]) -> None:
         raise AssertionError(f"{' '.join(argv)}: {msg}") from e
 
 
-def test_every_example_parses_fits_and_the_safe_ones_run(tmp_path, capsys, monkeypatch):
+def test_every_example_parses_fits_and_the_safe_ones_run(tmp_path, capsys, monkeypatch):  # noqa: C901 -- one branch per example kind (skipped, safe, parse-only); split pending (issue 10)
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
     examples: list[tuple[str, str]] = []
     for words, _cmd in _commands():
