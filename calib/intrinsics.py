@@ -158,7 +158,7 @@ def _coverage(points: Sequence[F64], width: int, height: int) -> tuple[float, ND
     return float(np.count_nonzero(grid)) / grid.size, grid, empty
 
 
-def calibrate_intrinsics(
+def calibrate_intrinsics(  # noqa: C901 -- detection, two solves and the quality gates in sequence; split pending (issue 10)
     images: Sequence[tuple[str, NDArray[Any]]],
     board: BoardSpec,
     options: IntrinsicsOptions = IntrinsicsOptions(),
@@ -245,7 +245,7 @@ def calibrate_intrinsics(
         else:
             reports.append(ImageReport(name, len(d.ids), float("nan"), float("nan"), False,
                                        f"only {len(d.ids)} corners (need {options.min_corners})"))
-    stds = {n: float(v) for n, v in zip(NAMES, std[:9])}
+    stds = {n: float(v) for n, v in zip(NAMES, std[:9], strict=True)}
     cov, grid, empty = _coverage([px[i] for i in used], w, h)
     # -- quality gates: say what to add
     if len(used) < options.min_images:

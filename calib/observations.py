@@ -111,8 +111,8 @@ _BoardKey = tuple[tuple[int, ...], float, float, str, bool, str, tuple[tuple[str
 @dataclass
 class _Detectors:
     key: _BoardKey
-    fast_markers: "cv2.aruco.ArucoDetector"
-    charuco: "cv2.aruco.CharucoDetector"  # interpolation from given markers / thorough search
+    fast_markers: cv2.aruco.ArucoDetector
+    charuco: cv2.aruco.CharucoDetector  # interpolation from given markers / thorough search
 
 
 # OpenCV detector objects are not safe to share between threads: one set per thread.
@@ -124,7 +124,7 @@ def _board_key(board: BoardSpec) -> _BoardKey:
             board.detection)
 
 
-def make_detector(board: BoardSpec) -> "cv2.aruco.CharucoDetector":
+def make_detector(board: BoardSpec) -> cv2.aruco.CharucoDetector:
     """A thorough ChArUco detector for ``board`` (OpenCV's default marker search)."""
     dp = cv2.aruco.DetectorParameters()
     # Marker corners only seed the ChArUco interpolation and the chessboard corners are refined
@@ -177,7 +177,7 @@ def _charuco(
             cc, ci, _, _ = d.charuco.detectBoard(gray, markerCorners=mc, markerIds=mi)
             n_markers = len(mi)
     if ci is None or len(ci) < _FALLBACK_BELOW:
-        cc2, ci2, mc2, mi2 = d.charuco.detectBoard(gray)
+        cc2, ci2, _mc2, mi2 = d.charuco.detectBoard(gray)
         if ci2 is not None and (ci is None or len(ci2) > len(ci)):
             cc, ci, n_markers = cc2, ci2, 0 if mi2 is None else len(mi2)
         elif ci is None:
@@ -190,7 +190,7 @@ def detect(
     board: BoardSpec,
     *,
     camera: CameraModel | None = None,
-    detector: "cv2.aruco.CharucoDetector | None" = None,
+    detector: cv2.aruco.CharucoDetector | None = None,
     refine: bool = True,
 ) -> Detection:
     """Find the ChArUco corners of ``board`` in ``image`` ((H, W) uint8 grey, or BGR).
@@ -646,7 +646,7 @@ def estimate_pose(det: Detection, camera: CameraModel, board: BoardSpec) -> Pose
     if not n:
         raise CalibrationError(f"IPPE found no solution for {M} corners")
     sols = []
-    for rv, tv in zip(rvecs, tvecs):
+    for rv, tv in zip(rvecs, tvecs, strict=True):
         rv, tv = cv2.solvePnPRefineLM(obj, img, camera.K, camera.dist, rv.copy(), tv.copy(), criteria=_LM_CRITERIA)
         r, _ = _residuals(obj, img, rv, tv, camera)
         if not np.all(np.isfinite(r)):

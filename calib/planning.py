@@ -27,6 +27,7 @@ unit viewing direction (camera -> target) in the board frame, so d . z_board > 0
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -251,7 +252,7 @@ class PlanOptions:
         return d
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "PlanOptions":
+    def from_dict(cls, d: Mapping[str, Any]) -> PlanOptions:
         d = dict(d)
         d["roll_range_deg"] = tuple(d["roll_range_deg"])
         d["camera_body_m"] = tuple(d["camera_body_m"])
@@ -284,7 +285,7 @@ class PlannedView:
         }
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "PlannedView":
+    def from_dict(cls, d: Mapping[str, Any]) -> PlannedView:
         return cls(
             q=np.asarray(d["q"], dtype=np.float64),
             T_base_camera=np.asarray(d["T_base_camera"], dtype=np.float64).reshape(4, 4),
@@ -341,7 +342,7 @@ class Plan:
         }
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "Plan":
+    def from_dict(cls, d: Mapping[str, Any]) -> Plan:
         try:
             return cls(
                 views=tuple(PlannedView.from_dict(v) for v in d["views"]),
@@ -363,7 +364,7 @@ class Plan:
         return json.dumps(self.to_dict(), indent=indent)
 
     @classmethod
-    def from_json(cls, text: str) -> "Plan":
+    def from_json(cls, text: str) -> Plan:
         try:
             d = json.loads(text)
         except json.JSONDecodeError as e:
@@ -394,7 +395,7 @@ class PlanningScene:
     Not thread-safe (shared pinocchio/coal scratch data).
     """
 
-    def __init__(
+    def __init__(  # noqa: C901 -- scene set-up step by step (chain, geometry, pairs); split pending (issue 10)
         self,
         urdf_text: str,
         base_frame: str,
@@ -559,10 +560,10 @@ class PlanningScene:
             pin.computeCollisions(self.gmodel, self.gdata, False)
             hits += [r.isCollision() for r in self.gdata.collisionResults]
         droppable = ("collision_self", self._tool_reason)
-        keep = [p for p, h in zip(self.pairs, hits) if not (p[2] in droppable and h >= 0.95 * n_samples)]
+        keep = [p for p, h in zip(self.pairs, hits, strict=True) if not (p[2] in droppable and h >= 0.95 * n_samples)]
         self.dropped_pairs = [
             (self.gmodel.geometryObjects[a].name, self.gmodel.geometryObjects[b].name)
-            for (a, b, r), h in zip(self.pairs, hits)
+            for (a, b, r), h in zip(self.pairs, hits, strict=True)
             if r in droppable and h >= 0.95 * n_samples
         ]
         self._set_pairs(keep, self.margin)
@@ -589,7 +590,7 @@ class PlanningScene:
         objs = self.gmodel.geometryObjects
         return [
             (objs[a].name, objs[b].name)
-            for (a, b, _), r in zip(self.pairs, self.gdata.collisionResults)
+            for (a, b, _), r in zip(self.pairs, self.gdata.collisionResults, strict=True)
             if r.isCollision()
         ]
 
@@ -645,7 +646,7 @@ class PlanningScene:
         pts = coal.StdVec_Vec3s()
         pts.extend([p for p in np.vstack([near, far])])
         frustum = coal.Convex.convexHull(pts, False, "")
-        I = coal.Transform3s()
+        identity = coal.Transform3s()
         m, d = self.chain.model, self.chain.data
         self.chain.fk_frames(q)
         pin.updateGeometryPlacements(m, d, self.gmodel, self.gdata)
@@ -654,7 +655,7 @@ class PlanningScene:
         objs = self.gmodel.geometryObjects
         for g in self.robot_geoms:
             res.clear()
-            if coal.collide(frustum, I, objs[g].geometry, _tf(self.gdata.oMg[g]), req, res):
+            if coal.collide(frustum, identity, objs[g].geometry, _tf(self.gdata.oMg[g]), req, res):
                 return False
         return True
 
@@ -667,7 +668,7 @@ class PlanningScene:
     def tour_time(self, qs: Sequence[ArrayLike], q_start: ArrayLike | None = None) -> float:
         Q = [np.asarray(q) for q in qs]
         t = 0.0 if q_start is None or not Q else self.move_time(q_start, Q[0])
-        return t + sum(self.move_time(a, b) for a, b in zip(Q[:-1], Q[1:]))
+        return t + sum(self.move_time(a, b) for a, b in itertools.pairwise(Q))
 
     # ---- planning
 
@@ -721,7 +722,7 @@ def plan_views(
 # --------------------------------------------------------------------------------------------
 
 
-def _plan(scene: PlanningScene, o: PlanOptions, q_start: F64 | None) -> Plan:
+def _plan(scene: PlanningScene, o: PlanOptions, q_start: F64 | None) -> Plan:  # noqa: C901 -- the planning loop with its fallbacks; split pending (issue 10)
     rng = np.random.default_rng(o.seed)
     chain = scene.chain
     corners = scene.corners
@@ -846,7 +847,7 @@ def order_tour(cost: F64, start_cost: F64 | None = None) -> list[int]:
         return path
 
     def length(p: list[int]) -> float:
-        return float(s[p[0]] + sum(cost[a, b] for a, b in zip(p[:-1], p[1:])))
+        return float(s[p[0]] + sum(cost[a, b] for a, b in itertools.pairwise(p)))
 
     firsts = [int(np.argmin(s))] if start_cost is not None else range(n)
     path = min((greedy(f) for f in firsts), key=length)

@@ -96,7 +96,7 @@ class Corners:
         return int(self.px.shape[0])
 
     @classmethod
-    def from_measurements(cls, meas: Measurements, min_corners: int = 4) -> "Corners":
+    def from_measurements(cls, meas: Measurements, min_corners: int = 4) -> Corners:
         """Pack ``meas.corners`` with ``meas.board_points``. Every shot needs >= min_corners."""
         if meas.corners is None or meas.board_points is None:
             raise CalibrationError(
@@ -254,7 +254,7 @@ class ReprojectionResult:
     rms_px: float = float("nan")
     shot_rms_px: F64 = field(default_factory=lambda: np.zeros(0))
     vce_iterations: int = 0
-    intrinsics_identifiability: "IntrinsicsIdentifiability | None" = None
+    intrinsics_identifiability: IntrinsicsIdentifiability | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -473,7 +473,7 @@ def _schur(ev: _EvalJ, lam: float, Dy: F64, eiv: bool) -> tuple[F64, F64, F64, F
 
 def _solve_step(ev: _EvalJ, lam: float, Dy: F64, eiv: bool) -> tuple[F64, F64]:
     """Damped Gauss-Newton step (dy (m,), dq step (N, n)) of the reduced system."""
-    S, b, Ainv, K = _schur(ev, lam, Dy, eiv)
+    S, b, Ainv, _K = _schur(ev, lam, Dy, eiv)
     if lam > 0:
         S = S + lam * np.diag(np.diag(S).clip(min=1e-300))
     dz = -np.linalg.solve(S, b)
@@ -629,7 +629,7 @@ def _kind_of(name: str, related: Sequence[str]) -> str:
     return ""
 
 
-def analyse_intrinsics(pb: "_Problem", x: F64, sig_px: float, sig_q: float) -> IntrinsicsIdentifiability:
+def analyse_intrinsics(pb: _Problem, x: F64, sig_px: float, sig_q: float) -> IntrinsicsIdentifiability:
     """Geometric redundancies and statistical support of the refined intrinsics of ``pb`` at the
     model state x and the nominal intrinsics (see ``IntrinsicStatus``)."""
     m, k, p = pb.model, pb.k, pb.p
@@ -718,7 +718,7 @@ def _resolve_refine(theta0: F64, prior: IntrinsicsPrior | None) -> tuple[NDArray
     return idx[order], np.asarray(prior.std, dtype=np.float64)[order]
 
 
-def identify_reprojection(
+def identify_reprojection(  # noqa: C901 -- the solver in one place; named steps pending, as for identify() (issue 10)
     model: KinematicModel,
     q: ArrayLike,
     meas: Measurements,
@@ -804,7 +804,7 @@ def identify_reprojection(
         s, ev, it, status, message = _inner_solve(pb, s, sig_px, sig_q, opt, lim, hist)
         total_it += it
         if status >= 0 and estimated:
-            for n_vce in range(1, opt.vce_max_iter + 1):
+            for n_vce in range(1, opt.vce_max_iter + 1):  # noqa: B007 -- the count is reported after the loop
                 st = _statistics(pb, ev)
                 n_par = k + refine.size + q.shape[0] * pb.nq
                 h_q = st.h_q / sig_q**2 if eiv else 0.0

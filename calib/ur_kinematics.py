@@ -76,7 +76,7 @@ def is_ur_chain(joint_names: Sequence[str]) -> bool:
     if len(joint_names) != 6:
         return False
     prefix = joint_names[0][: len(joint_names[0]) - len(UR_JOINTS[0])]
-    return all(j == prefix + u for j, u in zip(joint_names, UR_JOINTS))
+    return all(j == prefix + u for j, u in zip(joint_names, UR_JOINTS, strict=True))
 
 
 def _z_to(a: F64) -> F64:
@@ -101,7 +101,8 @@ def ur_kinematics(urdf_text: str, base_frame: str, joint_names: Sequence[str], t
     base_frame: the chain's base link. dh_base_frame: the controller's (DH) base, the YAML's base;
     default ``<prefix>base_link_inertia`` when the URDF has it, else base_frame (the station's UR
     fixture's ``base_link`` is the controller's base). joint_names: the six moving joints, base to
-    tip (``<prefix>shoulder_pan_joint`` ...). tool_frame: the URDF's tool0 (default ``<prefix>tool0``). tol: largest allowed non-screw part (m, rad) of the wrist_3 ->
+    tip (``<prefix>shoulder_pan_joint`` ...). tool_frame: the URDF's tool0 (default ``<prefix>tool0``).
+    tol: largest allowed non-screw part (m, rad) of the wrist_3 ->
     tool0 difference from ur_description's. Raises ModelError when the chain cannot be expressed.
     """
     if not is_ur_chain(joint_names):
@@ -179,9 +180,9 @@ def ur_kinematics_yaml(kin: URKinematics, *, comment: str | None = None) -> str:
     if comment:
         lines += [f"# {c}" if c else "#" for c in comment.splitlines()]
     lines.append("kinematics:")
-    for name, (xyz, rpy) in zip(UR_ENTRIES, kin.entries):
+    for name, (xyz, rpy) in zip(UR_ENTRIES, kin.entries, strict=True):
         lines.append(f"  {name}:")
-        for k, v in zip(("x", "y", "z", "roll", "pitch", "yaw"), (*xyz, *rpy)):
+        for k, v in zip(("x", "y", "z", "roll", "pitch", "yaw"), (*xyz, *rpy), strict=True):
             lines.append(f"    {k}: {float(v) + 0.0!r}")
     lines.append(f"  hash: {kin.hash()}")
     return "\n".join(lines) + "\n"

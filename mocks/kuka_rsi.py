@@ -32,10 +32,11 @@ import threading
 import time
 import xml.etree.ElementTree as ET
 from collections import deque
-from multiprocessing.connection import Connection
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
+from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -95,14 +96,14 @@ class SerialChain:
 
     def fk(self, q: F64) -> F64:
         T = np.eye(4)
-        for Tj, ax, th in zip(self.origins, self.axes, q):
+        for Tj, ax, th in zip(self.origins, self.axes, q, strict=True):
             J = Tj.copy()
             J[:3, :3] = Tj[:3, :3] @ _rot(ax, float(th))
             T = T @ J
         return T @ self.tip
 
     @staticmethod
-    def kr6_nominal() -> "SerialChain":
+    def kr6_nominal() -> SerialChain:
         origins = []
         for xyz, _ in _KR6_CHAIN:
             T = np.eye(4)
@@ -113,7 +114,7 @@ class SerialChain:
         return SerialChain(tuple(origins), tuple(np.array(a) for _, a in _KR6_CHAIN), tip)
 
     @staticmethod
-    def from_urdf(path: str | Path, tip_link: str | None = None) -> "SerialChain":
+    def from_urdf(path: str | Path, tip_link: str | None = None) -> SerialChain:
         """Chain of revolute joints from the URDF root to ``tip_link`` (default tool0/flange/last link)."""
         root = ET.parse(str(path)).getroot()
         joints = {}
@@ -365,7 +366,7 @@ class KukaRsiSimulator:
                 if self._shm_owner:
                     self._shm.unlink()
 
-    def _session(self, sock: socket.socket, perf: Callable[[], float], wall: float) -> None:
+    def _session(self, sock: socket.socket, perf: Callable[[], float], wall: float) -> None:  # noqa: C901 -- the RSI session loop with its timing branches; split pending (issue 10)
         """RSI_ON ... until stopped (late packets, a fault, a limit or stop_rsi())."""
         cfg = self.cfg
         n = self.n
@@ -440,7 +441,7 @@ class KukaRsiSimulator:
                 sock.settimeout(rem)
                 try:
                     data = sock.recv(65536)
-                except (socket.timeout, BlockingIOError):
+                except (TimeoutError, BlockingIOError):
                     break
                 except ConnectionRefusedError:  # ICMP port unreachable: nobody listens yet
                     continue
@@ -602,7 +603,7 @@ class KukaSimHandle:
         self._sim.close()
         self._thread.join(timeout=2.0)
 
-    def __enter__(self) -> "KukaSimHandle":
+    def __enter__(self) -> KukaSimHandle:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -670,7 +671,7 @@ class KukaSimProcess:
         if not self._conn.poll(30.0):
             self._proc.kill()
             raise RuntimeError("KUKA RSI simulator process did not start")
-        tag, self.address = self._conn.recv()
+        _tag, self.address = self._conn.recv()
         self._plock = threading.Lock()
 
     def _call(self, cmd: str, *args: Any) -> Any:
@@ -729,7 +730,7 @@ class KukaSimProcess:
                 self._proc.wait()
         self._conn.close()
 
-    def __enter__(self) -> "KukaSimProcess":
+    def __enter__(self) -> KukaSimProcess:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -90,7 +90,7 @@ class SerialSimulator:
         self.connected = True
 
     # --- control from tests -----------------------------------------------------------------
-    def start(self) -> "SerialSimulator":
+    def start(self) -> SerialSimulator:
         self._thread.start()
         return self
 
@@ -113,7 +113,7 @@ class SerialSimulator:
         with self.lock:
             self._close_fds()
 
-    def __enter__(self) -> "SerialSimulator":
+    def __enter__(self) -> SerialSimulator:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -131,7 +131,7 @@ class SerialSimulator:
     def _line_ok(self) -> bool:
         """Do the tty's current settings (set by whoever opened it) match the instrument's?"""
         try:
-            iflag, oflag, cflag, lflag, ispeed, ospeed, cc = termios.tcgetattr(self._slave)
+            _iflag, _oflag, cflag, _lflag, _ispeed, ospeed, _cc = termios.tcgetattr(self._slave)
         except (termios.error, OSError):
             return False
         size = {5: termios.CS5, 6: termios.CS6, 7: termios.CS7, 8: termios.CS8}[self.bytesize]

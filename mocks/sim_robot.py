@@ -67,7 +67,7 @@ class Ringing:
 class SimMove:
     """MotionHandle of one simulated move (times in simulated seconds)."""
 
-    def __init__(self, robot: "SimRobot", seq: int, t0: float, duration: float, target: F64) -> None:
+    def __init__(self, robot: SimRobot, seq: int, t0: float, duration: float, target: F64) -> None:
         self._robot = robot
         self.seq = seq
         self.t0 = t0
@@ -365,7 +365,7 @@ class SimRobot:
 
     def _halt(self, reason: str, decel: float) -> None:
         with self._lock:
-            q, qd = self.motion.state()
+            _q, qd = self.motion.state()
             v = float(np.max(np.abs(qd))) if qd.size else 0.0
             moving = self.motion.moving()
             t = self.clock.now()

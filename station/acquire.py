@@ -275,7 +275,14 @@ class RichProgress:
         self._t0 = 0.0
 
     def start(self, total: int, done: int, planned: int) -> None:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
         self._p = Progress(
             TextColumn("[bold]{task.description}"),
@@ -579,7 +586,7 @@ def _driver_envelope(robot: Robot, progress: ProgressSink) -> tuple[F64, F64] | 
     lo, hi = envelope()
     progress.note(
         f"planning within the range {robot.address} reaches this session: "
-        + ", ".join(f"[{math.degrees(a):.0f}, {math.degrees(b):.0f}]" for a, b in zip(lo, hi)) + " deg"
+        + ", ".join(f"[{math.degrees(a):.0f}, {math.degrees(b):.0f}]" for a, b in zip(lo, hi, strict=True)) + " deg"
     )
     return np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
 
@@ -630,7 +637,7 @@ def _read_temperature(instrument: Instrument, query: str) -> float:
 
 
 def _now_iso() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
 
 
 @dataclass
@@ -748,7 +755,8 @@ def acquire(
             unsafe[i] = str(e)
     if len(unsafe) == len(plan.views):
         first = next(iter(unsafe.values()))
-        raise SafetyError(f"{cfg.source}: none of the {len(plan.views)} planned views passes the safety checks; nothing moved. First: {first}")
+        raise SafetyError(f"{cfg.source}: none of the {len(plan.views)} planned views passes the safety checks; "
+                          f"nothing moved. First: {first}")
 
     info = RobotInfo(Path(Path(cfg.robot.urdf).name), cfg.robot.base_frame, cfg.robot.flange_frame, tuple(guard.joint_names))
     meta: dict[str, Any] = {

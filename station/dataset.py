@@ -335,7 +335,7 @@ def _check_listed_joints(listed: tuple[str, ...], chain: _Chain, file: Path, urd
         if n not in seen:
             raise _err(file, "robot.joints", f"lacks {n!r} of the {base} -> {flange} chain ({', '.join(chain.joints)})")
     if tuple(listed) != chain.joints:
-        i = next(k for k, (a, b) in enumerate(zip(listed, chain.joints)) if a != b)
+        i = next(k for k, (a, b) in enumerate(zip(listed, chain.joints, strict=True)) if a != b)
         raise _err(
             file,
             f"robot.joints[{i}]",
@@ -504,7 +504,7 @@ def _parse_meta(folder: Path) -> tuple[dict, bytes, RobotInfo, _Chain, CameraMod
 # shots.jsonl
 
 
-def _parse_shot(
+def _parse_shot(  # noqa: C901 -- one check per shot field, each with its own message; split pending (issue 10)
     obj: Any,
     line: int,
     folder: Path,
@@ -814,7 +814,7 @@ class DatasetWriter:
             os.close(self._fd)  # releases the lock
             self._fd = None
 
-    def __enter__(self) -> "DatasetWriter":
+    def __enter__(self) -> DatasetWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -165,7 +165,7 @@ def _read_rows(path: Path, fmt: str) -> list[_Row]:
         n = len(rows) + 1
         if len(cells) != len(header):
             raise DatasetError(f"{path} row {n} (line {line_no}): {len(cells)} values for {len(header)} columns")
-        rows.append(_Row(n, line_no, {h: c.strip() for h, c in zip(header, cells)}))
+        rows.append(_Row(n, line_no, {h: c.strip() for h, c in zip(header, cells, strict=True)}))
     return rows
 
 
@@ -254,7 +254,7 @@ def _chain(urdf_text: str, base: str, flange: str) -> tuple[tuple[str, ...], F64
     return km.joint_names, lo, hi
 
 
-def import_poses(
+def import_poses(  # noqa: C901 -- one check per input column kind; split pending (issue 10)
     source: Path | str,
     out: Path | str,
     urdf: Path | str,
@@ -350,4 +350,4 @@ def import_poses(
     return ImportResult(out, len(shots), base_frame, flange_frame, jcols)
 
 
-__all__ = ["ImportOptions", "ImportResult", "POSES", "ROTATIONS", "import_poses"]
+__all__ = ["POSES", "ROTATIONS", "ImportOptions", "ImportResult", "import_poses"]

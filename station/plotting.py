@@ -513,7 +513,7 @@ def _worker() -> int:
     answer line each, until the end of the input; in forked children on every core where the
     system can fork, else one after the other here."""
     try:
-        import matplotlib.backends.backend_agg  # noqa: F401  (the import is the point: done before the request)
+        import matplotlib.backends.backend_agg
         import matplotlib.figure  # noqa: F401
     except Exception as e:  # the parent renders in-process and reports the error itself
         print(f"error: {e}", flush=True)

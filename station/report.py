@@ -1,5 +1,6 @@
 """What ``station calibrate`` writes: corrected.urdf, calibration.json, report.md, errors.png,
-report.html (``station.html_report``), and the summary table the CLI prints. Units are converted here (µm, µrad, px, mm, deg) and nowhere else.
+report.html (``station.html_report``), and the summary table the CLI prints. Units are converted here
+(µm, µrad, px, mm, deg) and nowhere else.
 
 Works on a ``station.results.CalibrationRun``; never imports the pipeline (``station.calibrate``)."""
 
@@ -201,7 +202,7 @@ def calibration_json_light(run: CalibrationRun) -> dict[str, Any]:
             "exported_method": run.chosen.name, "acceptance": _acceptance(run)}
 
 
-def report_markdown(run: CalibrationRun, plot: bool = True) -> str:
+def report_markdown(run: CalibrationRun, plot: bool = True) -> str:  # noqa: C901 -- one section per optional result; split pending (issue 10)
     """An operator-readable report: what was used, the seed's table, parameters, exclusions;
     plot: link errors.png (written beside it by ``write_outputs``)."""
     ds = run.dataset
@@ -219,7 +220,7 @@ def report_markdown(run: CalibrationRun, plot: bool = True) -> str:
         f"(L = {run.options.L:g} m) → `corrected.urdf`",
         f"- Parameters: {len(run.identifiability.kept)} identified of {run.model.n_candidates} candidates",
     ]
-    status, sentence = verdict(calibration_json_light(run))
+    _status, sentence = verdict(calibration_json_light(run))
     out.insert(2, f"**{sentence}**")
     out.insert(3, "")
     r = run.chosen.result
@@ -276,7 +277,8 @@ def report_markdown(run: CalibrationRun, plot: bool = True) -> str:
         out += ["", "## Model choice (do no harm)", "", f"Exported: **{sel.chosen_name}**. "
                 f"{sel.folds}-fold cross-validation over the identification shots, then never worse than "
                 "hand-eye-world on the verification shots.", "",
-                "| candidate | parameters | CV position (µm) | CV rotation (µrad) | verification position (µm) | verification rotation (µrad) |",
+                "| candidate | parameters | CV position (µm) | CV rotation (µrad) | verification position (µm) "
+                "| verification rotation (µrad) |",
                 "|---|---|---|---|---|---|"]
         for c in sel.candidates:
             def f(v: float | None) -> str:

@@ -79,7 +79,7 @@ class SafetyGuard:
         self.where = where
 
     @classmethod
-    def from_config(cls, cfg: StationConfig) -> "SafetyGuard":
+    def from_config(cls, cfg: StationConfig) -> SafetyGuard:
         """Nominal URDF chain base_frame -> flange_frame, limits shrunk by joint_margin, the box
         shrunk by margin_m, the config's speed and acceleration as caps."""
         from calib.ik import Chain
@@ -145,7 +145,7 @@ class SafetyGuard:
         smallest clearance to the box boundary, m."""
         clear = math.inf
         lo, hi = np.asarray(self.box.min_m), np.asarray(self.box.max_m)
-        for name, p in zip(("flange", self.tool_name), self.points(q)):
+        for name, p in zip(("flange", self.tool_name), self.points(q), strict=True):
             if not self.box.contains(p):
                 raise SafetyError(
                     f"{what}: the {name} would be at {_fmt(p)} m, "

@@ -42,19 +42,19 @@ __all__ = [
     "DEFAULT_ARM",
     "DEFAULT_TIME_SCALE",
     "FAULT_HELP",
-    "ROBOT_KINDS",
     "ROBOTS_DIR",
+    "ROBOT_KINDS",
     "FaultSpec",
     "SimWorld",
     "acquire_simulated",
+    "announce",
     "arm_folder_faults",
+    "camera_address",
     "default_arm",
     "default_time_scale",
+    "fault_specs",
     "folder_world",
     "open_folder_station",
-    "announce",
-    "camera_address",
-    "fault_specs",
     "register_sim_schemes",
     "resume_simulated",
     "serve_kuka",
@@ -177,7 +177,8 @@ def acquire_simulated(
         return acquire(
             cfg, st.robot, st.camera, out, clock=st.clock, simulated=True,
             progress=_FaultTrigger(progress or NullProgress(), injector), stop=stop, extra=extra,
-            instrument=st.instrument, preflight=preflight, optimize=optimize, run_info=lambda: {FIRED_KEY: [str(s) for s in injector.fired]},
+            instrument=st.instrument, preflight=preflight, optimize=optimize,
+            run_info=lambda: {FIRED_KEY: [str(s) for s in injector.fired]},
         )
     finally:
         st.close()

@@ -13,7 +13,8 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from mocks.ur_controller.config import CONTROL_PORT, SERVICE_PORTS, URSimConfig
 from mocks.ur_controller.controller import URController
@@ -104,7 +105,7 @@ class URSimHandle:
             self.shared_state = None
         _LIVE.discard(self)
 
-    def __enter__(self) -> "URSimHandle":
+    def __enter__(self) -> URSimHandle:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -190,7 +191,8 @@ def start_ur_simulator(
     if shared_state:
         from mocks.shared_state import SharedJointState
 
-        name = shared_state if isinstance(shared_state, str) else f"ursim_{host.replace('.', '_')}_{os.getpid()}_{time.monotonic_ns() % 10**9}"
+        name = (shared_state if isinstance(shared_state, str)
+                else f"ursim_{host.replace('.', '_')}_{os.getpid()}_{time.monotonic_ns() % 10**9}")
         shm = SharedJointState.create(name, 6)
     config = URSimConfig(host=host, time_scale=time_scale, robot=robot, seed=seed, faults=faults or URFaults(),
                          powered=powered, q0=None if q0 is None else tuple(float(x) for x in q0),

@@ -141,7 +141,7 @@ class Program:
     name: str
     kind: str  # "rtde_control" (emulated) or "other"
     text: str
-    script: "ControlScript | None" = None
+    script: ControlScript | None = None
 
 
 def _int32(v: int) -> int:
@@ -255,7 +255,7 @@ class ControlScript:
         for i in range(6):
             self.fout(i, pose[i])
 
-    def process(self, cmd: int) -> bool:
+    def process(self, cmd: int) -> bool:  # noqa: C901 -- one branch per script command; a dispatch table pending (issue 10)
         """One command; returns False for stop script (which ends the program)."""
         ctrl = self.ctrl
         name = COMMAND_NAMES.get(cmd, f"command {cmd}")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -39,10 +38,10 @@ def register(app: typer.Typer) -> None:
     @app.command("intrinsics", help=HELP, short_help="Camera intrinsics from ChArUco images: a [camera.intrinsics] block and its uncertainties.")
     def intrinsics_cmd(
         images: list[Path] = typer.Option(..., "--images", "-i", help="Image folder, image file or dataset folder (repeatable)."),
-        board: Optional[Path] = typer.Option(None, "--board", "-b", help="Board file (JSON), e.g. fixtures/boards/charuco_a4.json."),
-        config: Optional[Path] = typer.Option(None, "--config", "-c", help="Station config whose [board] is used."),
-        out: Optional[Path] = typer.Option(None, "--out", "-o", help="Write the [camera.intrinsics] block to this new file."),
-        json_out: Optional[Path] = typer.Option(None, "--json", help="Uncertainty/coverage JSON (default: beside --out)."),
+        board: Path | None = typer.Option(None, "--board", "-b", help="Board file (JSON), e.g. fixtures/boards/charuco_a4.json."),
+        config: Path | None = typer.Option(None, "--config", "-c", help="Station config whose [board] is used."),
+        out: Path | None = typer.Option(None, "--out", "-o", help="Write the [camera.intrinsics] block to this new file."),
+        json_out: Path | None = typer.Option(None, "--json", help="Uncertainty/coverage JSON (default: beside --out)."),
         force: bool = typer.Option(False, "--force", help="Overwrite existing output files."),
     ) -> None:
         run_intrinsics(images, board=board, config=config, out=out, json_out=json_out, force=force)
@@ -126,7 +125,7 @@ def run_intrinsics(images: list[Path], *, board: Path | None, config: Path | Non
     typer.echo(f"{res.n_used} of {len(loaded)} images used, reprojection RMS {res.rms_px:.4f} px, corners cover "
                f"{res.coverage:.0%} of the image")
     typer.echo("  " + "  ".join(f"{n} {v:.6g} ± {res.std[n]:.2g}" for n, v in zip(
-        NAMES, [cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2], *cam.dist[:5]])))
+        NAMES, [cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2], *cam.dist[:5]], strict=True)))
     worst = sorted((i for i in res.images if i.used), key=lambda i: -i.rms_px)[:3]
     typer.echo("  worst images: " + ", ".join(f"{i.name} {i.rms_px:.4f} px" for i in worst))
     for i in res.images:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -38,7 +37,7 @@ def register(app: typer.Typer) -> None:
         check_views: int = typer.Option(8, "--check-views", min=1, help="Views of the check."),
         yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before the first motion (hardware; needed without a terminal)."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout, nothing else."),
-        optimize: Optional[str] = typer.Option(None, "--optimize", help="Choose the full acquisition's views for the identification from a large feasible pool: d (D-optimal) or o1 (observability index); default random views."),
+        optimize: str | None = typer.Option(None, "--optimize", help="Choose the full acquisition's views for the identification from a large feasible pool: d (D-optimal) or o1 (observability index); default random views."),
     ) -> None:
         from station.lifecycle_cli import emit_json, note_fn, outcome_handling, print_outcome, prompt_or_none
 

@@ -34,7 +34,7 @@ SHIFTS_MM = (0.01, 0.02, 0.05, 0.1)
 TILTS_MRAD = (0.02, 0.05, 0.1, 0.2)
 
 
-def _usable(sd) -> str | None:  # noqa: ANN001 - StationDir
+def _usable(sd) -> str | None:
     """None when the seed's simulated station can run (its config parses), else why not."""
     from station.config import parse_config
     from station.simulated import open_folder_station
@@ -42,7 +42,7 @@ def _usable(sd) -> str | None:  # noqa: ANN001 - StationDir
     try:
         with open_folder_station(load_setup(sd).sim, views=1, plan_seed=0, source="bench") as st:
             parse_config(st.config)
-    except Exception as e:  # noqa: BLE001 - a seed the simulated station cannot run is skipped, said
+    except Exception as e:
         return str(e)
     return None
 

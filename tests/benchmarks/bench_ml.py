@@ -35,7 +35,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _simbench import errors, make_case  # noqa: E402
+from _simbench import errors, make_case
 
 
 def _fit_all(c, with_figaroh: bool):
@@ -249,11 +249,11 @@ def intrinsics_block(seeds: int, shots: int, render: bool) -> list[str]:
 def timing_block() -> list[str]:
     from calib.handeye import shah
     from calib.identify import select_identifiable
+    from calib.model import KinematicModel
     from calib.precondition import Measurements
     from calib.reprojection import identify_reprojection
     from mocks.corners import simulate_shots
     from mocks.world import SimWorld
-    from calib.model import KinematicModel
 
     w = SimWorld.create("ur5e", 0)
     m = KinematicModel.from_urdf(w.urdf_text, w.base_frame, w.flange_frame)
@@ -267,7 +267,8 @@ def timing_block() -> list[str]:
         meas = Measurements(T, corners=tuple((s.ids, s.px) for s in sh), camera=w.camera, board_points=w.board.corners_board())
         he = shah(m.fk_base_flange(q), T)
         sel = select_identifiable(m, q, he.T_board_base, he.T_flange_camera)
-        t = _time(lambda: identify_reprojection(m, q, meas, he.T_board_base, he.T_flange_camera, params=sel), reps=5)
+        # the lambda is timed within this iteration
+        t = _time(lambda: identify_reprojection(m, q, meas, he.T_board_base, he.T_flange_camera, params=sel), reps=5)  # noqa: B023
         ncorn = np.mean([len(s.ids) for s in sh])
         out.append(f"reprojection identification, {N} shots x {ncorn:.0f} corners: {t:.3f} s median of 5 "
                    f"(target <= {target:g} s: {'met' if t <= target else 'NOT met'})")

@@ -15,9 +15,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from calib.ik import solve_ik  # noqa: E402
-from calib.planning import PlanningScene, PlanOptions, plan_views  # noqa: E402
-from mocks.world import SimWorld  # noqa: E402
+from calib.ik import solve_ik
+from calib.planning import PlanningScene, PlanOptions, plan_views
+from mocks.world import SimWorld
 
 ROBOTS = ["ur5e", "kr6_r900", "iiwa7"]
 SEEDS = [0, 1, 2]
@@ -33,7 +33,7 @@ def bench_ik(w: SimWorld, n: int = 300) -> tuple[float, float, float]:
     Q = rng.uniform(np.maximum(c.lower, -np.pi), np.minimum(c.upper, np.pi), (n, c.nq))
     Ts = [c.fk(q) for q in Q]
     t = time.perf_counter()
-    for q, T in zip(Q, Ts):
+    for q, T in zip(Q, Ts, strict=True):
         solve_ik(c, T, c.clamp(q + rng.normal(0, 0.2, c.nq)), rng=rng)
     near = (time.perf_counter() - t) / n * 1e3
     mid = 0.5 * (c.lower + c.upper)

@@ -24,6 +24,7 @@ runs real-time), and ends with a two-row table of the replies later than 1 ms.
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import os
 import statistics
@@ -66,7 +67,7 @@ def naive_cycle(pkt: bytes) -> bytes:
     _d = int(root.find("Delay").get("D"))
     ipoc = root.find("IPOC").text
     sen = ET.Element("Sen", Type="ImFree")
-    ET.SubElement(sen, "AK", {f"A{i}": f"{v - h:.4f}" for i, (v, h) in enumerate(zip(q, HOME), 1)})
+    ET.SubElement(sen, "AK", {f"A{i}": f"{v - h:.4f}" for i, (v, h) in enumerate(zip(q, HOME, strict=True), 1)})
     ET.SubElement(sen, "IPOC").text = ipoc
     return ET.tostring(sen)
 
@@ -125,14 +126,14 @@ def micro_benchmark(n: int) -> list[tuple[str, float]]:
 
 
 def cpu_idle_share(t0: list[int], t1: list[int]) -> float:
-    d = [b - a for a, b in zip(t0, t1)]
+    d = [b - a for a, b in zip(t0, t1, strict=True)]
     return (d[3] + d[4]) / max(1, sum(d))  # idle + iowait over all
 
 
 def cpu_steal_share(t0: list[int], t1: list[int]) -> float:
     """Share of the CPU time the hypervisor gave to others (steal): in a VM, time when no priority
     inside it can run anything."""
-    d = [b - a for a, b in zip(t0, t1)]
+    d = [b - a for a, b in zip(t0, t1, strict=True)]
     return d[7] / max(1, sum(d)) if len(d) > 7 else 0.0
 
 
@@ -220,7 +221,7 @@ def main() -> None:
     print()
     print("reply latency (controller: send -> matching reply)")
     print(f"  {'bin (ms)':<16}{'replies':>10}{'share':>10}")
-    for lo, hi in zip(edges[:-1], edges[1:]):
+    for lo, hi in itertools.pairwise(edges):
         c = int(((ok >= lo) & (ok < hi)).sum())
         label = f"{lo:g} - {hi:g}" if hi < math.inf else f">= {lo:g} (sim overrun)"
         print(f"  {label:<16}{c:>10}{c / len(lat):>10.2%}")

@@ -67,7 +67,7 @@ def test_corrected_model_matches_calibrated_prediction_and_ik_inverts_it(robot):
 def test_nominal_rebuilt_from_corrected_urdf_is_the_nominal_kinematics(robot):
     nominal, text, km, x, T_bb, T_fc = _corrected(robot, seed=3)
     base, flange = CASES[robot]
-    params = dict(zip(km.names, x.tolist()))
+    params = dict(zip(km.names, x.tolist(), strict=True))
     m = nominal_from_corrected(text, base, flange, params, T_bb, T_fc)
     ref = Chain.from_urdf(nominal, base, flange, T_tip_tool=T_fc)
     rng = np.random.default_rng(2)
@@ -80,7 +80,7 @@ def test_nominal_rebuilt_from_corrected_urdf_is_the_nominal_kinematics(robot):
 
 
 def test_refusals_name_the_joint_or_the_miss():
-    nominal, text, km, x, T_bb, T_fc = _corrected("ur5e")
+    _nominal, text, _km, _x, _T_bb, _T_fc = _corrected("ur5e")
     m = CommandModel.from_corrected_urdf(text)
     with pytest.raises(UnreachablePoseError, match=r"out of reach of the corrected model \(closest found: [\d.]+ mm"):
         m.ik(make_T(np.eye(3), [0.0, 0.0, 3.0]), frame="base")
@@ -101,7 +101,7 @@ def test_refusals_name_the_joint_or_the_miss():
 
 
 def test_path_stays_on_one_branch():
-    _, text, km, x, T_bb, T_fc = _corrected("ur5e", seed=5)
+    _, text, _km, _x, _T_bb, _T_fc = _corrected("ur5e", seed=5)
     m = CommandModel.from_corrected_urdf(text)
     q0 = np.array([0.2, -1.3, 1.6, -1.9, -1.5, 0.3])  # elbow up, wrist_2 negative: one of 8 branches
     T0 = m.fk(q0)
@@ -110,7 +110,7 @@ def test_path_stays_on_one_branch():
              for t in np.linspace(0, 2 * np.pi, 24)]
     sol = m.solve_path(np.stack(poses), q0)
     assert sol.q.shape == (24, 6) and np.all(sol.pos_error_m < 1e-9) and np.all(sol.rot_error_rad < 1e-9)
-    for q, T in zip(sol.q, poses):
+    for q, T in zip(sol.q, poses, strict=True):
         assert max(pose_errors(m.fk(q), T)) < 1e-9
     assert np.all(np.sign(sol.q[:, 2]) == np.sign(q0[2])) and np.all(np.sign(sol.q[:, 4]) == np.sign(q0[4]))
     assert np.max(np.abs(np.diff(sol.q, axis=0))) < 0.3, "a joint jumped between neighbouring poses"

@@ -62,7 +62,7 @@ def _ur_macro_urdf(kin: dict, prefix: str = "") -> str:
     out = ['<robot name="ur_from_yaml">'] + [f'<link name="{prefix}{n}"/>' for n in links]
     out.append(f'<joint name="{prefix}base_link-base_link_inertia" type="fixed"><parent link="{prefix}base_link"/>'
                f'<child link="{prefix}base_link_inertia"/><origin xyz="0 0 0" rpy="0 0 {PI}"/></joint>')
-    for k, (entry, joint) in enumerate(zip(UR_ENTRIES, UR_JOINTS)):
+    for k, (entry, joint) in enumerate(zip(UR_ENTRIES, UR_JOINTS, strict=True)):
         e = kin[entry]
         out.append(
             f'<joint name="{prefix}{joint}" type="revolute"><parent link="{prefix}{links[k + 1]}"/>'
@@ -81,7 +81,7 @@ def _fk(urdf: str, joints, q, a: str, b: str) -> np.ndarray:
     model = pin.buildModelFromXML(urdf)
     data = model.createData()
     qv = pin.neutral(model)
-    for name, v in zip(joints, q):
+    for name, v in zip(joints, q, strict=True):
         qv[model.joints[model.getJointId(name)].idx_q] = v
     pin.framesForwardKinematics(model, data, qv)
     return inv(data.oMf[model.getFrameId(a)].homogeneous) @ data.oMf[model.getFrameId(b)].homogeneous
@@ -104,7 +104,7 @@ def _check_ur_yaml_fk(corrected: str, base: str, dh_base_in_corrected: str, join
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_ur_yaml_built_like_ur_macro_equals_the_corrected_urdf(seed):
     nominal = (ROBOTS / "ur5e.urdf").read_text()
-    text, km, x = _corrected(nominal, "base_link", "tool0", seed)
+    text, km, _x = _corrected(nominal, "base_link", "tool0", seed)
     doc = _check_ur_yaml_fk(text, "base_link", "base_link", km.joint_names, seed)
     # The joint offsets are in the entries: the YAML of the nominal URDF differs from it by them.
     nom = yaml.safe_load(ur_kinematics_yaml(ur_kinematics(nominal, "base_link", km.joint_names)))["kinematics"]
@@ -121,7 +121,7 @@ def test_ur_yaml_of_a_ur_description_style_urdf_with_prefix_and_base_link_inerti
     ur_style = _ur_macro_urdf(base_kin, prefix="left_")
     joints = tuple("left_" + j for j in UR_JOINTS)
     assert is_ur_chain(joints) and not is_ur_chain(UR_JOINTS[:5]) and not is_ur_chain(("a",) * 6)
-    text, km, x = _corrected(ur_style, "left_base_link", "left_tool0", 7)
+    text, km, _x = _corrected(ur_style, "left_base_link", "left_tool0", 7)
     _check_ur_yaml_fk(text, "left_base_link", "left_base_link_inertia", km.joint_names, 7, prefix="left_")
 
 
@@ -153,7 +153,7 @@ def test_ur_yaml_rotates_joint_axes_that_are_not_z():
         q = rng.uniform(-3, 3, 6)
         np.testing.assert_allclose(_fk(rotated, UR_JOINTS, q, "base_link", "tool0"),
                                    _fk(nominal, UR_JOINTS, q, "base_link", "tool0"), atol=1e-12)
-    text, km, x = _corrected(rotated, "base_link", "tool0", 4)
+    text, km, _x = _corrected(rotated, "base_link", "tool0", 4)
     _check_ur_yaml_fk(text, "base_link", "base_link", km.joint_names, 4)
 
 
@@ -191,10 +191,10 @@ def test_joint_origins_yaml_gives_the_corrected_origins():
     # A xacro user substitutes the origins into the nominal file: the kinematics become the corrected ones.
     subst = {}
     for name, e in doc["joints"].items():
-        O = urdf_origin_to_T(e["origin"]["xyz"], e["origin"]["rpy"])
+        T_orig = urdf_origin_to_T(e["origin"]["xyz"], e["origin"]["rpy"])
         N = urdf_origin_to_T(e["nominal"]["xyz"], e["nominal"]["rpy"])
-        np.testing.assert_allclose(O, N @ urdf_origin_to_T(e["correction"]["xyz"], e["correction"]["rpy"]), atol=1e-12)
-        subst[name] = inv(N) @ O
+        np.testing.assert_allclose(T_orig, N @ urdf_origin_to_T(e["correction"]["xyz"], e["correction"]["rpy"]), atol=1e-12)
+        subst[name] = inv(N) @ T_orig
         assert e["offset_rad"] == offsets[name]
     rebuilt = right_multiply_origins(nominal, subst)
     rng = np.random.default_rng(0)
@@ -210,7 +210,7 @@ def test_tf_yaml_and_static_transform_commands_reproduce_the_transforms():
     rng = np.random.default_rng(9)
     tfs = [("board", "base_link", _random_T(rng, 0.5)), ("tool0", "camera_optical", _random_T(rng, 0.05))]
     doc = yaml.safe_load(tf_yaml(tfs, comment="x"))
-    for e, (parent, child, T) in zip(doc["transforms"], tfs):
+    for e, (parent, child, T) in zip(doc["transforms"], tfs, strict=True):
         assert e["header"]["frame_id"] == parent and e["child_frame_id"] == child
         t, r = e["transform"]["translation"], e["transform"]["rotation"]
         R = Rotation.from_quat([r["x"], r["y"], r["z"], r["w"]]).as_matrix()
@@ -220,7 +220,7 @@ def test_tf_yaml_and_static_transform_commands_reproduce_the_transforms():
     assert sh.startswith("#!/bin/sh\n")
     cmds = [ln for ln in sh.splitlines() if ln.startswith("ros2 run tf2_ros static_transform_publisher")]
     assert len(cmds) == 2
-    for cmd, (parent, child, T) in zip(cmds, tfs):
+    for cmd, (parent, child, T) in zip(cmds, tfs, strict=True):
         a = dict(re.findall(r"--([a-z-]+) (\S+)", cmd))
         assert a["frame-id"] == parent and a["child-frame-id"] == child and cmd.endswith(" &")
         R = Rotation.from_quat([float(a[k]) for k in ("qx", "qy", "qz", "qw")]).as_matrix()
@@ -240,7 +240,7 @@ CHECK_URDF = shutil.which("check_urdf")
 def test_corrected_urdf_passes_check_urdf(robot, tmp_path):
     assert CHECK_URDF is not None, "check_urdf missing: install liburdfdom-tools"
     base, flange = CASES[robot]
-    text, km, x = _corrected((ROBOTS / f"{robot}.urdf").read_text(), base, flange, 11)
+    text, _km, _x = _corrected((ROBOTS / f"{robot}.urdf").read_text(), base, flange, 11)
     path = tmp_path / "corrected.urdf"
     path.write_text(text)
     r = subprocess.run([CHECK_URDF, str(path)], capture_output=True, text=True)

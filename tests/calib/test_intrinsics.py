@@ -3,7 +3,7 @@ their stated uncertainty, and the refusals of poor image sets."""
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
@@ -25,7 +25,7 @@ def small_camera() -> CameraModel:
     return CameraModel(960, 540, K, c.dist)
 
 
-@lru_cache(maxsize=None)
+@cache
 def rendered_set(n: int = 12, seed: int = 0, tilt_deg: float = 40.0, standoff=(0.22, 0.35)):
     """n renders of the default board from varied poses: (camera, [(name, image)])."""
     cam, board = small_camera(), default_board()
@@ -45,7 +45,7 @@ def test_recovers_the_true_intrinsics_within_the_stated_uncertainty():
     assert r.problems == () and r.n_used >= 10
     est = [r.camera.K[0, 0], r.camera.K[1, 1], r.camera.K[0, 2], r.camera.K[1, 2]]
     true = [cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]]
-    for n, e, t in zip(("fx", "fy", "cx", "cy"), est, true):
+    for n, e, t in zip(("fx", "fy", "cx", "cy"), est, true, strict=True):
         assert abs(e - t) < 4 * r.std[n] + 0.01, (n, e, t, r.std[n])
         assert r.std[n] < 0.1  # px
     for j, n in enumerate(("k1", "k2", "p1", "p2", "k3")):
@@ -58,13 +58,13 @@ def test_recovers_the_true_intrinsics_within_the_stated_uncertainty():
 
 
 def test_too_few_images_are_refused_with_what_to_add():
-    cam, ims = rendered_set()
+    _cam, ims = rendered_set()
     with pytest.raises(CalibrationError, match=r"usable images \(need 10\): add \d+ more"):
         calibrate_intrinsics(list(ims[:5]), default_board())
 
 
 def test_fronto_parallel_views_are_refused_for_tilted_ones():
-    cam, ims = rendered_set(n=10, seed=1, tilt_deg=4.0)
+    _cam, ims = rendered_set(n=10, seed=1, tilt_deg=4.0)
     r = calibrate_intrinsics(list(ims), default_board(), strict=False)
     assert any("tilted" in p for p in r.problems)
 

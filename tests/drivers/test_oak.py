@@ -22,9 +22,9 @@ import pytest
 # No device search in these tests may leave this machine: restrict depthai to USB (set before import).
 os.environ.setdefault("DEPTHAI_PROTOCOL", "usb")
 
-from drivers import oak  # noqa: E402  (sets depthai's offline environment, then imports depthai)
-from drivers.errors import ConnectionLostError, DriverError, DriverTimeoutError  # noqa: E402
-from drivers.oak import (  # noqa: E402
+from drivers import oak
+from drivers.errors import ConnectionLostError, DriverError, DriverTimeoutError
+from drivers.oak import (
     OakCamera,
     OakLink,
     camera_model_from_calibration,
@@ -36,8 +36,8 @@ from drivers.oak import (  # noqa: E402
     timestamp_s,
     trim_distortion,
 )
-from drivers.protocols import Camera, CameraSettings  # noqa: E402
-from drivers.registry import open_camera  # noqa: E402
+from drivers.protocols import Camera, CameraSettings
+from drivers.registry import open_camera
 
 REPO = Path(__file__).resolve().parents[2]
 FIXTURE = REPO / "fixtures" / "oak" / "calib_cam_a_imx378_4056x3040.json"
@@ -372,7 +372,7 @@ def test_focus_on_fixed_focus_camera_refused():
         cam = _camera(s)
         with pytest.raises(DriverError, match="fixed focus"):
             cam.configure(CameraSettings(focus=100))
-        with pytest.raises(DriverError, match="lens position must be 0..255"):
+        with pytest.raises(DriverError, match=r"lens position must be 0\.\.255"):
             cam.configure(CameraSettings(focus=300))
         cam.close()
     finally:
@@ -424,7 +424,7 @@ def test_no_device_fails_fast_and_clearly():
     assert "devices []" in out.stdout, out.stdout + out.stderr
     lines = [ln.split("|", 2) for ln in out.stdout.splitlines() if "|" in ln]
     assert len(lines) == 2, out.stdout + out.stderr
-    for (kind, seconds, msg), what in zip(lines, ("any OAK device", "OAK device '14442C108144F1D000'")):
+    for (kind, seconds, msg), what in zip(lines, ("any OAK device", "OAK device '14442C108144F1D000'"), strict=True):
         assert kind == "ConnectionLostError"
         assert float(seconds) < 5.0
         assert f"could not find {what} over USB" in msg or f"could not connect to {what} over USB" in msg

@@ -49,7 +49,7 @@ class _Lagging:
         self._prev = s
         return out
 
-    def __getattr__(self, name):  # noqa: ANN001, ANN204 - delegate the rest of the Camera protocol
+    def __getattr__(self, name):
         return getattr(self._inner, name)
 
 

@@ -66,7 +66,7 @@ def _write_meta(folder: Path, meta: dict) -> None:
 
 
 def _lines(folder: Path) -> list[dict]:
-    return [json.loads(l) for l in (folder / "shots.jsonl").read_text().splitlines() if l.strip()]
+    return [json.loads(ln) for ln in (folder / "shots.jsonl").read_text().splitlines() if ln.strip()]
 
 
 def _write_lines(folder: Path, objs: list) -> None:
@@ -222,7 +222,8 @@ def _mutate_meta(tmp_path, fn) -> Path:
         (lambda m: m["camera"].update(dist=[0.0] * 6), ["field camera.dist: has 6 coefficients", "4, 5, 8, 12 or 14"]),
         (lambda m: m["camera"].update(width=0), ["field camera.width: must be >= 1"]),
         (lambda m: m["camera"].update(height=48.5), ["field camera.height: expected an integer"]),
-        (lambda m: m["board"].update(dictionary="DICT_5X5_1001"), ["field board.dictionary", "unknown OpenCV ArUco dictionary", "DICT_5X5_1001"]),
+        (lambda m: m["board"].update(dictionary="DICT_5X5_1001"),
+         ["field board.dictionary", "unknown OpenCV ArUco dictionary", "DICT_5X5_1001"]),
         (lambda m: m["board"].update(kind="circles"), ["field board.kind", "circles"]),
         (lambda m: m["board"].update(square_m=20.0), ["field board.square_m", "metres expected"]),
         (lambda m: m["board"].update(marker_m=0.02), ["field board.marker_m", "smaller than square_m"]),
@@ -267,7 +268,8 @@ def _mutate_line(tmp_path, index: int, fn) -> Path:
         (0, lambda o: o.update(id=-1), ["line 1, field id: must be >= 0"]),
         (0, lambda o: o["q"].__setitem__(3, float("nan")), ["line 1, field q[3]: non-finite number nan"]),
         (0, lambda o: o["q"].__setitem__(3, "1.0"), ["line 1, field q[3]: expected a number"]),
-        (2, lambda o: o.update(T_board_camera=o["T_board_camera"][:3]), ["line 3, field T_board_camera: expected a 4x4 nested list, got shape 3x4"]),
+        (2, lambda o: o.update(T_board_camera=o["T_board_camera"][:3]),
+         ["line 3, field T_board_camera: expected a 4x4 nested list, got shape 3x4"]),
         (2, lambda o: o["T_board_camera"][0].__setitem__(0, 1.5), ["line 3, field T_board_camera: not a rigid transform"]),
         (2, lambda o: o["T_board_camera"][2].__setitem__(3, float("-inf")), ["line 3, field T_board_camera[2][3]: non-finite"]),
         (0, lambda o: o.update(T_board_camera=np.eye(4).tolist()), ["line 1, field image/T_board_camera", "not both"]),

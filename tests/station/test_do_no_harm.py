@@ -17,7 +17,7 @@ from station.simdata import make_sim_dataset
 HEW, OFFSETS, FULL = "hand-eye-world (nominal kinematics)", "+ joint offsets", "full identifiable set"
 
 
-def _calibrate(ds) -> dict:  # noqa: ANN001 - a dataset folder
+def _calibrate(ds) -> dict:
     r = CliRunner().invoke(app, ["calibrate", str(ds)])
     assert r.exit_code == 0, r.output
     return json.loads((ds / "calibration" / "calibration.json").read_text())

@@ -31,7 +31,7 @@ def two_fits(tmp_path_factory):
     return fits[1], load_model(sd, "m1")
 
 
-def _gates(f, acc, current):  # noqa: ANN001, ANN202
+def _gates(f, acc, current):
     return {g["name"]: g for g in evaluate_gates(f, acc, current, None)}
 
 

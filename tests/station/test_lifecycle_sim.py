@@ -18,9 +18,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-from typer.testing import CliRunner
-
 import pytest
+from typer.testing import CliRunner
 
 from station.cli import app
 from station.stationdir import StationDir
@@ -41,7 +40,7 @@ def cli(*args: str) -> tuple[int, str, str]:
     return r.exit_code, r.stdout, r.stderr
 
 
-def truth_error(sd: StationDir, model_id: str, world) -> float:  # noqa: ANN001 - mocks.world.SimWorld
+def truth_error(sd: StationDir, model_id: str, world) -> float:
     """Mean camera position error (m) of a stored model against the world's truth at 30 fixed
     configurations (the same for every model: a far steadier yardstick than 5 held-out shots)."""
     from station.history import load_model
@@ -77,7 +76,7 @@ def first_model(tmp_path_factory):
     return root, json.loads(p.stdout)
 
 
-def _wait_for_shots(sd: StationDir, runs_before: set, sub: str, n: int, timeout_s: float = 180):  # noqa: ANN201
+def _wait_for_shots(sd: StationDir, runs_before: set, sub: str, n: int, timeout_s: float = 180):
     """The new run folder once its dataset ``sub`` holds n shots."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
