@@ -27,7 +27,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.model import KinematicModel
-from station.stationdir import StationDir, StationDirError, fsync_dir, iso, read_json, utc_now, write_json
+from station.fileio import fsync_dir
+from station.stationdir import StationDir, StationDirError, iso, read_json, utc_now, write_json
 
 F64 = NDArray[np.float64]
 

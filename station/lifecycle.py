@@ -671,9 +671,10 @@ def run_check(sd: StationDir, *, views: int = CHECK_VIEWS, yes: bool = False, pr
 def run_recalibrate(sd: StationDir, *, views: int = FULL_VIEWS, check_views: int = CHECK_VIEWS, force: bool = False,
                     yes: bool = False, prompt: Any = None, progress: Any = None, stop: Any = None,
                     calib_progress: Any = None, note: Callable[[str], None] | None = None,
-                    optimize: str | None = None) -> Outcome:
+                    optimize: str | None = None, plan_seed: int | None = None) -> Outcome:
     """``station recalibrate`` (see the module docstring); optimize: "d" | "o1" chooses the full
-    acquisition's views for the identification (the check's stay random fresh views)."""
+    acquisition's views for the identification (the check's stay random fresh views); plan_seed:
+    the full acquisition's plan seed (default a new random one; every run records its own)."""
     t0 = time.monotonic()
     say = note or (lambda s: None)
     with sd.lock("station recalibrate") as lock:
@@ -685,7 +686,7 @@ def run_recalibrate(sd: StationDir, *, views: int = FULL_VIEWS, check_views: int
         run = sd.new_run("recalibrate")
         try:
             out = _recalibrate(sd, setup, cur, run, views, check_views, force, yes, prompt, progress, stop,
-                               calib_progress, say, optimize)
+                               calib_progress, say, optimize, plan_seed)
         except BaseException as e:
             run.update(status="failed", ended=iso(), error=str(e) or type(e).__name__)
             raise
@@ -698,7 +699,7 @@ def run_recalibrate(sd: StationDir, *, views: int = FULL_VIEWS, check_views: int
 
 def _recalibrate(sd: StationDir, setup: StationSetup, cur: StoredModel | None, run: RunFolder, views: int,
                  check_views: int, force: bool, yes: bool, prompt: Any, progress: Any, stop: Any, calib_progress: Any,
-                 say: Callable[[str], None], optimize: str | None = None) -> Outcome:
+                 say: Callable[[str], None], optimize: str | None = None, plan_seed: int | None = None) -> Outcome:
     acc = setup.acceptance
     check = None
     check_d = None
@@ -714,7 +715,7 @@ def _recalibrate(sd: StationDir, setup: StationSetup, cur: StoredModel | None, r
     else:
         say("no model yet: acquiring and calibrating the first one")
     acq = run.path / "acquisition"
-    seed = secrets.randbits(31)
+    seed = secrets.randbits(31) if plan_seed is None else int(plan_seed)
     run.update(plan_seed=seed)
     acquire_views(setup, acq, views, plan_seed=seed, yes=yes, prompt=prompt, progress=progress, stop=stop,
                   purpose="recalibration", optimize=optimize)

@@ -30,13 +30,13 @@ import shutil
 import socket
 import sys
 import tomllib
-import uuid
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from station.errors import ConfigError, StationError
+from station.fileio import atomic_write_bytes
 
 STATION_TOML = "station.toml"
 CURRENT = "current"
@@ -65,36 +65,10 @@ def iso(t: _dt.datetime | None = None) -> str:
 # Durable small files
 
 
-def fsync_dir(path: Path) -> None:
-    """fsync a folder so a rename inside it survives a crash (no-op where folders cannot be opened)."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def atomic_write(path: Path, data: bytes | str) -> None:
-    """Write a file so that it is either the old or the whole new content, whatever happens:
-    temporary file in the same folder, fsync, rename over ``path``, fsync the folder."""
-    path = Path(path)
-    raw = data.encode() if isinstance(data, str) else data
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(raw)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    fsync_dir(path.parent)
+    """Write a file so that it is either the old or the whole new content, whatever happens
+    (station.fileio's one atomic writer: temp file, fsync, rename, fsync the folder)."""
+    atomic_write_bytes(Path(path), data.encode() if isinstance(data, str) else data)
 
 
 def write_json(path: Path, obj: Any) -> None:

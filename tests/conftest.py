@@ -1,6 +1,17 @@
 import pytest
 
 
+def pytest_configure(config):
+    """A shell starts a background job (`make test &`, a CI step run with `&`) with SIGINT
+    ignored, and children inherit that: the Ctrl-C tests (and `station sim` stopped by SIGINT)
+    would then test nothing. Give this process Python's own handler, which children do not inherit
+    as "ignored"."""
+    import signal
+
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def pytest_addoption(parser):
     parser.addoption("--hardware", action="store_true", help="run tests that need real devices")
 

@@ -37,6 +37,7 @@ def register(app: typer.Typer) -> None:
         check_views: int = typer.Option(8, "--check-views", min=1, help="Views of the check."),
         yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before the first motion (hardware; needed without a terminal)."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout, nothing else."),
+        plan_seed: int | None = typer.Option(None, "--plan-seed", help="Plan seed of the full acquisition (default: a new one each run; run.json records it, so a run can be repeated)."),
         optimize: str | None = typer.Option(None, "--optimize", help="Choose the full acquisition's views for the identification from a large feasible pool: d (D-optimal) or o1 (observability index); default random views."),
     ) -> None:
         from station.lifecycle_cli import emit_json, note_fn, outcome_handling, print_outcome, prompt_or_none
@@ -55,7 +56,7 @@ def register(app: typer.Typer) -> None:
         with outcome_handling(as_json, sd), stage_progress() as calib_progress:
             o = run_recalibrate(sd, views=views, check_views=check_views, force=force, yes=yes, prompt=prompt_or_none(),
                                 progress=RichProgress(), calib_progress=calib_progress, note=note_fn(as_json),
-                                optimize=optimize)
+                                optimize=optimize, plan_seed=plan_seed)
         if as_json:
             emit_json(o.to_json())
         else:
