@@ -221,7 +221,9 @@ def _pose_dict(T: F64) -> dict[str, list[float]]:
         roll, yaw = math.atan2(R[2, 1], R[2, 2]), math.atan2(R[1, 0], R[0, 0])
     else:
         roll, yaw = 0.0, math.atan2(-R[0, 1], R[1, 1])
-    return {"xyz_m": [float(v) for v in T[:3, 3]], "rpy_deg": [math.degrees(v) for v in (roll, pitch, yaw)]}
+    # rpy in rad: a mount's angles in degrees can look like radians (-1.568 deg next to pi/2) and be
+    # refused by the config's unit check; radians under "rpy" are never ambiguous.
+    return {"xyz_m": [float(v) for v in T[:3, 3]], "rpy": [float(v) for v in (roll, pitch, yaw)]}
 
 
 def station_config(

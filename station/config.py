@@ -547,7 +547,11 @@ def _suspect_rpy(sec: _Section, rpy: tuple[float, ...]) -> None:
     if "rpy_deg" in sec.data:
         deg = [v / DEG for v in rpy]
         small = all(abs(v) <= 2 * math.pi + 0.01 for v in deg)
-        landmark = [v for v in deg if any(abs(abs(v) - m) < 0.06 for m in _RADIAN_LANDMARKS)]
+        # Near pi or 2 pi (a camera turned about 180 deg, e.g. 3.0958 = 177.4 deg), or within 0.01
+        # of pi/2 or 3 pi/2 (1.57, 4.71: what a person writes meaning radians); a small real angle
+        # in degrees such as -1.52 is not taken for radians.
+        landmark = [v for v in deg if any(abs(abs(v) - m) < (0.06 if m in (math.pi, 2 * math.pi) else 0.01)
+                                          for m in _RADIAN_LANDMARKS)]
         if small and landmark and max(abs(v) for v in deg) > 1.0:
             raw = sec.data["rpy_deg"]
             raise ConfigError(

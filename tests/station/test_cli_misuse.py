@@ -46,7 +46,7 @@ def place(tmp_path_factory):
     for name, old, new in (
         ("standoff", "standoff_m = 0.2", "standoff_m = 200"),
         ("square", "square_m = 0.02", "square_m = 20"),
-        ("rpy", "rpy_deg = [177.370669453, -0.166416091, 2.788957259]", "rpy_deg = [3.0958, -0.0029, 0.0487]"),
+        ("rpy", "rpy = [3.095702178, -0.002904509, 0.048676487]", "rpy_deg = [3.0958, -0.0029, 0.0487]"),
         ("speed", "speed = 1.05", "speed = 60"),
         ("unknown", "[retries]", "[retry]"),
     ):

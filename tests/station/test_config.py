@@ -213,3 +213,17 @@ def test_the_planner_says_when_the_board_does_not_fit_the_image():
     plan = plan_acquisition(cfg, SimWorld.create("ur5e", 0).camera, None)
     assert not plan.views
     assert "is larger than the image at standoff_m = 0.2 m" in plan.message and "check the board's size" in plan.message
+
+
+def test_every_simulated_station_config_parses():
+    """The simulated station's config (its rough board pose and camera mount) passes the config's
+    unit checks for every world seed: seeds 4, 5, 8 and 12 once wrote a mount in degrees that the
+    radians-in-rpy_deg check refused (`station acquire --sim --seed 4` failed)."""
+    from mocks.sim_station import station_config, world_for
+    from station.config import parse_config
+
+    for seed in range(16):
+        world = world_for("ur5e", seed)
+        cfg = parse_config(station_config(world, f"sim://ur5e?seed={seed}", f"sim://ur5e?seed={seed}"),
+                           source=f"seed {seed}")
+        assert np.allclose(cfg.camera.mount.T, world.T_flange_camera_rough, atol=1e-9), seed

@@ -25,7 +25,7 @@ from station.cli import app
 from station.stationdir import StationDir
 
 STATION = [str(Path(sys.executable).parent / "station")]
-SEED = 6  # (seeds 4, 5, 8, 12: the rough mount trips the config's radians-in-rpy_deg check)
+SEED = 6
 TIME_SCALE = 100
 CHECK = ["--check-views", "5"]
 # Recalibrations acquire the default 20 views: a first model must beat hand-eye-world on its 5
