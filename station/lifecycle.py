@@ -717,8 +717,11 @@ def _recalibrate(sd: StationDir, setup: StationSetup, cur: StoredModel | None, r
     acq = run.path / "acquisition"
     seed = secrets.randbits(31) if plan_seed is None else int(plan_seed)
     run.update(plan_seed=seed)
-    acquire_views(setup, acq, views, plan_seed=seed, yes=yes, prompt=prompt, progress=progress, stop=stop,
-                  purpose="recalibration", optimize=optimize)
+    got = acquire_views(setup, acq, views, plan_seed=seed, yes=yes, prompt=prompt, progress=progress, stop=stop,
+                        purpose="recalibration", optimize=optimize)
+    short = _short_acquisition(got, views)
+    for n in short:
+        say(n)
     calib_dir = run.path / "calibration"
     try:
         cal, files = calibrate_into(acq, calib_dir, progress=calib_progress, min_nested=_nested_class(cur))
@@ -751,9 +754,22 @@ def _recalibrate(sd: StationDir, setup: StationSetup, cur: StoredModel | None, r
         return Outcome("recalibrated", mid, run=str(run.path), model=mid, previous=cur.id if cur else None, reason=reason,
                        check=check_d, gates=gates, errors=errors,
                        exit_code=int(ExitCode.OK if in_tol else ExitCode.ATTENTION),
-                       notes=[] if in_tol else ["the new model is better but still outside the [acceptance] tolerance"])
+                       notes=short + ([] if in_tol else ["the new model is better but still outside the [acceptance] tolerance"]))
     return Outcome("rejected", cur.id if cur else None, run=str(run.path), model=mid, previous=cur.id if cur else None,
-                   reason=reason, check=check_d, gates=gates, errors=errors, exit_code=int(ExitCode.ATTENTION))
+                   reason=reason, check=check_d, gates=gates, errors=errors, exit_code=int(ExitCode.ATTENTION),
+                   notes=short)
+
+
+def _short_acquisition(result: Any, views: int) -> list[str]:
+    """A note when the full acquisition recorded fewer views than asked (views skipped as unsafe,
+    not detected, refused): the model then rests on fewer shots, which an unattended run must say."""
+    skipped = [o for o in getattr(result, "outcomes", ()) if o.status != "shot"]
+    n = int(getattr(result, "new_shots", views))
+    if n >= views or not skipped:
+        return []
+    first = skipped[0]
+    return [f"only {n} of {views} planned views were recorded ({len(skipped)} skipped; first, view {first.view}: "
+            f"{first.reason})"]
 
 
 def _jsonable(v: Any) -> Any:

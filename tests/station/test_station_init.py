@@ -101,3 +101,19 @@ def test_recalibrate_optimize_plans_the_full_acquisition_d_optimally(tmp_path):
     (run,) = [p for p in (root / "runs").iterdir() if p.name.endswith("recalibrate")]
     design = json.loads((run / "acquisition" / "dataset.json").read_text())["plan"]["design"]
     assert design["criterion"] == "d" and design["index"] > design["random_median"]
+
+
+def test_recalibrate_says_when_views_were_skipped(tmp_path, capsys):
+    """Plan seed 412315276 on world seed 6 plans paths that leave the safety box from view 8 on
+    (a planner limitation): the run records 8 of 20 views, and its outcome says so in a note."""
+    import json
+
+    from station import cli
+
+    root = tmp_path / "cell"
+    assert cli.run(["init", str(root), "--sim", "--seed", "6", "--time-scale", "100"]) == 0
+    capsys.readouterr()
+    cli.run(["recalibrate", "--station", str(root), "--plan-seed", "412315276", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    note = next(n for n in out["notes"] if n.startswith("only "))
+    assert note.startswith("only 8 of 20 planned views were recorded (12 skipped; first, view 8: unsafe:"), note
