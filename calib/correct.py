@@ -30,7 +30,7 @@ Units: m, rad; transforms 4x4 ``T_a_b``.
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -106,6 +106,18 @@ def _chain_joint_ids(model: pin.Model, base_frame: str, flange_frame: str) -> li
     return ids
 
 
+
+def _frame_placements(urdf_text: str, frames: Sequence[str]) -> dict[str, F64]:
+    """(4, 4) world placement of each named frame of the URDF at the neutral configuration
+    (the fixed links' relative transforms do not depend on q). ModelError for a missing frame."""
+    model = model_from_urdf(urdf_text)
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, pin.neutral(model))
+    for f in frames:
+        if not model.existFrame(f):
+            raise ModelError(f"frame {f!r} not in the corrected URDF")
+    return {f: np.asarray(data.oMf[model.getFrameId(f)].homogeneous, dtype=np.float64) for f in frames}
+
 class CommandModel:
     """Joint values for poses, and poses for joint values, through one kinematic model.
 
@@ -177,13 +189,7 @@ class CommandModel:
         if camera_link in by_child and board_link in by_child:  # eye-to-hand
             base = base_frame or by_child[camera_link][0]
             flange = flange_frame or by_child[board_link][0]
-            model = model_from_urdf(corrected_urdf_text)
-            data = model.createData()
-            pin.framesForwardKinematics(model, data, pin.neutral(model))
-            for f in (base, flange, board_link, camera_link):
-                if not model.existFrame(f):
-                    raise ModelError(f"frame {f!r} not in the corrected URDF")
-            oM = {f: data.oMf[model.getFrameId(f)].homogeneous for f in (base, flange, board_link, camera_link)}
+            oM = _frame_placements(corrected_urdf_text, (base, flange, board_link, camera_link))
             return cls(corrected_urdf_text, base, flange, inv(oM[camera_link]) @ oM[base],
                        inv(oM[flange]) @ oM[board_link], name="corrected", mount="eye-to-hand")
         if camera_link not in by_child or not board_children:
@@ -193,13 +199,7 @@ class CommandModel:
             )
         base = base_frame or board_children[0]
         flange = flange_frame or by_child[camera_link][0]
-        model = model_from_urdf(corrected_urdf_text)
-        data = model.createData()
-        pin.framesForwardKinematics(model, data, pin.neutral(model))
-        for f in (base, flange, board_link, camera_link):
-            if not model.existFrame(f):
-                raise ModelError(f"frame {f!r} not in the corrected URDF")
-        oM = {f: data.oMf[model.getFrameId(f)].homogeneous for f in (base, flange, board_link, camera_link)}
+        oM = _frame_placements(corrected_urdf_text, (base, flange, board_link, camera_link))
         T_board_base = inv(oM[board_link]) @ oM[base]
         T_flange_camera = inv(oM[flange]) @ oM[camera_link]
         return cls(corrected_urdf_text, base, flange, T_board_base, T_flange_camera, name="corrected")
