@@ -7,13 +7,11 @@ Called by ``station.report`` (calibration.json, report.md, uncertainty.png); wor
 
 from __future__ import annotations
 
-import io
-from pathlib import Path
+import weakref
 from typing import Any
 
 import numpy as np
 
-from station.fileio import atomic_write_bytes
 from station.results import CalibrationRun
 
 MAP_POINTS = 400  # configurations of the workspace map
@@ -150,7 +148,23 @@ def _map_configurations(run: CalibrationRun, n: int, seed: int = 0) -> np.ndarra
     return np.concatenate([Q, (1 - t) * Q[a] + t * Q[b]])
 
 
-def uncertainty_map(run: CalibrationRun):
+_MAPS: dict[int, tuple[weakref.ref[CalibrationRun], Any]] = {}
+
+
+def uncertainty_map(run: CalibrationRun) -> Any:
+    """``_uncertainty_map`` computed once per run (calibration.json's summary and uncertainty.png
+    both read it)."""
+    hit = _MAPS.get(id(run))
+    if hit is not None and hit[0]() is run:
+        return hit[1]
+    m = _uncertainty_map(run)
+    for k in [k for k, (ref, _) in _MAPS.items() if ref() is None]:
+        del _MAPS[k]
+    _MAPS[id(run)] = (weakref.ref(run), m)
+    return m
+
+
+def _uncertainty_map(run: CalibrationRun) -> Any:
     """The exported model's predicted model error at MAP_POINTS configurations spread over the
     workspace of the shots (``_map_configurations``): (joint values (M, n), camera positions in
     the board frame (M, 3), calib.uncertainty.PoseUncertainty, number of leading rows that are the
@@ -192,32 +206,16 @@ def map_summary(run: CalibrationRun) -> dict[str, Any] | None:
             "note": "predicted model error (at the true joint values) at random joint-space blends of pairs of shots"}
 
 
-def plot_uncertainty_map(run: CalibrationRun, path: Path) -> None:
-    """uncertainty.png: the predicted 1σ camera position error of the exported model over the
-    workspace of the shots (camera positions seen from above the board, coloured by the error)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
+def uncertainty_plot_spec(run: CalibrationRun) -> dict[str, Any] | None:
+    """Plain-JSON data of uncertainty.png (``station.plotting.render_uncertainty`` draws it, in the
+    plotting process): camera positions in the board frame (mm), the predicted model error (µm),
+    how many leading rows are the shots and which of those are verification shots. None when the
+    run has no uncertainty."""
     m = uncertainty_map(run)
     if m is None:
-        return
+        return None
     _, P, pu, ns = m
-    fig = Figure(figsize=(7, 5.5))
-    FigureCanvasAgg(fig)
-    ax = fig.subplots()
-    sc = ax.scatter(P[ns:, 0] * 1e3, P[ns:, 1] * 1e3, c=pu.position_m[ns:] * 1e6, s=12, cmap="viridis")
-    ver = np.array([s.id in set(run.verification_ids) for s in run.used])
-    ax.scatter(P[:ns][~ver, 0] * 1e3, P[:ns][~ver, 1] * 1e3, marker="o", facecolors="none", edgecolors="k", s=40,
-               label="identification shots")
-    ax.scatter(P[:ns][ver, 0] * 1e3, P[:ns][ver, 1] * 1e3, marker="s", facecolors="none", edgecolors="r", s=50,
-               label="verification shots")
-    fig.colorbar(sc, ax=ax, label="predicted 1σ position error of the model (µm)")
-    ax.set_xlabel("camera x in the board frame (mm)")
-    ax.set_ylabel("camera y in the board frame (mm)")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.legend(fontsize=8, loc="best")
-    ax.set_title("Predicted model error over the workspace of the shots (at the true joint values)")
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    atomic_write_bytes(path, buf.getvalue())
+    ver_ids = set(run.verification_ids)
+    return {"xy_mm": (P[:, :2] * 1e3).tolist(), "position_um": (pu.position_m * 1e6).tolist(), "shots": int(ns),
+            "verification": [s.id in ver_ids for s in run.used]}
+

@@ -280,7 +280,34 @@ def _html_page(spec: dict[str, Any], pngs: dict[str, bytes]) -> str:
     return page
 
 
-RENDERERS = {"errors": render_errors, "html": render_html}
+def render_uncertainty(spec: dict[str, Any], path: Path) -> None:
+    """uncertainty.png from ``spec`` (``station.ml_report.uncertainty_plot_spec``): the predicted
+    1σ camera position error of the exported model over the workspace of the shots (camera
+    positions seen from above the board, coloured by the error), the shots marked. Atomically."""
+    import numpy as np
+
+    P, pu, ns = np.asarray(spec["xy_mm"]), np.asarray(spec["position_um"]), int(spec["shots"])
+    ver = np.asarray(spec["verification"], dtype=bool)
+    fig = _figure(7, 5.5)
+    ax = fig.subplots()
+    sc = ax.scatter(P[ns:, 0], P[ns:, 1], c=pu[ns:], s=12, cmap="viridis")
+    ax.scatter(P[:ns][~ver, 0], P[:ns][~ver, 1], marker="o", facecolors="none", edgecolors="k", s=40,
+               label="identification shots")
+    ax.scatter(P[:ns][ver, 0], P[:ns][ver, 1], marker="s", facecolors="none", edgecolors="r", s=50,
+               label="verification shots")
+    fig.colorbar(sc, ax=ax, label="predicted 1σ position error of the model (µm)")
+    ax.set_xlabel("camera x in the board frame (mm)")
+    ax.set_ylabel("camera y in the board frame (mm)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(fontsize=8, loc="best")
+    ax.set_title("Predicted model error over the workspace of the shots (at the true joint values)", fontsize=10)
+    fig.tight_layout()
+    atomic_write_bytes(path, _png(fig, dpi=100))
+
+
+# File renderers: one request writes one file (the worker runs them as one task each).
+FILE_RENDERERS = {"errors": render_errors, "uncertainty": render_uncertainty}
+RENDERERS = {**FILE_RENDERERS, "html": render_html}
 
 
 class Plotter:
@@ -364,11 +391,11 @@ def _worker_count() -> int:
 
 
 def _run_task(task: tuple[str, Any, Any]) -> bytes:
-    """One unit of a request: ("errors", spec, path) writes errors.png (returns b""); ("figure",
+    """One unit of a request: (a FILE_RENDERERS kind, spec, path) writes that file (returns b""); ("figure",
     kind, data) returns one report.html figure's PNG."""
     what, a, b = task
-    if what == "errors":
-        render_errors(a, Path(b))
+    if what in FILE_RENDERERS:
+        FILE_RENDERERS[what](a, Path(b))
         return b""
     return FIGURES[a](b)
 
@@ -383,8 +410,8 @@ class _Request:
         try:
             req = json.loads(line)
             self.kind, self.path, self.spec = req["kind"], Path(req["path"]), req["spec"]
-            if self.kind == "errors":
-                self.tasks["errors"] = ("errors", self.spec, str(self.path))
+            if self.kind in FILE_RENDERERS:
+                self.tasks[self.kind] = (self.kind, self.spec, str(self.path))
             elif self.kind == "html":
                 self.tasks = {name: ("figure", f["kind"], f["data"]) for name, f in self.spec["figures"].items()}
             else:

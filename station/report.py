@@ -15,8 +15,8 @@ from calib.export import T_to_urdf_origin, corrected_urdf
 from station.errors import StationError
 from station.fileio import atomic_write_text, dumps, to_jsonable
 from station.html_report import POSE_CONVENTION, board_pose_text, html_spec, mount_text, verdict
-from station.ml_report import ml_json, ml_markdown, plot_uncertainty_map
-from station.plotting import Plotter, render_errors, render_html
+from station.ml_report import ml_json, ml_markdown, uncertainty_plot_spec
+from station.plotting import RENDERERS, Plotter, render_errors
 from station.residuals import residuals_json
 from station.results import CalibrationRun, MethodResult, SplitMetrics
 
@@ -365,6 +365,10 @@ def write_outputs(run: CalibrationRun, out_dir: Path | str, report: str = "all",
     if plot:
         files["plot"] = out_dir / "errors.png"
         requests.append(("errors", error_plot_spec(run), files["plot"]))
+        umap = uncertainty_plot_spec(run)  # the workspace map of the predicted error (station.ml_report)
+        if umap is not None:
+            files["uncertainty_map"] = out_dir / "uncertainty.png"
+            requests.append(("uncertainty", umap, files["uncertainty_map"]))
     if html:
         files["html"] = out_dir / "report.html"
         requests.append(("html", html_spec(run, to_jsonable(cj)), files["html"]))
@@ -374,9 +378,6 @@ def write_outputs(run: CalibrationRun, out_dir: Path | str, report: str = "all",
     if models:
         atomic_write_text(files["urdf"], corrected_urdf_text(run))
         atomic_write_text(files["json"], dumps(cj) + "\n")
-    if plot and run.uncertainty is not None:  # the workspace map of the predicted error (station.ml_report)
-        files["uncertainty_map"] = out_dir / "uncertainty.png"
-        plot_uncertainty_map(run, files["uncertainty_map"])
     if report in ("md", "all"):
         files["report"] = out_dir / "report.md"
         atomic_write_text(files["report"], report_markdown(run, plot=plot))
@@ -388,5 +389,5 @@ def write_outputs(run: CalibrationRun, out_dir: Path | str, report: str = "all",
         plotter.wait()
     else:
         for kind, spec, path in requests:
-            (render_errors if kind == "errors" else render_html)(spec, path)
+            RENDERERS[kind](spec, path)
     return files
