@@ -26,11 +26,11 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import cache
 from typing import Generic, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.stats import chi2
 
 from calib.errors import CalibrationError
 from calib.identify import IdentificationResult, identify
@@ -51,8 +51,29 @@ R_co = TypeVar("R_co", ReprojectionResult, IdentificationResult, covariant=True)
 PoseSolve = Callable[[F64, Measurements, "F64 | None", "Sequence[int] | None"], tuple[IdentificationResult, Preconditioner]]
 
 LOSSES = ("huber", "cauchy")
-_MED_CHI2_2 = float(chi2.median(2))  # 2 ln 2
-_MED_CHI2_6 = float(chi2.median(6))
+
+
+# Chi-square quantiles through scipy.special, imported when first needed: scipy.stats' import
+# alone took ~0.5 s (1.7 s at load) of every `station calibrate`, which imports this module but
+# runs no robust fit by default. The calls are the ones scipy.stats' chi2 makes (same values).
+
+
+def _chi2_ppf(p: float, dof: int) -> float:
+    from scipy.special import gammaincinv
+
+    return float(2 * gammaincinv(dof / 2, p))
+
+
+def _chi2_isf(p: float, dof: int) -> float:
+    from scipy.special import chdtri
+
+    return float(chdtri(dof, p))
+
+
+@cache
+def _med_chi2(dof: int) -> float:
+    """The median of chi^2 with ``dof`` degrees of freedom (2: 2 ln 2)."""
+    return _chi2_ppf(0.5, dof)
 
 
 @dataclass(frozen=True)
@@ -83,18 +104,18 @@ class RobustOptions:
 
     def weights(self, t: F64, k: int) -> F64:
         """IRLS weights of standardised k-dimensional residual norms t (t^2 ~ chi^2_k when clean)."""
-        c = float(np.sqrt(chi2.ppf(self.quadratic_fraction, k)))
+        c = float(np.sqrt(_chi2_ppf(self.quadratic_fraction, k)))
         if self.loss == "huber":
             return np.minimum(1.0, c / np.maximum(t, 1e-300))
         return 1.0 / (1.0 + (t / c) ** 2)
 
     def shot_threshold(self, n_shots: int) -> float:
         """chi^2_6 quantile a scaled shot statistic must exceed to be rejected."""
-        return float(chi2.isf(self.shot_alpha / max(n_shots, 1), 6))
+        return _chi2_isf(self.shot_alpha / max(n_shots, 1), 6)
 
     def corner_threshold(self, n_corners: int) -> float:
         """Standardised residual norm t above which a corner is rejected."""
-        return float(np.sqrt(chi2.isf(self.corner_alpha / max(n_corners, 1), 2)))
+        return float(np.sqrt(_chi2_isf(self.corner_alpha / max(n_corners, 1), 2)))
 
 
 @dataclass(frozen=True)
@@ -214,7 +235,7 @@ def robust_reprojection(
         e = np.linalg.norm(dg.corner_residual_free_px, axis=1)
         idx = np.nonzero(sel)[0]  # corner indices of the kept shots
         live = w[idx] > 0
-        s_px = float(np.sqrt(np.median(e[live] ** 2) / _MED_CHI2_2))
+        s_px = float(np.sqrt(np.median(e[live] ** 2) / _med_chi2(2)))
         t = e / max(s_px, 1e-300)
         thr_c = robust.corner_threshold(int(live.sum()))
         new_w = w.copy()
@@ -246,7 +267,7 @@ def robust_reprojection(
             continue  # refit with the new corner weights before judging the shots
         # -- shots (corner weights settled)
         d = dg.shot_pose_chi2
-        s_shot = max(float(np.median(d)) / _MED_CHI2_6, 1e-300)
+        s_shot = max(float(np.median(d)) / _med_chi2(6), 1e-300)
         worst = int(np.argmax(d))
         if d[worst] / s_shot > thr_shot and len(kept) > robust.min_shots:
             i = kept[worst]
@@ -406,7 +427,7 @@ def robust_identify(
             r, Jf = pre_used.residual(T, mk)
             r = np.asarray(r, dtype=np.float64)
             d = _studentise(np.sum(r * r, axis=1), _shot_leverage(np.asarray(Jf, dtype=np.float64) @ Jm, w[kept]))
-        s_shot = max(float(np.median(d)) / _MED_CHI2_6, 1e-300)
+        s_shot = max(float(np.median(d)) / _med_chi2(6), 1e-300)
         worst = int(np.argmax(d))
         if d[worst] / s_shot > thr_shot and len(kept) > robust.min_shots:
             i = kept[worst]
