@@ -21,7 +21,7 @@ standard delta is the named fall-back: ``PoseNoise.fallback`` holds the reason.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -252,6 +252,20 @@ class _Bound:
         return self.inner.delta(T_pred, self._bound(meas))
 
 
+def _decreasing_root(g: Callable[[float], float], lo: float, hi: float) -> float:
+    """The root of a decreasing g on [lo, hi] (g(lo) > 0 >= g(hi)), by bisection down to adjacent
+    floats. ~50 evaluations of a cheap g, and no scipy.optimize import (~0.35 s CPU, more than
+    the whole search took with brentq)."""
+    while True:
+        mid = 0.5 * (lo + hi)
+        if mid <= lo or mid >= hi:  # no float left between them
+            return hi
+        if g(mid) > 0:
+            lo = mid
+        else:
+            hi = mid
+
+
 def encoder_sigma_unit_variance(
     model: KinematicModel,
     q: ArrayLike,
@@ -272,8 +286,6 @@ def encoder_sigma_unit_variance(
     e_i / (m - k) is monotone in s, so its root is a cheap 1-D search; the fit is then redone at that
     s (warm start) and the two steps alternate until s settles. 0 when the PnP covariances alone give
     sigma^2_hat <= 1, hi when even hi does not. Returns (sigma_q, the fit at sigma_q)."""
-    from scipy.optimize import brentq
-
     q = np.asarray(q, dtype=np.float64)
     cols = list(params.kept) if isinstance(params, Identifiability) else list(params)
     C = pre.covariance(meas)
@@ -305,7 +317,7 @@ def encoder_sigma_unit_variance(
         elif g(lo_l) <= 0:
             s_new = 0.0
         else:
-            s_new = float(np.exp(brentq(g, lo_l, hi_l, xtol=1e-6)))
+            s_new = float(np.exp(_decreasing_root(g, lo_l, hi_l)))
         if s > 0 and abs(s_new / s - 1.0) < rtol:
             break  # the fit at s already has sigma^2_hat = 1 to within rtol: no refit
         r = fit(s_new, r.x)
