@@ -17,7 +17,9 @@ model). Both are dominated by the simulated acquisition (rendering and the simul
 motion), not by the calibration.
 
 Prints the median wall time of each, the median of the per-repetition ratios to the floor
-(targets: default <= 2x, md <= 1.5x) and, for the precision the refinement must keep, the
+(targets: default <= 2x, md <= 1.5x), the median CPU time (user + sys of the process and its
+children: what a busy machine's cores must give each; the wall ratio tends to it as the load
+grows) and, for the precision the refinement must keep, the
 camera-pose error of the station's own detection against the renderer's truth next to the
 floor's (OpenCV cornerSubPix) on the same images, as tests/benchmarks/bench_detection.py does.
 
@@ -30,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -74,12 +77,19 @@ if len(sys.argv) > 2:
 '''
 
 
+CPU: dict[tuple[str, ...], list[float]] = {}  # command -> CPU seconds (user + sys, its children included) per run
+
+
 def run(cmd: list[str]) -> float:
+    """Wall time of one run of ``cmd``; its CPU time is appended to CPU[cmd]."""
+    c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     dt = time.perf_counter() - t
+    c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if r.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({r.returncode}):\n{r.stderr}")
+    CPU.setdefault(tuple(cmd), []).append(c1.ru_utime - c0.ru_utime + c1.ru_stime - c0.ru_stime)
     return dt
 
 
@@ -127,6 +137,7 @@ def main() -> int:
                        check=True, capture_output=True)
         for c in cmds.values():  # warm the page cache
             run(c)
+        CPU.clear()  # the warm-up runs' are not counted
         t: dict[str, list[float]] = {k: [] for k in cmds}
         load0 = os.getloadavg()[0]
         for _ in range(args.reps):
@@ -167,7 +178,9 @@ def main() -> int:
     ratio = {k: med([a / b for a, b in zip(t[k], t["floor"], strict=True)]) for k in ("default", "md", "help")}
     print(f"station calibrate vs the OpenCV floor: {args.n} rendered 1920x1080 PNGs, {args.reps} alternating "
           f"repetitions, {os.cpu_count()} cores, load average {load0:.2f} -> {load1:.2f}")
-    print(f"{'run':40s} {'median s':>9s} {'min s':>7s} {'max s':>7s} {'x floor (median of ratios)':>27s} {'target':>7s}")
+    cpu = {k: med(CPU[tuple(c)]) for k, c in cmds.items()}
+    print(f"{'run':40s} {'median s':>9s} {'min s':>7s} {'max s':>7s} {'x floor (median of ratios)':>27s} {'target':>7s} "
+          f"{'CPU s':>6s} {'CPU x floor':>11s}")
     rows = [("floor (imread+CharucoDetector+cornerSubPix+solvePnP)", "floor", None),
             ("station calibrate (default outputs)", "default", 2.0),
             ("station calibrate --report md", "md", 1.5),
@@ -175,7 +188,8 @@ def main() -> int:
     for label, k, target in rows:
         r = "1.00" if k == "floor" else f"{ratio[k]:.2f}"
         tg = "" if target is None else f"<= {target:g}"
-        print(f"{label[:40]:40s} {med(t[k]):9.3f} {min(t[k]):7.3f} {max(t[k]):7.3f} {r:>27s} {tg:>7s}")
+        print(f"{label[:40]:40s} {med(t[k]):9.3f} {min(t[k]):7.3f} {max(t[k]):7.3f} {r:>27s} {tg:>7s} "
+              f"{cpu[k]:6.2f} {cpu[k] / cpu['floor']:11.2f}")
     for label, k in (("station demo (20 views, sim)", "demo"), ("station check --station (8 views, sim)", "check")):
         if slow[k]:
             v = slow[k]
