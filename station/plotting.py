@@ -301,7 +301,9 @@ def render_uncertainty(spec: dict[str, Any], path: Path) -> None:
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend(fontsize=8, loc="best")
     ax.set_title("Predicted model error over the workspace of the shots (at the true joint values)", fontsize=10)
-    fig.tight_layout()
+    # Fixed margins, what tight_layout gave for millimetre tick labels of up to four characters:
+    # tight_layout measured every tick label for it and was ~40% of the figure's time.
+    fig.subplots_adjust(left=0.105, right=0.978, top=0.937, bottom=0.106)
     atomic_write_bytes(path, _png(fig, dpi=100))
 
 
