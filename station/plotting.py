@@ -109,9 +109,16 @@ def fig_residuals(d: dict[str, Any]) -> bytes:
     fig.subplots_adjust(left=0.09, right=0.985, top=0.93, bottom=0.1 + 0.05 * (3 - len(panels)), hspace=0.12)
     x = list(range(len(d["ids"])))
     colours = [VER_COLOUR if v else IDENT_COLOUR for v in d["verification"]]
+    from matplotlib.collections import PolyCollection
+
     for ax, (key, label) in zip(axes, panels, strict=True):
         vals = [float("nan") if v is None else v for v in d[key]]
-        ax.bar(x, vals, color=colours, width=0.7)
+        # The bars as one collection of rectangles (0.7 wide, from 0), not a patch each: ax.bar's
+        # 3 x N patches were a fifth of the figure's time.
+        bars = [(xi, v, c) for xi, v, c in zip(x, vals, colours, strict=True) if v == v]
+        ax.add_collection(PolyCollection([[(xi - 0.35, 0.0), (xi - 0.35, v), (xi + 0.35, v), (xi + 0.35, 0.0)]
+                                          for xi, v, _ in bars], facecolors=[c for *_, c in bars], edgecolors="none"))
+        ax.sticky_edges.y.append(0.0)
         shah = d.get("shah_" + key)
         if shah is not None:
             ax.plot(x, [float("nan") if v is None else v for v in shah], "_", color=SHAH_COLOUR, ms=14, mew=2)
