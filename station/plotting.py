@@ -31,7 +31,9 @@ from station.fileio import atomic_write_bytes
 
 def _figure(w_in: float, h_in: float) -> Any:
     # The object API with the Agg canvas: no pyplot (faster to import, no display needed). Fixed
-    # margins instead of tight_layout, which alone took ~0.7 s.
+    # margins instead of tight_layout, which alone took ~0.7 s. Titles are set at y=1.0 (where
+    # matplotlib puts them when nothing is above the axes, as in every figure here): otherwise each
+    # draw measures every y tick label (the offset text's check) to place them, ~0.1 s with 30 names.
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -154,7 +156,7 @@ def fig_parameters(d: dict[str, Any]) -> bytes:
         ax.axvline(0, color="#999", lw=0.8)
         ax.set_yticks(y, g["names"], fontsize=7)
         ax.set_ylim(-0.7, len(y) - 0.3)
-        ax.set_title(label, fontsize=9)
+        ax.set_title(label, fontsize=9, y=1.0)  # y given: see _figure
         ax.grid(True, axis="x", alpha=0.3)
         ax.tick_params(axis="x", labelsize=7)
     return _png(fig)
@@ -231,7 +233,7 @@ def fig_heatmap(d: dict[str, Any]) -> bytes:
     ax.set_xlabel("u (px)", fontsize=8)
     ax.set_ylabel("v (px)", fontsize=8)
     ax.tick_params(labelsize=7)
-    ax.set_title(f"{d['n_corners']} corners of {d['n_shots']} shots, {d['cell_px']} px cells", fontsize=9)
+    ax.set_title(f"{d['n_corners']} corners of {d['n_shots']} shots, {d['cell_px']} px cells", fontsize=9, y=1.0)
     cax = fig.add_axes((0.915, 0.09, 0.02, 0.84))
     cb = fig.colorbar(im, cax=cax)
     cb.set_label("mean reprojection error (px)", fontsize=8)
@@ -307,7 +309,7 @@ def render_uncertainty(spec: dict[str, Any], path: Path) -> None:
     ax.set_ylabel("camera y in the board frame (mm)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend(fontsize=8, loc="best")
-    ax.set_title("Predicted model error over the workspace of the shots (at the true joint values)", fontsize=10)
+    ax.set_title("Predicted model error over the workspace of the shots (at the true joint values)", fontsize=10, y=1.0)
     # Fixed margins, what tight_layout gave for millimetre tick labels of up to four characters:
     # tight_layout measured every tick label for it and was ~40% of the figure's time.
     fig.subplots_adjust(left=0.105, right=0.978, top=0.937, bottom=0.106)
