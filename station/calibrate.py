@@ -247,7 +247,7 @@ def split_metrics(
 # The run
 
 
-def calibrate_dataset(  # noqa: C901 -- the calibration pipeline; being split by the calibrate/report item of issue 10
+def calibrate_dataset(
     dataset: Path | str | Dataset,
     options: CalibrateOptions | None = None,
     progress: Progress | None = None,
@@ -264,6 +264,20 @@ def calibrate_dataset(  # noqa: C901 -- the calibration pipeline; being split by
             f"{type(options).__name__} (it no longer takes an output folder: write the run with "
             "station.report.write_outputs(run, out_dir))"
         )
+    from calib.observations import single_thread_blas
+
+    # One BLAS thread for the whole run, not only the detection: the identification's matrices
+    # are small (~200 x 40), and OpenBLAS's second thread spinning for each of their thousands
+    # of products was ~15% of `station calibrate`'s CPU on two shared cores (same results, bit
+    # for bit: checked on calibration.json).
+    with single_thread_blas():
+        return _calibrate_dataset(dataset, options, progress)
+
+
+def _calibrate_dataset(  # noqa: C901 -- the calibration pipeline; being split by the calibrate/report item of issue 10
+    dataset: Path | str | Dataset, options: CalibrateOptions, progress: Progress | None
+) -> CalibrationRun:
+    """``calibrate_dataset`` once its options are checked, in its BLAS context."""
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     # Images are decoded once, by the (parallel) detection, which reports unreadable or wrong-size
