@@ -17,6 +17,7 @@ builds the page and the figures' data).
 
 from __future__ import annotations
 
+import gc
 import io
 import json
 import os
@@ -456,6 +457,9 @@ def _fork_task(task: tuple[str, Any, Any]) -> tuple[int, int]:
     if pid == 0:  # the child: never returns
         status = 0
         try:
+            # No garbage collection in a child that lives for one figure: its collections would
+            # walk (and so copy, page by page) the heap it shares with the worker, for nothing.
+            gc.disable()
             os.close(r)
             devnull = os.open(os.devnull, os.O_WRONLY)
             os.dup2(devnull, 1)  # the parent's answers stay the worker's own; its EOF is not held up
@@ -558,6 +562,7 @@ def _worker() -> int:
         return 1
     if hasattr(os, "fork"):
         _warm_up()
+        gc.freeze()  # what is imported and warmed up stays out of every collection (children's too)
         return _serve(_worker_count())
     status = 0
     for line in sys.stdin:
