@@ -1,11 +1,11 @@
 """The report's plots, cheap and off the critical path.
 
 matplotlib costs ~0.5 s to import and the plot ~0.2 s to draw, about as much as detecting all
-the images of a 20-shot dataset. ``Plotter`` starts ``python -m station.plotting`` as a second
-process at the beginning of a run: it imports matplotlib on the other core while the main
-process detects and identifies, then draws the plot from a plain-JSON request and writes the
-file while the main process writes the others. Without a plotter (or if it fails) the same
-renderers run in-process.
+the images of a 20-shot dataset. ``Plotter`` starts a second process at the beginning of a run
+(a fork of the caller where it can, else ``python -m station.plotting``): it imports matplotlib
+on the other core while the main process detects and identifies, then draws the plot from a
+plain-JSON request and writes the file while the main process writes the others. Without a
+plotter (or if it fails) the same renderers run in-process.
 
 Requests are JSON lines on the worker's stdin: {"kind": "errors" | "html", "path": ..., "spec":
 ...}; the worker answers each with one line on stdout, "ok" or "error: <why>", and exits at the end
@@ -21,8 +21,10 @@ import gc
 import io
 import json
 import os
+import signal
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -330,8 +332,12 @@ class Plotter:
     (an error of that rendering propagates). Use as a context manager: leaving it ends the worker
     (killed if it was never asked or did not finish)."""
 
-    def __init__(self) -> None:
-        self._proc: subprocess.Popen[str] | None = subprocess.Popen(
+    def __init__(self, fork: bool | None = None) -> None:
+        """fork: the worker is a fork of this process (True), a new ``python -m station.plotting``
+        (False), or (None) a fork where the system can and this process runs one thread only."""
+        if fork is None:
+            fork = hasattr(os, "fork") and threading.active_count() == 1
+        self._proc: subprocess.Popen[str] | _ForkedWorker | None = _ForkedWorker() if fork else subprocess.Popen(
             [sys.executable, "-m", "station.plotting"],
             # stderr is not kept: on any failure the parent renders in-process, which says why
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
@@ -392,6 +398,74 @@ class Plotter:
 
     def __exit__(self, *exc: object) -> None:
         self._stop()
+
+
+class _ForkedWorker:
+    """The plotting worker as a fork of this process, with the interface of the subprocess.Popen
+    it replaces (stdin, stdout as text pipes; poll, kill, wait). A fork skips the new
+    interpreter's start and its numpy import (~0.17 s CPU, a sixth of the detection's): the
+    child has them already and imports matplotlib only. Only a single-threaded process may fork
+    (``Plotter`` checks): no lock can be held by a thread that the child would not have."""
+
+    def __init__(self) -> None:
+        req_r, req_w = os.pipe()
+        ans_r, ans_w = os.pipe()
+        for f in (sys.stdout, sys.stderr):  # nothing buffered here is written twice
+            try:
+                f.flush()
+            except (OSError, ValueError, AttributeError):
+                pass
+        pid = os.fork()
+        if pid == 0:  # the child: never returns
+            code = 1
+            try:
+                os.close(req_w)
+                os.close(ans_r)
+                devnull = os.open(os.devnull, os.O_RDWR)
+                os.dup2(req_r, 0)
+                os.dup2(ans_w, 1)
+                os.dup2(devnull, 2)  # as the subprocess's stderr: the parent says what failed
+                for fd in (req_r, ans_w, devnull):
+                    os.close(fd)
+                # The answers go to fd 1 whatever sys.stdout was here (a test's capture, say);
+                # the old objects are kept referenced, never flushed or closed into the pipe.
+                _inherited.extend((sys.stdin, sys.stdout, sys.stderr))
+                sys.stdout = open(1, "w", buffering=1, closefd=False)  # lives until _exit
+                sys.stderr = open(2, "w", buffering=1, closefd=False)
+                code = _worker()
+            except BaseException:
+                code = 1
+            finally:
+                os._exit(code)
+        os.close(req_r)
+        os.close(ans_w)
+        self.pid = pid
+        self.returncode: int | None = None
+        self.stdin: io.TextIOWrapper | None = open(req_w, "w")  # closed by Plotter
+        self.stdout: io.TextIOWrapper | None = open(ans_r)
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def kill(self) -> None:
+        if self.returncode is None:
+            try:
+                os.kill(self.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+    def wait(self) -> int:
+        if self.returncode is None:
+            _, status = os.waitpid(self.pid, 0)
+            self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+
+_inherited: list[Any] = []  # a forked worker's inherited standard streams (see _ForkedWorker)
 
 
 def _worker_count() -> int:

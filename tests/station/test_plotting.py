@@ -27,10 +27,51 @@ def test_the_worker_process_draws_it(tmp_path, monkeypatch):
 
 def test_a_failed_worker_falls_back_to_this_process(tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "executable", "/bin/false")  # the worker exits at once, with status 1
-    with Plotter() as p:
+    with Plotter(fork=False) as p:
         p.plot("errors", SPEC, tmp_path / "e.png")
         p.wait()
     assert (tmp_path / "e.png").read_bytes()[:8] == PNG
+
+
+def test_both_kinds_of_worker_draw_it_whatever_this_process_stdout_is(tmp_path, monkeypatch, capsys):
+    """A forked worker answers on its pipe, not on the sys.stdout it inherits (here pytest's
+    capture); a new-interpreter worker the same; neither leaves anything on this stdout."""
+    in_process = []
+    monkeypatch.setitem(plotting.RENDERERS, "errors", lambda spec, path: in_process.append(path))
+    for fork in (True, False):
+        with Plotter(fork=fork) as p:
+            assert isinstance(p._proc, plotting._ForkedWorker) == fork
+            p.plot("errors", SPEC, tmp_path / f"e{fork}.png")
+            p.wait()
+        assert (tmp_path / f"e{fork}.png").read_bytes()[:8] == PNG
+    assert in_process == []
+    assert capsys.readouterr().out == ""
+
+
+def test_a_failed_forked_worker_falls_back_to_this_process(tmp_path, monkeypatch):
+    def broken() -> int:
+        raise ImportError("no matplotlib here")
+
+    monkeypatch.setattr(plotting, "_worker", broken)  # the fork inherits it: exits with status 1
+    with Plotter(fork=True) as p:
+        p.plot("errors", SPEC, tmp_path / "e.png")
+        p.wait()
+    assert (tmp_path / "e.png").read_bytes()[:8] == PNG
+
+
+def test_a_threaded_process_starts_a_new_interpreter(monkeypatch):
+    """A fork copies only the calling thread; with others running the worker is not a fork."""
+    import threading
+
+    stop = threading.Event()
+    t = threading.Thread(target=stop.wait)
+    t.start()
+    try:
+        with Plotter() as p:
+            assert not isinstance(p._proc, plotting._ForkedWorker)
+    finally:
+        stop.set()
+        t.join()
 
 
 def test_an_unused_plotter_ends_its_worker():
