@@ -360,21 +360,25 @@ def write_outputs(run: CalibrationRun, out_dir: Path | str, report: str = "all",
     plot = report == "all"
     html = report in ("html", "all")
     files = {"urdf": out_dir / "corrected.urdf", "json": out_dir / "calibration.json"} if models else {}
-    cj = calibration_json(run)
     requests: list[tuple[str, dict[str, Any], Path]] = []  # drawn by the plotter while we write the rest
+
+    def request(kind: str, spec: dict[str, Any], path: Path) -> None:
+        requests.append((kind, spec, path))
+        if plotter is not None:  # sent at once: the plotter draws it while the next spec is made
+            plotter.plot(kind, spec, path)
+
     if plot:
         files["plot"] = out_dir / "errors.png"
-        requests.append(("errors", error_plot_spec(run), files["plot"]))
+        request("errors", error_plot_spec(run), files["plot"])
+    cj = calibration_json(run)
+    if plot:
         umap = uncertainty_plot_spec(run)  # the workspace map of the predicted error (station.ml_report)
         if umap is not None:
             files["uncertainty_map"] = out_dir / "uncertainty.png"
-            requests.append(("uncertainty", umap, files["uncertainty_map"]))
+            request("uncertainty", umap, files["uncertainty_map"])
     if html:
         files["html"] = out_dir / "report.html"
-        requests.append(("html", html_spec(run, to_jsonable(cj)), files["html"]))
-    if plotter is not None:
-        for kind, spec, path in requests:
-            plotter.plot(kind, spec, path)
+        request("html", html_spec(run, to_jsonable(cj)), files["html"])
     if models:
         atomic_write_text(files["urdf"], corrected_urdf_text(run))
         atomic_write_text(files["json"], dumps(cj) + "\n")

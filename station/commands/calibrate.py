@@ -172,12 +172,16 @@ def stage_progress() -> Iterator[Callable[[str, int, int], None]]:
     """A transient rich progress bar on stderr, one task per pipeline stage; yields the
     ``progress(stage, done, total)`` callback that ``station.calibrate`` takes."""
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeRemainingColumn
 
     console = Console(stderr=True)
+    if not console.is_terminal:  # no bar (nor blank line) in logs; rich.progress not even imported
+        yield lambda stage, done, total: None
+        return
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeRemainingColumn
+
     with Progress(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-        console=console, transient=True, disable=not console.is_terminal,  # no bar (nor blank line) in logs
+        console=console, transient=True,
     ) as bar:
         tasks: dict[str, TaskID] = {}
 
