@@ -11,6 +11,7 @@ in rad, both expressed in the board frame (R, P the estimate's rotation and posi
 
 from __future__ import annotations
 
+import sys
 import threading
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -319,6 +320,7 @@ _MAX_SHIFT_PX = 1.5
 
 
 _blas: ThreadpoolController | None = None
+_blas_modules = 0  # len(sys.modules) when _blas was made
 _blas_lock = threading.Lock()
 _blas_depth = 0
 _blas_limiter: Any = None  # threadpoolctl's limiter (untyped) while _blas_depth > 0
@@ -336,12 +338,15 @@ def single_thread_blas() -> Iterator[None]:
     The refinement's matrix products are small (60 x 5000 x 55): OpenBLAS would split them over
     threads whose wake-up and spinning cost 5-40x the work on two shared cores (measured:
     0.2 ms single-threaded vs 7 ms CPU threaded for a 60 x 5000 x 6 product). The controller
-    (which lists the loaded BLAS libraries, ~3 ms) is made once; each use then costs ~30 us."""
-    global _blas, _blas_depth, _blas_limiter
+    (which lists the loaded BLAS libraries, ~3 ms) is made again only when modules were imported
+    since (one may have loaded another BLAS, scipy's say, which the old list would leave
+    unlimited); each use then costs ~30 us."""
+    global _blas, _blas_depth, _blas_limiter, _blas_modules
     with _blas_lock:
         if _blas_depth == 0:
-            if _blas is None:
+            if _blas is None or len(sys.modules) != _blas_modules:
                 _blas = ThreadpoolController()
+                _blas_modules = len(sys.modules)
             _blas_limiter = _blas.limit(limits=1, user_api="blas")
         _blas_depth += 1
     try:
