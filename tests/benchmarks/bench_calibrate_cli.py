@@ -149,7 +149,9 @@ def main() -> int:
         if args.slow_reps > 0:
             cell = tmp / "cell"
             run([*station, "init", str(cell), "--sim"])
-            run([*station, "recalibrate", "--station", str(cell)])
+            # A fixed plan: some random plans' paths leave the safety box, the acquisition then
+            # skips most views and the first model can be rejected (exit 3), leaving check nothing.
+            run([*station, "recalibrate", "--station", str(cell), "--plan-seed", "11"])
             for i in range(args.slow_reps):
                 slow["demo"].append(run([*station, "demo", "--dir", str(tmp / f"demo{i}")]))
                 slow["check"].append(run([*station, "check", "--station", str(cell)]))
