@@ -12,7 +12,7 @@ One dataset of 20 rendered 1920x1080 PNG views (``station.simdata.make_sim_datas
 Then, each --slow-reps times (default 3) in a fresh process, with the floor's ratio taken against
 the floor's median above: `station demo --dir D` (acquire 20 simulated views -> calibrate ->
 report) and, on a simulated station folder (`station init F --sim`, `station recalibrate
---station F` once, untimed), `station check --station F` (8 fresh views, checked against the
+--station F --plan-seed 11` once, untimed), `station check --station F` (8 fresh views, checked against the
 model). Both are dominated by the simulated acquisition (rendering and the simulated arm's
 motion), not by the calibration.
 
