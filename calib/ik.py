@@ -167,9 +167,11 @@ class IKResult:
 
 def model_from_urdf(urdf_text: str) -> pin.Model:
     """pinocchio model from URDF text (fixed base), ModelError naming the problem on failure."""
+    from calib.urdf import build_model
+
     try:
-        return pin.buildModelFromXML(urdf_text)
-    except Exception as e:  # pinocchio raises plain RuntimeError/ValueError
+        return build_model(urdf_text)
+    except ModelError as e:
         raise ModelError(f"cannot build a pinocchio model from the URDF text: {e}") from e
 
 

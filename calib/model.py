@@ -124,9 +124,11 @@ class KinematicModel:
         if mount not in MOUNTS:
             raise ModelError(f"unknown mount {mount!r} (choose from {', '.join(MOUNTS)})")
 
+        from calib.urdf import build_model
+
         try:
-            full = pin.buildModelFromXML(urdf_text)
-        except Exception as e:  # pinocchio raises ValueError/RuntimeError on malformed XML
+            full = build_model(urdf_text)
+        except ModelError as e:
             raise ModelError(f"cannot parse URDF: {e}") from e
         fb, ff = _find_frame(full, base_frame), _find_frame(full, flange_frame)
         missing = [n for n, f in ((base_frame, fb), (flange_frame, ff)) if f < 0]

@@ -107,9 +107,11 @@ def ur_kinematics(urdf_text: str, base_frame: str, joint_names: Sequence[str], t
     """
     if not is_ur_chain(joint_names):
         raise ModelError(f"not a UR arm's joints: {list(joint_names)} (expected {list(UR_JOINTS)}, optionally prefixed)")
+    from calib.urdf import build_model
+
     try:
-        model = pin.buildModelFromXML(urdf_text)
-    except Exception as e:
+        model = build_model(urdf_text)
+    except ModelError as e:
         raise ModelError(f"cannot parse the URDF: {e}") from e
     prefix = joint_names[0][: len(joint_names[0]) - len(UR_JOINTS[0])]
     tool_frame = tool_frame or prefix + "tool0"

@@ -281,9 +281,12 @@ def _inspect_chain(urdf_text: str, base: str, flange: str, file: Path, urdf_name
     """The moving joints joining base to flange, with their limits. Errors name dataset.json's fields."""
     import pinocchio as pin  # heavy: only when a dataset is actually read or written
 
+    from calib.errors import ModelError
+    from calib.urdf import build_model
+
     try:
-        model = pin.buildModelFromXML(urdf_text)
-    except Exception as e:  # pinocchio raises ValueError/RuntimeError/std::exception wrappers
+        model = build_model(urdf_text)
+    except ModelError as e:
         raise _err(file, "robot.urdf", f"{urdf_name} does not load as a URDF: {e}") from e
     for name, fld in ((base, "robot.base_frame"), (flange, "robot.flange_frame")):
         if not model.existFrame(name, pin.BODY):

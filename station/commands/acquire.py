@@ -232,27 +232,38 @@ def _finish(fn: Any, robot: Any) -> None:
         typer.echo(line)
 
 
-def warn_if_too_few_views(views: int, urdf: Path, base_frame: str, flange_frame: str) -> None:
-    """A warning line (before anything moves) when `station calibrate` with its default 25 %
-    held out could not identify the model from this many views (calib.sanity's rule)."""
-    import logging
-
+def views_needed(urdf: Path, base_frame: str, flange_frame: str) -> tuple[int, int] | None:
+    """(parameters, fewest views) for which `station calibrate` with its default 25 % held out can
+    identify the model (calib.sanity's rule); None when the URDF does not load (the acquisition
+    itself reports a bad URDF, with its own message)."""
+    from calib.errors import ModelError
     from calib.model import KinematicModel
     from calib.sanity import min_identification_shots, structural_parameter_count
 
     try:
         model = KinematicModel.from_urdf(Path(urdf).read_text(), base_frame, flange_frame)
-    except Exception:  # the acquisition itself reports a bad URDF, with its own message
-        return
+    except (OSError, ModelError):
+        return None
     p = structural_parameter_count(model)
     need = min_identification_shots(p)
+    enough = next(n for n in range(need, 4 * need + 8) if n - int(round(0.25 * n)) >= need)
+    return p, enough
+
+
+def warn_if_too_few_views(views: int, urdf: Path, base_frame: str, flange_frame: str) -> None:
+    """A warning line (before anything moves) when `station calibrate` with its default 25 %
+    held out could not identify the model from this many views (calib.sanity's rule)."""
+    import logging
+
+    needed = views_needed(urdf, base_frame, flange_frame)
+    if needed is None or views >= needed[1]:
+        return
+    p, enough = needed
     ident = views - int(round(0.25 * views))
-    if ident < need:
-        enough = next(n for n in range(need, 4 * need + 8) if n - int(round(0.25 * n)) >= need)
-        msg = (f"{views} views give {ident} identification shots with calibrate's default 25 % held out; "
-               f"{p} parameters need at least {need}: ask for at least {enough} views")
-        logging.getLogger("station.acquire").warning("%s", msg)
-        typer.secho(f"warning: {msg}", fg=typer.colors.YELLOW, err=True)
+    msg = (f"{views} views give {ident} identification shots with calibrate's default 25 % held out; "
+           f"{p} parameters need more: ask for at least {enough} views")
+    logging.getLogger("station.acquire").warning("%s", msg)
+    typer.secho(f"warning: {msg}", fg=typer.colors.YELLOW, err=True)
 
 
 def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, time_scale: float,

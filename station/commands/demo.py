@@ -46,14 +46,14 @@ def register(app: typer.Typer) -> None:
         import time
 
         from station.calibrate import CalibrateOptions, calibrate_dataset
-        from station.commands.acquire import logged_progress
+        from station.commands.acquire import logged_progress, views_needed
         from station.commands.calibrate import print_summary, stage_progress, stdout_console
         from station.dataset import check_new_dataset_folder
         from station.errors import StationError
         from station.log import open_log
         from station.plotting import Plotter
         from station.report import write_outputs
-        from station.simulated import DEFAULT_TIME_SCALE, ROBOT_KINDS, acquire_simulated
+        from station.simulated import DEFAULT_TIME_SCALE, ROBOT_KINDS, acquire_simulated, default_arm, world_for
 
         # Every option and the output folder before anything is built or started.
         if robot not in ROBOT_KINDS:
@@ -63,6 +63,12 @@ def register(app: typer.Typer) -> None:
         if time_scale is not None and not time_scale > 0:
             raise StationError(f"--time-scale must be > 0, got {time_scale}")
         CalibrateOptions(preconditioning=preconditioning)  # validates the name
+        # The demo calibrates what it acquires: refuse, before anything moves, a count it cannot use.
+        world = world_for(arm or default_arm(robot), seed, "eye-in-hand")
+        needed = views_needed(world.urdf_path, world.base_frame, world.flange_frame)
+        if needed is not None and views < needed[1]:
+            raise StationError(f"--views {views}: too few to calibrate {needed[0]} parameters with 25 % of the "
+                               f"shots held out; ask for at least {needed[1]}")
         console = stdout_console()
         if directory is not None and directory.exists() and not directory.is_dir():
             raise StationError(f"--dir {directory}: exists and is not a folder")
@@ -71,7 +77,10 @@ def register(app: typer.Typer) -> None:
         replaced = _previous_demo(ds_dir)
         if not replaced:
             check_new_dataset_folder(ds_dir)
-        root.mkdir(parents=True, exist_ok=True)
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise StationError(f"--dir {root}: cannot create the folder: {e.strerror or e}") from e
         open_log(root)
         if replaced:
             import shutil

@@ -86,6 +86,8 @@ CASES = [
     ("demo-dir-is-a-file", ["demo", "--dir", f"{P}/afile"], 2, "not a folder"),
     ("demo-bad-preconditioning", ["demo", "-p", "cubic", "--dir", f"{P}/new"], 2, "unknown preconditioning"),
     ("demo-views-not-a-number", ["demo", "--views", "many"], 2, "--views"),
+    ("demo-too-few-views-to-calibrate", ["demo", "--views", "3", "--dir", f"{P}/new"], 2, "ask for at least 8"),
+    ("demo-dir-cannot-be-made", ["demo", "--dir", f"{P}/afile/sub"], 2, "afile/sub"),
     ("acquire-no-mode", ["acquire"], 2, "give exactly one of"),
     ("acquire-two-modes", ["acquire", "--sim", "--resume", f"{P}/ds"], 2, "give exactly one of"),
     ("acquire-sim-no-out", ["acquire", "--sim"], 2, "--out DATASET is required"),
@@ -318,3 +320,18 @@ def test_console_script_smoke(tmp_path):
         assert len(r.stderr.strip().splitlines()) == 1 and words in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "X").exists()
     assert "exit code 2" in (tmp_path / "ds" / log.LOG_NAME).read_text()
+
+
+def test_a_file_that_is_not_a_urdf_is_one_line_on_the_real_stderr(tmp_path):
+    """pinocchio's URDF parser (C++) writes its own complaint to fd 2 before raising; the station
+    refuses non-XML text first, so the operator sees exactly the station's one line."""
+    bad = tmp_path / "robot.urdf"
+    bad.write_text("this: is yaml, not a URDF\n")
+    poses = tmp_path / "poses.csv"
+    poses.write_text("q1,q2\n0,0\n")
+    r = subprocess.run([*STATION, "import", str(poses), "--urdf", str(bad), "--out", str(tmp_path / "ds")],
+                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == ExitCode.USAGE, r.stderr
+    assert len(lines) == 1 and "not a URDF" in lines[0], r.stderr
+    assert not (tmp_path / "ds").exists()
