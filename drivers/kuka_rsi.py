@@ -37,6 +37,7 @@ rad/m everywhere else; converted only in this module.
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
@@ -112,6 +113,10 @@ class RsiConfig:
     # >0: SCHED_FIFO priority for the receive thread, and the memory of the process that runs it
     # locked (drivers.realtime; needs privileges, the status says what was granted); 0: normal.
     rt_priority: int = 0
+    # With rt_priority > 0 and the process backend: the CPU the receive thread is pinned to, the
+    # child's other threads kept off it. -1: the last CPU the process may use (when it may use more
+    # than one); -2: no pinning (the kernel places the thread at each wake-up).
+    rt_cpu: int = -1
 
     def __post_init__(self) -> None:
         n = len(self.axis_attrs)
@@ -276,6 +281,17 @@ class RsiStats:
     sessions: int = 0
     bad_packets: int = 0  # datagrams that could not be parsed (not answered)
     proc_times_s: list[float] = field(default_factory=list)  # receive-to-sent time per cycle, s
+    # Per cycle, oldest first (the last _RsiCore._PROC_RING cycles): the packet's IPOC, when it
+    # reached the driver's socket (the kernel's receive timestamp, SO_TIMESTAMPNS; the thread's own
+    # clock where the kernel gives none), when the receive thread had it, and when its reply was
+    # handed to the kernel (sendto returned). CLOCK_REALTIME ns, comparable with the controller
+    # simulator's own kernel timestamps (mocks.kuka_rsi): the driver's whole share of the reply
+    # latency is sent_ns - rx_kernel_ns.
+    kernel_timestamps: bool = False
+    cycle_ipoc: array[int] = field(default_factory=lambda: array("q"))
+    rx_kernel_ns: array[int] = field(default_factory=lambda: array("q"))
+    rx_user_ns: array[int] = field(default_factory=lambda: array("q"))
+    sent_ns: array[int] = field(default_factory=lambda: array("q"))
 
 
 _CART = (b"X", b"Y", b"Z", b"A", b"B", b"C")
@@ -299,9 +315,10 @@ class _RsiCore:
 
     _PROC_RING = 1 << 14
 
-    def __init__(self, cfg: RsiConfig, lock_memory: bool = False) -> None:
+    def __init__(self, cfg: RsiConfig, lock_memory: bool = False, rt_cpu: int | None = None) -> None:
         self.cfg = cfg
         self.lock_memory = lock_memory  # mlockall with rt_priority: only in a process of its own
+        self.rt_cpu = rt_cpu  # the CPU the receive thread is pinned to with rt_priority (None: not pinned)
         self.address = f"kuka-rsi://{cfg.host}:{cfg.port}"
         self._n = len(cfg.axis_attrs)
         self._tmpl = reply_template(cfg)
@@ -346,7 +363,11 @@ class _RsiCore:
         self._stats = RsiStats()
         self._last_bad = ""
         self._late_run = 0  # consecutive packets whose Delay says our previous reply was late
-        self._proc = array("d", bytes(8 * self._PROC_RING))
+        self._rx_k = array("q", bytes(8 * self._PROC_RING))  # per-cycle rings, see RsiStats
+        self._rx_u = array("q", bytes(8 * self._PROC_RING))
+        self._tx = array("q", bytes(8 * self._PROC_RING))
+        self._ipocs = array("q", bytes(8 * self._PROC_RING))
+        self._kernel_ts = False
         self._realtime = realtime.not_requested(f"the KUKA RSI loop on {self.address}")
         self._rt_ready = threading.Event()
 
@@ -361,6 +382,8 @@ class _RsiCore:
             s.close()
             raise ConnectionLostError(f"cannot listen for KUKA RSI on {self.address}: {e}") from e
         s.settimeout(self.cfg.loss_timeout_s)
+        # The kernel stamps each datagram on arrival: the driver's latency then includes its wake-up.
+        self._kernel_ts = realtime.enable_rx_timestamps(s)
         self._sock = s
         port = s.getsockname()[1]
         self.address = f"kuka-rsi://{self.cfg.host}:{port}"
@@ -485,8 +508,19 @@ class _RsiCore:
 
     def stats(self) -> RsiStats:
         s = replace(self._stats)
-        n = min(self._stats.packets, self._PROC_RING)
-        s.proc_times_s = list(self._proc[:n])
+        total = self._stats.packets
+        n, R = min(total, self._PROC_RING), self._PROC_RING
+
+        def ordered(a: array[int]) -> array[int]:  # the ring, oldest cycle first
+            if total <= R:
+                return a[:n]
+            i = total & (R - 1)
+            return a[i:] + a[:i]
+
+        s.kernel_timestamps = self._kernel_ts
+        s.cycle_ipoc, s.rx_kernel_ns = ordered(self._ipocs), ordered(self._rx_k)
+        s.rx_user_ns, s.sent_ns = ordered(self._rx_u), ordered(self._tx)
+        s.proc_times_s = [(b - a) * 1e-9 for a, b in zip(s.rx_user_ns, s.sent_ns, strict=True)]
         return s
 
     def close(self) -> None:
@@ -513,25 +547,39 @@ class _RsiCore:
         sock = self._sock
         assert sock is not None
         buf = bytearray(65536)
+        bufs = [buf]
         view = memoryview(buf)
         recv = sock.recvfrom_into
+        recvmsg = sock.recvmsg_into
         send = sock.sendto
-        perf = time.perf_counter
-        proc = self._proc
+        now_ns = time.time_ns
+        unpack_ts = realtime.TIMESPEC.unpack_from
+        kernel_ts = self._kernel_ts
+        rx_k, rx_u, tx, ipocs = self._rx_k, self._rx_u, self._tx, self._ipocs
         mask = self._PROC_RING - 1
         handle = self._handle
         self._realtime = realtime.make_realtime(self.cfg.rt_priority, f"the KUKA RSI loop on {self.address}",
-                                                lock_memory=self.lock_memory)
+                                                lock_memory=self.lock_memory, cpu=self.rt_cpu)
         self._rt_ready.set()
+        t_k = 0
         while not self._closing:
             try:
-                n, peer = recv(buf)
+                if kernel_ts:
+                    n, anc, _flags, peer = recvmsg(bufs, 64)
+                    t_u = now_ns()
+                    if anc:
+                        sec, nsec = unpack_ts(anc[0][2])
+                        t_k = sec * 1_000_000_000 + nsec
+                    else:
+                        t_k = t_u
+                else:
+                    n, peer = recv(buf)
+                    t_k = t_u = now_ns()
             except TimeoutError:
                 self._on_silence()
                 continue
             except OSError:
                 break  # socket closed by close()
-            t0 = perf()
             pkt = bytes(view[:n])
             try:
                 reply = handle(pkt, peer)
@@ -545,9 +593,11 @@ class _RsiCore:
                 if self._closing:
                     break
                 continue
+            t_s = now_ns()
             st = self._stats
             i = st.packets
-            proc[i & mask] = perf() - t0
+            j = i & mask
+            rx_k[j], rx_u[j], tx[j], ipocs[j] = t_k, t_u, t_s, self._ipoc_last
             st.packets = i + 1
 
     def _handle(self, pkt: bytes, peer: tuple[str, int]) -> bytes:
@@ -693,7 +743,16 @@ def _serve_child(fd: int, spec: str) -> None:
 
     sys.setswitchinterval(0.0005)  # the RPC thread must never hold the GIL long against the hot path
     conn = Connection(fd)
-    core = _RsiCore(_config_from_json(spec), lock_memory=True)
+    cfg = _config_from_json(spec)
+    rt_cpu = _rt_cpu(cfg)
+    core = _RsiCore(cfg, lock_memory=True, rt_cpu=rt_cpu)
+    if rt_cpu is not None:
+        # This (RPC) thread keeps off the receive thread's CPU, so it never competes with it there
+        # for the CPU while holding the GIL; the receive thread pins itself when it starts.
+        try:
+            os.sched_setaffinity(0, os.sched_getaffinity(0) - {rt_cpu} or {rt_cpu})
+        except OSError:
+            pass
     if core.cfg.rt_priority > 1:
         # This thread takes the GIL to answer calls: if it were preempted holding it, the real-time
         # receive thread would wait behind ordinary load (priority inversion). Run it just below.
@@ -701,6 +760,9 @@ def _serve_child(fd: int, spec: str) -> None:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(core.cfg.rt_priority - 1))
         except (OSError, AttributeError):
             pass
+    # Everything imported so far is permanent: out of the cyclic collector's sight, so a full
+    # collection (5-20 ms over the ~22,000 objects of the imports, measured) cannot stall a reply.
+    gc.freeze()
     try:
         port = core.start()
     except DriverError as e:
@@ -722,6 +784,16 @@ def _serve_child(fd: int, spec: str) -> None:
         if name == "close":
             break
     core.close()
+
+
+def _rt_cpu(cfg: RsiConfig) -> int | None:
+    """The CPU the real-time receive thread is pinned to (RsiConfig.rt_cpu), None for none."""
+    if cfg.rt_priority <= 0 or cfg.rt_cpu < -1 or not hasattr(os, "sched_getaffinity"):
+        return None
+    if cfg.rt_cpu >= 0:
+        return cfg.rt_cpu
+    allowed = sorted(os.sched_getaffinity(0))
+    return allowed[-1] if len(allowed) > 1 else None
 
 
 def _config_to_json(cfg: RsiConfig) -> str:

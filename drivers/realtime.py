@@ -12,6 +12,10 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+import platform
+import socket
+import struct
+import sys
 import threading
 from dataclasses import dataclass
 
@@ -51,11 +55,19 @@ def not_requested(what: str) -> RealtimeStatus:
     return RealtimeStatus(0, False, False, f"{what} runs at normal priority (realtime_priority = 0)")
 
 
-def make_realtime(priority: int, what: str, lock_memory: bool = True) -> RealtimeStatus:
-    """Put the CALLING thread under SCHED_FIFO at ``priority`` (1..99) and lock the process's
-    memory (current and future pages). Never raises: the status says what was granted."""
+def make_realtime(priority: int, what: str, lock_memory: bool = True, cpu: int | None = None) -> RealtimeStatus:
+    """Put the CALLING thread under SCHED_FIFO at ``priority`` (1..99), pin it to ``cpu`` (None:
+    not pinned) and lock the process's memory (current and future pages). Never raises: the status
+    says what was granted."""
     if priority <= 0:
         return not_requested(what)
+    pinned = ""
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})  # Linux: this thread only
+            pinned = f", pinned to CPU {cpu}"
+        except (OSError, AttributeError, ValueError) as e:
+            pinned = f", not pinned to CPU {cpu} ({_why(e)})"
     refused: list[str] = []
     sched = False
     try:
@@ -70,10 +82,65 @@ def make_realtime(priority: int, what: str, lock_memory: bool = True) -> Realtim
             locked = True
         else:
             refused.append(f"memory locking refused ({err})")
+    kernel = _kernel_note()
     if not refused:
         locked_txt = ", memory locked" if lock_memory else ""
-        return RealtimeStatus(priority, sched, locked, f"{what}: real-time, SCHED_FIFO priority {priority}{locked_txt}")
-    return RealtimeStatus(priority, sched, locked, f"{what}: NOT real-time: " + "; ".join(refused) + f"; {_HOW_TO}")
+        return RealtimeStatus(priority, sched, locked,
+                              f"{what}: real-time, SCHED_FIFO priority {priority}{locked_txt}{pinned}{kernel}")
+    return RealtimeStatus(priority, sched, locked,
+                          f"{what}: NOT real-time: " + "; ".join(refused) + f"; {_HOW_TO}{pinned}{kernel}")
+
+
+def kernel_preemption() -> str | None:
+    """The running kernel's preemption model: "rt" (PREEMPT_RT), "full", "lazy", "voluntary" or
+    "none"; None when it cannot be told. With "none" or "voluntary" a SCHED_FIFO thread that wakes
+    up waits until the task on its CPU leaves the kernel or reaches a preemption point."""
+    try:
+        with open("/sys/kernel/debug/sched/preempt") as f:  # "none voluntary (full) lazy": the one in use
+            for word in f.read().split():
+                if word.startswith("(") and word.endswith(")"):
+                    return word[1:-1]
+    except OSError:
+        pass
+    version = os.uname().version
+    if "PREEMPT_RT" in version:
+        return "rt"
+    try:
+        with open("/proc/cmdline") as f:
+            for arg in f.read().split():
+                if arg.startswith("preempt="):
+                    return arg.split("=", 1)[1]
+    except OSError:
+        pass
+    if "PREEMPT_DYNAMIC" in version:
+        return _config_preempt()
+    if "PREEMPT " in version + " ":
+        return "full"
+    return None
+
+
+def _config_preempt() -> str | None:
+    """A PREEMPT_DYNAMIC kernel's default model, from its build configuration when it ships one."""
+    import gzip
+
+    try:
+        with gzip.open("/proc/config.gz", "rt") as f:
+            for line in f:
+                for model, key in (("none", "CONFIG_PREEMPT_NONE=y"), ("voluntary", "CONFIG_PREEMPT_VOLUNTARY=y"),
+                                   ("full", "CONFIG_PREEMPT=y"), ("lazy", "CONFIG_PREEMPT_LAZY=y")):
+                    if line.strip() == key:
+                        return model
+    except OSError:
+        pass
+    return None
+
+
+def _kernel_note() -> str:
+    model = kernel_preemption()
+    if model in ("none", "voluntary"):
+        return (f"; the kernel is not fully preemptible (preempt={model}): a wake-up can wait for another task's "
+                "kernel work; boot with preempt=full or use a PREEMPT_RT kernel")
+    return ""
 
 
 def probe(priority: int, what: str) -> RealtimeStatus:
@@ -86,6 +153,25 @@ def probe(priority: int, what: str) -> RealtimeStatus:
     t.start()
     t.join(5.0)
     return out[0] if out else RealtimeStatus(priority, False, False, f"{what}: could not be checked")
+
+
+# Kernel receive timestamps: SO_TIMESTAMPNS (SO_TIMESTAMPNS_OLD, a struct timespec of C longs per
+# datagram in the ancillary data) where its value is the generic Linux one; Python does not name it.
+SO_TIMESTAMPNS = 35 if sys.platform == "linux" and platform.machine() in (
+    "x86_64", "aarch64", "arm64", "riscv64", "i386", "i686", "armv7l") else 0
+TIMESPEC = struct.Struct("@ll")
+
+
+def enable_rx_timestamps(sock: socket.socket) -> bool:
+    """Ask the kernel to stamp each datagram ``sock`` receives with its arrival time (CLOCK_REALTIME,
+    read with ``recvmsg``): a latency measured from it includes the wake-up of the receiving thread."""
+    if not SO_TIMESTAMPNS:
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
 
 
 def _why(e: BaseException) -> str:

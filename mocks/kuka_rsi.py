@@ -22,6 +22,7 @@ in the foreground for ``station sim kuka``.
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
@@ -41,6 +42,8 @@ from urllib.parse import urlsplit
 
 import numpy as np
 from numpy.typing import NDArray
+
+from drivers import realtime
 
 F64 = NDArray[np.float64]
 DEG = math.pi / 180.0
@@ -225,6 +228,10 @@ class SimStats:
     lost_to_driver: int = 0
     lost_from_driver: int = 0
     stale_replies: int = 0  # replies whose IPOC was not the current cycle's
+    # Replies the simulator itself only looked at after the deadline (its thread was descheduled)
+    # though the kernel had them in time (SO_TIMESTAMPNS): on time, as for a controller whose
+    # receive is real-time. Counts the simulator's stalls, not the driver's.
+    seen_late_arrived_in_time: int = 0
     bad_replies: int = 0
     overspeed: int = 0
     overruns: int = 0  # cycles the simulator itself started late (> 1 cycle behind)
@@ -266,6 +273,12 @@ class KukaRsiSimulator:
         self._lock = threading.Lock()
         self.stats = SimStats()
         self.latency = np.full(config.record, np.nan)  # reply latency per cycle, s (nan: late/missing)
+        # Per cycle, for benchmarks (see timings()): IPOC, the send instant and the reply's arrival
+        # at this socket by the kernel's receive timestamp (CLOCK_REALTIME ns; 0: none in time).
+        self.cycle_ipoc = np.zeros(config.record, np.int64)
+        self.send_ns = np.zeros(config.record, np.int64)
+        self.reply_kernel_ns = np.zeros(config.record, np.int64)
+        self.reply_seen_ns = np.zeros(config.record, np.int64)
         self.replies: deque[bytes] = deque(maxlen=config.keep_replies)
         self.corrections: deque[tuple[float, ...]] = deque(maxlen=config.record)
         self._closing = False
@@ -276,6 +289,9 @@ class KukaRsiSimulator:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((config.bind_host, 0))
         self.address = self.sock.getsockname()
+        # The kernel stamps each reply on arrival, whenever this thread gets to look at it.
+        self._kernel_ts = realtime.enable_rx_timestamps(self.sock)
+        self.realtime = realtime.not_requested("the simulated KUKA controller's cycle")
         self._shm = None
         self._shm_owner = False
         if config.shared_state:
@@ -348,10 +364,10 @@ class KukaRsiSimulator:
         sock = self.sock
         perf = time.perf_counter
         wall = cfg.cycle_s / cfg.time_scale
-        if cfg.rt_priority > 0:
-            try:  # Linux: applies to this thread only
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(cfg.rt_priority))
-            except (OSError, AttributeError):
+        if cfg.rt_priority > 0:  # this thread only; the process's memory locked when it is the simulator's own
+            self.realtime = realtime.make_realtime(cfg.rt_priority, "the simulated KUKA controller's cycle",
+                                                   lock_memory=self._in_child)
+            if not self.realtime.scheduler:
                 self.stats.stop_reason = f"rt_priority {cfg.rt_priority} not granted"
         try:
             while not self._closing:
@@ -397,6 +413,8 @@ class KukaRsiSimulator:
         k = 0
         rec = self.latency
         moving_for = 0
+        time_ns = time.time_ns
+        recv_stamped = self._recv_stamped
         while not self._closing:
             f = self.faults  # read every cycle: set_faults takes effect in a running session
             if not self._want_running:
@@ -421,6 +439,7 @@ class KukaRsiSimulator:
                 self._lose_next -= 1
                 lost = True
             ts = perf()
+            ts_ns = time_ns()
             if ts - t_send > 0.25 * wall:  # the simulator itself was late: do not charge it to the driver
                 st.overruns += 1
                 t_tick += ts - t_send
@@ -431,21 +450,26 @@ class KukaRsiSimulator:
                     sock.sendto(pkt, self.target)
                 except OSError:
                     pass
-            # 2) wait for the reply with this IPOC until the deadline
+            # 2) wait for the reply with this IPOC until the deadline. The deadline is judged by the
+            # reply's arrival (the kernel's timestamp), not by when this thread got to look: past it,
+            # the replies already in the socket are still read, and those that arrived in time count.
             deadline = t_tick + wall * cfg.reply_window
+            deadline_ns = ts_ns + int((deadline - ts) * 1e9)
             got: np.ndarray | None = None
+            if k < rec.size:
+                self.cycle_ipoc[k], self.send_ns[k] = ipoc, ts_ns
             while True:
                 rem = deadline - perf()
-                if rem <= 0:
-                    break
-                sock.settimeout(rem)
+                sock.settimeout(rem if rem > 0 else 0.0)
                 try:
-                    data = sock.recv(65536)
+                    data, t_arr = recv_stamped()
                 except (TimeoutError, BlockingIOError):
                     break
                 except ConnectionRefusedError:  # ICMP port unreachable: nobody listens yet
                     continue
                 tr = perf()
+                if rem <= 0 and t_arr > deadline_ns:
+                    continue  # late, and seen only now: the next cycle will not want it either
                 try:
                     r_ipoc, vals = self._parse_reply(data, tag_ak)
                 except ValueError:
@@ -462,6 +486,9 @@ class KukaRsiSimulator:
                 got = vals
                 if k < rec.size:
                     rec[k] = tr - ts
+                    self.reply_kernel_ns[k], self.reply_seen_ns[k] = t_arr, time_ns()
+                if rem <= 0:
+                    st.seen_late_arrived_in_time += 1
                 self.replies.append(data)
                 break
             # 3) the corrections move the axes
@@ -520,6 +547,16 @@ class KukaRsiSimulator:
                 st.overruns += 1
                 t_tick = perf()
 
+    def _recv_stamped(self) -> tuple[bytes, int]:
+        """One datagram and its arrival (CLOCK_REALTIME ns: the kernel's timestamp, else now)."""
+        if not self._kernel_ts:
+            return self.sock.recv(65536), time.time_ns()
+        data, anc, _flags, _addr = self.sock.recvmsg(65536, 64)
+        if anc:
+            sec, nsec = realtime.TIMESPEC.unpack_from(anc[0][2])
+            return data, sec * 1_000_000_000 + nsec
+        return data, time.time_ns()
+
     @staticmethod
     def _parse_reply(data: bytes, tag: str) -> tuple[int, np.ndarray]:
         """Parse ``<Sen Type=..><AK A1.. /><IPOC>n</IPOC></Sen>`` strictly (it must be well-formed XML)."""
@@ -563,6 +600,21 @@ class KukaSimHandle:
     def latencies(self) -> F64:
         """Reply latency (s) per cycle since RSI_ON of the current session; nan where late or missing."""
         return self._sim.latency[: min(self._sim.stats.cycles, self._sim.latency.size)].copy()
+
+    def timings(self) -> dict[str, np.ndarray]:
+        """Per cycle of the current session (int64 arrays): ``ipoc``, ``send_ns`` (the packet about
+        to be sent), ``reply_kernel_ns`` (the reply's arrival at this socket, kernel timestamp; 0
+        where none came in time) and ``reply_seen_ns`` (when the simulator's thread read it).
+        CLOCK_REALTIME ns, comparable with the driver's ``RsiStats`` timestamps."""
+        n = min(self._sim.stats.cycles, self._sim.latency.size)
+        s = self._sim
+        return {"ipoc": s.cycle_ipoc[:n].copy(), "send_ns": s.send_ns[:n].copy(),
+                "reply_kernel_ns": s.reply_kernel_ns[:n].copy(), "reply_seen_ns": s.reply_seen_ns[:n].copy(),
+                "kernel_timestamps": np.array([s._kernel_ts])}
+
+    def realtime_status(self) -> dict[str, object]:
+        """What the cycle thread's real-time request (``rt_priority``) got."""
+        return self._sim.realtime.to_dict()
 
     def replies(self) -> list[bytes]:
         """The last raw replies received in time (oldest first)."""
@@ -621,6 +673,7 @@ def _child_main(fd: int, spec: str) -> None:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(sim.cfg.rt_priority - 1))
         except (OSError, AttributeError):
             pass
+    gc.freeze()  # the imports' objects out of the collector's sight (a full collection: 5-20 ms)
     h = KukaSimHandle(sim)
     conn.send(("ready", h.address))
     while True:
@@ -690,6 +743,12 @@ class KukaSimProcess:
 
     def replies(self) -> list[bytes]:
         return self._call("replies")
+
+    def timings(self) -> dict[str, np.ndarray]:
+        return self._call("timings")
+
+    def realtime_status(self) -> dict[str, object]:
+        return self._call("realtime_status")
 
     def corrections(self) -> list[tuple[float, ...]]:
         return self._call("corrections")

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import json
 import math
 import os
 import statistics
@@ -125,6 +126,35 @@ def micro_benchmark(n: int) -> list[tuple[str, float]]:
     return [(labels[k], t[k]) for k in ("idle", "move", "full", "naive")]
 
 
+def kernel_view(tim: dict, dstats, lat: np.ndarray, cycle_s: float) -> dict:
+    """Reply latency on kernel timestamps, per cycle: the reply's arrival at the controller's socket
+    minus the packet's arrival at the driver's socket (joined on IPOC), the driver's share of it
+    (reply handed to the kernel minus packet arrival) and its wake-up (thread has it minus arrival)."""
+    if not dstats.kernel_timestamps or tim["ipoc"].size == 0:
+        return {}
+    d_ipoc = np.frombuffer(dstats.cycle_ipoc, np.int64)
+    order = np.argsort(d_ipoc, kind="stable")
+    pos = np.searchsorted(d_ipoc[order], tim["ipoc"])
+    pos = np.minimum(pos, d_ipoc.size - 1)
+    idx = order[pos]
+    seen = d_ipoc[idx] == tim["ipoc"]  # cycles whose packet reached the driver
+    rx = np.frombuffer(dstats.rx_kernel_ns, np.int64)[idx]
+    woke = np.frombuffer(dstats.rx_user_ns, np.int64)[idx]
+    sent = np.frombuffer(dstats.sent_ns, np.int64)[idx]
+    arrived = tim["reply_kernel_ns"] > 0
+    ok = seen & arrived
+    wire = (tim["reply_kernel_ns"][ok] - rx[ok]) / 1e6
+    sim_ms = lat * 1e3
+    sim_beyond = ~(sim_ms < 1.0)  # nan (late) counts as beyond
+    wire_all = np.full(lat.size, np.inf)
+    wire_all[ok] = wire
+    return {
+        "wire_ms": wire, "late": int((~ok).sum()), "beyond": int((wire >= 1.0).sum()) + int((~ok).sum()),
+        "driver_ms": (sent[seen] - rx[seen]) / 1e6, "wake_ms": (woke[seen] - rx[seen]) / 1e6,
+        "sim_side": int((sim_beyond & (wire_all < 1.0)).sum()),
+    }
+
+
 def cpu_idle_share(t0: list[int], t1: list[int]) -> float:
     d = [b - a for a, b in zip(t0, t1, strict=True)]
     return (d[3] + d[4]) / max(1, sum(d))  # idle + iowait over all
@@ -150,6 +180,12 @@ def main() -> None:
     ap.add_argument("--no-load", action="store_true", help="do not start the busy-loop process")
     ap.add_argument("--gil-load", action="store_true", help="also keep a CPU-bound Python thread busy in this process")
     ap.add_argument("--rt", type=int, default=0, help="SCHED_FIFO priority for the driver's receive thread (0: off)")
+    ap.add_argument("--sim-rt", type=int, default=None, metavar="PRIO",
+                    help="SCHED_FIFO priority of the simulated controller's cycle (default: --rt)")
+    ap.add_argument("--rt-cpu", type=int, default=-1,
+                    help="RsiConfig.rt_cpu: CPU for the real-time receive thread (-1: the last one, -2: not pinned)")
+    ap.add_argument("--idle", action="store_true", help="no moves: the station process makes no calls during the run")
+    ap.add_argument("--dump", default="", help="write the per-cycle timestamps of both sides to this .npz file")
     ap.add_argument("--micro", type=int, default=35_000, help="packets per micro-benchmark variant")
     ap.add_argument("--compare-rt", type=int, default=0, metavar="PRIO",
                     help="run twice: normal priority, then SCHED_FIFO PRIO; print both and a summary table")
@@ -163,13 +199,14 @@ def main() -> None:
     busy = None if a.no_load else subprocess.Popen([sys.executable, "-c", "while True: pass"])
     stop_gil = threading.Event()
     gil_thread = None
+    sim_rt = a.rt if a.sim_rt is None else a.sim_rt
     robot = KukaRsiRobot("kuka-rsi://127.0.0.1:0", backend=a.backend, cycle_s=cycle_s, rt_priority=a.rt,
-                         loss_timeout_s=1.0)
+                         rt_cpu=a.rt_cpu, loss_timeout_s=1.0)
     sim = None
     try:
         port = robot.listen()
         sim = start_kuka_simulator(f"127.0.0.1:{port}", cycle_s=cycle_s, process=True, seed=7,
-                                   max_late_packets=10**9, record=a.cycles + 1000, rt_priority=a.rt)
+                                   max_late_packets=10**9, record=a.cycles + 1000, rt_priority=sim_rt)
         robot.connect()
         robot.enable_motion()
         if a.gil_load:
@@ -183,6 +220,8 @@ def main() -> None:
         targets = [HOME + [25.0, -15.0, 20.0, 30.0, -25.0, 45.0], HOME]
         t0 = time.monotonic()
         moves = 0
+        while a.idle and sim.stats().cycles < a.cycles:
+            time.sleep(0.5)
         while sim.stats().cycles < a.cycles:
             try:
                 robot.move_joints(targets[moves % 2] * DEG, speed=1.0, accel=4.0, timeout_s=10.0)
@@ -195,8 +234,11 @@ def main() -> None:
         stop_gil.set()
         s = sim.stats()
         lat = sim.latencies()[: a.cycles]
+        tim = {k: v[: a.cycles] for k, v in sim.timings().items() if k != "kernel_timestamps"}
+        sim_kernel_ts = bool(sim.timings()["kernel_timestamps"][0])
         dstats = robot.stats()
         rt_detail = robot.realtime_status().detail
+        sim_rt_detail = str(sim.realtime_status()["detail"])
     finally:
         stop_gil.set()
         robot.close()
@@ -213,8 +255,9 @@ def main() -> None:
     print()
     print(f"KUKA RSI benchmark: {len(lat)} cycles at {a.cycle_ms:g} ms in {run_s:.1f} s, {moves} moves; backend "
           f"{a.backend}; busy-loop process {'off' if a.no_load else 'on'}; GIL-load thread {'on' if a.gil_load else 'off'}"
-          f"{'; SCHED_FIFO ' + str(a.rt) + ' (driver and controller)' if a.rt else ''}")
+          f"; SCHED_FIFO driver {a.rt or 'off'}, controller {sim_rt or 'off'}")
     print(f"real-time: {rt_detail}")
+    print(f"controller: {sim_rt_detail}")
     print(f"machine: {os.cpu_count()} cores, load average {load0:.2f} before; {cpu_idle_share(cpu0, cpu1):.0%} CPU idle "
           "during the run (a quiet machine with the busy loop shows ~50%); "
           f"{cpu_steal_share(cpu0, cpu1):.1%} stolen by the hypervisor")
@@ -236,6 +279,41 @@ def main() -> None:
     print(f"  driver receive->sent per cycle, in the loop: median {np.median(pt):.1f} us, p99 {np.percentile(pt, 99):.1f} us "
           f"(includes the sendto syscall)")
     print()
+    k = kernel_view(tim, dstats, lat, cycle_s)
+    if a.dump:
+        np.savez(a.dump, sim_latency=lat, **{f"sim_{n}": v for n, v in tim.items()},
+                 drv_ipoc=np.frombuffer(dstats.cycle_ipoc, np.int64), drv_rx_kernel_ns=np.frombuffer(dstats.rx_kernel_ns, np.int64),
+                 drv_rx_user_ns=np.frombuffer(dstats.rx_user_ns, np.int64), drv_sent_ns=np.frombuffer(dstats.sent_ns, np.int64))
+    if not (sim_kernel_ts and dstats.kernel_timestamps):
+        print("kernel receive timestamps (SO_TIMESTAMPNS) not available here: no split by side")
+    else:
+        print("on the kernel's receive timestamps (packet at the driver's socket -> reply at the controller's socket:")
+        print("what a controller whose receive is real-time sees; the simulator's own stalls left out)")
+        w = k["wire_ms"]
+        for lo, hi in itertools.pairwise(edges):
+            c = int(((w >= lo) & (w < hi)).sum())
+            label = f"{lo:g} - {hi:g}" if hi < math.inf else f">= {lo:g}"
+            print(f"  {label:<16}{c:>10}{c / len(lat):>10.2%}")
+        print(f"  {'late (> cycle)':<16}{k['late']:>10}{k['late'] / len(lat):>10.2%}")
+        print(f"  median {np.median(w):.3f} ms, p99 {np.percentile(w, 99):.3f} ms, p99.9 {np.percentile(w, 99.9):.3f} ms, "
+              f"max {w.max():.3f} ms")
+        print(f"  replies later than 1 ms: {k['beyond']} (target 0)")
+        d, wk = k["driver_ms"], k["wake_ms"]
+        print(f"  the driver's share (packet at its socket -> reply handed to the kernel): median {np.median(d) * 1e3:.0f} us, "
+              f"p99.9 {np.percentile(d, 99.9) * 1e3:.0f} us, max {d.max():.3f} ms, {int((d >= 1.0).sum())} >= 1 ms; "
+              f"of it the wake-up (socket -> thread): median {np.median(wk) * 1e3:.0f} us, max {wk.max():.3f} ms")
+        print(f"  of the {beyond} replies the simulator saw later than 1 ms: {k['sim_side']} reached its socket within 1 ms "
+              f"(the simulator's own stall), {beyond - k['sim_side']} did not; the simulator took "
+              f"{s.seen_late_arrived_in_time} replies as on time that it read only after the deadline")
+    print()
+    print("SUMMARY " + json.dumps({"beyond_sim": beyond, "late": s.late, "beyond_kernel": k.get("beyond", "?"),
+                                   "driver_beyond": int((k["driver_ms"] >= 1.0).sum()) if "driver_ms" in k else "?",
+                                   "max_kernel": round(float(k["wire_ms"].max()), 3) if "wire_ms" in k else "?",
+                                   "p999_kernel": round(float(np.percentile(k["wire_ms"], 99.9)), 3) if "wire_ms" in k else "?",
+                                   "max_sim": round(float(ok.max()), 3), "load": round(load0, 2),
+                                   "steal": f"{cpu_steal_share(cpu0, cpu1):.1%}", "grant": rt_detail,
+                                   "sim_stall": k.get("sim_side", "?"), "overruns": s.overruns}))
+    print()
     print("per-cycle processing time (same packets, same process, busy loop running)")
     naive = micro[-1][1]
     print(f"  {'variant':<50}{'us/cycle':>10}{'vs naive':>10}")
@@ -248,36 +326,30 @@ def compare_rt(a: argparse.Namespace) -> None:
     a process of its own, so the first one's scheduling cannot leak into the second)."""
     common = ["--cycles", str(a.cycles), "--cycle-ms", f"{a.cycle_ms:g}", "--backend", a.backend, "--micro", "2000"]
     common += (["--no-load"] if a.no_load else []) + (["--gil-load"] if a.gil_load else [])
+    common += ["--rt-cpu", str(a.rt_cpu)]
     rows = []
     for rt in (0, a.compare_rt):
         r = subprocess.run([sys.executable, __file__, *common, "--rt", str(rt)], capture_output=True, text=True)
         print(r.stdout, end="")
         if r.returncode != 0:
             print(r.stderr, end="")
-        got = {k: "?" for k in ("beyond", "late", "max", "p999", "load", "grant", "steal")}
+        got: dict = {}
         for line in r.stdout.splitlines():
-            line = line.strip()
-            if line.startswith("replies later than 1 ms:"):
-                got["beyond"] = line.split(":")[1].split("(")[0].strip()
-                got["late"] = line.split("(Delay):")[1].split(";")[0].strip()
-            elif line.startswith("median "):
-                parts = dict(p.strip().rsplit(" ", 1) for p in line.replace(" ms", "").split(","))
-                got["max"], got["p999"] = parts.get("max", "?"), parts.get("p99.9", "?")
-            elif line.startswith("machine:"):
-                got["load"] = line.split("load average ")[1].split(" ")[0]
-                got["steal"] = line.rsplit("; ", 1)[1].split(" ")[0]
-            elif line.startswith("real-time:"):
-                got["grant"] = line.split(":", 1)[1].strip()
+            if line.startswith("SUMMARY "):
+                got = json.loads(line[len("SUMMARY "):])
         rows.append((rt, got))
     print()
     print(f"RSI replies later than 1 ms over {a.cycles} cycles of {a.cycle_ms:g} ms, busy-loop process "
           f"{'off' if a.no_load else 'on'}")
     print()
-    print("| set-up | replies > 1 ms | late (Delay) | p99.9 ms | max ms | load before | CPU stolen | real-time granted |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| set-up | > 1 ms, as the simulator saw them | > 1 ms, kernel timestamps | driver's share >= 1 ms | "
+          "late (Delay) | simulator stalls | p99.9 ms | max ms | load before | CPU stolen | real-time granted |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for rt, g in rows:
         name = "normal priority" if rt == 0 else f"realtime_priority = {rt}"
-        print(f"| {name} | {g['beyond']} | {g['late']} | {g['p999']} | {g['max']} | {g['load']} | {g['steal']} | {g['grant']} |")
+        cells = [g.get(key, "?") for key in ("beyond_sim", "beyond_kernel", "driver_beyond", "late", "sim_stall",
+                                              "p999_kernel", "max_kernel", "load", "steal", "grant")]
+        print(f"| {name} | " + " | ".join(str(c) for c in cells) + " |")
 
 
 if __name__ == "__main__":
