@@ -70,11 +70,15 @@ class SafetyBit(IntFlag):
 
 
 class JointMode(IntEnum):
-    """RTDE ``joint_mode`` (every joint alike) in each robot mode the simulator reports it for."""
+    """RTDE ``joint_mode`` (every joint alike) in each robot mode the simulator reports it for.
+
+    Values as in UR's client-interface joint mode table (JOINT_MODE_POWER_OFF 239,
+    JOINT_MODE_MOTOR_INITIALISATION 246, JOINT_MODE_RUNNING 253, JOINT_MODE_IDLE 255; 254 was the
+    old C API's "initialisation", not a running joint)."""
 
     POWER_OFF = 239
-    POWER_ON = 246
-    RUNNING = 254
+    POWER_ON = 246  # JOINT_MODE_MOTOR_INITIALISATION: the joints power up
+    RUNNING = 253
     IDLE = 255
 
 
