@@ -126,6 +126,39 @@ def micro_benchmark(n: int) -> list[tuple[str, float]]:
     return [(labels[k], t[k]) for k in ("idle", "move", "full", "naive")]
 
 
+def report_kernel_view(a: argparse.Namespace, tim: dict, dstats, lat: np.ndarray, cycle_s: float, edges: list,
+                       beyond: int, s, sim_kernel_ts: bool) -> dict:
+    """Print the latency on kernel timestamps and its split by side (see kernel_view); returns it."""
+    k = kernel_view(tim, dstats, lat, cycle_s)
+    if a.dump:
+        np.savez(a.dump, sim_latency=lat, **{f"sim_{n}": v for n, v in tim.items()},
+                 drv_ipoc=np.frombuffer(dstats.cycle_ipoc, np.int64), drv_rx_kernel_ns=np.frombuffer(dstats.rx_kernel_ns, np.int64),
+                 drv_rx_user_ns=np.frombuffer(dstats.rx_user_ns, np.int64), drv_sent_ns=np.frombuffer(dstats.sent_ns, np.int64))
+    if not (sim_kernel_ts and dstats.kernel_timestamps):
+        print("kernel receive timestamps (SO_TIMESTAMPNS) not available here: no split by side")
+    else:
+        print("on the kernel's receive timestamps (packet at the driver's socket -> reply at the controller's socket:")
+        print("what a controller whose receive is real-time sees; the simulator's own stalls left out)")
+        w = k["wire_ms"]
+        for lo, hi in itertools.pairwise(edges):
+            c = int(((w >= lo) & (w < hi)).sum())
+            label = f"{lo:g} - {hi:g}" if hi < math.inf else f">= {lo:g}"
+            print(f"  {label:<16}{c:>10}{c / len(lat):>10.2%}")
+        print(f"  {'late (> cycle)':<16}{k['late']:>10}{k['late'] / len(lat):>10.2%}")
+        print(f"  median {np.median(w):.3f} ms, p99 {np.percentile(w, 99):.3f} ms, p99.9 {np.percentile(w, 99.9):.3f} ms, "
+              f"max {w.max():.3f} ms")
+        print(f"  replies later than 1 ms: {k['beyond']} (target 0)")
+        d, wk = k["driver_ms"], k["wake_ms"]
+        print(f"  the driver's share (packet at its socket -> reply handed to the kernel): median {np.median(d) * 1e3:.0f} us, "
+              f"p99.9 {np.percentile(d, 99.9) * 1e3:.0f} us, max {d.max():.3f} ms, {int((d >= 1.0).sum())} >= 1 ms; "
+              f"of it the wake-up (socket -> thread): median {np.median(wk) * 1e3:.0f} us, max {wk.max():.3f} ms")
+        print(f"  of the {beyond} replies the simulator saw later than 1 ms: {k['sim_side']} reached its socket within 1 ms "
+              f"(the simulator's own stall), {beyond - k['sim_side']} did not; the simulator took "
+              f"{s.seen_late_arrived_in_time} replies as on time that it read only after the deadline")
+    print()
+    return k
+
+
 def kernel_view(tim: dict, dstats, lat: np.ndarray, cycle_s: float) -> dict:
     """Reply latency on kernel timestamps, per cycle: the reply's arrival at the controller's socket
     minus the packet's arrival at the driver's socket (joined on IPOC), the driver's share of it
@@ -184,6 +217,8 @@ def main() -> None:
                     help="SCHED_FIFO priority of the simulated controller's cycle (default: --rt)")
     ap.add_argument("--rt-cpu", type=int, default=-1,
                     help="RsiConfig.rt_cpu: CPU for the real-time receive thread (-1: the last one, -2: not pinned)")
+    ap.add_argument("--floor", type=int, default=0, metavar="PRIO",
+                    help="only the machine's floor: a bare SCHED_FIFO PRIO thread's timer wake-ups every cycle")
     ap.add_argument("--idle", action="store_true", help="no moves: the station process makes no calls during the run")
     ap.add_argument("--dump", default="", help="write the per-cycle timestamps of both sides to this .npz file")
     ap.add_argument("--micro", type=int, default=35_000, help="packets per micro-benchmark variant")
@@ -192,6 +227,9 @@ def main() -> None:
     a = ap.parse_args()
     if a.compare_rt:
         compare_rt(a)
+        return
+    if a.floor:
+        floor(a)
         return
     cycle_s = a.cycle_ms / 1000.0
 
@@ -279,33 +317,7 @@ def main() -> None:
     print(f"  driver receive->sent per cycle, in the loop: median {np.median(pt):.1f} us, p99 {np.percentile(pt, 99):.1f} us "
           f"(includes the sendto syscall)")
     print()
-    k = kernel_view(tim, dstats, lat, cycle_s)
-    if a.dump:
-        np.savez(a.dump, sim_latency=lat, **{f"sim_{n}": v for n, v in tim.items()},
-                 drv_ipoc=np.frombuffer(dstats.cycle_ipoc, np.int64), drv_rx_kernel_ns=np.frombuffer(dstats.rx_kernel_ns, np.int64),
-                 drv_rx_user_ns=np.frombuffer(dstats.rx_user_ns, np.int64), drv_sent_ns=np.frombuffer(dstats.sent_ns, np.int64))
-    if not (sim_kernel_ts and dstats.kernel_timestamps):
-        print("kernel receive timestamps (SO_TIMESTAMPNS) not available here: no split by side")
-    else:
-        print("on the kernel's receive timestamps (packet at the driver's socket -> reply at the controller's socket:")
-        print("what a controller whose receive is real-time sees; the simulator's own stalls left out)")
-        w = k["wire_ms"]
-        for lo, hi in itertools.pairwise(edges):
-            c = int(((w >= lo) & (w < hi)).sum())
-            label = f"{lo:g} - {hi:g}" if hi < math.inf else f">= {lo:g}"
-            print(f"  {label:<16}{c:>10}{c / len(lat):>10.2%}")
-        print(f"  {'late (> cycle)':<16}{k['late']:>10}{k['late'] / len(lat):>10.2%}")
-        print(f"  median {np.median(w):.3f} ms, p99 {np.percentile(w, 99):.3f} ms, p99.9 {np.percentile(w, 99.9):.3f} ms, "
-              f"max {w.max():.3f} ms")
-        print(f"  replies later than 1 ms: {k['beyond']} (target 0)")
-        d, wk = k["driver_ms"], k["wake_ms"]
-        print(f"  the driver's share (packet at its socket -> reply handed to the kernel): median {np.median(d) * 1e3:.0f} us, "
-              f"p99.9 {np.percentile(d, 99.9) * 1e3:.0f} us, max {d.max():.3f} ms, {int((d >= 1.0).sum())} >= 1 ms; "
-              f"of it the wake-up (socket -> thread): median {np.median(wk) * 1e3:.0f} us, max {wk.max():.3f} ms")
-        print(f"  of the {beyond} replies the simulator saw later than 1 ms: {k['sim_side']} reached its socket within 1 ms "
-              f"(the simulator's own stall), {beyond - k['sim_side']} did not; the simulator took "
-              f"{s.seen_late_arrived_in_time} replies as on time that it read only after the deadline")
-    print()
+    k = report_kernel_view(a, tim, dstats, lat, cycle_s, edges, beyond, s, sim_kernel_ts)
     print("SUMMARY " + json.dumps({"beyond_sim": beyond, "late": s.late, "beyond_kernel": k.get("beyond", "?"),
                                    "driver_beyond": int((k["driver_ms"] >= 1.0).sum()) if "driver_ms" in k else "?",
                                    "max_kernel": round(float(k["wire_ms"].max()), 3) if "wire_ms" in k else "?",
@@ -321,6 +333,37 @@ def main() -> None:
         print(f"  {name:<50}{t * 1e6:>10.2f}{naive / t:>9.1f}x")
 
 
+def floor(a: argparse.Namespace) -> None:
+    """The baseline no driver can beat on this machine: a bare thread under SCHED_FIFO (memory
+    locked, pinned like the driver's receive thread, no Python work, no sockets) sleeping one cycle
+    at a time; how late its wake-ups come, with the same busy-loop process running."""
+    from drivers import realtime
+
+    busy = None if a.no_load else subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    load0, cpu0 = os.getloadavg()[0], cpu_times()
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+        st = realtime.make_realtime(a.floor, "the floor probe", cpu=cpus[-1] if len(cpus) > 1 and a.rt_cpu != -2 else None)
+        period = int(a.cycle_ms * 1e6)
+        late = np.empty(a.cycles, np.int64)
+        for i in range(a.cycles):
+            t0 = time.monotonic_ns()
+            time.sleep(period / 1e9)
+            late[i] = time.monotonic_ns() - t0 - period
+    finally:
+        if busy is not None:
+            busy.terminate()
+            busy.wait()
+    cpu1 = cpu_times()
+    ms = late / 1e6
+    print(f"floor: {st.detail}")
+    print(f"  timer wake-ups later than 1 ms: {int((ms >= 1.0).sum())} of {a.cycles}; median {np.median(ms) * 1e3:.0f} us, "
+          f"p99.9 {np.percentile(ms, 99.9):.3f} ms, max {ms.max():.3f} ms")
+    print("SUMMARY " + json.dumps({"beyond_kernel": int((ms >= 1.0).sum()), "max_kernel": round(float(ms.max()), 3),
+                                   "p999_kernel": round(float(np.percentile(ms, 99.9)), 3), "load": round(load0, 2),
+                                   "steal": f"{cpu_steal_share(cpu0, cpu1):.1%}", "grant": st.detail}))
+
+
 def compare_rt(a: argparse.Namespace) -> None:
     """The measurement at normal priority and with --rt a.compare_rt, one after the other (each in
     a process of its own, so the first one's scheduling cannot leak into the second)."""
@@ -328,8 +371,9 @@ def compare_rt(a: argparse.Namespace) -> None:
     common += (["--no-load"] if a.no_load else []) + (["--gil-load"] if a.gil_load else [])
     common += ["--rt-cpu", str(a.rt_cpu)]
     rows = []
-    for rt in (0, a.compare_rt):
-        r = subprocess.run([sys.executable, __file__, *common, "--rt", str(rt)], capture_output=True, text=True)
+    for rt in (0, a.compare_rt, -a.compare_rt):  # the last: the machine's floor at that priority
+        args = ["--rt", str(rt)] if rt >= 0 else ["--floor", str(-rt)]
+        r = subprocess.run([sys.executable, __file__, *common, *args], capture_output=True, text=True)
         print(r.stdout, end="")
         if r.returncode != 0:
             print(r.stderr, end="")
@@ -346,7 +390,8 @@ def compare_rt(a: argparse.Namespace) -> None:
           "late (Delay) | simulator stalls | p99.9 ms | max ms | load before | CPU stolen | real-time granted |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for rt, g in rows:
-        name = "normal priority" if rt == 0 else f"realtime_priority = {rt}"
+        name = ("normal priority" if rt == 0 else f"realtime_priority = {rt}" if rt > 0 else
+                f"floor: a bare SCHED_FIFO {-rt} thread's timer wake-ups")
         cells = [g.get(key, "?") for key in ("beyond_sim", "beyond_kernel", "driver_beyond", "late", "sim_stall",
                                               "p999_kernel", "max_kernel", "load", "steal", "grant")]
         print(f"| {name} | " + " | ".join(str(c) for c in cells) + " |")
