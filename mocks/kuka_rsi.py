@@ -468,8 +468,8 @@ class KukaRsiSimulator:
                 except ConnectionRefusedError:  # ICMP port unreachable: nobody listens yet
                     continue
                 tr = perf()
-                if rem <= 0 and t_arr > deadline_ns:
-                    continue  # late, and seen only now: the next cycle will not want it either
+                if t_arr > deadline_ns:
+                    continue  # arrived after the deadline: late (the next cycle will not want it either)
                 try:
                     r_ipoc, vals = self._parse_reply(data, tag_ak)
                 except ValueError:
@@ -487,7 +487,7 @@ class KukaRsiSimulator:
                 if k < rec.size:
                     rec[k] = tr - ts
                     self.reply_kernel_ns[k], self.reply_seen_ns[k] = t_arr, time_ns()
-                if rem <= 0:
+                if tr > deadline:  # in time, but this thread only got to it after the deadline
                     st.seen_late_arrived_in_time += 1
                 self.replies.append(data)
                 break
