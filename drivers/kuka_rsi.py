@@ -747,12 +747,15 @@ def _serve_child(fd: int, spec: str) -> None:
     rt_cpu = _rt_cpu(cfg)
     core = _RsiCore(cfg, lock_memory=True, rt_cpu=rt_cpu)
     if rt_cpu is not None:
-        # This (RPC) thread keeps off the receive thread's CPU, so it never competes with it there
-        # for the CPU while holding the GIL; the receive thread pins itself when it starts.
-        try:
-            os.sched_setaffinity(0, os.sched_getaffinity(0) - {rt_cpu} or {rt_cpu})
-        except OSError:
-            pass
+        # This (RPC) thread and the others already here (numpy's BLAS pool) keep off the receive
+        # thread's CPU, so none competes with it there, holding the GIL or not; the receive thread
+        # pins itself when it starts, threads started later inherit the rest.
+        others = os.sched_getaffinity(0) - {rt_cpu} or {rt_cpu}
+        for tid in [0, *(int(t) for t in os.listdir("/proc/self/task") if int(t) != threading.get_native_id())]:
+            try:
+                os.sched_setaffinity(tid, others)
+            except OSError:
+                pass
     if core.cfg.rt_priority > 1:
         # This thread takes the GIL to answer calls: if it were preempted holding it, the real-time
         # receive thread would wait behind ordinary load (priority inversion). Run it just below.

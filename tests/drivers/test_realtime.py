@@ -39,16 +39,17 @@ try:
     robot.connect()
     status = robot.realtime_status()
     pid = robot._core._proc.pid  # the RSI server's own process
-    fifo = []
+    fifo, cpus = [], {}
     for tid in os.listdir(f"/proc/{pid}/task"):
         fifo.append(os.sched_getscheduler(int(tid)) == os.SCHED_FIFO)
+        cpus[os.sched_getparam(int(tid)).sched_priority] = sorted(os.sched_getaffinity(int(tid)))
     vmlck = [l for l in Path(f"/proc/{pid}/status").read_text().splitlines() if l.startswith("VmLck:")][0]
     cfg = load_config(sys.argv[2])  # the KUKA simulator's station config, with this priority
     cfg = replace(cfg, robot=replace(cfg.robot, address=robot.address, realtime_priority=prio))
     note = realtime_note(cfg, robot)
     print(json.dumps({"granted": status.granted, "scheduler": status.scheduler, "locked": status.memory_locked,
                       "detail": status.detail, "fifo_threads": sum(fifo), "threads": len(fifo),
-                      "vmlck_kb": int(vmlck.split()[1]), "note": note}))
+                      "vmlck_kb": int(vmlck.split()[1]), "note": note, "cpus": cpus}))
 finally:
     robot.close()
     sim.close()
@@ -106,6 +107,11 @@ def test_rsi_loop_runs_sched_fifo_with_memory_locked_when_permitted():
     assert out["vmlck_kb"] > 1000  # ... and the process's memory is locked (MiB of it)
     assert "real-time, SCHED_FIFO priority 20, memory locked" in out["detail"]
     assert out["note"] == out["detail"]  # what the station prints at the start of the acquisition
+    allowed = sorted(os.sched_getaffinity(0))
+    if len(allowed) > 1:  # the receive thread pinned to the last CPU, the process's others kept off it
+        assert out["cpus"]["20"] == [allowed[-1]], out["cpus"]
+        assert all(allowed[-1] not in c for prio, c in out["cpus"].items() if prio != "20"), out["cpus"]
+        assert f", pinned to CPU {allowed[-1]}" in out["detail"]
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="needs root to drop the privileges for the child")
