@@ -160,9 +160,12 @@ def test_move_arrives_with_all_axes_finishing_together(rig):
     assert np.all(np.ptp(frac[moving], axis=1) < 1e-4 / np.abs(d).min())  # within the 1e-4 deg quantum
     done_at = [int(np.argmax(np.abs(frac[:, i] - 1.0) < 1e-5)) for i in range(6)]
     assert max(done_at) - min(done_at) <= 1
-    # Duration is the planned trapezoid's (whole cycles), not stretched.
+    # Duration is the planned trapezoid's, not stretched: counted in the controller's 4 ms cycles
+    # (wall time on a loaded machine says more about the machine than about the profile).
     T = Trapezoid.plan(start, target, 0.0, 1.5, 6.0).t_total
-    assert T <= elapsed < T + 0.3
+    began = int(np.argmax(frac.max(axis=1) > 0.0))
+    assert abs((max(done_at) - began + 1) * 0.004 - T) <= 2 * 0.004
+    assert T <= elapsed < T + 5.0  # and the call returned once the arm arrived, not before
     assert not robot.state().moving and robot.state().connected
 
 
