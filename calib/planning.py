@@ -30,7 +30,7 @@ from __future__ import annotations
 import itertools
 import json
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -45,6 +45,7 @@ from calib.board import BoardSpec
 from calib.camera import CameraModel
 from calib.errors import CalibrationError, ModelError
 from calib.ik import Chain, model_from_urdf, solve_ik
+from calib.workspace import PATH_STEP_RAD, WorkspaceBox, path_fractions
 
 if TYPE_CHECKING:  # imported at run time inside plan_optimal_views, the one user
     from calib.design import DesignOptions
@@ -172,6 +173,8 @@ REASONS = (
     "collision_board",
     "collision_camera",
     "line_of_sight",
+    "outside_workspace",
+    "path_outside_workspace",
 )
 _HINTS = {
     "too_few_corners": "lower min_corners / margin_px or raise standoff_m",
@@ -183,6 +186,9 @@ _HINTS = {
     "collision_board": "raise standoff_m",
     "collision_camera": "check camera_body_m and the camera mount",
     "line_of_sight": "the arm hides the board: narrow cone_deg or move the board",
+    "outside_workspace": "the views put the flange or the camera outside the workspace box: widen [workspace] or move the board",
+    "path_outside_workspace": ("the joint-space paths between views leave the workspace box: widen [workspace], "
+                               "narrow cone_deg or ask for fewer views"),
 }
 
 
@@ -206,6 +212,12 @@ class PlanOptions:
     solutions tried when one collides. time_budget_s: stop searching after this long (None: no
     limit; a limit makes the result depend on the machine's speed). order: reorder for short
     joint travel. seed: the sampler's seed.
+    workspace: the box (base frame, m) the flange origin and the tool's origin (the camera's;
+    eye-to-hand the board's) must stay in at every view AND along every move of the tour (the
+    joint-space straight line between consecutive views, and from q_start to the first view),
+    sampled as the station's safety guard samples it (calib.workspace.path_fractions with
+    path_step_rad); None: no box. workspace_clearance_m: kept from the box's faces on top (the
+    arm starts each move where it settled, not exactly at the planned joints).
     """
 
     n_views: int = 20
@@ -230,6 +242,9 @@ class PlanOptions:
     time_budget_s: float | None = None
     order: bool = True
     seed: int = 0
+    workspace: WorkspaceBox | None = None
+    workspace_clearance_m: float = 0.001
+    path_step_rad: float = PATH_STEP_RAD
 
     def __post_init__(self) -> None:
         if self.n_views < 1:
@@ -241,6 +256,13 @@ class PlanOptions:
         lo, hi = self.roll_range_deg
         if lo > hi:
             raise ValueError(f"roll_range_deg must be (low, high), got {self.roll_range_deg}")
+        if not self.path_step_rad > 0:
+            raise ValueError(f"path_step_rad must be > 0, got {self.path_step_rad}")
+        if self.workspace is not None:
+            b = self.workspace.shrunk(self.workspace_clearance_m)
+            if any(a > c for a, c in zip(b.min_m, b.max_m, strict=True)):
+                raise ValueError(f"the workspace box {self.workspace} leaves no room with "
+                                 f"workspace_clearance_m = {self.workspace_clearance_m}")
 
     def candidates(self) -> int:
         return self.max_candidates if self.max_candidates is not None else max(300, 60 * self.n_views)
@@ -249,6 +271,7 @@ class PlanOptions:
         d = asdict(self)
         d["roll_range_deg"] = list(self.roll_range_deg)
         d["camera_body_m"] = list(self.camera_body_m)
+        d["workspace"] = None if self.workspace is None else self.workspace.to_dict()
         return d
 
     @classmethod
@@ -256,6 +279,8 @@ class PlanOptions:
         d = dict(d)
         d["roll_range_deg"] = tuple(d["roll_range_deg"])
         d["camera_body_m"] = tuple(d["camera_body_m"])
+        if d.get("workspace") is not None:
+            d["workspace"] = WorkspaceBox.from_dict(d["workspace"])
         return cls(**d)
 
 
@@ -305,6 +330,9 @@ class Plan:
     more); q_start: (n,) rad the tour starts from, or None; tour_time_s: sum over the moves of
     max_j |dq_j| / v_max_j (from q_start when given); unordered_tour_time_s: the same in the
     order the views were found; candidates: candidates tried; options: the PlanOptions used.
+    dropped: views taken out because no safe tour through them was found (options.workspace),
+    each {"q", "target_board", "direction", "reason"}; resolved: views whose IK was solved again
+    on another branch so that the moves to and from them stay inside the box.
     """
 
     views: tuple[PlannedView, ...]
@@ -317,6 +345,8 @@ class Plan:
     candidates: int = 0
     options: PlanOptions | None = None
     design: Mapping[str, Any] | None = None  # optimal selection record (plan_optimal_views), else None
+    dropped: tuple[Mapping[str, Any], ...] = ()
+    resolved: int = 0
 
     @property
     def complete(self) -> bool:
@@ -339,6 +369,8 @@ class Plan:
             "options": None if self.options is None else self.options.to_dict(),
             "views": [v.to_dict() for v in self.views],
             **({"design": dict(self.design)} if self.design is not None else {}),
+            **({"dropped": [dict(x) for x in self.dropped]} if self.dropped else {}),
+            **({"resolved": int(self.resolved)} if self.resolved else {}),
         }
 
     @classmethod
@@ -355,6 +387,8 @@ class Plan:
                 candidates=int(d.get("candidates", 0)),
                 options=None if d.get("options") is None else PlanOptions.from_dict(d["options"]),
                 design=None if d.get("design") is None else dict(d["design"]),
+                dropped=tuple(dict(x) for x in d.get("dropped", ())),
+                resolved=int(d.get("resolved", 0)),
             )
         except (KeyError, TypeError, ValueError) as e:
             raise CalibrationError(f"malformed plan: {e!r}") from e
@@ -379,6 +413,56 @@ class Plan:
 
 def _tf(M: pin.SE3) -> coal.Transform3s:
     return coal.Transform3s(M.rotation, M.translation)
+
+
+class _BatchFK:
+    """T_base_tool of a Chain at many configurations at once (numpy, for the path checks: a path
+    is a hundred or so configurations, one pinocchio call each is most of the planning time).
+    Revolute and prismatic joints (axis-aligned or not) only; ``ok`` is False when the chain has
+    another kind or the batch disagrees with Chain.fk (the caller then loops over Chain.fk)."""
+
+    def __init__(self, chain: Chain) -> None:
+        self.chain = chain
+        m = chain.model
+        frame = m.frames[chain.tool_id]
+        self.steps: list[tuple[F64, F64, bool, int]] = []  # (placement (4, 4), axis (3,), revolute, q index)
+        self.ok = True
+        axes = {"X": np.array([1.0, 0, 0]), "Y": np.array([0, 1.0, 0]), "Z": np.array([0, 0, 1.0])}
+        for j in list(m.supports[frame.parentJoint])[1:]:
+            jm = m.joints[j]
+            name = jm.shortname()
+            if name in ("JointModelRevoluteUnaligned", "JointModelPrismaticUnaligned"):
+                axis = np.asarray(jm.extract().axis, dtype=np.float64).reshape(3)
+            elif name[:-1] in ("JointModelR", "JointModelP") and name[-1] in axes:
+                axis = axes[name[-1]]
+            else:
+                self.ok = False
+                return
+            self.steps.append((m.jointPlacements[j].homogeneous.copy(), axis / np.linalg.norm(axis),
+                               name.startswith("JointModelR"), int(jm.idx_q)))
+        self.T_last = frame.placement.homogeneous.copy()
+        self.baseMo = chain.baseMo.homogeneous.copy()
+        rng = np.random.default_rng(0)
+        Q = rng.uniform(np.maximum(chain.lower, -np.pi), np.minimum(chain.upper, np.pi), (5, chain.nq))
+        ref = np.array([chain.fk(q) for q in Q])
+        self.ok = bool(np.allclose(self.fk(Q), ref, atol=1e-9))
+
+    def fk(self, Q: ArrayLike) -> F64:
+        """(m, n) rad -> (m, 4, 4) T_base_tool."""
+        Qa = np.atleast_2d(np.asarray(Q, dtype=np.float64)) + self.chain.q_offset
+        m = Qa.shape[0]
+        T = np.broadcast_to(self.baseMo, (m, 4, 4)).copy()
+        for P, a, revolute, iq in self.steps:
+            x = Qa[:, iq]
+            M = np.broadcast_to(np.eye(4), (m, 4, 4)).copy()
+            if revolute:
+                K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+                s, c = np.sin(x)[:, None, None], np.cos(x)[:, None, None]
+                M[:, :3, :3] = np.eye(3) + s * K + (1.0 - c) * (K @ K)
+            else:
+                M[:, :3, 3] = x[:, None] * a
+            T = T @ P @ M
+        return T @ self.T_last
 
 
 class PlanningScene:
@@ -502,6 +586,7 @@ class PlanningScene:
         self.reach_origin = (self.chain.baseMo * self.chain.data.oMi[1]).translation.copy() if m.njoints > 1 else np.zeros(3)
         self.reach_m = float(sum(np.linalg.norm(p) for p in jp[1:]) + np.linalg.norm(tip.placement.translation))
         self.T_camera_flange = se3.inv(T_tool)  # the tool's (eye-to-hand: the board's) flange pose
+        self._batch = _BatchFK(self.chain)
 
     def _check_static(self, objs: Any) -> None:  # objs: pinocchio GeometryModel.geometryObjects
         """Fixed robot geometry (on the universe) against the board (eye-to-hand: the camera
@@ -670,11 +755,56 @@ class PlanningScene:
         t = 0.0 if q_start is None or not Q else self.move_time(q_start, Q[0])
         return t + sum(self.move_time(a, b) for a, b in itertools.pairwise(Q))
 
+    # ---- workspace box (what station.safety's guard checks)
+
+    def box_points(self, q: ArrayLike) -> tuple[F64, F64]:
+        """(flange origin, tool origin) (3,) m in the base frame at q (n,) rad: the two points the
+        safety guard keeps in the workspace box (the tool: the camera; eye-to-hand the board)."""
+        T = self.chain.fk(q)
+        return T[:3, :3] @ self.T_camera_flange[:3, 3] + T[:3, 3], T[:3, 3].copy()
+
+    def _point_fault(self, points: Sequence[F64], box: WorkspaceBox, where: str) -> str | None:
+        for name, p in zip(("flange", "board" if self.eye_to_hand else "camera"), points, strict=True):
+            if not box.contains(p):
+                return (f"{where}the {name} would be at {np.round(p, 3).tolist()} m, {box.outside_by(p) * 1000:.0f} mm "
+                        f"outside the workspace box {np.round(box.min_m, 3).tolist()}..{np.round(box.max_m, 3).tolist()} m")
+        return None
+
+    def pose_fault(self, T_tool: ArrayLike, box: WorkspaceBox) -> str | None:
+        """Why the flange's load at T_tool (4, 4, base frame) puts the flange or the tool origin
+        outside box, or None (no IK needed: the flange follows from the tool pose)."""
+        T = np.asarray(T_tool, dtype=np.float64)
+        return self._point_fault(((T @ self.T_camera_flange)[:3, 3], T[:3, 3]), box, "")
+
+    def segment_fault(self, qa: ArrayLike, qb: ArrayLike, box: WorkspaceBox, step_rad: float = PATH_STEP_RAD) -> str | None:
+        """Why the joint-space straight move qa -> qb ((n,) rad) leaves box, or None when every point
+        the safety guard checks on it (``calib.workspace.path_fractions``, either direction) is
+        inside. When the travel is within 1 % of a sample-count boundary both counts are checked:
+        the guard starts from the joints it reads, which differ from the plan's by a hair."""
+        a, b = np.asarray(qa, dtype=np.float64), np.asarray(qb, dtype=np.float64)
+        fr = [np.zeros(1), path_fractions(a, b, step_rad)]
+        ratio = float(np.max(np.abs(b - a))) / step_rad if a.size else 0.0
+        if abs(ratio - round(ratio)) < 0.01 * max(ratio, 1.0):
+            fr += [path_fractions(a, b, step_rad * 0.99), path_fractions(a, b, step_rad * 1.01)]
+        S = np.unique(np.concatenate(fr))
+        if self._batch.ok:
+            T = self._batch.fk(a + S[:, None] * (b - a))
+            P = np.stack([T[:, :3, :3] @ self.T_camera_flange[:3, 3] + T[:, :3, 3], T[:, :3, 3]], axis=1)
+        else:
+            P = np.array([self.box_points(a + sv * (b - a)) for sv in S])  # (m, 2, 3): flange, tool
+        lo, hi = np.asarray(box.min_m), np.asarray(box.max_m)
+        out = np.nonzero(np.any((P < lo) | (P > hi), axis=(1, 2)))[0]
+        if out.size == 0:
+            return None
+        i = int(out[0])
+        return self._point_fault(list(P[i]), box, f"at {S[i] * 100:.0f}% of the path: ")
+
     # ---- planning
 
-    def plan(self, options: PlanOptions = PlanOptions(), q_start: ArrayLike | None = None) -> Plan:
+    def plan(self, options: PlanOptions = PlanOptions(), q_start: ArrayLike | None = None,
+             avoid: Sequence[PlannedView] = ()) -> Plan:
         """Plan options.n_views views; see the module docstring and PlanOptions."""
-        return _plan(self, options, None if q_start is None else np.asarray(q_start, dtype=np.float64))
+        return _plan(self, options, None if q_start is None else np.asarray(q_start, dtype=np.float64), avoid=avoid)
 
 
 def plan_views(
@@ -690,6 +820,7 @@ def plan_views(
     q_start: ArrayLike | None = None,
     joint_limits: tuple[ArrayLike, ArrayLike] | None = None,
     mount: str = "eye-in-hand",
+    avoid: Sequence[PlannedView] = (),
 ) -> Plan:
     """Plan the acquisition views on the NOMINAL model.
 
@@ -701,6 +832,8 @@ def plan_views(
     reach this session (a KUKA RSI correction envelope); intersected with the URDF limits.
     mount: "eye-to-hand" for a fixed camera and the board on the flange; T_base_board and
     T_flange_camera are then the rough T_base_camera and T_flange_board (``PlanningScene``).
+    avoid: views the new ones must not overlap (same rule as between the new ones), e.g. the
+    views an acquisition already recorded when it plans replacements for skipped ones.
     Returns a Plan (fewer views than asked when not enough are feasible: see plan.message).
     """
     scene = PlanningScene(
@@ -714,7 +847,7 @@ def plan_views(
         if lo.shape != scene.chain.lower.shape or np.any(lo > hi):
             raise CalibrationError(f"joint_limits {joint_limits!r} leave no range for some joint within the URDF limits")
         scene.chain.lower, scene.chain.upper = lo, hi
-    return scene.plan(options, q_start)
+    return scene.plan(options, q_start, avoid)
 
 
 # --------------------------------------------------------------------------------------------
@@ -722,93 +855,289 @@ def plan_views(
 # --------------------------------------------------------------------------------------------
 
 
-def _plan(scene: PlanningScene, o: PlanOptions, q_start: F64 | None) -> Plan:  # noqa: C901 -- the planning loop with its fallbacks; split pending (issue 10)
-    rng = np.random.default_rng(o.seed)
-    chain = scene.chain
-    corners = scene.corners
-    need = max(int(o.min_corners), int(np.ceil(o.min_visible_fraction * len(corners))))
-    lo_xy, hi_xy = corners[:, :2].min(axis=0), corners[:, :2].max(axis=0)
-    if scene.board.is_chessboard:
-        # A plain chessboard is detected only whole: every corner in view, so aim near its centre.
-        need = len(corners)
-        mid, span = 0.5 * (lo_xy + hi_xy), 0.25 * (hi_xy - lo_xy)
-        lo_xy, hi_xy = mid - span / 2, mid + span / 2
-    cos_sep = np.cos(np.deg2rad(o.min_separation_deg))
-    rejected = {r: 0 for r in REASONS}
-    accepted: list[PlannedView] = []
-    seed_q = chain.clamp(0.5 * (chain.lower + chain.upper)) if q_start is None else q_start
-    q_prev = seed_q
-    n_cand = 0
-    budget = o.candidates()
+class _Sampler:
+    """Random candidate views, each checked (module docstring) and accepted or counted under the
+    reason it failed: ``next()`` returns the next accepted view, or None when the candidate budget
+    (or the time budget) is spent. Accepted views never overlap one another."""
 
-    def valid(q: F64, T: F64, vis: NDArray[np.bool_]) -> str | None:
-        if o.check_collisions:
-            r = scene.collision(q)
-            if r is not None:
-                return r
-        if o.check_line_of_sight and not scene.line_of_sight_clear(q, T, vis, o.los_near_m):
-            return "line_of_sight"
+    def __init__(self, scene: PlanningScene, o: PlanOptions, q_start: F64 | None,
+                 avoid: Sequence[PlannedView] = ()) -> None:
+        self.scene, self.o = scene, o
+        self.avoid = list(avoid)  # views already taken elsewhere: new ones must not overlap them either
+        self.rng = np.random.default_rng(o.seed)
+        chain = scene.chain
+        corners = scene.corners
+        self.need = max(int(o.min_corners), int(np.ceil(o.min_visible_fraction * len(corners))))
+        lo_xy, hi_xy = corners[:, :2].min(axis=0), corners[:, :2].max(axis=0)
+        if scene.board.is_chessboard:
+            # A plain chessboard is detected only whole: every corner in view, so aim near its centre.
+            self.need = len(corners)
+            mid, span = 0.5 * (lo_xy + hi_xy), 0.25 * (hi_xy - lo_xy)
+            lo_xy, hi_xy = mid - span / 2, mid + span / 2
+        self.lo_xy, self.hi_xy = lo_xy, hi_xy
+        self.cos_sep = np.cos(np.deg2rad(o.min_separation_deg))
+        self.rejected = {r: 0 for r in REASONS}
+        self.accepted: list[PlannedView] = []
+        self.q_prev = chain.clamp(0.5 * (chain.lower + chain.upper)) if q_start is None else q_start
+        self.n_cand = 0
+        self.budget = o.candidates()
+        self.box = None if o.workspace is None else o.workspace.shrunk(o.workspace_clearance_m)
+        self.valid = _validity(scene, o)
+        self.t_end = None if o.time_budget_s is None else time.perf_counter() + o.time_budget_s
+        self.timed_out = False
+
+    def next(self) -> PlannedView | None:
+        o, scene, rng, chain, rejected = self.o, self.scene, self.rng, self.scene.chain, self.rejected
+        while self.n_cand < self.budget:
+            if self.t_end is not None and time.perf_counter() > self.t_end:
+                self.timed_out = True
+                return None
+            self.n_cand += 1
+            target = np.r_[rng.uniform(self.lo_xy, self.hi_xy), 0.0]
+            d = sample_cone(rng, o.cone_deg)
+            roll = float(np.deg2rad(rng.uniform(*o.roll_range_deg)))
+            T = scene.view_pose(rng, target, d, o.standoff_m, roll)
+            # Cheap checks first: the camera pose alone decides visibility and overlap.
+            vis = scene.visible(T, o.margin_px)
+            if vis.sum() < self.need:
+                rejected["too_few_corners"] += 1
+                continue
+            if any(float(d @ v.direction) > self.cos_sep and np.linalg.norm(target - v.target_board) < o.min_target_separation_m
+                   for v in itertools.chain(self.avoid, self.accepted)):
+                rejected["overlaps_accepted"] += 1
+                continue
+            if not scene.reachable(T):
+                rejected["out_of_reach"] += 1
+                continue
+            if self.box is not None and scene.pose_fault(T, self.box) is not None:
+                rejected["outside_workspace"] += 1
+                continue
+            r = solve_ik(chain, T, self.q_prev, restarts=o.ik_restarts, max_iter=o.ik_max_iter, rng=rng)
+            if not r.success:
+                rejected["ik_failed"] += 1
+                continue
+            reason = self.valid(r.q, T, vis)
+            q_ok = r.q if reason is None else None
+            # Another IK branch may be clear where this one collides.
+            for _ in range(o.ik_branches - 1 if reason is not None else 0):
+                seed = rng.uniform(np.maximum(chain.lower, -np.pi), np.minimum(chain.upper, np.pi))
+                rb = solve_ik(chain, T, seed, restarts=1, max_iter=o.ik_max_iter, rng=rng)
+                if rb.success and self.valid(rb.q, T, vis) is None:
+                    q_ok = rb.q
+                    break
+            if q_ok is None:
+                assert reason is not None  # q_ok is set whenever a branch is valid
+                rejected[reason] += 1
+                continue
+            v = PlannedView(q_ok, T, target, d, roll, int(vis.sum()))
+            self.accepted.append(v)
+            self.q_prev = q_ok
+            return v
         return None
 
-    t_end = None if o.time_budget_s is None else time.perf_counter() + o.time_budget_s
-    timed_out = False
-    while len(accepted) < o.n_views and n_cand < budget:
-        if t_end is not None and time.perf_counter() > t_end:
-            timed_out = True
-            break
-        n_cand += 1
-        target = np.r_[rng.uniform(lo_xy, hi_xy), 0.0]
-        d = sample_cone(rng, o.cone_deg)
-        roll = float(np.deg2rad(rng.uniform(*o.roll_range_deg)))
-        T = scene.view_pose(rng, target, d, o.standoff_m, roll)
-        # Cheap checks first: the camera pose alone decides visibility and overlap.
-        vis = scene.visible(T, o.margin_px)
-        if vis.sum() < need:
-            rejected["too_few_corners"] += 1
-            continue
-        if any(float(d @ v.direction) > cos_sep and np.linalg.norm(target - v.target_board) < o.min_target_separation_m
-               for v in accepted):
-            rejected["overlaps_accepted"] += 1
-            continue
-        if not scene.reachable(T):
-            rejected["out_of_reach"] += 1
-            continue
-        r = solve_ik(chain, T, q_prev, restarts=o.ik_restarts, max_iter=o.ik_max_iter, rng=rng)
-        if not r.success:
-            rejected["ik_failed"] += 1
-            continue
-        reason = valid(r.q, T, vis)
-        q_ok = r.q if reason is None else None
-        # Another IK branch may be clear where this one collides.
-        for _ in range(o.ik_branches - 1 if reason is not None else 0):
-            seed = rng.uniform(np.maximum(chain.lower, -np.pi), np.minimum(chain.upper, np.pi))
-            rb = solve_ik(chain, T, seed, restarts=1, max_iter=o.ik_max_iter, rng=rng)
-            if rb.success and valid(rb.q, T, vis) is None:
-                q_ok = rb.q
-                break
-        if q_ok is None:
-            assert reason is not None  # q_ok is set whenever a branch is valid
-            rejected[reason] += 1
-            continue
-        accepted.append(PlannedView(q_ok, T, target, d, roll, int(vis.sum())))
-        q_prev = q_ok
 
+def _plan(scene: PlanningScene, o: PlanOptions, q_start: F64 | None, *, tour: bool = True,
+          avoid: Sequence[PlannedView] = ()) -> Plan:
+    """The views of ``o`` (module docstring). tour: order them and, with ``o.workspace``, make every
+    move of the tour stay inside the box, dropping views and sampling replacements as needed;
+    False: the feasible views as found (a pool to choose from). avoid: views the new ones must not
+    overlap (e.g. those already recorded, when topping an acquisition up)."""
+    sampler = _Sampler(scene, o, q_start, avoid)
+    accepted: list[PlannedView] = []
+    while len(accepted) < o.n_views:
+        v = sampler.next()
+        if v is None:
+            break
+        accepted.append(v)
     unordered = scene.tour_time([v.q for v in accepted], q_start)
     views = accepted
-    if o.order and len(accepted) > 1:
-        views = _order_and_reseed(scene, accepted, q_start, o, valid)
-    tour = scene.tour_time([v.q for v in views], q_start)
+    dropped: list[dict[str, Any]] = []
+    resolved = 0
+    if tour:
+        if o.order and len(accepted) > 1:
+            views = _order_and_reseed(scene, accepted, q_start, o, sampler.valid)
+        if o.workspace is not None:
+            views, dropped, resolved = _safe_tour(scene, views, q_start, o, iter(sampler.next, None), o.n_views,
+                                                  sampler.rejected)
+    tour_s = scene.tour_time([v.q for v in views], q_start)
     k = len(views)
+    rejected, n_cand = sampler.rejected, sampler.n_cand
     msg = f"planned {k} of {o.n_views} views from {n_cand} candidates"
     if k < o.n_views:
         why = sorted(((c, r) for r, c in rejected.items() if c), reverse=True)
         parts = [f"{r} {c}" for c, r in why]
         hint = f" (most common: {why[0][1]}: {_hint(why[0][1], scene, o)})" if why else ""
         msg += f"; only {k} feasible, rejected: " + ", ".join(parts) + hint
-        if timed_out:
+        if sampler.timed_out:
             msg += f"; stopped by time_budget_s={o.time_budget_s}"
+    msg += _tour_note(dropped, resolved)
     return Plan(tuple(views), o.n_views, {r: c for r, c in rejected.items() if c}, msg, q_start,
-                tour, unordered, n_cand, o)
+                tour_s, unordered, n_cand, o, dropped=tuple(dropped), resolved=resolved)
+
+
+def _tour_note(dropped: Sequence[Mapping[str, Any]], resolved: int) -> str:
+    """The message's words on what keeping the moves inside the workspace box took ("" if nothing)."""
+    parts = []
+    if resolved:
+        parts.append(f"{resolved} view(s) solved again on a neighbouring IK branch")
+    if dropped:
+        parts.append(f"{len(dropped)} view(s) dropped (first: {dropped[0]['reason']})")
+    return ("; to keep every move inside the workspace box: " + ", ".join(parts)) if parts else ""
+
+
+# Penalty (s) of an unsafe move in the ordering cost: larger than any tour, so the 2-opt never
+# trades a safe move for an unsafe one.
+_UNSAFE_COST = 1e6
+
+
+def _safe_tour(  # noqa: C901 -- repair, refill and reorder share the memoised move checks
+    scene: PlanningScene,
+    views: list[PlannedView],
+    q_start: F64 | None,
+    o: PlanOptions,
+    spares: Iterator[PlannedView],
+    target: int,
+    rejected: dict[str, int],
+) -> tuple[list[PlannedView], list[dict[str, Any]], int]:
+    """Views in an order whose every move (q_start -> first, then view to view) stays inside
+    o.workspace (``PlanningScene.segment_fault``). An unsafe move is repaired by, in turn:
+    reordering (greedy + 2-opt on move times with unsafe moves penalised), solving the view's IK
+    again seeded from its predecessor or the nearest views (another branch of the same pose),
+    and dropping the view. Then spares (views checked like any other) are inserted where both
+    their moves are safe, cheapest first, until target views. Returns (views, dropped (records
+    with the reason), number of views solved again); rejected["path_outside_workspace"] counts
+    the views dropped and the spares that fit nowhere."""
+    assert o.workspace is not None
+    box = o.workspace.shrunk(o.workspace_clearance_m)
+    valid = _validity(scene, o)
+    memo: dict[tuple[bytes, bytes], str | None] = {}
+
+    def seg(a: F64, b: F64) -> str | None:
+        ka, kb = a.tobytes(), b.tobytes()
+        key = (ka, kb) if ka <= kb else (kb, ka)  # the check is symmetric (both ends included)
+        if key not in memo:
+            memo[key] = scene.segment_fault(a, b, box, o.path_step_rad)
+        return memo[key]
+
+    def nodes(path: Sequence[PlannedView]) -> list[F64]:
+        return ([] if q_start is None else [q_start]) + [v.q for v in path]
+
+    def unsafe(path: Sequence[PlannedView]) -> list[int]:
+        """Indices k of the views whose incoming move is unsafe."""
+        qs = nodes(path)
+        off = 0 if q_start is None else 1
+        return [i + 1 - off for i in range(len(qs) - 1) if seg(qs[i], qs[i + 1]) is not None]
+
+    def reorder(path: list[PlannedView]) -> list[PlannedView]:
+        n = len(path)
+        if n < 2:
+            return path
+        Q = np.array([v.q for v in path])
+        cost = np.max(np.abs(Q[:, None, :] - Q[None, :, :]) / scene.vmax, axis=2)
+        for i, j in itertools.combinations(range(n), 2):
+            if seg(Q[i], Q[j]) is not None:
+                cost[i, j] = cost[j, i] = cost[i, j] + _UNSAFE_COST
+        start = None
+        if q_start is not None:
+            start = np.max(np.abs(Q - q_start) / scene.vmax, axis=1)
+            start += np.array([_UNSAFE_COST if seg(q_start, q) is not None else 0.0 for q in Q])
+        return [path[i] for i in order_tour(cost, start)]
+
+    def resolve(v: PlannedView, seeds: Sequence[F64], ok: Callable[[PlannedView], bool]) -> PlannedView | None:
+        """v's pose on the IK branch nearest to each seed in turn: the first that passes the view's
+        checks (collisions, line of sight) and ok."""
+        vis = scene.visible(v.T_base_camera, o.margin_px)
+        seen = [v.q]
+        for q0 in seeds:
+            r = solve_ik(scene.chain, v.T_base_camera, q0, restarts=0, max_iter=o.ik_max_iter)
+            if not r.success or any(np.allclose(r.q, x, atol=1e-6) for x in seen):
+                continue
+            seen.append(r.q)
+            if valid(r.q, v.T_base_camera, vis) is None:
+                alt = PlannedView(r.q, v.T_base_camera, v.target_board, v.direction, v.roll_rad, v.n_corners)
+                if ok(alt):
+                    return alt
+        return None
+
+    def nearest(q: F64, among: Sequence[F64], k: int = 4) -> list[F64]:
+        return sorted(among, key=lambda x: scene.move_time(q, x))[:k]
+
+    path = list(views)
+    dropped: list[dict[str, Any]] = []
+    resolved = 0
+    # Each step lowers (unsafe moves, -index of the first unsafe move, views) lexicographically:
+    # a reorder removes unsafe moves, a re-solved view makes its incoming move safe (its outgoing
+    # one may turn unsafe: the repair moves on along the tour), a drop removes a view. So it ends.
+    fresh = True  # a reorder is worth trying (at first and after a drop; it checks every pair)
+    while True:
+        bad = unsafe(path)
+        if not bad:
+            break
+        if fresh:  # safety first: an unsafe move is reordered away even when options.order is False
+            fresh = False
+            cand = reorder(path)
+            if len(unsafe(cand)) < len(bad):
+                path = cand
+                continue
+        k = bad[0]
+        v = path[k]
+        prev = q_start if k == 0 else path[k - 1].q
+        assert prev is not None  # k == 0 is unsafe only from q_start
+
+        def reached(alt: PlannedView, prev: F64 = prev) -> bool:
+            return seg(prev, alt.q) is None
+
+        # Seeds near the predecessor first: a branch of this pose the arm can move to from there.
+        others = [u.q for u in path if u is not v] + ([] if q_start is None else [q_start])
+        alt = resolve(v, [prev, *nearest(prev, [x for x in others if x is not prev])], reached)
+        if alt is not None:
+            path[k] = alt
+            resolved += 1
+            continue
+        why = seg(prev, v.q)
+        dropped.append({"q": [float(x) for x in v.q], "target_board": [float(x) for x in v.target_board],
+                        "direction": [float(x) for x in v.direction],
+                        "reason": f"the move to it leaves the workspace box: {why}"})
+        rejected["path_outside_workspace"] = rejected.get("path_outside_workspace", 0) + 1
+        del path[k]
+        fresh = True
+
+    def insert(v: PlannedView) -> bool:
+        qs = nodes(path)
+        off = 0 if q_start is None else 1
+        opts: list[tuple[float, int]] = []
+        for pos in range(len(path) + 1):  # v goes before path[pos]
+            i = pos + off  # its successor in qs
+            a = qs[i - 1] if i - 1 >= 0 else None
+            b = qs[i] if i < len(qs) else None
+            d = ((0.0 if a is None else scene.move_time(a, v.q)) + (0.0 if b is None else scene.move_time(v.q, b))
+                 - (scene.move_time(a, b) if a is not None and b is not None else 0.0))
+            opts.append((d, pos))
+        for _, pos in sorted(opts):
+            i = pos + off
+            a = qs[i - 1] if i - 1 >= 0 else None
+            b = qs[i] if i < len(qs) else None
+            if (a is None or seg(a, v.q) is None) and (b is None or seg(v.q, b) is None):
+                path.insert(pos, v)
+                return True
+        return False
+
+    while len(path) < target:
+        v = next(spares, None)
+        if v is None:
+            break
+        if insert(v):
+            continue
+        if resolve(v, nearest(v.q, nodes(path)), insert) is not None:
+            resolved += 1
+            continue
+        rejected["path_outside_workspace"] = rejected.get("path_outside_workspace", 0) + 1
+    if o.order and len(path) > 1 and (dropped or resolved or len(path) > len(views)):
+        cand = reorder(path)
+        if not unsafe(cand) and scene.tour_time([v.q for v in cand], q_start) < scene.tour_time([v.q for v in path], q_start):
+            path = cand
+    assert not unsafe(path)
+    return path, dropped, resolved
 
 
 def _hint(reason: str, scene: PlanningScene, o: PlanOptions) -> str:
@@ -969,8 +1298,9 @@ def plan_optimal_views(
         scene.chain.lower, scene.chain.upper = lo, hi
     qs = None if q_start is None else np.asarray(q_start, dtype=np.float64)
     budget = options.max_candidates if options.max_candidates is not None else max(300, 40 * P)
-    pool = scene.plan(replace(options, n_views=P, order=False, max_candidates=budget), qs)
+    pool = _plan(scene, replace(options, n_views=P, order=False, max_candidates=budget), qs, tour=False)
     views = list(pool.views)
+    spares: list[PlannedView] = []
     rec: dict[str, Any] = {"criterion": design.criterion, "pool": len(views), "pool_requested": P,
                            "pixel_sigma_px": design.pixel_sigma_px, "encoder_sigma_rad": design.encoder_sigma_rad}
     if len(views) > n:
@@ -980,6 +1310,8 @@ def plan_optimal_views(
         sel = select_identifiable(model, Q, T0bb, T_flange_camera)
         F = view_factors(model, Q, T0bb, T_flange_camera, sel.kept, camera, board.corners_board(), design)
         d = select_views(F, n, design, params=sel.kept)
+        chosen = {int(i) for i in d.chosen}
+        spares = [v for i, v in enumerate(views) if i not in chosen]  # pool order: replacements for dropped views
         views = [views[i] for i in d.chosen]
         rec.update({"index": d.index, "random_median": d.random_median, "random_best": d.random_best,
                     "n_random": int(d.random_index.size), "parameters": len(sel.kept), "exchanges": d.exchanges,
@@ -992,5 +1324,17 @@ def plan_optimal_views(
     unordered = scene.tour_time([v.q for v in views], qs)
     if options.order and len(views) > 1:
         views = _order_and_reseed(scene, views, qs, options, _validity(scene, options))
+    dropped: list[dict[str, Any]] = []
+    resolved = 0
+    rejected = dict(pool.rejected)
+    if options.workspace is not None:
+        # The moves between the chosen views must stay inside the box too: a dropped view is
+        # replaced by the pool's next one that fits (not chosen for the criterion: said below).
+        views, dropped, resolved = _safe_tour(scene, views, qs, options, iter(spares), n, rejected)
+        if dropped:
+            rec["path_dropped"] = len(dropped)
+            msg += f"; {len(dropped)} chosen view(s) replaced from the pool in pool order"
+    msg += _tour_note(dropped, resolved)
     tour = scene.tour_time([v.q for v in views], qs)
-    return Plan(tuple(views), n, dict(pool.rejected), msg, qs, tour, unordered, pool.candidates, options, rec)
+    return Plan(tuple(views), n, {r: c for r, c in rejected.items() if c}, msg, qs, tour, unordered, pool.candidates,
+                options, rec, dropped=tuple(dropped), resolved=resolved)

@@ -527,23 +527,35 @@ def realtime_note(cfg: StationConfig, robot: Robot) -> str | None:
 
 def plan_acquisition(
     cfg: StationConfig, camera: CameraModel, q_start: F64 | None, joint_limits: tuple[F64, F64] | None = None,
-    optimize: str | None = None, pool_size: int | None = None,
+    optimize: str | None = None, pool_size: int | None = None, *, views: int | None = None, seed: int | None = None,
+    avoid: Any = (),
 ) -> Any:
     """The plan for this config (calib.planning on the nominal URDF, rough board pose and mount),
-    within joint_limits (rad) when the robot driver reaches less than the URDF allows. optimize:
-    "d" | "o1" chooses the views from a large feasible pool (pool_size views; default
-    ``plan_optimal_views``'s) for the identification; None plans random non-overlapping views."""
+    within joint_limits (rad) when the robot driver reaches less than the URDF allows, and within
+    what the safety guard allows (``SafetyGuard.from_config``: its joint limits, and its workspace
+    box for every view and every move of the tour from q_start, sampled as the guard samples it).
+    optimize: "d" | "o1" chooses the views from a large feasible pool (pool_size views; default
+    ``plan_optimal_views``'s) for the identification; None plans random non-overlapping views.
+    views, seed: instead of the config's [plan] values; avoid: planned views the new ones must
+    not overlap (random plans only: a top-up's replacements)."""
     from calib.planning import PlanOptions, plan_optimal_views, plan_views
 
+    guard = SafetyGuard.from_config(cfg)
+    # The guard's joint range (the URDF's less [robot] joint_margin), within the driver's envelope.
+    lo, hi = guard.lower, guard.upper
+    if joint_limits is not None:
+        lo, hi = np.maximum(lo, joint_limits[0]), np.minimum(hi, joint_limits[1])
     try:
         opts = PlanOptions(
-            n_views=cfg.plan.views,
+            n_views=cfg.plan.views if views is None else int(views),
             standoff_m=cfg.plan.standoff_m,
             cone_deg=math.degrees(cfg.plan.cone),
             min_corners=cfg.plan.min_corners,
             table_z_m=cfg.plan.table_z_m,
-            seed=cfg.plan.seed,
+            seed=cfg.plan.seed if seed is None else int(seed),
             order=cfg.plan.order,
+            workspace=guard.box,
+            path_step_rad=guard.step,
         )
     except ValueError as e:
         raise ConfigError(f"{cfg.source}: [plan] {e}") from e
@@ -559,8 +571,8 @@ def plan_acquisition(
 
         return plan_optimal_views(
             Path(cfg.robot.urdf).read_text(), cfg.robot.base_frame, cfg.robot.flange_frame, cfg.board.pose.T,
-            cfg.camera.mount.T, camera, cfg.board.spec, opts, DesignOptions(criterion=optimize, seed=cfg.plan.seed),
-            pool_size=pool_size, q_start=q_start, joint_limits=joint_limits,
+            cfg.camera.mount.T, camera, cfg.board.spec, opts, DesignOptions(criterion=optimize, seed=opts.seed),
+            pool_size=pool_size, q_start=q_start, joint_limits=(lo, hi),
         )
     return plan_views(
         Path(cfg.robot.urdf).read_text(),
@@ -572,8 +584,9 @@ def plan_acquisition(
         cfg.board.spec,
         opts,
         q_start=q_start,
-        joint_limits=joint_limits,
+        joint_limits=(lo, hi),
         mount=cfg.camera.kind,
+        avoid=avoid,
     )
 
 

@@ -48,6 +48,7 @@ from numpy.typing import NDArray
 from calib.board import BoardSpec
 from calib.camera import CameraModel
 from calib.se3 import R_to_rpy, make_T, rpy_to_R  # rpy: one home, re-exported here
+from calib.workspace import WorkspaceBox  # the box's one home (the planner checks paths against it too)
 from drivers.protocols import CameraSettings
 from station.errors import ConfigError
 
@@ -85,25 +86,6 @@ class Pose:
 
     def to_dict(self) -> dict[str, Any]:
         return {"xyz_m": list(self.xyz_m), "rpy_deg": [v / DEG for v in self.rpy]}
-
-
-@dataclass(frozen=True)
-class WorkspaceBox:
-    """Axis-aligned box in the base frame the flange and camera must stay in. min_m, max_m: (3,) m."""
-
-    min_m: tuple[float, float, float]
-    max_m: tuple[float, float, float]
-
-    def contains(self, p: F64) -> bool:
-        """True when the (3,) point p (m, base frame) is inside the box (boundary included)."""
-        p = np.asarray(p, dtype=np.float64).reshape(3)
-        return bool(np.all(p >= np.asarray(self.min_m)) and np.all(p <= np.asarray(self.max_m)))
-
-    def outside_by(self, p: F64) -> float:
-        """How far (m) the (3,) point p lies outside the box; 0 inside."""
-        p = np.asarray(p, dtype=np.float64).reshape(3)
-        d = np.maximum(np.asarray(self.min_m) - p, 0.0) + np.maximum(p - np.asarray(self.max_m), 0.0)
-        return float(np.linalg.norm(d))
 
 
 @dataclass(frozen=True)

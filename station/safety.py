@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from calib.errors import StationError
+from calib.workspace import PATH_STEP_RAD, path_fractions
 from station.config import StationConfig, WorkspaceBox
 
 F64 = NDArray[np.float64]
@@ -60,7 +61,7 @@ class SafetyGuard:
         accel_cap: float,
         *,
         joint_names: tuple[str, ...] | None = None,
-        step: float = math.radians(2.0),
+        step: float = PATH_STEP_RAD,
         where: str = "",
         tool_name: str = "camera",
     ) -> None:
@@ -95,10 +96,7 @@ class SafetyGuard:
         lower = np.asarray(chain.lower, dtype=np.float64) + m
         upper = np.asarray(chain.upper, dtype=np.float64) - m
         mm = cfg.workspace_margin_m
-        box = WorkspaceBox(
-            tuple(float(v) + mm for v in cfg.workspace.min_m),  # type: ignore[arg-type]
-            tuple(float(v) - mm for v in cfg.workspace.max_m),  # type: ignore[arg-type]
-        )
+        box = cfg.workspace.shrunk(mm)
         names = tuple(chain.joint_names)
         # Eye-to-hand the flange carries the board: its rough pose there, when the config gives it.
         if cfg.camera.eye_to_hand:
@@ -165,14 +163,14 @@ class SafetyGuard:
         q_from = np.asarray(q_from, dtype=np.float64).reshape(-1)
         if q_from.shape != q_to.shape:
             raise SafetyError(f"{what}: start has {q_from.size} joints, target {q_to.size}")
-        travel = float(np.max(np.abs(q_to - q_from))) if q_to.size else 0.0
-        n = max(2, int(math.ceil(travel / self.step)) + 1)
+        # The sampling calib.planning checks too (calib.workspace), so a plan passes this guard.
+        fractions = path_fractions(q_from, q_to, self.step)
         clear = math.inf
-        for s in np.linspace(0.0, 1.0, n)[1:]:  # the start is where the arm already is
+        for s in fractions:  # the start is where the arm already is
             q = q_from + s * (q_to - q_from)
             label = what if s == 1.0 else f"{what} (path at {s * 100:.0f}%)"
             clear = min(clear, self.check_pose(q, label))
-        return MoveCheck(n - 1, clear)
+        return MoveCheck(int(fractions.size), clear)
 
     def caps(self, speed: float | None = None, accel: float | None = None) -> tuple[float, float]:
         """(speed rad/s, accel rad/s^2) for a move: the requested values, or the caps when None.
