@@ -462,7 +462,8 @@ class _BatchFK:
             else:
                 M[:, :3, 3] = x[:, None] * a
             T = T @ P @ M
-        return T @ self.T_last
+        out: F64 = T @ self.T_last
+        return out
 
 
 class PlanningScene:
@@ -1123,12 +1124,12 @@ def _safe_tour(  # noqa: C901 -- repair, refill and reorder share the memoised m
         return False
 
     while len(path) < target:
-        v = next(spares, None)
-        if v is None:
+        sp = next(spares, None)
+        if sp is None:
             break
-        if insert(v):
+        if insert(sp):
             continue
-        if resolve(v, nearest(v.q, nodes(path)), insert) is not None:
+        if resolve(sp, nearest(sp.q, nodes(path)), insert) is not None:
             resolved += 1
             continue
         rejected["path_outside_workspace"] = rejected.get("path_outside_workspace", 0) + 1

@@ -57,7 +57,7 @@ class WorkspaceBox:
         hi = tuple(float(v) for v in d["max_m"])
         if len(lo) != 3 or len(hi) != 3:
             raise ValueError(f"a workspace box needs three min_m and three max_m values, got {d!r}")
-        return cls(lo, hi)  # type: ignore[arg-type]  # three floats each
+        return cls(lo, hi)
 
 
 def path_fractions(q_from: ArrayLike, q_to: ArrayLike, step_rad: float = PATH_STEP_RAD) -> F64:

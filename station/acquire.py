@@ -96,6 +96,12 @@ _HEALTH_SCREW_MIN_RAD = math.radians(5.0)
 _HEALTH_LEVER_M = 0.3
 # How long (wall s) the station keeps trying to see the arm at rest after a fault or a stop.
 STOP_CONFIRM_S = 3.0
+# Top-up: when views are skipped at run time (capture failures, refusals, a guard refusal), a run
+# plans replacement views from where the arm is, up to this many rounds, until the plan's number
+# of views is recorded (``acquire(top_up_rounds=...)``; 0: no replacements).
+TOP_UP_ROUNDS = 3
+# Each round's plan seed: the plan's seed plus this many per round (a run repeats from its seed).
+_TOP_UP_SEED_STRIDE = 1_000_003
 
 
 class Clock(Protocol):
@@ -152,7 +158,9 @@ class AcquireResult:
     dataset (all runs, sorted); outcomes: this run's views in order; elapsed_s: wall time;
     interrupted: ended by a stop request; error: the fault that ended it ("" if none);
     retries: device calls repeated by the retry policy, by kind; stop_confirmed: after a fault or
-    a stop request, whether the controller confirmed the arm at rest (None: no stop was needed)."""
+    a stop request, whether the controller confirmed the arm at rest (None: no stop was needed).
+    planned: the views to record (the first plan's; a top-up adds replacement views to the plan
+    for the skipped ones, not to this count)."""
 
     folder: Path
     planned: int
@@ -166,6 +174,7 @@ class AcquireResult:
     resumed: bool = False
     retries: Mapping[str, int] = field(default_factory=dict)
     stop_confirmed: bool | None = None
+    notes: tuple[str, ...] = ()  # what the run said on the way (top-up rounds and their limit)
 
     @property
     def new_shots(self) -> int:
@@ -676,6 +685,13 @@ class _Run:
     # The last accepted view of this run: (view, q rad, T_board_camera, still timestamp), for the
     # camera health check of the next one.
     last_view: tuple[int, F64, F64, float] | None = None
+    # Top-up: views to record (the first plan's count), the plan views replaced (not to be done
+    # again, also on resume), rounds this run may still plan, the driver's joint envelope.
+    target: int = 0
+    retired: set[int] = field(default_factory=set)
+    top_up_rounds: int = TOP_UP_ROUNDS
+    joint_limits: tuple[F64, F64] | None = None
+    notes: list[str] = field(default_factory=list)
 
 
 class _Skip(Exception):
@@ -707,9 +723,12 @@ def acquire(
     optimize: str | None = None,
     preflight: bool = False,
     run_info: Callable[[], Mapping[str, Any]] | None = None,
+    top_up_rounds: int = TOP_UP_ROUNDS,
 ) -> AcquireResult:
     """Plan and acquire a new dataset in ``out`` (see the module docstring).
     optimize: "d" | "o1" to choose the views for the identification (``plan_acquisition``).
+    top_up_rounds: how many times views skipped at run time may be replaced by newly planned
+    ones (random views, planned from where the arm is; ``_top_up``); 0: never.
 
     The devices are given unconnected; acquire connects them (the caller closes them).
     simulated: skip the operator's confirmation (default: the robot address is sim://);
@@ -756,7 +775,8 @@ def acquire(
         )
         if cfg.camera.eye_to_hand:  # the guard checks the board's place on the flange too
             guard = SafetyGuard.from_config(cfg)
-    plan = plan_acquisition(cfg, model, q_start, _driver_envelope(robot, progress), optimize=optimize)
+    envelope = _driver_envelope(robot, progress)
+    plan = plan_acquisition(cfg, model, q_start, envelope, optimize=optimize)
     if not plan.views:
         raise StationError(f"{cfg.source}: no view can be planned: {plan.message}")
     progress.note(f"plan: {plan.message} (tour {plan.tour_time_s:.1f} s at the URDF speed limits)")
@@ -793,7 +813,8 @@ def acquire(
         raise AcquisitionInterrupted("interrupted before the first motion: nothing moved, no dataset written", nothing)
     writer = create_dataset(out, info, model, cfg.board.spec, meta, urdf_source=cfg.robot.urdf, mount=cfg.camera.kind)
     try:
-        run = _Run(cfg, robot, camera, model, guard, clock, stop, progress, instrument, writer, plan, retries, run_info)
+        run = _Run(cfg, robot, camera, model, guard, clock, stop, progress, instrument, writer, plan, retries, run_info,
+                   target=len(plan.views), top_up_rounds=int(top_up_rounds), joint_limits=envelope)
         for i, reason in unsafe.items():
             run.outcomes.append(ViewOutcome(i, "skipped", reason))
             run.skipped[str(i)] = reason
@@ -817,10 +838,13 @@ def resume(
     stop: StopRequest | None = None,
     preflight: bool = False,
     run_info: Callable[[], Mapping[str, Any]] | None = None,
+    top_up_rounds: int = TOP_UP_ROUNDS,
 ) -> AcquireResult:
     """Continue an acquisition from the plan saved in its dataset: the views that have no shot yet
-    are done, in plan order. cfg: default the config saved in the dataset (its URDF: the
-    dataset's copy); preflight, run_info: as for ``acquire``."""
+    and were not replaced by a top-up (dataset extra "topup") are done, in plan order; then, when
+    fewer than the plan's views are recorded, the run tops up like ``acquire``. cfg: default the
+    config saved in the dataset (its URDF: the dataset's copy); preflight, run_info,
+    top_up_rounds: as for ``acquire``."""
     from calib.planning import Plan
 
     folder = Path(folder)
@@ -857,9 +881,16 @@ def resume(
         if q_now.shape != guard.lower.shape:
             raise DriverError(f"robot {robot.address}: reports {q_now.size} joints, the dataset's robot has {guard.lower.size}")
         _check_start(guard, q_now, robot)
-        run = _Run(cfg, robot, camera, model, guard, clock, stop, progress, instrument, writer, plan, retries, run_info)
+        topup = dict(writer.extra.get("topup", {}))
+        envelope = getattr(robot, "joint_envelope", None)
+        limits = None if envelope is None else envelope()
+        run = _Run(cfg, robot, camera, model, guard, clock, stop, progress, instrument, writer, plan, retries, run_info,
+                   target=int(topup.get("target", len(plan.views))), retired={int(i) for i in topup.get("retired", ())},
+                   top_up_rounds=int(top_up_rounds),
+                   joint_limits=None if limits is None else (np.asarray(limits[0], dtype=np.float64),
+                                                             np.asarray(limits[1], dtype=np.float64)))
         run.skipped = {}
-        todo = [i for i in range(len(plan.views)) if i not in set(done)]
+        todo = [i for i in range(len(plan.views)) if i not in set(done) and i not in run.retired]
         progress.note(f"resuming {folder}: {len(done)} of {len(plan.views)} planned views recorded, {len(todo)} to do")
         for i in list(todo):
             try:
@@ -931,24 +962,8 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
         if todo:
             run.device = "robot"
             run.robot.enable_motion()
-        for k, view in enumerate(todo):
-            if run.stop.is_set():
-                raise _Stopped()
-            run.progress.begin(view, k + 1)
-            t0 = time.monotonic()
-            try:
-                _do_view(run, view)
-            except _Skip as s:
-                o = ViewOutcome(view, "skipped", str(s), time.monotonic() - t0)
-                run.skipped[str(view)] = str(s)
-                run.writer.update_extra("skipped", {**dict(run.writer.extra.get("skipped", {})), str(view): str(s)})
-            else:
-                o = ViewOutcome(view, "shot", "", time.monotonic() - t0)
-                if str(view) in dict(run.writer.extra.get("skipped", {})):
-                    left = {kk: vv for kk, vv in dict(run.writer.extra["skipped"]).items() if kk != str(view)}
-                    run.writer.update_extra("skipped", left)
-            run.outcomes.append(o)
-            run.progress.end(o)
+        _run_views(run, todo)
+        _top_up(run, enabled=bool(todo))
     except (_Stopped, KeyboardInterrupt):
         interrupted = True
         status = "interrupted"
@@ -968,7 +983,7 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
     shot_views = tuple(sorted({_view_of(s) for s in ds.shots}))
     result = AcquireResult(
         folder=run.writer.folder,
-        planned=planned,
+        planned=run.target or planned,
         requested=int(run.plan.requested),
         plan_message=str(run.plan.message),
         shot_views=shot_views,
@@ -979,6 +994,7 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
         resumed=resumed,
         retries=dict(run.retries.used),
         stop_confirmed=None if stopped is None else stopped.confirmed,
+        notes=tuple(run.notes),
     )
     run_record.update(
         {
@@ -989,6 +1005,7 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
             "elapsed_s": round(elapsed, 3),
             "retries": dict(run.retries.used),
             **({"retry_notes": list(run.retries.notes)} if run.retries.notes else {}),
+            **({"notes": list(run.notes)} if run.notes else {}),
             **({"error": error} if error else {}),
             **({"stop_confirmed": stopped.confirmed, "stop": stopped.text} if stopped is not None else {}),
         }
@@ -1000,7 +1017,7 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
     acq["runs"] = list(acq.get("runs", [])) + [run_record]
     with contextlib.suppress(StationError, OSError):
         run.writer.update_extra("acquisition", to_jsonable(acq))
-    where = f"{result.folder}: {len(shot_views)} of {planned} views recorded"
+    where = f"{result.folder}: {len(shot_views)} of {result.planned} views recorded"
     if interrupted:
         assert stopped is not None
         raise AcquisitionInterrupted(f"interrupted: {stopped.text}; {where}; resume with: {result.resume_hint()}", result)
@@ -1009,6 +1026,90 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
         raise AcquisitionFailed(f"{error}; {stopped.text}; {where}; resume with: {result.resume_hint()}", result,
                                 stopped=stopped.confirmed)
     return result
+
+
+def _run_views(run: _Run, todo: list[int]) -> None:
+    """Do the views of todo in order (``_do_view``), recording each outcome."""
+    for k, view in enumerate(todo):
+        if run.stop.is_set():
+            raise _Stopped()
+        run.progress.begin(view, k + 1)
+        t0 = time.monotonic()
+        try:
+            _do_view(run, view)
+        except _Skip as s:
+            o = ViewOutcome(view, "skipped", str(s), time.monotonic() - t0)
+            run.skipped[str(view)] = str(s)
+            run.writer.update_extra("skipped", {**dict(run.writer.extra.get("skipped", {})), str(view): str(s)})
+        else:
+            o = ViewOutcome(view, "shot", "", time.monotonic() - t0)
+            if str(view) in dict(run.writer.extra.get("skipped", {})):
+                left = {kk: vv for kk, vv in dict(run.writer.extra["skipped"]).items() if kk != str(view)}
+                run.writer.update_extra("skipped", left)
+        run.outcomes.append(o)
+        run.progress.end(o)
+
+
+def _note(run: _Run, text: str) -> None:
+    run.notes.append(text)
+    run.progress.note(text)
+    log.info("%s", text)
+
+
+def _top_up(run: _Run, enabled: bool = True) -> None:
+    """Replace the views skipped at run time until run.target views are recorded: plan the missing
+    number from where the arm is (random views, ``plan_acquisition`` with a seed derived from the
+    plan's, not overlapping the recorded ones), append them to the plan (saved in dataset.json
+    before they are done, so resume knows them), retire the skipped views they replace (dataset
+    extra "topup"), do them; at most run.top_up_rounds rounds, then say how far it got."""
+    from dataclasses import replace as dc_replace
+
+    if not enabled or run.top_up_rounds <= 0:
+        return
+    rounds_done = 0
+    while True:
+        shots = {_view_of(s) for s in run.writer.dataset(check_images=False).shots}
+        need = run.target - len(shots)
+        if need <= 0:
+            return
+        if rounds_done >= run.top_up_rounds:
+            _note(run, f"topping up stopped after {rounds_done} round(s) (the limit): {len(shots)} of {run.target} "
+                       "views recorded")
+            return
+        _check_stop(run)
+        replaced = sorted(i for i in range(len(run.plan.views)) if i not in shots and i not in run.retired)
+        topup = dict(run.writer.extra.get("topup", {}))
+        rounds = list(topup.get("rounds", []))
+        base_seed = int(run.plan.options.seed) if run.plan.options is not None else int(run.cfg.plan.seed)
+        seed = (base_seed + _TOP_UP_SEED_STRIDE * (len(rounds) + 1)) % (2**31)
+        run.device = "robot"
+        q_now = np.asarray(run.robot.read_joints(), dtype=np.float64)
+        recorded = [run.plan.views[i] for i in sorted(shots) if i < len(run.plan.views)]
+        try:
+            new = plan_acquisition(run.cfg, run.model, q_now, run.joint_limits, views=need, seed=seed, avoid=recorded)
+        except (StationError, OSError, ValueError) as e:
+            _note(run, f"topping up: no replacement views could be planned ({e}); {len(shots)} of {run.target} "
+                       "views recorded")
+            return
+        rounds_done += 1
+        if not new.views:
+            _note(run, f"topping up: no replacement view can be planned ({new.message}); {len(shots)} of "
+                       f"{run.target} views recorded")
+            return
+        first = len(run.plan.views)
+        run.plan = dc_replace(run.plan, views=tuple(run.plan.views) + tuple(new.views))
+        run.retired |= set(replaced)
+        rounds.append({"seed": seed, "replaces": replaced, "views": [first, first + len(new.views) - 1],
+                       "message": str(new.message), "at": _now_iso()})
+        run.device = "dataset"
+        # The plan first: a run killed from here on resumes with the new views known.
+        run.writer.update_extra("plan", to_jsonable(run.plan.to_dict()))
+        run.writer.update_extra("topup", to_jsonable({"target": run.target, "retired": sorted(run.retired),
+                                                      "rounds": rounds}))
+        _note(run, f"topping up (round {rounds_done} of at most {run.top_up_rounds}): {len(shots)} of {run.target} "
+                   f"views recorded, {len(replaced)} skipped; {len(new.views)} replacement view(s) planned as views "
+                   f"{first}..{first + len(new.views) - 1} (seed {seed})")
+        _run_views(run, list(range(first, first + len(new.views))))
 
 
 def _device_message(run: _Run, e: DriverError) -> str:
@@ -1261,6 +1362,7 @@ def summary_lines(result: AcquireResult) -> list[str]:
         lines.append(f"plan: {result.plan_message}")
     for o in result.skipped:
         lines.append(f"  skipped view {o.view}: {o.reason}")
+    lines += list(result.notes)
     if result.retries:
         lines.append("retried (policy [retries]): " + ", ".join(f"{n} {k}" for k, n in sorted(result.retries.items())))
     if result.remaining == 0:
