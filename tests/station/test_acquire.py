@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from calib.errors import StationError
 from calib.planning import Plan
 from mocks.sim_station import build_sim_station
 from station.acquire import (
@@ -29,6 +30,7 @@ from station.acquire import (
     plan_acquisition,
     resume,
     sigint_stops,
+    summary_lines,
 )
 from station.config import WorkspaceBox, parse_config
 from station.dataset import load_dataset
@@ -119,7 +121,8 @@ def test_a_plan_outside_the_workspace_is_refused_before_any_motion(tmp_path):
         # The floor just below the camera at home (0.25 m above the board): every view (0.2 m) is under it.
         z_home = min(p[2] for p in SafetyGuard.from_config(_cfg(st)).points(st.world.q_home))
         cfg = _cfg(st, workspace=WorkspaceBox((-1.0, -1.0, z_home - 0.01), (1.0, 1.0, 1.5)), workspace_margin_m=0.0)
-        with pytest.raises(SafetyError, match=r"none of the 6 planned views passes the safety checks; nothing moved"):
+        # The planner keeps the views inside the guard's box: none can be planned.
+        with pytest.raises(StationError, match=r"no view can be planned: planned 0 of 6 .*outside_workspace"):
             acquire(cfg, st.robot, st.camera, tmp_path / "ds", clock=st.clock)
         assert st.sim_robot.commands == [] and not st.sim_robot.state().motion_enabled
         assert np.allclose(st.sim_robot.true_joints(), st.world.q_home)
@@ -134,7 +137,10 @@ def test_an_arm_starting_outside_the_box_is_refused(tmp_path):
         assert st.sim_robot.commands == []
 
 
-def test_views_outside_the_box_are_skipped_and_never_sent(tmp_path):
+def test_a_box_cutting_through_the_views_is_planned_around_and_never_left(tmp_path):
+    """A box whose floor cuts through the views of the default plan: the acquisition plans within
+    it (views and the moves between them), records every view, and never sends a target whose
+    path the guard refuses."""
     with _station() as st:
         cfg = _cfg(st)
         model = st.camera.intrinsics()
@@ -152,14 +158,15 @@ def test_views_outside_the_box_are_skipped_and_never_sent(tmp_path):
         robot = _Spy(st.robot, lambda q: sent.append(q))
         r = acquire(cfg, robot, st.camera, tmp_path / "ds", clock=st.clock)
     g2 = SafetyGuard.from_config(cfg)
-    for q in sent:  # every target sent is inside the box
-        g2.check_move(None, q)
-    skipped = {o.view: o.reason for o in r.skipped}
-    assert outside <= set(skipped)
-    assert all("workspace box" in why for why in skipped.values())
+    prev = st.world.q_home
+    for q in sent:  # every move sent stays inside the box, all along its path
+        g2.check_move(prev, q)
+        prev = q
+    assert not r.skipped and r.new_shots == VIEWS == len(sent)
     ds = load_dataset(tmp_path / "ds")
-    assert set(_views(ds)).isdisjoint(skipped) and len(ds.shots) + len(skipped) == len(plan.views)
-    assert {int(k) for k in ds.extra["skipped"]} == set(skipped)
+    planned = Plan.from_dict(ds.extra["plan"])
+    assert planned.options is not None and planned.options.workspace == g2.box
+    assert all(min(p[2] for p in g2.points(v.q)) >= z_cut for v in planned.views)
 
 
 def test_hidden_board_is_retried_once_then_the_view_skipped_and_resume_retakes_it(tmp_path):
@@ -167,7 +174,7 @@ def test_hidden_board_is_retried_once_then_the_view_skipped_and_resume_retakes_i
     with _station() as st:
         # Frames 1-2 (view 0, both tries) and 3 (view 1, first try) show no board.
         st.camera.occlude_next(3)
-        r = acquire(_cfg(st), st.robot, st.camera, out, clock=st.clock)
+        r = acquire(_cfg(st), st.robot, st.camera, out, clock=st.clock, top_up_rounds=0)
         assert st.camera.frames == VIEWS + 2
     assert [o.view for o in r.skipped] == [0]
     assert r.skipped[0].reason.startswith("board not detected after 2 captures:")
@@ -182,6 +189,57 @@ def test_hidden_board_is_retried_once_then_the_view_skipped_and_resume_retakes_i
     assert r2.new_shots == 1 and r2.remaining == 0
     ds = load_dataset(out)
     assert _views(ds) == list(range(VIEWS)) and ds.extra["skipped"] == {}
+
+
+def test_a_skipped_view_is_replaced_by_a_top_up_and_resume_has_nothing_left(tmp_path):
+    """View 0 shows no board (both captures): the run plans one replacement view from where the arm
+    is (view 6 of the saved plan, overlapping no recorded view), records it, and says so; the
+    dataset holds 6 views; resume does not retake the retired view 0."""
+    out = tmp_path / "ds"
+    with _station() as st:
+        st.camera.occlude_next(2)
+        r = acquire(_cfg(st), st.robot, st.camera, out, clock=st.clock)
+    assert [o.view for o in r.skipped] == [0] and r.new_shots == VIEWS and r.remaining == 0
+    assert r.planned == VIEWS and any(n.startswith("topping up (round 1 of at most 3): 5 of 6") for n in r.notes)
+    assert any("topping up" in line for line in summary_lines(r))
+    ds = load_dataset(out)
+    assert _views(ds) == list(range(1, VIEWS + 1))
+    plan = Plan.from_dict(ds.extra["plan"])
+    assert len(plan.views) == VIEWS + 1
+    topup = ds.extra["topup"]
+    assert topup["target"] == VIEWS and topup["retired"] == [0] and topup["rounds"][0]["views"] == [VIEWS, VIEWS]
+    assert topup["rounds"][0]["seed"] != plan.options.seed
+    # The replacement is a new view: neither direction and target both close to a recorded one.
+    new = plan.views[VIEWS]
+    for v in plan.views[1:VIEWS]:
+        close_dir = float(new.direction @ v.direction) > np.cos(np.deg2rad(plan.options.min_separation_deg))
+        assert not (close_dir and np.linalg.norm(new.target_board - v.target_board) < plan.options.min_target_separation_m)
+    assert ds.extra["acquisition"]["runs"][-1]["notes"] == list(r.notes)
+    with _station() as st:
+        r2 = resume(out, st.robot, st.camera, clock=st.clock)
+    assert r2.new_shots == 0 and r2.remaining == 0 and st.sim_robot.commands == []
+
+
+def test_topping_up_stops_at_its_limit_and_says_so(tmp_path):
+    """A camera that shows no board after the second shot: 2 of 3 views recorded, each top-up
+    round's view skipped too; after the rounds allowed the run stops and says how far it got; the
+    replaced views are retired in the dataset, the last replacement is left for resume."""
+    class HideAfterTwo(NullProgress):
+        shots = 0
+
+        def end(self, outcome):
+            self.shots += outcome.status == "shot"
+            if self.shots == 2:
+                st.camera.occlude_next(10**6)
+
+    out = tmp_path / "ds"
+    with _station(views=3) as st:
+        r = acquire(_cfg(st), st.robot, st.camera, out, clock=st.clock, top_up_rounds=2, progress=HideAfterTwo())
+    assert r.new_shots == 2 and r.remaining == 1
+    assert r.notes[-1] == "topping up stopped after 2 round(s) (the limit): 2 of 3 views recorded"
+    topup = load_dataset(out).extra["topup"]
+    assert len(topup["rounds"]) == 2 and topup["retired"] == [2, 3]
+    assert len(Plan.from_dict(load_dataset(out).extra["plan"]).views) == 5
 
 
 def test_protective_stop_fails_cleanly_and_resume_completes(tmp_path):

@@ -78,9 +78,10 @@ def test_a_refused_view_is_skipped_and_the_acquisition_goes_on(tmp_path):
         plan: Plan = plan_acquisition(cfg, st.world.camera, st.robot.read_joints())
         robot = _Refuses(st.robot, plan.views[2].q)
         res = acquire(cfg, robot, st.camera, tmp_path / "ds", simulated=True)
-    assert res.new_shots == 4 and not res.error
+    # The refused view is skipped, and replaced by a topped-up view 5: 5 views recorded.
+    assert res.new_shots == 5 and not res.error
     (skipped,) = res.skipped
     assert skipped.view == 2 and "refused by the robot" in skipped.reason and "A6" in skipped.reason
     ds = load_dataset(tmp_path / "ds")
-    assert sorted(int(s.extra["view"]) for s in ds.shots) == [0, 1, 3, 4]
-    assert "refused" in ds.extra["skipped"]["2"]
+    assert sorted(int(s.extra["view"]) for s in ds.shots) == [0, 1, 3, 4, 5]
+    assert "refused" in ds.extra["skipped"]["2"] and ds.extra["topup"]["retired"] == [2]
