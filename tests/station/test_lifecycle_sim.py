@@ -30,10 +30,9 @@ TIME_SCALE = 100
 CHECK = ["--check-views", "5"]
 # Recalibrations acquire the default 20 views: a first model must beat hand-eye-world on its 5
 # held-out shots (a paired test; with 4 it failed now and then), the drift one is held to 1.5x it.
-# A fixed plan seed for the full acquisitions: some random plans (e.g. 412315276 on seed 6) have
-# joint-space paths between views that leave the safety workspace box, so the acquisition skips
-# most views and the model rests on few shots (a planner limitation, see the closing note).
-FAST = CHECK + ["--plan-seed", "11"]
+# The full acquisitions use a new random plan each run (the planner keeps every move inside the
+# safety box, and the acquisition tops up skipped views, so every plan records its 20 views).
+FAST = CHECK
 
 
 def cli(*args: str) -> tuple[int, str, str]:

@@ -103,9 +103,10 @@ def test_recalibrate_optimize_plans_the_full_acquisition_d_optimally(tmp_path):
     assert design["criterion"] == "d" and design["index"] > design["random_median"]
 
 
-def test_recalibrate_says_when_views_were_skipped(tmp_path, capsys):
-    """Plan seed 412315276 on world seed 6 plans paths that leave the safety box from view 8 on
-    (a planner limitation): the run records 8 of 20 views, and its outcome says so in a note."""
+def test_recalibrate_records_every_view_of_a_plan_that_once_left_the_safety_box(tmp_path, capsys):
+    """Plan seed 412315276 on world seed 6 once planned paths that left the safety box from view 8
+    on (the tour jumped to another IK branch): 8 of 20 views were recorded. The planner now keeps
+    every move inside the box: all 20 are recorded, nothing is skipped, no "only N of M" note."""
     import json
 
     from station import cli
@@ -115,5 +116,9 @@ def test_recalibrate_says_when_views_were_skipped(tmp_path, capsys):
     capsys.readouterr()
     cli.run(["recalibrate", "--station", str(root), "--plan-seed", "412315276", "--json"])
     out = json.loads(capsys.readouterr().out)
-    note = next(n for n in out["notes"] if n.startswith("only "))
-    assert note.startswith("only 8 of 20 planned views were recorded (12 skipped; first, view 8: unsafe:"), note
+    assert not [n for n in out.get("notes", []) if n.startswith("only ")], out.get("notes")
+    (run,) = [p for p in (root / "runs").iterdir() if p.name.endswith("recalibrate")]
+    ds = json.loads((run / "acquisition" / "dataset.json").read_text())
+    assert ds["skipped"] == {} and "topup" not in ds
+    assert (run / "acquisition" / "shots.jsonl").read_text().count("\n") == 20
+    assert json.loads((run / "run.json").read_text())["plan_seed"] == 412315276
