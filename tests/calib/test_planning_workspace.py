@@ -6,6 +6,7 @@ dropped ones said and replaced); the box round-trips through the plan's JSON."""
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -47,7 +48,7 @@ class BoxChecker:
 
     def tour(self, q_start, views) -> list[float]:
         qs = [q_start] + [v.q for v in views]
-        return [self.worst(a, b) for a, b in zip(qs, qs[1:], strict=False)]
+        return [self.worst(a, b) for a, b in itertools.pairwise(qs)]
 
 
 def _world_box(w: SimWorld, margin: float = 0.01) -> WorkspaceBox:
@@ -114,7 +115,7 @@ def test_a_tight_box_forces_a_repair_and_the_tour_stays_inside(world6):
     tight = WorkspaceBox(tuple(np.maximum(P.min(axis=0) - 0.05, _world_box(w).min_m)),
                          tuple(P.max(axis=0) + 0.05))
     chk = BoxChecker(w, tight)
-    assert max(chk.tour(w.q_home, [v for v in free.views])) > 0.05  # the free tour leaves the tight box
+    assert max(chk.tour(w.q_home, free.views)) > 0.05  # the free tour leaves the tight box
     plan = _plan(w, tight, 1)
     assert len(plan.views) >= 15 and max(chk.tour(w.q_home, plan.views)) <= 0.0
     assert plan.dropped or plan.resolved
