@@ -11,7 +11,12 @@ and with a random roll about the optical axis. A candidate is kept when
 checked with coal through pinocchio's collision API on the URDF's collision primitives.
 The accepted views are then ordered to keep joint travel short (greedy nearest neighbour + 2-opt,
 move time = max over joints of |dq| / v_max) and each IK solution is re-seeded from its
-predecessor.
+predecessor. With a workspace box (``PlanOptions.workspace``, the station's safety box) every view
+keeps the flange and the tool inside it, and so does every move of the tour (the joint-space
+straight line from the start to the first view and between consecutive views, sampled as the
+station's guard samples it: calib.workspace): an unsafe move is reordered away, or its view solved
+again on the IK branch nearest its predecessor, or the view dropped (``Plan.dropped`` says why) and
+replaced by further candidates.
 
 Eye-to-hand (``mount="eye-to-hand"``: the camera fixed in the cell, the board on the flange): the
 same views, seen from the board: a candidate is a camera pose relative to the board (target,

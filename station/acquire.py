@@ -19,6 +19,12 @@ What one run does:
 Shot ids are the plan's view indices, so a view can never be recorded twice and ``resume``
 simply does the views that have no shot yet.
 
+The plan keeps every view and every move of its tour inside the guard's workspace box
+(``plan_acquisition``), so the guard refuses nothing a plan asks for. Views skipped at run time
+anyway (no board seen, a refused move) are topped up: the run plans as many replacement views
+from where the arm is (``_top_up``, up to TOP_UP_ROUNDS rounds), appends them to the saved plan,
+retires the views they replace (dataset extra "topup": resume leaves those alone) and says so.
+
 Stopping: a stop request (Ctrl-C through ``sigint_stops``) stops the arm at once and ends the
 run after the current step with ``AcquisitionInterrupted``; a DriverError stops the arm and ends
 it with ``AcquisitionFailed``. Either way every recorded line is complete and the run resumes.

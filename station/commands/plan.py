@@ -17,7 +17,8 @@ if TYPE_CHECKING:
 HELP = """Plan the views of an acquisition without moving anything and write the plan (the format
 `station acquire` saves in its dataset) to PLAN.json. The planner works on the nominal URDF with
 the config's rough board pose and camera mount; every view passes its checks (reach, joint limits,
-corners in the image, no overlap, no collision, clear line of sight).
+corners in the image, no overlap, no collision, clear line of sight, inside the [workspace] box),
+and so does every move between consecutive views (the safety guard's path check).
 
 With --optimize the views are chosen for the identification from a large feasible pool (default
 150 or 6 x the views): d = D-optimal (largest determinant of the parameters' Fisher information
