@@ -251,11 +251,14 @@ def calibrate_dataset(  # noqa: C901 -- the calibration pipeline; being split by
     dataset: Path | str | Dataset,
     options: CalibrateOptions | None = None,
     progress: Progress | None = None,
+    verify_dataset: Path | str | Dataset | None = None,
 ) -> CalibrationRun:
     """Calibrate a dataset (a folder or a loaded ``Dataset``) and return the run; nothing is
     written (``station.report.write_outputs(run, out_dir)`` does that). Raises DatasetError on bad
     input and CalibrationError when the data cannot identify the model (too few shots,
-    unobservable parameters, divergence)."""
+    unobservable parameters, divergence). verify_dataset: a separate acquisition of the same
+    station, planned independently (``station.independent``), on which the exported model is
+    evaluated (``CalibrationRun.independent``); DatasetError when it is not of the same station."""
     if options is None:
         options = CalibrateOptions()
     if not isinstance(options, CalibrateOptions):
@@ -269,6 +272,13 @@ def calibrate_dataset(  # noqa: C901 -- the calibration pipeline; being split by
     # Images are decoded once, by the (parallel) detection, which reports unreadable or wrong-size
     # ones as dataset errors; the loader only checks that they exist.
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset, check_images=False)
+    vds = None
+    if verify_dataset is not None:  # checked before any work: one line if it is not this station's
+        from station.independent import check_same_station
+
+        vds = verify_dataset if isinstance(verify_dataset, Dataset) else load_dataset(verify_dataset,
+                                                                                      check_images=False)
+        check_same_station(ds, vds)
     timings["load"] = time.perf_counter() - t0
 
     # The fingerprint (hashing every image) and the model (importing pinocchio, ~0.3 s) are made
@@ -422,39 +432,127 @@ def calibrate_dataset(  # noqa: C901 -- the calibration pipeline; being split by
     if chosen is not results[options.preconditioning]:
         methods.append(chosen)
     timings["identify"] = time.perf_counter() - t
-    uncertainty = _uncertainty(model, q_id, meas_w if options.preconditioning in NEEDS_COVARIANCE else meas, he, chosen,
-                               options, encoder_sigma, results, ver)
+    uncertainty = None
+    if ver or vds is not None:
+        C, s_q, src = _covariance(model, q_id, meas_w if options.preconditioning in NEEDS_COVARIANCE else meas, he,
+                                  chosen, options, encoder_sigma, results)
+        uncertainty = _uncertainty(model, he, chosen, ver, C, s_q, src)
     if progress:
         progress("identify", 1, 1)
+    independent = None
+    if vds is not None:
+        t = time.perf_counter()
+        independent = independent_verification(vds, options, model, he, methods, chosen, ident, C, s_q, src, progress)
+        timings["independent_verification"] = time.perf_counter() - t
 
     run = CalibrationRun(
         ds, fingerprint, options, model, tuple(used), tuple(excluded), tuple(ident_ids), tuple(ver_ids),
         sel, tuple(methods), chosen, timings, encoder_sigma_rad=encoder_sigma if "weighted" in modes else None,
         uncertainty=uncertainty,
         selection=selection,
+        independent=independent,
     )
     timings["total"] = time.perf_counter() - t0
     return run
 
 
-def _uncertainty(model, q_id, meas, he, chosen, options, encoder_sigma, results, ver):
-    """Predicted vs achieved errors of the exported model on the verification shots (station.ml).
-    The joint-reading noise comes from the chosen mode, else from the weighted or reprojection
-    estimate of this run."""
-    from station.ml import method_covariance, verification_uncertainty
+def _covariance(model, q_id, meas, he, chosen, options, encoder_sigma, results):
+    """(covariance of the exported x[params], joint-reading sigma, where they come from) for the
+    predicted uncertainty (station.ml.method_covariance). The joint-reading noise comes from the
+    chosen mode, else from the weighted or reprojection estimate of this run."""
+    from station.ml import method_covariance
 
-    if not ver:
-        return None
     sq = encoder_sigma
     for m in ("reprojection", "weighted"):
         if sq is None and m in results and results[m].details is not None:
             sq = results[m].details.encoder_sigma_rad
     mode = options.preconditioning
     pre = None if mode in ("reprojection", "variance") else options.preconditioner(mode)
-    C, s_q, src = method_covariance(model, q_id, meas, he.T_board_base, he.T_flange_camera, chosen.result, pre, sq,
-                                    chosen.details)
+    return method_covariance(model, q_id, meas, he.T_board_base, he.T_flange_camera, chosen.result, pre, sq,
+                             chosen.details)
+
+
+def _uncertainty(model, he, chosen, ver, C, s_q, src):
+    """Predicted vs achieved errors of the exported model on the verification shots (station.ml)."""
+    from station.ml import verification_uncertainty
+
+    if not ver:
+        return None
     return verification_uncertainty(model, ver, chosen.x, he.T_board_base, he.T_flange_camera, chosen.result.params,
                                     C, s_q, src)
+
+
+def independent_verification(vds: Dataset, options: CalibrateOptions, model: KinematicModel, he: object,
+                             methods: Sequence[MethodResult], chosen: MethodResult, ident: Sequence[ShotObservation],
+                             C: F64, s_q: float, src: str, progress: Progress | None = None):
+    """The exported model (``chosen``; every method for the table) on the shots of an independent
+    verification dataset of the same station (``station.independent``): its shots are detected
+    like the dataset's, each camera pose predicted at the shot's joint reading. C (k, k): the
+    covariance of chosen.x[params]; s_q: the joint-reading noise (rad); src: where they come from.
+    DatasetError when no shot of vds is usable."""
+    from calib.se3 import rotation_angle
+    from calib.uncertainty import predict_pose_uncertainty
+    from station.independent import IndependentVerification, station_fingerprint
+
+    used, excluded = observe_dataset(vds, options, progress)
+    if not used:
+        raise DatasetError(f"--verify-dataset {vds.folder}: no usable shot of {len(vds.shots)} ("
+                           + (_reasons(excluded) if excluded else "no shots") + ")")
+    Tbb, Tfc = he.T_board_base, he.T_flange_camera  # type: ignore[attr-defined]
+    camera = vds.camera
+    if chosen.details is not None and getattr(chosen.details, "intrinsics", None) is not None:
+        camera = chosen.details.intrinsics.camera  # a --refine-intrinsics model projects with its own
+    vds_m = replace(vds, camera=camera) if camera is not vds.camera else vds
+    table = tuple((m.name, split_metrics(model, used, m.x, Tbb, Tfc, vds_m, options.L),
+                   split_metrics(model, used, m.x, Tbb, Tfc, vds_m, options.L, against_truth=True)) for m in methods)
+    q = np.stack([s.q for s in used])
+    T = model.predict(q, chosen.x, Tbb, Tfc)
+    T_meas = np.stack([s.T_board_camera for s in used])
+    ep = np.linalg.norm(T[:, :3, 3] - T_meas[:, :3, 3], axis=1)
+    er = rotation_angle(np.swapaxes(T_meas[:, :3, :3], 1, 2) @ T[:, :3, :3])
+    rp = np.full(len(used), np.nan)
+    if camera is not None and vds.board is not None:
+        from calib.metrics import project
+
+        pts = vds.board.corners_board()
+        for k, s in enumerate(used):
+            if s.corner_ids is not None and s.corners_px is not None and len(s.corner_ids):
+                e = project(camera, T[k], pts[s.corner_ids]) - s.corners_px
+                rp[k] = float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+    u = predict_pose_uncertainty(model, q, chosen.x, Tbb, Tfc, chosen.result.params, C, encoder_sigma_rad=s_q)
+    S = u.cov  # (V, 6, 6): model + reading, the error against the truth
+    pnp = _covariances(used)
+    S_meas = S + pnp if pnp is not None else S
+    rms = lambda M, sl: np.sqrt(np.maximum(np.trace(M[:, sl, sl], axis1=1, axis2=2), 0.0))  # noqa: E731
+    P, R = slice(0, 3), slice(3, 6)
+    truth = all(s.T_true is not None for s in used)
+    # signed error vectors (dP, board-frame rotation vector) for the chi-square, against the reference z uses
+    from calib.se3 import R_to_rotvec
+
+    ref = np.stack([s.T_true for s in used]) if truth else T_meas  # type: ignore[misc]
+    Sz = S if truth else S_meas
+    dP = T[:, :3, 3] - ref[:, :3, 3]
+    dW = np.array([R_to_rotvec(T[k, :3, :3] @ ref[k, :3, :3].T) for k in range(len(used))])
+
+    def chi2(e: F64, blk: F64) -> float:
+        return float(sum(e[k] @ np.linalg.solve(blk[k], e[k]) for k in range(len(e))))
+
+    tp = tr = None
+    if truth:
+        tp = np.linalg.norm(dP, axis=1)
+        tr = np.linalg.norm(dW, axis=1)
+    # how far each verification shot is from the identification shots (joint space, camera position)
+    q_id = np.stack([s.q for s in ident])
+    dq = q[:, None, :] - q_id[None, :, :]
+    rev = np.array([t == "revolute" for t in model.joint_types])
+    dq[..., rev] = (dq[..., rev] + np.pi) % (2 * np.pi) - np.pi
+    near_q = np.min(np.linalg.norm(dq, axis=2), axis=1)
+    P_id = np.stack([s.T_board_camera[:3, 3] for s in ident])
+    near_m = np.min(np.linalg.norm(T_meas[:, None, :3, 3] - P_id[None], axis=2), axis=1)
+    return IndependentVerification(
+        str(vds.folder), vds.fingerprint(), station_fingerprint(vds), len(vds.shots), tuple(int(s.id) for s in used),
+        tuple(excluded), ep, er, rp, tp, tr, rms(S, P), rms(S, R), rms(S_meas, P), rms(S_meas, R),
+        chi2(dP, Sz[:, P, P]), chi2(dW, Sz[:, R, R]), near_q, near_m, table, float(s_q), src)
 
 
 def _reasons(excluded: Sequence[tuple[int, str]], limit: int = 3) -> str:

@@ -106,7 +106,9 @@ POSE_CONVENTION = (
 
 def verdict(cj: dict[str, Any]) -> tuple[str, str]:
     """(status "pass" | "fail" | "none", one sentence): the exported model's held-out camera error
-    against the [acceptance] thresholds, from calibration.json's "acceptance" and methods."""
+    and, with an independent verification dataset (--verify-dataset), its error there, against the
+    [acceptance] thresholds, from calibration.json's "acceptance", methods and
+    "independent_verification". In tolerance only when every set that was measured is."""
     acc = cj["acceptance"]
     thr = acc["thresholds"]
     pos_thr, rot_thr = thr["max_position_error_m"], thr["max_rotation_error_rad"]
@@ -114,18 +116,28 @@ def verdict(cj: dict[str, Any]) -> tuple[str, str]:
              else "the default [acceptance] thresholds")
     chosen = _chosen_method(cj)
     v = chosen.get("verification") if chosen else None
-    if not v:
+    iv = (cj.get("independent_verification") or {}).get("summary")
+    if not v and not iv:
         return "none", ("No verdict: no shot was held out for verification, so nothing measures the model on "
-                        "shots it was not fitted to (calibrate with --verify-fraction > 0).")
-    pos, rot = v["position_m"], v["rotation_rad"]
-    n = v["n_shots"]
-    nums = (f"held-out camera error {pos * 1e3:.3f} mm and {rot * 1e3:.3f} mrad (mean over {n} verification "
-            f"shot{'s' if n != 1 else ''})")
+                        "shots it was not fitted to (calibrate with --verify-fraction > 0 or --verify-dataset).")
+    sets = []  # (what, position, rotation, n, within)
+    if v:
+        sets.append(("held-out camera error", v["position_m"], v["rotation_rad"], v["n_shots"], "verification",
+                     acc.get("held_out_within_tolerance")))
+    if iv:
+        sets.append(("independent verification error", iv["position_m"], iv["rotation_rad"], iv["n_shots"],
+                     "independent", acc.get("independent_within_tolerance")))
+    nums = " and ".join(f"{what} {pos * 1e3:.3f} mm and {rot * 1e3:.3f} mrad (mean over {n} {kind} "
+                        f"shot{'s' if n != 1 else ''})" for what, pos, rot, n, kind, _ in sets)
     lim = f"{pos_thr * 1e3:g} mm and {rot_thr * 1e3:g} mrad ({where})"
-    if acc.get("held_out_within_tolerance"):
+    if all(ok for *_, ok in sets):
         return "pass", f"In tolerance: {nums}, within {lim}."
-    over = [w for w, bad in (("position", pos > pos_thr), ("rotation", rot > rot_thr)) if bad]
-    return "fail", f"Out of tolerance: {nums}; the {' and the '.join(over)} error exceed{'s' if len(over) == 1 else ''} {lim}."
+    prefix = {"verification": "held-out ", "independent": "independent verification "} if iv and v else \
+        {"verification": "", "independent": ""}
+    over = [f"{prefix[kind]}{w}" for _, pos, rot, _, kind, ok in sets if not ok
+            for w, bad in (("position", pos > pos_thr), ("rotation", rot > rot_thr)) if bad]
+    return "fail", (f"Out of tolerance: {nums}; the {' and the '.join(over)} error exceed{'s' if len(over) == 1 else ''} "
+                    f"{lim}.")
 
 
 def _chosen_method(cj: dict[str, Any]) -> dict[str, Any] | None:
@@ -139,6 +151,27 @@ def _chosen_method(cj: dict[str, Any]) -> dict[str, Any] | None:
 
 # ----------------------------------------------------------------------------------------------
 # Warnings
+
+
+def _independent_warnings(cj: dict[str, Any]) -> list[ReportWarning]:
+    """Warnings of an independent verification dataset: errors beyond the stated uncertainty
+    (chi-square test at the [acceptance] check_alpha), excluded shots."""
+    out: list[ReportWarning] = []
+    ivj = cj.get("independent_verification")
+    if ivj:
+        sm = ivj["summary"]
+        alpha = float(cj["acceptance"]["thresholds"].get("check_alpha", 0.01))
+        bad = [w for w in ("position", "rotation") if sm["chi2"]["p_" + w] < alpha]
+        if bad:
+            out.append(ReportWarning("warn", f"independent verification: the {' and '.join(bad)} errors are larger than "
+                                     "the stated uncertainty predicts (RMS achieved / predicted 1σ "
+                                     + ", ".join(f"{w} {sm['z_rms'][w]:.2f}" for w in bad)
+                                     + f"; χ² test at α = {alpha:g}): the model does not generalise to these views "
+                                     "as its covariance says; add identification views where they are."))
+        if ivj.get("excluded"):
+            out.append(ReportWarning("note", f"independent verification: {len(ivj['excluded'])} shot(s) excluded "
+                                     f"(first: shot {ivj['excluded'][0]['id']}: {ivj['excluded'][0]['reason']})."))
+    return out
 
 
 def warnings_of(run: CalibrationRun, cj: dict[str, Any]) -> list[ReportWarning]:
@@ -157,6 +190,7 @@ def warnings_of(run: CalibrationRun, cj: dict[str, Any]) -> list[ReportWarning]:
     elif n_ver < RECOMMENDED_VER_SHOTS:
         out.append(ReportWarning("warn", f"few verification shots: {n_ver}; the held-out errors rest on little evidence "
                                     f"(the method holds out {RECOMMENDED_VER_SHOTS})."))
+    out += _independent_warnings(cj)
     r = run.chosen.result
     if r is not None:
         if not r.success:
@@ -428,6 +462,9 @@ def build_page(run: CalibrationRun, cj: dict[str, Any]) -> tuple[str, dict[str, 
             rows.append([label] + cells)
         if rows:
             b.append(f"<h3>{_e(title)}</h3>" + _table(heads, rows))
+    ivj = cj.get("independent_verification")
+    if ivj:
+        b += _independent_section(ivj, names, heads)
     terms = [
         ("Shah HEW (nominal)", "Shah's closed-form robot-world / hand-eye solution: it finds board → base and "
                                "flange → camera, taking the robot's kinematics as the URDF says (no robot errors). "
@@ -559,6 +596,54 @@ def build_page(run: CalibrationRun, cj: dict[str, Any]) -> tuple[str, dict[str, 
             f"<title>Calibration report — {_e(head_word)}</title><style>{CSS}</style></head>"
             "<body><main>\n" + "\n".join(b) + "\n</main></body></html>\n")
     return page, figures
+
+
+def _independent_section(ivj: dict[str, Any], names: list[str], heads: list[str]) -> list[str]:
+    """The report.html section of an independent verification dataset (calibration.json's
+    "independent_verification", ``station.independent``)."""
+    sm = ivj["summary"]
+    b = ["<h3 id='independent'>Independent verification dataset (planned separately from the identification views)</h3>"]
+    b.append(f"<p><code>{_e(ivj['dataset']['folder'])}</code>: {ivj['dataset']['shots']} shots, {sm['n_shots']} usable. "
+             "The exported model predicts each camera pose from the joint reading; the station and its camera, "
+             "board and robot are the same as the calibrated dataset's (checked).</p>")
+    by = {m["name"]: m for m in ivj["methods"]}
+    rows = []
+    for label, key, scale, spec, _ in ROWS:
+        if key == "fitness":
+            continue
+        cells = [_num(((by.get(n) or {}).get("measured") or {}).get(key), scale, spec) for n in names]
+        if any(c != "—" for c in cells):
+            rows.append([label] + cells)
+        if key in ("position_m", "rotation_rad"):
+            cells = [_num(((by.get(n) or {}).get("truth") or {}).get(key), scale, spec) for n in names]
+            if any(c != "—" for c in cells):
+                rows.append([label.replace(" (", " vs truth (")] + cells)
+    b.append(_table(heads, rows))
+    z, chi = sm["z_rms"], sm["chi2"]
+    against = "the simulator's truth" if sm["against"] == "truth" else "the measured (PnP) poses"
+    b.append(f"<p>Stated uncertainty on these shots (against {_e(against)}): achieved / predicted 1σ, RMS over the "
+             f"shots, {z['position']:.2f} in position and {z['rotation']:.2f} in rotation (1 when the stated "
+             f"uncertainty holds; largest {sm['z_max']['position']:.2f} and {sm['z_max']['rotation']:.2f}); χ² over "
+             f"{chi['dof']} degrees of freedom: position {chi['position']:.1f} (p = {chi['p_position']:.3g}), "
+             f"rotation {chi['rotation']:.1f} (p = {chi['p_rotation']:.3g}).</p>")
+    sh = ivj["shots"]
+    truth = sh.get("truth_position_m") is not None
+    head = ["shot", "position (µm)", "rotation (µrad)", "reprojection (px)"] + (
+        ["vs truth (µm)", "vs truth (µrad)"] if truth else []) + [
+        "predicted 1σ (µm)", "predicted 1σ (µrad)", "z position", "z rotation", "nearest identification shot (rad)"]
+    prow = []
+    for k, i in enumerate(sh["ids"]):
+        sp = sh["predicted_position_m" if truth else "predicted_meas_position_m"][k]
+        sr = sh["predicted_rotation_rad" if truth else "predicted_meas_rotation_rad"][k]
+        prow.append([str(i), _num(sh["position_m"][k], 1e6, ".2f"), _num(sh["rotation_rad"][k], 1e6, ".1f"),
+                     _num(sh["reprojection_px"][k], 1.0, ".3f")]
+                    + ([_num(sh["truth_position_m"][k], 1e6, ".2f"), _num(sh["truth_rotation_rad"][k], 1e6, ".1f")]
+                       if truth else [])
+                    + [_num(sp, 1e6, ".2f"), _num(sr, 1e6, ".1f"), _num(sh["z_position"][k], 1.0, ".2f"),
+                       _num(sh["z_rotation"][k], 1.0, ".2f"), _num(sh["nearest_identification_q_rad"][k], 1.0, ".2f")])
+    b.append(f"<details><summary>Table of the {len(prow)} independent verification shots</summary>"
+             + _table(head, prow) + "</details>")
+    return b
 
 
 def html_spec(run: CalibrationRun, cj: dict[str, Any]) -> dict[str, Any]:

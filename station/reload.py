@@ -169,7 +169,18 @@ def rebuild_run(out_dir: Path, dataset: Path | None = None, progress: Progress |
     excluded = tuple((int(e["id"]), str(e["reason"])) for e in shots.get("excluded", []))
     return CalibrationRun(ds, fp, options, model, used, excluded, ident_ids, ver_ids, ident, tuple(methods), chosen,
                           dict(cj.get("timings_s") or {}), encoder_sigma_rad=cj.get("encoder_sigma_rad"),
-                          selection=selection, uncertainty=_uncertainty(cj.get("uncertainty")))
+                          selection=selection, uncertainty=_uncertainty(cj.get("uncertainty")),
+                          independent=_independent(cj.get("independent_verification")))
+
+
+def _independent(d: Any) -> Any:
+    """station.independent.IndependentVerification from calibration.json (None when absent): its
+    numbers are kept as they were computed (the verification dataset is not read again)."""
+    if not d:
+        return None
+    from station.independent import IndependentVerification
+
+    return IndependentVerification.from_json(d)
 
 
 def _uncertainty(u: Any) -> Any:

@@ -166,6 +166,8 @@ def calibration_json(run: CalibrationRun) -> dict[str, Any]:
         "acceptance": _acceptance(run),
         "timings_s": run.timings_s,
         **ml_json(run),  # uncertainty per verification shot, rejections, noise levels, refined intrinsics
+        # the exported model on a separate, independently planned acquisition (--verify-dataset)
+        "independent_verification": run.independent.to_json() if run.independent is not None else None,
     }
 
 
@@ -184,11 +186,15 @@ def _acceptance(run: CalibrationRun) -> dict[str, Any]:
     """The [acceptance] thresholds (the dataset's copy or the defaults) and the exported model's
     held-out errors against them."""
     from station.config import dataset_acceptance
+    from station.independent import within_tolerance
 
     acc, where = dataset_acceptance(run.dataset.extra, str(run.dataset.folder / "dataset.json"))
     v = run.chosen.verification
     within = None if v is None else bool(v.position_m <= acc.max_position_error_m and v.rotation_rad <= acc.max_rotation_error_rad)
-    return {"thresholds": acc.to_dict(), "from": where, "held_out_within_tolerance": within}
+    iv = run.independent
+    ind = None if iv is None else within_tolerance(iv, acc.max_position_error_m, acc.max_rotation_error_rad)
+    return {"thresholds": acc.to_dict(), "from": where, "held_out_within_tolerance": within,
+            "independent_within_tolerance": ind}
 
 
 def calibration_json_light(run: CalibrationRun) -> dict[str, Any]:
@@ -197,9 +203,12 @@ def calibration_json_light(run: CalibrationRun) -> dict[str, Any]:
     def split(m: SplitMetrics | None) -> dict[str, Any] | None:
         return None if m is None else dict(m.__dict__)
 
+    iv = run.independent
     return {"methods": [{"name": m.name, "identification": split(m.identification),
                          "verification": split(m.verification), "truth": split(m.truth)} for m in run.methods],
-            "exported_method": run.chosen.name, "acceptance": _acceptance(run)}
+            "exported_method": run.chosen.name, "acceptance": _acceptance(run),
+            "independent_verification": None if iv is None else {"summary": iv.summary(),
+                                                                  "dataset": {"folder": iv.folder}}}
 
 
 def report_markdown(run: CalibrationRun, plot: bool = True) -> str:  # noqa: C901 -- one section per optional result; split pending (issue 10)
@@ -290,6 +299,12 @@ def report_markdown(run: CalibrationRun, plot: bool = True) -> str:  # noqa: C90
         out += ["", "## Excluded shots", "", "| shot | reason |", "|---|---|"]
         out += [f"| {i} | {why} |" for i, why in run.excluded]
     out += ml_markdown(run)
+    if run.independent is not None:
+        from station.config import dataset_acceptance
+        from station.independent import markdown as independent_markdown
+
+        acc, _ = dataset_acceptance(run.dataset.extra, str(run.dataset.folder / "dataset.json"))
+        out += independent_markdown(run.independent, heads, acc.check_alpha)
     out += [
         "",
         "Fitness: mean over shots of Δᵀ·Δ, Δ = (P − P̃, L·MRP(R̃ᵀR)) in m. Position and rotation errors are "

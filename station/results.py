@@ -187,6 +187,9 @@ class CalibrationRun:
     uncertainty: Any = None
     # The do-no-harm choice among nested models (station.modelselect.Selection); None if not made.
     selection: Any = None
+    # station.independent.IndependentVerification: the exported model on a separate acquisition of
+    # the same station (--verify-dataset); None without one.
+    independent: Any = None
 
 
 __all__ = [

@@ -129,9 +129,10 @@ MOUNTS = ("eye-in-hand", "eye-to-hand")
 
 
 def _sim_block(robot: str, arm: str, seed: int, time_scale: float, views: int, instrument: bool,
-               specs: tuple[FaultSpec, ...], mount: str = "eye-in-hand") -> dict[str, Any]:
+               specs: tuple[FaultSpec, ...], mount: str = "eye-in-hand", plan_seed: int = 0) -> dict[str, Any]:
     return {"robot": robot, "arm": arm, "seed": int(seed), "time_scale": float(time_scale), "views": int(views),
-            "instrument": bool(instrument), "faults": [str(s) for s in specs], "mount": mount}
+            "instrument": bool(instrument), "faults": [str(s) for s in specs], "mount": mount,
+            "plan_seed": int(plan_seed)}
 
 
 def acquire_simulated(
@@ -149,6 +150,7 @@ def acquire_simulated(
     preflight: bool = False,
     optimize: str | None = None,
     mount: str = "eye-in-hand",
+    plan_seed: int = 0,
 ) -> AcquireResult:
     """Acquire ``views`` views on the simulated station (``station acquire --sim``; ``station demo``).
 
@@ -161,7 +163,9 @@ def acquire_simulated(
     identification (``station.acquire.plan_acquisition``). The dataset records how to rebuild the station
     and which faults fired ("sim" in dataset.json) so ``resume_simulated`` / ``--resume`` can
     continue it without repeating them. mount: "eye-to-hand" for the world with the camera fixed in
-    the cell and the board on the flange (robot "sim" only; a station.dataset/2 folder).
+    the cell and the board on the flange (robot "sim" only; a station.dataset/2 folder). plan_seed:
+    the planner's seed ([plan] seed): another seed plans other views of the same world (an
+    independent verification set for ``station calibrate --verify-dataset``).
     """
     if mount not in MOUNTS:
         raise ConfigError(f"unknown mount {mount!r} (choose from {', '.join(MOUNTS)})")
@@ -169,11 +173,13 @@ def acquire_simulated(
     bumps = [str(s) for s in specs if s.kind == "board-bump"]
     if mount == "eye-to-hand" and bumps:
         raise ConfigError(f"fault {bumps[0]} does not apply to the eye-to-hand station (its board is on the flange)")
-    st = build_sim_station(robot, arm, seed, time_scale, views=views, instrument=instrument, mount=mount)
+    st = build_sim_station(robot, arm, seed, time_scale, views=views, instrument=instrument, mount=mount,
+                           plan_seed=plan_seed)
     try:
         injector = _faults.FaultInjector(st, specs)
         cfg = parse_config(st.config, source=f"simulated station ({st.kind}, {st.world.robot}, seed {seed}, {mount})")
-        extra = {"sim": _sim_block(st.kind, st.world.robot, seed, time_scale, views, instrument, specs, mount)}
+        extra = {"sim": _sim_block(st.kind, st.world.robot, seed, time_scale, views, instrument, specs, mount,
+                                   plan_seed)}
         return acquire(
             cfg, st.robot, st.camera, out, clock=st.clock, simulated=True,
             progress=_FaultTrigger(progress or NullProgress(), injector), stop=stop, extra=extra,
@@ -213,7 +219,8 @@ def resume_simulated(
         specs = fault_specs(sim.get("faults", []) if faults is None else faults, kind)
         ts = float(time_scale or sim.get("time_scale", 20.0))
         st = build_sim_station(kind, str(sim["arm"]), int(sim["seed"]), ts, views=int(sim.get("views", 20)),
-                               instrument=bool(sim.get("instrument", False)), mount=str(sim.get("mount", ds.mount)))
+                               instrument=bool(sim.get("instrument", False)), mount=str(sim.get("mount", ds.mount)),
+                               plan_seed=int(sim.get("plan_seed", 0)))
     except (KeyError, TypeError, ValueError) as e:
         raise DatasetError(f"{folder / 'dataset.json'}: malformed 'sim' block: {e}") from e
     fired = _fired_before(ds.extra)

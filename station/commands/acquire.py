@@ -52,6 +52,7 @@ Examples:
   station acquire --resume runs/2024-04-04        # go on where it stopped
   station acquire --config station.toml --out runs/opt --optimize d
   station acquire --sim --out /tmp/sim-opt --views 12 --optimize d
+  station acquire --sim --plan-seed 7 --views 8 --out /tmp/sim-ver
   station acquire --resume runs/2024-04-04 --config new-ip.toml
 """
 
@@ -92,6 +93,7 @@ def register(app: typer.Typer) -> None:  # noqa: C901 -- only through the nested
         fault: list[str] | None = typer.Option(None, "--sim-fault", help="With --sim: fire a fault KIND@VIEW[:ARG] (repeatable; kinds below)."),
         optimize: str | None = typer.Option(None, "--optimize", help="Choose the views for the identification from a large feasible pool: d (D-optimal) or o1 (observability index); default random views."),
         mount: str = typer.Option("eye-in-hand", "--mount", help="With --sim: eye-in-hand (camera on the flange) | eye-to-hand (camera fixed, board on the flange; --robot sim)."),
+        plan_seed: int | None = typer.Option(None, "--plan-seed", help="Seed of the view planner (default: the config's [plan] seed; 0 with --sim). Another seed plans other views of the same station: an independent verification set (station calibrate --verify-dataset)."),
     ) -> None:
         from station.errors import StationError
 
@@ -119,6 +121,10 @@ def register(app: typer.Typer) -> None:  # noqa: C901 -- only through the nested
             raise StationError("--optimize plans a new acquisition; a resumed one keeps the plan saved in its dataset")
         if time_scale is not None and not time_scale > 0:
             raise StationError(f"--time-scale must be > 0, got {time_scale}")
+        if plan_seed is not None and resume_dir is not None:
+            raise StationError("--plan-seed plans a new acquisition; a resumed one keeps the plan saved in its dataset")
+        if plan_seed is not None and plan_seed < 0:
+            raise StationError(f"--plan-seed must be >= 0, got {plan_seed}")
         if resume_dir is not None:  # checked first: --resume DATASET --config FILE is a resume
             run_resume(resume_dir, config=config, yes=yes, time_scale=time_scale)
             return
@@ -139,10 +145,10 @@ def register(app: typer.Typer) -> None:  # noqa: C901 -- only through the nested
 
             ts = time_scale or DEFAULT_TIME_SCALE.get(robot, 20.0)
             run_sim(out, robot=robot, arm=arm, views=views or DEFAULT_VIEWS, seed=seed, time_scale=ts, faults=specs,
-                    optimize=optimize, mount=mount)
+                    optimize=optimize, mount=mount, plan_seed=plan_seed or 0)
         else:
             assert config is not None
-            run_config(config, out, views=views, yes=yes, optimize=optimize)
+            run_config(config, out, views=views, yes=yes, optimize=optimize, plan_seed=plan_seed)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -256,7 +262,7 @@ def warn_if_too_few_views(views: int, urdf: Path, base_frame: str, flange_frame:
 
 
 def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, time_scale: float,
-            faults: Any = (), optimize: str | None = None, mount: str = "eye-in-hand") -> None:
+            faults: Any = (), optimize: str | None = None, mount: str = "eye-in-hand", plan_seed: int = 0) -> None:
     """`station acquire --sim`: build the simulated station and acquire into out (faults: specs)."""
     from station.simulated import DEFAULT_ARM, acquire_simulated, world_for
 
@@ -268,7 +274,7 @@ def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, ti
     def go(stop: Any) -> Any:
         return acquire_simulated(out, robot=robot, arm=arm, seed=seed, views=views, time_scale=time_scale,
                                  progress=progress, stop=stop, faults=faults, preflight=_unattended(),
-                                 optimize=optimize, mount=mount)
+                                 optimize=optimize, mount=mount, plan_seed=plan_seed)
 
     _finish(go, _ByStopRequest())
 
@@ -316,7 +322,8 @@ def _clock_for(robot: Any) -> Any:
     return clock if clock is not None and hasattr(clock, "now") and hasattr(clock, "sleep") else RealClock()
 
 
-def run_config(config: Path, out: Path, *, views: int | None, yes: bool, optimize: str | None = None) -> None:
+def run_config(config: Path, out: Path, *, views: int | None, yes: bool, optimize: str | None = None,
+               plan_seed: int | None = None) -> None:
     """`station acquire --config FILE --out DATASET`."""
     from dataclasses import replace
 
@@ -326,6 +333,8 @@ def run_config(config: Path, out: Path, *, views: int | None, yes: bool, optimiz
     cfg = load_config(config)
     if views is not None:
         cfg = replace(cfg, plan=replace(cfg.plan, views=views))
+    if plan_seed is not None:
+        cfg = replace(cfg, plan=replace(cfg.plan, seed=plan_seed))
     warn_if_too_few_views(cfg.plan.views, cfg.robot.urdf, cfg.robot.base_frame, cfg.robot.flange_frame)
     robot, camera, instrument = open_devices(cfg)
     try:

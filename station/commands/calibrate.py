@@ -22,6 +22,12 @@ said so). report.html opens offline in any browser: the verdict against the [acc
 thresholds, per-shot residuals, parameters, warnings, the cameras in 3D and a heat map of corner
 errors (`station report OUT` writes it again).
 
+--verify-dataset VDS evaluates the exported model on a separate acquisition of the same station
+whose views were planned independently (e.g. `station acquire --sim --plan-seed 7 --views 8`):
+per shot the camera error against the PnP pose (and the simulator's truth), the reprojection
+error, the predicted 1 sigma and achieved / predicted (z), in every report and in the verdict.
+VDS must come from the same robot, camera, board and mount (else exit code 2).
+
 \b
 Examples:
   station calibrate runs/2026-12-14
@@ -30,6 +36,7 @@ Examples:
   station calibrate DATASET -p reprojection --refine-intrinsics --robust
   station calibrate DATASET --verify-fraction 0.3 --seed 7
   station calibrate DATASET --verify-ids 2,7
+  station calibrate DATASET --verify-dataset VERIFY_DATASET
   station calibrate DATASET --report md     # text report only, no plot
   station calibrate DATASET --report html   # report.html, no report.md
 """
@@ -90,6 +97,10 @@ def register(app: typer.Typer) -> None:
         robust: bool = typer.Option(
             False, "--robust", help="Robust loss: reject inconsistent shots (and mis-detected corners), each with its reason."
         ),
+        verify_dataset: Path | None = typer.Option(
+            None, "--verify-dataset", metavar="VDS",
+            help="A separate acquisition of the same station, planned independently: the exported model is verified on it too.",
+        ),
     ) -> None:
         import time
 
@@ -107,13 +118,14 @@ def register(app: typer.Typer) -> None:
             _calibrate_with(dataset, out, report, plotter, t0, preconditioning=preconditioning,
                             verify_fraction=verify_fraction, verify_ids=verify_ids, seed=seed, lever_m=lever_m,
                             workers=workers, compare=compare, encoder_sigma_rad=encoder_sigma_rad,
-                            refine_intrinsics=refine_intrinsics, robust=robust)
+                            refine_intrinsics=refine_intrinsics, robust=robust, verify_dataset=verify_dataset)
 
 
 def _calibrate_with(dataset: Path, out: Path | None, report: str, plotter: Plotter | None, t0: float, *,
                     preconditioning: str, verify_fraction: float, verify_ids: str | None, seed: int,
                     lever_m: float | None, workers: int | None, compare: bool,
-                    encoder_sigma_rad: float | None, refine_intrinsics: bool, robust: bool) -> None:
+                    encoder_sigma_rad: float | None, refine_intrinsics: bool, robust: bool,
+                    verify_dataset: Path | None = None) -> None:
     """``station calibrate`` once its plotting process (``plotter``, None for --report md) is
     started: load, calibrate, write, print. t0: when the command started (for the summary)."""
     import logging
@@ -147,6 +159,12 @@ def _calibrate_with(dataset: Path, out: Path | None, report: str, plotter: Plott
         raise StationError(f"--workers must be >= 1, got {workers}")
     # Inputs and outputs before any work: the dataset loads, OUT can be written.
     ds = load_dataset(dataset, check_images=False)
+    vds = None
+    if verify_dataset is not None:
+        from station.independent import check_same_station
+
+        vds = load_dataset(verify_dataset, check_images=False)
+        check_same_station(ds, vds)
     open_log(dataset)
     out = out if out is not None else dataset / "calibration"
     check_output_folder(out)
@@ -155,7 +173,7 @@ def _calibrate_with(dataset: Path, out: Path | None, report: str, plotter: Plott
         typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
     before = {n for n in OUTPUT_NAMES if (out / n).exists()}
     with stage_progress() as progress:
-        run = calibrate_dataset(ds, opts, progress)
+        run = calibrate_dataset(ds, opts, progress, verify_dataset=vds)
     files = write_outputs(run, out, report, plotter)
     print_summary(run, files=files, elapsed_s=time.perf_counter() - t0)
     replaced = sorted(n for n in before if any(Path(f).name == n for f in files.values()))
@@ -221,6 +239,10 @@ def print_summary(run, console=None, files=None, elapsed_s=None) -> None:
         for r in rows:
             t.add_row(*r)
         console.print(t)
+    if run.independent is not None:
+        from station.independent import headline
+
+        console.print(headline(run.independent), soft_wrap=True)
     r = run.chosen.result
     console.print(
         f"{len(run.used)}/{len(run.dataset.shots)} shots used "
