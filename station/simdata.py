@@ -30,6 +30,7 @@ def make_sim_dataset(
     board: BoardSpec | None = None,
     mount: str = "eye-in-hand",
     world_options: Mapping[str, float] | None = None,
+    view_seed: int | None = None,
 ) -> SimWorld:
     """Write a dataset folder of n_shots views of the simulated world (robot, seed): a
     station.dataset/1 one, or for mount "eye-to-hand" (the camera fixed in the cell, the board on
@@ -42,12 +43,13 @@ def make_sim_dataset(
     board (default ``mocks.world.default_board()``; a plain chessboard is viewed whole: raise
     standoff_m to ~0.35 m for the A4 size). world_options: keyword arguments of
     ``SimWorld.create`` (e.g. ``origin_sigma_m=0`` for a robot whose joint origins are exact).
-    Returns the world.
+    view_seed: another stream of views (and noise) of the same world, e.g. an independent
+    verification set (None: the world seed's own). Returns the world.
     """
     from calib.se3 import exp6
 
     world = sim_world(robot, seed, board=board, mount=mount, **dict(world_options or {}))
-    rng = np.random.default_rng([seed, 7])
+    rng = np.random.default_rng([seed, 7] if view_seed is None else [seed, 7, 1 + int(view_seed)])
     q_true = world.views(n_shots, rng, standoff_m=standoff_m)
     info = RobotInfo(Path("robot.urdf"), world.base_frame, world.flange_frame, world.joint_names)
     extra = {"station": {"kind": "simulated", "robot": robot, "seed": seed}, "sim_truth": world.to_dict()}

@@ -11,7 +11,9 @@ HELP = """Run the whole simulated station: acquire, calibrate, report (no hardwa
 Acquires N views (default 20) of the board with a simulated robot and camera (a true robot that
 differs from its URDF, a board and camera mount the station does not know), calibrates, and
 prints the seed-style table (Shah hand-eye-world vs combined calibration) plus the error against
-the simulator's truth, which only a simulation can show. DIR gets dataset/ and calibration/; a
+the simulator's truth, which only a simulation can show. It also acquires a few views planned
+independently of those (--verify-views, another plan seed) and verifies the model on them too
+(`station calibrate --verify-dataset`). DIR gets dataset/, verification/ and calibration/; a
 previous demo there is replaced.
 
 The same --seed gives the same world, plan and views; the numbers are not bit-exact from run to
@@ -23,6 +25,7 @@ machine's timing (results differ by a few micrometres).
 Examples:
   station demo
   station demo --views 30 --seed 4 --dir runs/demo
+  station demo --verify-views 0   # no independent verification set
   station demo --robot ur        # through ur_rtde and the UR simulator
   station demo --robot kuka -p spherical
 """
@@ -41,6 +44,7 @@ def register(app: typer.Typer) -> None:
         arm: str | None = typer.Option(None, "--arm", help="Fixture robot ur5e | kr6_r900 | iiwa7 (default per --robot)."),
         time_scale: float | None = typer.Option(None, "--time-scale", help="Simulated seconds per wall second (default 20; 2 for kuka, whose RSI cycle is real time)."),
         preconditioning: str = typer.Option("auto", "--preconditioning", "-p", help="auto | standard | spherical | weighted."),
+        verify_views: int = typer.Option(VERIFY_VIEWS, "--verify-views", help="Views of the independent verification set (another plan seed); 0: none."),
     ) -> None:
         import tempfile
         import time
@@ -60,6 +64,8 @@ def register(app: typer.Typer) -> None:
             raise StationError(f"--robot must be one of {', '.join(ROBOT_KINDS)}, got {robot!r}")
         if views < 1:
             raise StationError(f"--views must be >= 1, got {views}")
+        if verify_views < 0:
+            raise StationError(f"--verify-views must be >= 0, got {verify_views}")
         if time_scale is not None and not time_scale > 0:
             raise StationError(f"--time-scale must be > 0, got {time_scale}")
         CalibrateOptions(preconditioning=preconditioning)  # validates the name
@@ -67,7 +73,7 @@ def register(app: typer.Typer) -> None:
         if directory is not None and directory.exists() and not directory.is_dir():
             raise StationError(f"--dir {directory}: exists and is not a folder")
         root = directory or Path(tempfile.mkdtemp(prefix="station-demo-"))
-        ds_dir, out_dir = root / "dataset", root / "calibration"
+        ds_dir, out_dir, ver_dir = root / "dataset", root / "calibration", root / "verification"
         replaced = _previous_demo(ds_dir)
         if not replaced:
             check_new_dataset_folder(ds_dir)
@@ -78,7 +84,11 @@ def register(app: typer.Typer) -> None:
 
             shutil.rmtree(ds_dir)
             shutil.rmtree(out_dir, ignore_errors=True)
-            console.print(f"replacing the previous demo in {root} (its dataset/ and calibration/)")
+            if _previous_demo(ver_dir):
+                shutil.rmtree(ver_dir)
+            console.print(f"replacing the previous demo in {root} (its dataset/, verification/ and calibration/)")
+        if verify_views:
+            check_new_dataset_folder(ver_dir)
 
         t0 = time.perf_counter()
         acq = acquire_simulated(
@@ -86,17 +96,27 @@ def register(app: typer.Typer) -> None:
             time_scale=time_scale or DEFAULT_TIME_SCALE.get(robot, 20.0),
             progress=logged_progress(None),
         )
-        t_acq = time.perf_counter() - t0
         if acq.skipped:
             console.print(f"{len(acq.skipped)} view(s) skipped: " + "; ".join(f"{o.view}: {o.reason}" for o in acq.skipped))
+        vacq = None
+        if verify_views:  # the same station, another plan: views the identification did not choose
+            vacq = acquire_simulated(
+                ver_dir, robot=robot, arm=arm, seed=seed, views=verify_views,
+                time_scale=time_scale or DEFAULT_TIME_SCALE.get(robot, 20.0),
+                progress=logged_progress(None), plan_seed=VERIFY_PLAN_SEED,
+            )
+        t_acq = time.perf_counter() - t0
         t_cal = time.perf_counter()
         with Plotter() as plotter:  # imports matplotlib in a second process while we detect
             with stage_progress() as progress:
-                run = calibrate_dataset(ds_dir, CalibrateOptions(preconditioning=preconditioning), progress)
+                run = calibrate_dataset(ds_dir, CalibrateOptions(preconditioning=preconditioning), progress,
+                                        verify_dataset=ver_dir if vacq is not None and vacq.new_shots else None)
             files = write_outputs(run, out_dir, plotter=plotter)
         t_cal = time.perf_counter() - t_cal
         console.print(
-            f"simulated acquisition ({robot}): {acq.new_shots} of {acq.planned} planned views in {t_acq:.1f} s → {ds_dir}"
+            f"simulated acquisition ({robot}): {acq.new_shots} of {acq.planned} planned views"
+            + (f" + {vacq.new_shots} of {vacq.planned} independent verification views" if vacq is not None else "")
+            + f" in {t_acq:.1f} s → {ds_dir}" + (f", {ver_dir}" if vacq is not None else "")
         )
         print_summary(run, console, files=files, elapsed_s=t_cal)
         shah, comb = run.methods[0].truth, run.chosen.truth
@@ -106,6 +126,10 @@ def register(app: typer.Typer) -> None:
                 f"combined {comb.position_m * 1e6:.1f} µm ({shah.position_m / comb.position_m:.0f}x better)"
             )
         console.print(f"demo finished in {time.perf_counter() - t0:.1f} s; results in {root}")
+
+
+VERIFY_VIEWS = 5  # the independent verification set: a few views keep the demo fast
+VERIFY_PLAN_SEED = 1  # the identification views are plan seed 0's
 
 
 def _previous_demo(ds_dir: Path) -> bool:
