@@ -519,6 +519,7 @@ def independent_verification(vds: Dataset, options: CalibrateOptions, model: Kin
             if s.corner_ids is not None and s.corners_px is not None and len(s.corner_ids):
                 e = project(camera, T[k], pts[s.corner_ids]) - s.corners_px
                 rp[k] = float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+    assert chosen.result is not None  # a combined method: it was identified
     u = predict_pose_uncertainty(model, q, chosen.x, Tbb, Tfc, chosen.result.params, C, encoder_sigma_rad=s_q)
     S = u.cov  # (V, 6, 6): model + reading, the error against the truth
     pnp = _covariances(used)

@@ -266,7 +266,10 @@ class IndependentVerification:
                                 f("z_rotation_rad"), f("reprojection_px"))
 
         ds, summ = d["dataset"], d["summary"]
-        need = lambda k: col(k) if col(k) is not None else np.zeros(0)  # noqa: E731
+        def need(k: str) -> F64:
+            v = col(k)
+            return v if v is not None else np.zeros(0)
+
         return cls(str(ds["folder"]), str(ds["fingerprint_sha256"]), str(ds["station_sha256"]), int(ds["shots"]),
                    tuple(int(i) for i in s["ids"]), tuple((int(e["id"]), str(e["reason"])) for e in d["excluded"]),
                    need("position_m"), need("rotation_rad"), need("reprojection_px"), col("truth_position_m"),

@@ -12,6 +12,16 @@ views, for the model alone (predicted at the TRUE joint values) and for the pred
 joint READINGS (which adds the reading's own encoder noise). Target: in [0.8, 1.25] for every mode.
 "z": the RMS over views of each view's model error in units of its own predicted sigma (the same
 check, weighing every view alike rather than the views with the largest errors).
+The views of one seed are not independent samples: their model errors all come from the same
+estimation error of x, so they move together. Two statistics account for that:
+  - chi2: per seed, the stacked model errors of the 30 views (rotation alone, and position +
+    rotation) against their predicted joint covariance J C J^T (pseudo-inverse, dof = its rank),
+    summed over the seeds; p = P(chi2 >= observed) when the stated covariance is right.
+  - the pooled ratio's own spread: a Monte Carlo of the pooled RMS ratio with model errors drawn
+    from each seed's stated covariance (the same views and Jacobians), i.e. what the pooled ratio
+    does when the covariance is exactly right. Its weight is sigma^2, so a seed whose verification
+    views lie where sigma is large (e.g. on the other wrist branch, sigma 5x) carries it alone: its
+    90 % range is wide, and a value outside [0.8, 1.25] is not by itself evidence of a wrong covariance.
 Cramér–Rao: the reprojection model's inverse Fisher information at its estimate with the TRUE
 noise levels: the pixel noise measured on the renders (detected minus true corner pixels) and the
 simulator's encoder noise (1e-5 rad). Target: reprojection within 10 % of it.
@@ -26,6 +36,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import chi2
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -49,6 +60,7 @@ def main() -> int:
         args.seeds = min(args.seeds, 5)
     modes = ("standard", "spherical", "weighted", "reprojection")
     acc = {m: {k: [] for k in ("ep_m", "sp_m", "er_m", "sr_m", "ep_r", "sp_r", "er_r", "sr_r")} for m in modes}
+    stacked = {m: [] for m in modes}  # per seed: (model errors (V, 6) at the true q, J (V, 6, k), C)
     crb = {"sp": [], "sr": [], "pred_p": [], "pred_r": []}
     px_noise = []
     sig_q_est = []
@@ -80,6 +92,9 @@ def main() -> int:
                 a["sp_" + tag] += list(u.position_m**2)
                 a["er_" + tag] += list(np.sum(dr**2, axis=1))
                 a["sr_" + tag] += list(u.rotation_rad**2)
+                if at_true:
+                    _, J = m.jacobian(c.q_ver_true, x, Tbb, Tfc, cols=list(sel.kept))
+                    stacked[name].append((np.concatenate([dp, dr], axis=1), J, C))
         # Cramér–Rao at the reprojection estimate, true noise levels
         Ccrb = information_covariance(m, q, meas, Tbb, Tfc, sel.kept, rr.x, pixel_sigma_px=c.pixel_noise_px,
                                       encoder_sigma_rad=c.world.encoder_noise_rad)
@@ -114,6 +129,22 @@ def main() -> int:
         print(f"{name:<14}{rows[0][0] * 1e6:>14.2f}{rows[0][1] * 1e6:>8.2f}{ratios[0]:>7.2f}{rows[1][0] * 1e6:>16.1f}"
               f"{rows[1][1] * 1e6:>8.1f}{ratios[1]:>7.2f}{rows[2][0] * 1e6:>16.2f}{rows[2][1] * 1e6:>8.2f}"
               f"{ratios[2]:>7.2f}{ratios[3]:>10.2f}{zp:>7.2f}{zr:>7.2f}")
+    print("\nThe same, accounting for the views of a seed sharing one estimation error (stacked chi-square over the "
+          "seeds; the pooled rotation ratio against its spread when the stated covariance is right, Monte Carlo):\n")
+    print(f"{'mode':<14}{'chi2 rot/dof':>14}{'p':>7}{'chi2 all/dof':>16}{'p':>7}{'pooled rot':>12}{'if right: median':>18}"
+          f"{'90 % range':>14}{'P(>=)':>8}")
+    ok_chi = True
+    for name in modes:
+        (cr, kr), (ca, ka) = _stacked_chi2(stacked[name], slice(3, 6)), _stacked_chi2(stacked[name], slice(0, 6))
+        pr, pa = float(chi2.sf(cr, kr)), float(chi2.sf(ca, ka))
+        ok_chi &= pr > 0.01 and pa > 0.01
+        obs, mc = _pooled_spread(stacked[name], slice(3, 6), np.random.default_rng(0))
+        print(f"{name:<14}{f'{cr:.0f}/{kr}':>14}{pr:>7.2f}{f'{ca:.0f}/{ka}':>16}{pa:>7.2f}{obs:>12.2f}"
+              f"{np.median(mc):>18.2f}{f'{np.percentile(mc, 5):.2f}-{np.percentile(mc, 95):.2f}':>14}"
+              f"{np.mean(mc >= obs):>8.3f}")
+        heavy = _heaviest_seed(stacked[name], slice(3, 6))
+        print(f"{'':<14}the heaviest seed carries {heavy[1] * 100:.0f} % of the predicted rotation variance "
+              f"(seed {heavy[0]}); without it the pooled rotation ratio is {heavy[2]:.2f}")
     a = acc["reprojection"]
     print(f"\nCramér–Rao bound (pixel noise measured on the renders {np.mean(px_noise):.4f} px per axis, "
           f"encoder 10 µrad; the reprojection mode estimated {np.mean(sig_q_est) * 1e6:.2f} µrad on average):")
@@ -125,9 +156,45 @@ def main() -> int:
           f"({rt(a['er_m']) / rt(crb['sr']):.3f}x)")
     within = abs(rt(crb["pred_p"]) / rt(crb["sp"]) - 1) <= 0.1 and abs(rt(a["ep_m"]) / rt(crb["sp"]) - 1) <= 0.1
     print(f"targets: achieved/predicted in [0.8, 1.25] for every mode: pooled RMS ratios {'met' if ok else 'NOT met'}, "
-          f"per-view z {'met' if ok_z else 'NOT met'}; "
+          f"per-view z {'met' if ok_z else 'NOT met'}; stacked chi-square p > 0.01 {'met' if ok_chi else 'NOT met'}; "
           f"reprojection within 10 % of the CRB (predicted and achieved position): {'met' if within else 'NOT met'}")
     return 0
+
+
+def _stacked_chi2(per_seed, blk: slice) -> tuple[float, int]:
+    """Sum over seeds of e^T (J C J^T)^+ e of the stacked errors (rows blk of every view) and the
+    sum of the ranks: chi-square distributed with that many dof when C is right."""
+    tot, dof = 0.0, 0
+    for e, J, C in per_seed:
+        A = J[:, blk, :].reshape(-1, J.shape[2])
+        w, V = np.linalg.eigh(A @ C @ A.T)
+        keep = w > w.max() * 1e-10
+        proj = V[:, keep].T @ e[:, blk].reshape(-1)
+        tot += float(np.sum(proj**2 / w[keep]))
+        dof += int(keep.sum())
+    return tot, dof
+
+
+def _pooled_spread(per_seed, blk: slice, rng, n: int = 4000) -> tuple[float, np.ndarray]:
+    """(observed pooled RMS ratio, n draws of it with the errors drawn from the stated covariances)."""
+    num, den, obs = np.zeros(n), 0.0, 0.0
+    for e, J, C in per_seed:
+        L = np.linalg.cholesky(0.5 * (C + C.T) + 1e-30 * np.eye(len(C)))
+        d = np.einsum("vik,rk->rvi", J[:, blk, :], rng.standard_normal((n, len(C))) @ L.T)
+        num += np.sum(d**2, axis=(1, 2))
+        den += float(np.einsum("vij,jk,vik->", J[:, blk, :], C, J[:, blk, :]))
+        obs += float(np.sum(e[:, blk] ** 2))
+    return float(np.sqrt(obs / den)), np.sqrt(num / den)
+
+
+def _heaviest_seed(per_seed, blk: slice) -> tuple[int, float, float]:
+    """(index of the seed with the largest share of the predicted variance, that share, the pooled
+    ratio without it)."""
+    var = [float(np.einsum("vij,jk,vik->", J[:, blk, :], C, J[:, blk, :])) for _, J, C in per_seed]
+    err = [float(np.sum(e[:, blk] ** 2)) for e, _, _ in per_seed]
+    i = int(np.argmax(var))
+    rest = float(np.sqrt((sum(err) - err[i]) / (sum(var) - var[i])))
+    return i, var[i] / sum(var), rest
 
 
 if __name__ == "__main__":
