@@ -22,6 +22,9 @@ estimation error of x, so they move together. Two statistics account for that:
     does when the covariance is exactly right. Its weight is sigma^2, so a seed whose verification
     views lie where sigma is large (e.g. on the other wrist branch, sigma 5x) carries it alone: its
     90 % range is wide, and a value outside [0.8, 1.25] is not by itself evidence of a wrong covariance.
+  - the other wrist branch (UR arms): the same verification views with the wrist flipped
+    (q4 + pi, -q5, q6 + pi, wrapped into the joint range), far in joint space from every
+    identification view: the stated covariance must hold there too.
 Cramér–Rao: the reprojection model's inverse Fisher information at its estimate with the TRUE
 noise levels: the pixel noise measured on the renders (detected minus true corner pixels) and the
 simulator's encoder noise (1e-5 rad). Target: reprojection within 10 % of it.
@@ -61,6 +64,7 @@ def main() -> int:
     modes = ("standard", "spherical", "weighted", "reprojection")
     acc = {m: {k: [] for k in ("ep_m", "sp_m", "er_m", "sr_m", "ep_r", "sp_r", "er_r", "sr_r")} for m in modes}
     stacked = {m: [] for m in modes}  # per seed: (model errors (V, 6) at the true q, J (V, 6, k), C)
+    flipped = {m: [] for m in modes}  # the same on the other wrist branch (UR arms)
     crb = {"sp": [], "sr": [], "pred_p": [], "pred_r": []}
     px_noise = []
     sig_q_est = []
@@ -95,6 +99,8 @@ def main() -> int:
                 if at_true:
                     _, J = m.jacobian(c.q_ver_true, x, Tbb, Tfc, cols=list(sel.kept))
                     stacked[name].append((np.concatenate([dp, dr], axis=1), J, C))
+                    if args.robot.startswith("ur"):
+                        flipped[name].append(_flipped_wrist(c, x, C, sel.kept))
         # Cramér–Rao at the reprojection estimate, true noise levels
         Ccrb = information_covariance(m, q, meas, Tbb, Tfc, sel.kept, rr.x, pixel_sigma_px=c.pixel_noise_px,
                                       encoder_sigma_rad=c.world.encoder_noise_rad)
@@ -145,6 +151,23 @@ def main() -> int:
         heavy = _heaviest_seed(stacked[name], slice(3, 6))
         print(f"{'':<14}the heaviest seed carries {heavy[1] * 100:.0f} % of the predicted rotation variance "
               f"(seed {heavy[0]}); without it the pooled rotation ratio is {heavy[2]:.2f}")
+    if any(flipped.values()):
+        print("\nThe other wrist branch (the verification views with q4 + pi, -q5, q6 + pi; far from every "
+              "identification view):\n")
+        print(f"{'mode':<14}{'rot ratio':>10}{'if right: 90 %':>16}{'z rot':>7}{'chi2 rot/dof':>14}{'p':>7}"
+              f"{'pos ratio':>11}{'z pos':>7}")
+        for name in modes:
+            obs, mc = _pooled_spread(flipped[name], slice(3, 6), np.random.default_rng(1))
+            obs_p, _ = _pooled_spread(flipped[name], slice(0, 3), np.random.default_rng(1), n=1)
+            cr, kr = _stacked_chi2(flipped[name], slice(3, 6))
+            ok_chi &= float(chi2.sf(cr, kr)) > 0.01
+            zs = []
+            for blk in (slice(3, 6), slice(0, 3)):
+                zz = [np.sum(e[:, blk] ** 2, 1) / np.einsum("vij,jk,vik->v", J[:, blk, :], C, J[:, blk, :])
+                      for e, J, C in flipped[name]]
+                zs.append(float(np.sqrt(np.mean(np.concatenate(zz)))))
+            print(f"{name:<14}{obs:>10.2f}{f'{np.percentile(mc, 5):.2f}-{np.percentile(mc, 95):.2f}':>16}{zs[0]:>7.2f}"
+                  f"{f'{cr:.0f}/{kr}':>14}{float(chi2.sf(cr, kr)):>7.2f}{obs_p:>11.2f}{zs[1]:>7.2f}")
     a = acc["reprojection"]
     print(f"\nCramér–Rao bound (pixel noise measured on the renders {np.mean(px_noise):.4f} px per axis, "
           f"encoder 10 µrad; the reprojection mode estimated {np.mean(sig_q_est) * 1e6:.2f} µrad on average):")
@@ -159,6 +182,22 @@ def main() -> int:
           f"per-view z {'met' if ok_z else 'NOT met'}; stacked chi-square p > 0.01 {'met' if ok_chi else 'NOT met'}; "
           f"reprojection within 10 % of the CRB (predicted and achieved position): {'met' if within else 'NOT met'}")
     return 0
+
+
+def _flipped_wrist(c, x, C, params):
+    """(model errors (V, 6), J (V, 6, k), C) at the case's verification views with the UR wrist
+    flipped (q4 + pi, -q5, q6 + pi, wrapped to [-pi, pi)), true joint values."""
+    from calib.se3 import R_to_rotvec
+
+    qf = c.q_ver_true.copy()
+    qf[:, 3] += np.pi
+    qf[:, 4] = -qf[:, 4]
+    qf[:, 5] += np.pi
+    qf = (qf + np.pi) % (2 * np.pi) - np.pi
+    Tp, J = c.model.jacobian(qf, x, c.he.T_board_base, c.he.T_flange_camera, cols=list(params))
+    Tt = np.stack([c.world.true_T_board_camera(q) for q in qf])
+    dr = np.array([R_to_rotvec(Tp[i, :3, :3] @ Tt[i, :3, :3].T) for i in range(len(qf))])
+    return np.concatenate([Tp[:, :3, 3] - Tt[:, :3, 3], dr], axis=1), J, C
 
 
 def _stacked_chi2(per_seed, blk: slice) -> tuple[float, int]:
