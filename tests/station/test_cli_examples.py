@@ -116,6 +116,7 @@ def test_every_example_parses_fits_and_the_safe_ones_run(tmp_path, capsys, monke
         """The runnable, fast form of an example, or None to parse it only."""
         sub = [a.replace("/tmp/", f"{tmp_path}/") for a in argv]
         sub = [str(ds) if a in ("DATASET", "runs/2026-12-14") else a for a in sub]
+        sub = [str(demo / "verification") if a == "VERIFY_DATASET" else a for a in sub]  # the demo's independent views
         words = sub[1:3]
         if sub[1:] in (["--version"], ["version"]) or sub[-1] == "--help":
             return sub
