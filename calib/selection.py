@@ -7,7 +7,8 @@ of nested models do the data support. Pure math on arrays; no I/O.
   than the shot-to-shot scatter? One-sided paired t-test on the per-shot differences.
 - ``step_change``: did something jump somewhere in acquisition order (a board or a mount that
   moved mid-acquisition)? A likelihood-ratio (F) test of a jump of that part from some shot on,
-  over every split, on what the fit could not absorb.
+  over every split, on what the fit could not absorb; ``step_change_noise`` the same with the
+  joint-reading noise of the residuals' covariance estimated under each alternative.
 - ``kfold`` and ``choose_nested``: cross-validation folds, and the simplest of nested models that
   no richer one beats significantly on the cross-validated per-shot errors ("do no harm").
 """
@@ -239,6 +240,110 @@ def step_change(residuals: ArrayLike, jacobian: ArrayLike, steps: Mapping[str, A
     return best
 
 
+@dataclass(frozen=True, eq=False)
+class NoiseFamily:
+    """The covariance of residual rows known up to one variance: C_i(v) = base_i + v * extra_i,
+    v >= 0 (e.g. the PnP pose covariance plus v = sigma_enc^2 times Jq Jq^T, the joint-reading
+    noise carried to the pose). base, extra (N, d, d); v_max: the largest v to consider."""
+
+    base: F64
+    extra: F64
+    v_max: float
+
+
+STEP_NOISE_GRID = 41  # values of v tried: 0 and a log grid over six decades up to v_max (sigma x1.19)
+
+
+def _step_designs(r: F64, J: F64, steps: Mapping[str, F64], splits: Sequence[int]):
+    """For whitened r (N, d), J (N, d, p) and jump blocks: the null fit's residual sum of squares
+    and log det(J^T J); then per (cause, split) its rank, explained sum of squares and the log det
+    its columns add (what an F statistic and a REML likelihood need)."""
+    N, d = r.shape
+    p = J.shape[2]
+    m = N * d
+    Q, R = np.linalg.qr(J.reshape(m, p))
+    rv = r.reshape(m)
+    pr = rv - Q @ (Q.T @ rv)
+    rss = float(pr @ pr)
+    logdet_J = 2.0 * float(np.sum(np.log(np.abs(np.diag(R)) + 1e-300)))
+    out = []
+    for name, cols in steps.items():
+        s = cols.shape[2]
+        for k in splits:
+            S = cols.copy()
+            S[:k] = 0.0
+            S = S.reshape(m, s)
+            PS = S - Q @ (Q.T @ S)
+            U, sv, _ = np.linalg.svd(PS, full_matrices=False)
+            rank = int(np.sum(sv > 1e-10 * max(1.0, float(np.abs(PS).max()), float(sv[0]) if sv.size else 0.0)))
+            if rank == 0:
+                out.append((name, k, 0, 0.0, 0.0))
+                continue
+            proj = U[:, :rank].T @ pr
+            out.append((name, k, rank, float(proj @ proj), 2.0 * float(np.sum(np.log(sv[:rank])))))
+    return rss, logdet_J, out
+
+
+def step_change_noise(errors: ArrayLike, jacobian: ArrayLike, steps: Mapping[str, ArrayLike], noise: NoiseFamily, *,
+                      min_side: int = 3) -> StepChange:
+    """``step_change`` on raw residual rows whose covariance is ``noise``'s family, its variance v
+    estimated for every alternative (split and cause) by restricted maximum likelihood with the
+    jump's columns in the model, and the F statistic taken in that noise model.
+
+    Why: the F test is exact only in the right noise model, and the joint-reading noise weighs
+    most on the views far out on the arm's levers (an optimal design's high-leverage views): with
+    too little of it those views' residuals look too large, and a jump fitted to them looks real.
+    Estimating v under the alternative (not under the null) keeps the power: a real jump, left in
+    the null fit's residuals, would inflate the null's v and hide itself.
+
+    errors (N, d) residual rows of a fit (unwhitened), jacobian (N, d, p) their derivative w.r.t. the
+    fitted parameters, steps (N, d, s) per cause, as for ``step_change``. The p-value is
+    Bonferroni-corrected over every (split, cause) pair; one degree of freedom is spent on v."""
+    e = np.asarray(errors, dtype=np.float64)
+    J = np.asarray(jacobian, dtype=np.float64)
+    S_all = {k: np.asarray(v, dtype=np.float64) for k, v in steps.items()}
+    N, d = e.shape
+    p = J.shape[2]
+    m = N * d
+    splits = list(range(min_side, N - min_side + 1))
+    best = StepChange(0, "", 0.0, 1.0)
+    if not splits or not S_all or noise.v_max <= 0:
+        return best
+    grid = np.concatenate([[0.0], noise.v_max * np.geomspace(1e-6, 1.0, STEP_NOISE_GRID - 1)])
+    # per grid value: every alternative's REML log-likelihood and F statistic
+    ll: list[list[float]] = []
+    fs: list[list[tuple[str, int, int, float]]] = []
+    for v in grid:
+        L = np.linalg.cholesky(noise.base + v * noise.extra)
+        logdet_C = 2.0 * float(np.sum(np.log(np.diagonal(L, axis1=1, axis2=2))))
+        W = np.linalg.inv(L)
+        rss, logdet_J, designs = _step_designs((W @ e[:, :, None])[:, :, 0], W @ J,
+                                               {k: W @ c for k, c in S_all.items()}, splits)
+        row_ll, row_f = [], []
+        for name, k, rank, delta, logdet_S in designs:
+            dof = m - p - rank - 1
+            res = rss - delta
+            if rank == 0 or dof <= 0 or res <= 0:
+                row_ll.append(-np.inf)
+                row_f.append((name, k, rank, 0.0))
+                continue
+            row_ll.append(-0.5 * (logdet_C + logdet_J + logdet_S + (m - p - rank) * math.log(res)))
+            row_f.append((name, k, rank, (delta / rank) / (res / dof)))
+        ll.append(row_ll)
+        fs.append(row_f)
+    lla = np.array(ll)
+    tries = lla.shape[1]
+    for j in range(tries):
+        i = int(np.argmax(lla[:, j]))
+        if not np.isfinite(lla[i, j]):
+            continue
+        name, k, rank, F = fs[i][j]
+        pv = min(1.0, tries * _f_sf(F, rank, m - p - rank - 1))
+        if pv < best.p_value or (pv == best.p_value and F > best.statistic):
+            best = StepChange(k, name, float(F), pv)
+    return best
+
+
 def kfold(n: int, k: int, seed: int = 0) -> list[NDArray[np.int64]]:
     """Test indices of k folds over n items (seeded shuffle; fold sizes differ by at most one)."""
     if n < 2:
@@ -293,6 +398,7 @@ def choose_nested(
 __all__ = [
     "Consistency",
     "NestedChoice",
+    "NoiseFamily",
     "PairedTest",
     "StepChange",
     "choose_nested",
@@ -300,5 +406,6 @@ __all__ = [
     "kfold",
     "paired_improvement",
     "step_change",
+    "step_change_noise",
     "t_sf",
 ]

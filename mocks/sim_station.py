@@ -41,7 +41,7 @@ from drivers.errors import AddressError, DriverError
 from mocks.motion import SimClock
 from mocks.sim_camera import SimCamera
 from mocks.sim_robot import SimRobot
-from mocks.world import SimWorld
+from mocks.world import EYE_TO_HAND, SimWorld
 
 F64 = NDArray[np.float64]
 
@@ -151,6 +151,11 @@ def world_for(arm: str, seed: int, mount: str = EYE_IN_HAND) -> SimWorld:
 
 def _address_mount(opts: dict[str, str]) -> str:
     return opts.pop("mount", EYE_IN_HAND)
+
+
+def standoff_for(world: SimWorld) -> float:
+    """The planned camera-board distance (m) of a simulated world's station config."""
+    return E2H_STANDOFF_M if world.eye_to_hand else 0.2
 
 
 def make_sim_robot(world: SimWorld, address: str, clock: SimClock, seed: int = 0) -> SimRobot:
@@ -330,11 +335,11 @@ def build_sim_station(
     (``SimWorld.with_drift``); the controllers only use its nominal kinematics and limits.
     instrument: add the serial lighting / temperature instrument (its config read per shot);
     mount: "eye-in-hand" or "eye-to-hand" (the camera fixed in the cell, the board on the flange;
-    the in-process robot "sim" only)."""
+    every robot kind: the UR and KUKA simulators then start at the eye-to-hand world's home)."""
     if robot not in ROBOT_KINDS:
         raise AddressError(f"unknown simulated robot kind {robot!r} (known: {', '.join(ROBOT_KINDS)})")
-    if mount != EYE_IN_HAND and robot != "sim":
-        raise AddressError(f"the {mount} simulated station runs the in-process robot only (robot 'sim', not {robot!r})")
+    if mount not in (EYE_IN_HAND, EYE_TO_HAND):
+        raise AddressError(f"unknown mount {mount!r} (choose from {EYE_IN_HAND}, {EYE_TO_HAND})")
     arm = arm or DEFAULT_ARM[robot]
     register_sim_schemes()
     world = world if world is not None else world_for(arm, seed, mount)
@@ -346,8 +351,7 @@ def build_sim_station(
         with _LOCK:
             _LIVE[(arm, seed, mount)] = sim
         camera = SimCamera(cam_address, world, sim.true_joints, clock=clock, seed=seed)
-        standoff = E2H_STANDOFF_M if world.eye_to_hand else 0.2
-        cfg = station_config(world, address, cam_address, views=views, plan_seed=plan_seed, standoff_m=standoff)
+        cfg = station_config(world, address, cam_address, views=views, plan_seed=plan_seed, standoff_m=standoff_for(world))
         st = SimStation("sim", world, sim, camera, clock, cfg, address, sim_robot=sim)
         key = (arm, seed, mount)
 
@@ -410,14 +414,17 @@ def _build_ur(world, arm, seed, clock, cam_address, views, plan_seed, host) -> S
         raise DriverError(f"the UR simulated station needs drivers/ur.py and mocks/ur_controller/: {e}") from e
     if host in (None, "", "127.0.0.1"):
         host = _free_ur_host()
+    # The controller builds the eye-in-hand world of (arm, seed) for its kinematics and limits (the
+    # same robot either way); an eye-to-hand arm starts at its own world's home, the board in view.
+    q0 = world.q_home if world.eye_to_hand else None
     try:
-        handle = start_ur_simulator(host, time_scale=clock.time_scale, robot=arm, seed=seed, shared_state=True)
+        handle = start_ur_simulator(host, time_scale=clock.time_scale, robot=arm, seed=seed, shared_state=True, q0=q0)
     except RuntimeError as e:
         raise DriverError(f"cannot start the UR simulator on {host}: {e}") from e
     shm = handle.shared_state
     robot = URRobot(f"ur://{host}")
     camera = SimCamera(cam_address, world, lambda: shm.read()[0], clock=clock, seed=seed)
-    cfg = station_config(world, robot.address, cam_address, views=views, plan_seed=plan_seed)
+    cfg = station_config(world, robot.address, cam_address, views=views, plan_seed=plan_seed, standoff_m=standoff_for(world))
     st = SimStation("ur", world, robot, camera, clock, cfg, robot.address, ur_sim=handle)
     st._closers += [handle.stop, robot.close]
     return st
@@ -454,7 +461,7 @@ def _build_kuka(world, arm, seed, clock, cam_address, views, plan_seed, host) ->
         shm.unlink()
         raise DriverError(f"cannot start the KUKA RSI simulator for {robot.address}: {e}") from e
     camera = SimCamera(cam_address, world, lambda: shm.read()[0], clock=clock, seed=seed)
-    cfg = station_config(world, robot.address, cam_address, views=views, plan_seed=plan_seed)
+    cfg = station_config(world, robot.address, cam_address, views=views, plan_seed=plan_seed, standoff_m=standoff_for(world))
     st = SimStation("kuka", world, robot, camera, clock, cfg, robot.address, kuka_sim=sim)
     st._closers += [shm.unlink, shm.close, sim.close, robot.close]
     return st

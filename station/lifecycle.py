@@ -32,7 +32,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import CalibrationError
-from calib.selection import Consistency, consistency, paired_improvement, step_change
+from calib.selection import (
+    Consistency,
+    NoiseFamily,
+    StepChange,
+    consistency,
+    paired_improvement,
+    step_change,
+    step_change_noise,
+)
 from station.calibadapter import RunFacts, Shot, calibrate_into, facts, min_identification_shots, observe
 from station.config import AcceptanceConfig, SimConfig, StationConfig, parse_acceptance, parse_config, parse_sim
 from station.errors import ConfigError, StationError
@@ -439,11 +447,33 @@ class CheckFailed(StationError):
 # Gates
 
 
-def _step_inputs(f: RunFacts, shots: Sequence[Shot], encoder_sigma: float) -> tuple[F64, F64, dict[str, F64]]:
-    """The new model's residuals (N, 6) on ``shots``, their Jacobian (N, 6, p) w.r.t. its
-    parameters and the columns (N, 6, 6) of a board -> base and of a flange -> camera jump, all
-    whitened by the noise model (PnP covariance, floors, joint noise ``encoder_sigma``) when the
-    shots carry covariances."""
+@dataclass(frozen=True, eq=False)
+class StepInputs:
+    """The new model on ``shots`` in acquisition order: residual rows e (N, 6) (position m, rotation
+    vector rad), their Jacobian J (N, 6, p) w.r.t. its parameters, the columns (N, 6, 6) of a
+    board -> base and of a flange -> camera jump; with image shots the covariance family of e:
+    base (N, 6, 6) the PnP covariance with its floors, extra (N, 6, 6) Jq Jq^T, what a joint-
+    reading noise variance of 1 rad^2 adds (None for measured poses)."""
+
+    e: F64
+    J: F64
+    jumps: dict[str, F64]
+    base: F64 | None
+    extra: F64 | None
+    L: float
+
+    def whitened(self, encoder_sigma: float) -> tuple[F64, F64, dict[str, F64]]:
+        """e, J and the jumps whitened by the noise model with joint noise ``encoder_sigma`` (rad);
+        measured poses: position in m, rotation weighed by the lever (as the standard delta)."""
+        if self.base is not None and self.extra is not None:
+            W = np.linalg.inv(np.linalg.cholesky(self.base + encoder_sigma**2 * self.extra))
+        else:
+            W = np.broadcast_to(np.diag([1, 1, 1, self.L / 4, self.L / 4, self.L / 4]), (len(self.e), 6, 6))
+        return (W @ self.e[:, :, None])[:, :, 0], W @ self.J, {k: W @ c for k, c in self.jumps.items()}
+
+
+def step_inputs(f: RunFacts, shots: Sequence[Shot]) -> StepInputs:
+    """The step-change test's inputs of a new model on ``shots`` (see StepInputs)."""
     from calib.precondition import Measurements, Weighted
 
     q = np.stack([s.q for s in shots])
@@ -456,17 +486,29 @@ def _step_inputs(f: RunFacts, shots: Sequence[Shot], encoder_sigma: float) -> tu
     e = np.empty((len(shots), 6))
     e[:, :3] = T[:, :3, 3] - T_meas[:, :3, 3]
     e[:, 3:] = _rotvec(T[:, :3, :3] @ np.swapaxes(T_meas[:, :3, :3], 1, 2))
+    base = extra = None
     if all(s.cov is not None for s in shots):
         shot_cov = np.stack([s.cov for s in shots if s.cov is not None])
-        C = Weighted(f.sigma_floor_m, f.sigma_floor_rad).covariance(Measurements(T_meas, shot_cov))
-        if encoder_sigma > 0:
-            offsets = [c for c, pp in enumerate(f.model.candidates) if pp.kind == "offset"]
-            _, Jq = f.model.jacobian(q, f.x, f.T0_board_base, f.T0_flange_camera, cols=offsets)
-            C = C + encoder_sigma**2 * (Jq @ np.swapaxes(Jq, 1, 2))
-        W = np.linalg.inv(np.linalg.cholesky(C))
-    else:  # measured poses: position in m, rotation weighed by the lever (as the standard delta)
-        W = np.broadcast_to(np.diag([1, 1, 1, f.L / 4, f.L / 4, f.L / 4]), (len(shots), 6, 6))
-    return (W @ e[:, :, None])[:, :, 0], W @ J, {"board": W @ Jb, "camera mount": W @ Jc}
+        base = Weighted(f.sigma_floor_m, f.sigma_floor_rad).covariance(Measurements(T_meas, shot_cov))
+        offsets = [c for c, pp in enumerate(f.model.candidates) if pp.kind == "offset"]
+        _, Jq = f.model.jacobian(q, f.x, f.T0_board_base, f.T0_flange_camera, cols=offsets)
+        extra = Jq @ np.swapaxes(Jq, 1, 2)
+    return StepInputs(e, J, {"board": Jb, "camera mount": Jc}, base, extra, f.L)
+
+
+def step_test(inp: StepInputs, acc: AcceptanceConfig) -> StepChange:
+    """The step-change gate's test: with image shots the joint-reading noise is estimated under
+    each alternative (up to the acceptance bound, ``step_change_noise``); measured poses keep the
+    fixed weighting. A jump must be borne by at least a fifth of the shots (4 or more) on either
+    side: the tour is ordered, so its last or first 3 views are neighbours in pose space, and 6
+    free jump parameters on 3 shots fit a local mis-fit of that corner of the workspace as well as
+    a jump (a false "the board moved" on an undisturbed cell, seen on the simulator); the variance
+    and held-out gates judge such shots."""
+    min_side = max(STEP_MIN_SIDE, len(inp.e) // 5)
+    if inp.base is not None and inp.extra is not None:
+        return step_change_noise(inp.e, inp.J, inp.jumps, NoiseFamily(inp.base, inp.extra, acc.max_encoder_sigma_rad**2),
+                                 min_side=min_side)
+    return step_change(*inp.whitened(0.0), min_side=min_side)
 
 
 def kinematics_of(f: RunFacts) -> ModelKinematics:
@@ -505,20 +547,12 @@ def evaluate_gates(f: RunFacts, acc: AcceptanceConfig, current: StoredModel | No
                            acc.max_encoder_sigma_rad,
                            f"the fit needs {f.encoder_sigma_rad * 1e3:.4f} mrad of joint-reading noise to explain its "
                            f"residuals (at most {acc.max_encoder_sigma_rad * 1e3:g} mrad)", unit="rad"))
-    # Residuals in acquisition order (shot ids are the plan's views, done in order); the joint
-    # noise is the station's established one (the current model's) when there is one: a fit that
-    # inflates it to explain a jump would otherwise hide the jump.
+    # Residuals in acquisition order (shot ids are the plan's views, done in order). The joint
+    # noise of their covariance is estimated with each jump in the model (step_test), neither the
+    # fit's (a jump inflates it and hides itself) nor the current model's (the lower of two noisy
+    # estimates made a D-optimal plan's far-out views look like a jump on an undisturbed cell).
     order = sorted(f.shots, key=lambda s: s.id)
-    enc = float(current.data.get("encoder_sigma_rad") or 0.0) if current is not None else float(f.encoder_sigma_rad or 0.0)
-    if current is not None and f.encoder_sigma_rad is not None:
-        enc = min(enc, float(f.encoder_sigma_rad)) if enc > 0 else float(f.encoder_sigma_rad)
-    r, J, jumps = _step_inputs(f, order, min(enc, acc.max_encoder_sigma_rad))
-    # A jump must be borne by at least a fifth of the shots (4 or more) on either side: the tour is
-    # ordered, so its last or first 3 views are neighbours in pose space, and 6 free jump parameters
-    # on 3 shots fit a local mis-fit of that corner of the workspace as well as a jump (a false
-    # "the board moved" on an undisturbed cell, seen on the simulator); the variance and held-out
-    # gates judge such shots.
-    st = step_change(r, J, jumps, min_side=max(STEP_MIN_SIDE, len(order) // 5))
+    st = step_test(step_inputs(f, order), acc)
     if st.p_value < acc.step_alpha:
         k = st.split
         detail = (f"step change in the residuals between shot {order[k - 1].id} and shot {order[k].id} (views {k} and "

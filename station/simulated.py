@@ -161,7 +161,7 @@ def acquire_simulated(
     identification (``station.acquire.plan_acquisition``). The dataset records how to rebuild the station
     and which faults fired ("sim" in dataset.json) so ``resume_simulated`` / ``--resume`` can
     continue it without repeating them. mount: "eye-to-hand" for the world with the camera fixed in
-    the cell and the board on the flange (robot "sim" only; a station.dataset/2 folder).
+    the cell and the board on the flange (any robot kind; a station.dataset/2 folder).
     """
     if mount not in MOUNTS:
         raise ConfigError(f"unknown mount {mount!r} (choose from {', '.join(MOUNTS)})")

@@ -31,9 +31,9 @@ KIND@VIEW[:ARG], repeatable, fires a fault as the acquisition reaches that view 
 number, from 1); a fault that fired does not fire again on --resume.
 
 With --sim the station is simulated (20 views unless --views says otherwise); --mount
-eye-to-hand simulates a camera fixed in the cell looking at the board on the flange (the
-in-process robot only; the dataset is a station.dataset/2 folder, which `station calibrate`
-calibrates as eye-to-hand). A config says its setup in [camera.mount] kind. The same --seed
+eye-to-hand simulates a camera fixed in the cell looking at the board on the flange (every
+--robot; the dataset is a station.dataset/2 folder, which `station calibrate` calibrates as
+eye-to-hand). A config says its setup in [camera.mount] kind. The same --seed
 gives the same world, plan and views; the numbers are not bit-exact from run to run: the
 simulated arm runs on a clock that follows wall time (times --time-scale), so where it is
 sampled at each exposure and the encoder noise drawn at each joint reading depend on the
@@ -46,6 +46,7 @@ Examples:
   station acquire --sim --out /tmp/sim-ds        # simulated, no config
   station acquire --sim --robot ur --seed 3 --out /tmp/sim-ur
   station acquire --sim --mount eye-to-hand --out /tmp/sim-e2h
+  station acquire --sim --robot ur --mount eye-to-hand --out /tmp/ur-e2h
   station acquire --sim --sim-fault pstop@4 --out /tmp/sim-pstop
   station acquire --sim --robot ur --sim-fault drop@3:1 --out /tmp/sim-drop
   station acquire --sim --robot kuka --sim-fault rsi-late@2 --out /tmp/rsi
@@ -78,7 +79,7 @@ class _LazyHelp(TyperCommand):
 
 def register(app: typer.Typer) -> None:  # noqa: C901 -- only through the nested acquire_cmd below
     @app.command("acquire", cls=_LazyHelp, help=HELP, short_help="Plan views, move the robot through them and record a dataset (--config, --sim or --resume).")
-    def acquire_cmd(  # noqa: C901 -- one branch per mode (--config, --sim, --resume) and option check; split pending (issue 10)
+    def acquire_cmd(
         config: Path | None = typer.Option(None, "--config", "-c", help="Station config (TOML)."),
         out: Path | None = typer.Option(None, "--out", "-o", help="New dataset folder."),
         resume_dir: Path | None = typer.Option(None, "--resume", help="Continue the dataset in this folder."),
@@ -91,7 +92,7 @@ def register(app: typer.Typer) -> None:  # noqa: C901 -- only through the nested
         yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before the first motion (hardware)."),
         fault: list[str] | None = typer.Option(None, "--sim-fault", help="With --sim: fire a fault KIND@VIEW[:ARG] (repeatable; kinds below)."),
         optimize: str | None = typer.Option(None, "--optimize", help="Choose the views for the identification from a large feasible pool: d (D-optimal) or o1 (observability index); default random views."),
-        mount: str = typer.Option("eye-in-hand", "--mount", help="With --sim: eye-in-hand (camera on the flange) | eye-to-hand (camera fixed, board on the flange; --robot sim)."),
+        mount: str = typer.Option("eye-in-hand", "--mount", help="With --sim: eye-in-hand (camera on the flange) | eye-to-hand (camera fixed, board on the flange)."),
     ) -> None:
         from station.errors import StationError
 
@@ -105,8 +106,6 @@ def register(app: typer.Typer) -> None:  # noqa: C901 -- only through the nested
                                "devices and says its setup in [camera.mount] kind)")
         if mount not in ("eye-in-hand", "eye-to-hand"):
             raise StationError(f"--mount must be eye-in-hand or eye-to-hand, got {mount!r}")
-        if mount == "eye-to-hand" and robot != "sim":
-            raise StationError(f"--mount eye-to-hand simulates the in-process robot only (--robot sim, not {robot!r})")
         if resume_dir is not None and out is not None:
             raise StationError("--resume continues the dataset where it is: drop --out")
         if resume_dir is None and out is None:

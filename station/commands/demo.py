@@ -12,7 +12,8 @@ Acquires N views (default 20) of the board with a simulated robot and camera (a 
 differs from its URDF, a board and camera mount the station does not know), calibrates, and
 prints the seed-style table (Shah hand-eye-world vs combined calibration) plus the error against
 the simulator's truth, which only a simulation can show. DIR gets dataset/ and calibration/; a
-previous demo there is replaced.
+previous demo there is replaced. --mount eye-to-hand runs the other setup: the camera fixed in
+the cell, the board on the flange (with any --robot).
 
 The same --seed gives the same world, plan and views; the numbers are not bit-exact from run to
 run: the simulated arm runs on a clock that follows wall time (times --time-scale), so where it
@@ -25,6 +26,7 @@ Examples:
   station demo --views 30 --seed 4 --dir runs/demo
   station demo --robot ur        # through ur_rtde and the UR simulator
   station demo --robot kuka -p spherical
+  station demo --mount eye-to-hand --robot ur
 """
 
 
@@ -41,6 +43,7 @@ def register(app: typer.Typer) -> None:
         arm: str | None = typer.Option(None, "--arm", help="Fixture robot ur5e | kr6_r900 | iiwa7 (default per --robot)."),
         time_scale: float | None = typer.Option(None, "--time-scale", help="Simulated seconds per wall second (default 20; 2 for kuka, whose RSI cycle is real time)."),
         preconditioning: str = typer.Option("auto", "--preconditioning", "-p", help="auto | standard | spherical | weighted."),
+        mount: str = typer.Option("eye-in-hand", "--mount", help="eye-in-hand (the camera on the flange) | eye-to-hand (the camera fixed in the cell, the board on the flange)."),
     ) -> None:
         import tempfile
         import time
@@ -62,6 +65,8 @@ def register(app: typer.Typer) -> None:
             raise StationError(f"--views must be >= 1, got {views}")
         if time_scale is not None and not time_scale > 0:
             raise StationError(f"--time-scale must be > 0, got {time_scale}")
+        if mount not in ("eye-in-hand", "eye-to-hand"):
+            raise StationError(f"--mount must be eye-in-hand or eye-to-hand, got {mount!r}")
         CalibrateOptions(preconditioning=preconditioning)  # validates the name
         console = stdout_console()
         if directory is not None and directory.exists() and not directory.is_dir():
@@ -84,7 +89,7 @@ def register(app: typer.Typer) -> None:
         acq = acquire_simulated(
             ds_dir, robot=robot, arm=arm, seed=seed, views=views,
             time_scale=time_scale or DEFAULT_TIME_SCALE.get(robot, 20.0),
-            progress=logged_progress(None),
+            progress=logged_progress(None), mount=mount,
         )
         t_acq = time.perf_counter() - t0
         if acq.skipped:
@@ -96,7 +101,7 @@ def register(app: typer.Typer) -> None:
             files = write_outputs(run, out_dir, plotter=plotter)
         t_cal = time.perf_counter() - t_cal
         console.print(
-            f"simulated acquisition ({robot}): {acq.new_shots} of {acq.planned} planned views in {t_acq:.1f} s → {ds_dir}"
+            f"simulated acquisition ({robot}{'' if mount == 'eye-in-hand' else ', ' + mount}): {acq.new_shots} of {acq.planned} planned views in {t_acq:.1f} s → {ds_dir}"
         )
         print_summary(run, console, files=files, elapsed_s=t_cal)
         shah, comb = run.methods[0].truth, run.chosen.truth

@@ -5,6 +5,8 @@ without hardware (``station sim ur &``, then status, acquire, calibrate with
 The UR and KUKA simulators come with a simulated camera that sees what their arm does: they
 publish their true joints (``mocks.standalone_camera``) and the camera address
 ``simcam://ur/HOST`` / ``simcam://kuka/HOST:PORT`` renders the same simulated world from them.
+``--mount eye-to-hand`` simulates the other setup: the camera fixed in the cell, the board on the
+flange (camera ``simcam://ur/HOST?mount=eye-to-hand``; fixtures/stations/*_sim_eye_to_hand.toml).
 
 Other simulators can add their command to ``sim_app`` the same way ``serial`` does.
 """
@@ -24,7 +26,10 @@ SIM_HELP = """Run a simulator of one station device on this machine, until Ctrl-
 
 The UR and KUKA simulators come with a simulated camera on their arm (address
 simcam://ur/HOST or simcam://kuka/HOST:PORT), so the whole workflow runs without
-hardware with fixtures/stations/ur_sim.toml or kuka_sim.toml, as they are.
+hardware with fixtures/stations/ur_sim.toml or kuka_sim.toml, as they are. With
+--mount eye-to-hand the camera stands fixed in the cell and the board rides on the
+flange (camera address ...?mount=eye-to-hand; configs ur_sim_eye_to_hand.toml and
+kuka_sim_eye_to_hand.toml).
 
 \b
 Ports (loopback only):
@@ -41,6 +46,7 @@ Examples:
   station sim ur &
   station robot status --config fixtures/stations/ur_sim.toml
   station sim kuka --time-scale 2 &
+  station sim ur --mount eye-to-hand &
   station sim serial
 """
 
@@ -56,13 +62,16 @@ camera on its arm. The station talks to it through ur_rtde exactly as to a real 
 robot address ur://HOST, camera address simcam://ur/HOST. A UR controller's ports are fixed
 (dashboard 29999, script 30003, RTDE 30004; 29990 is the simulator's test channel), so each
 simulator needs its own loopback address (127.0.0.2, 127.0.0.3, ...).
-fixtures/stations/ur_sim.toml is the station config for the default HOST, arm and seed.
+fixtures/stations/ur_sim.toml is the station config for the default HOST, arm and seed;
+with --mount eye-to-hand (the camera fixed in the cell, the board on the flange; camera
+simcam://ur/HOST?mount=eye-to-hand) fixtures/stations/ur_sim_eye_to_hand.toml.
 
 \b
 Examples:
   station sim ur &
   station sim ur --time-scale 10 &
   station sim ur --host 127.0.0.3 --seed 4 -v
+  station sim ur --mount eye-to-hand &
 """
 
 KUKA_HELP = """Run the KUKA KR C4 RSI simulator (a KR 6 R900) until Ctrl-C, with a simulated
@@ -70,13 +79,16 @@ camera on its arm: it sends RSI XML every 4 ms (divided by --time-scale) over UD
 at HOST:PORT, where the robot address kuka-rsi://HOST:PORT listens; camera address
 simcam://kuka/HOST:PORT. RSI stops after 100 late replies (as on the controller) and this
 simulator starts it again 2 s later, as an operator restarting the KRL program would.
-fixtures/stations/kuka_sim.toml is the station config for the default HOST, PORT and seed.
+fixtures/stations/kuka_sim.toml is the station config for the default HOST, PORT and seed;
+with --mount eye-to-hand (the camera fixed in the cell, the board on the flange; camera
+simcam://kuka/HOST:PORT?mount=eye-to-hand) fixtures/stations/kuka_sim_eye_to_hand.toml.
 
 \b
 Examples:
   station sim kuka &
   station sim kuka --time-scale 2 &
   station sim kuka --host 127.0.0.1 --port 49153 -v
+  station sim kuka --mount eye-to-hand --time-scale 2 &
 """
 
 
@@ -86,12 +98,18 @@ def _not_available(what: str, e: Exception) -> None:
     raise StationError(f"the {what} simulator is not available yet ({e})") from e
 
 
-def _check(time_scale: float, arm: str | None = None) -> None:
+MOUNTS = ("eye-in-hand", "eye-to-hand")
+MOUNT_HELP = "eye-in-hand (the camera on the flange) | eye-to-hand (the camera fixed in the cell, the board on the flange)."
+
+
+def _check(time_scale: float, arm: str | None = None, mount: str = "eye-in-hand") -> None:
     """Options of every simulator, before anything binds or starts."""
     from station.errors import StationError
 
     if not time_scale > 0:
         raise StationError(f"--time-scale must be > 0, got {time_scale:g}")
+    if mount not in MOUNTS:
+        raise StationError(f"--mount must be eye-in-hand or eye-to-hand, got {mount!r}")
     if arm is not None:
         from station.simulated import ROBOTS_DIR
 
@@ -141,6 +159,7 @@ def ur(
     arm: str = typer.Option("ur5e", "--arm", help="Fixture robot of the simulated world (ur5e, iiwa7, kr6_r900)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the simulated world (the fixture configs are for seed 0)."),
     time_scale: float = typer.Option(1.0, "--time-scale", help="Simulated seconds per wall second (10: ten times faster than life)."),
+    mount: str = typer.Option("eye-in-hand", "--mount", help=MOUNT_HELP),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="Print the simulator's log (connections, programs, faults)."),
 ) -> None:
     import logging
@@ -149,10 +168,18 @@ def ur(
 
     if port is not None:
         raise StationError("a UR controller's ports are fixed (29999, 30003, 30004); choose another --host instead of --port")
-    _check(time_scale, arm)
+    _check(time_scale, arm, mount)
     _check_loopback(host)
     try:
-        from station.simulated import announce, camera_address, serve_ur, shared_state_name, ur_ports_free, withdraw
+        from station.simulated import (
+            announce,
+            camera_address,
+            serve_ur,
+            shared_state_name,
+            ur_ports_free,
+            withdraw,
+            world_for,
+        )
     except ImportError as e:
         _not_available("UR controller", e)
     if not ur_ports_free(host):
@@ -160,17 +187,21 @@ def ur(
                            "by another simulator? stop it, or choose another --host (127.0.0.3, ...)")
     name = shared_state_name("ur", host)
     announced: list = []
+    # Eye-to-hand: the arm starts at that world's home (the board on the flange in the camera's view).
+    q0 = world_for(arm, seed, mount).q_home if mount == "eye-to-hand" else None
+    setup = "" if mount == "eye-in-hand" else f", {mount}"
 
     def ready() -> None:
-        announced.append(announce("ur", host, arm=arm, seed=seed, time_scale=time_scale, shared_state=name))
-        logging.getLogger("station.sim").info("UR simulator on %s (arm %s, seed %d, time scale %g)", host, arm, seed, time_scale)
-        _say(f"UR simulator on {host}: robot ur://{host}, camera {camera_address('ur', host)} (arm {arm}, seed {seed}, "
-             f"time scale {time_scale:g}); Ctrl-C to stop")
+        announced.append(announce("ur", host, arm=arm, seed=seed, time_scale=time_scale, shared_state=name, mount=mount))
+        logging.getLogger("station.sim").info("UR simulator on %s (arm %s, seed %d, time scale %g, %s)", host, arm, seed,
+                                              time_scale, mount)
+        _say(f"UR simulator on {host}: robot ur://{host}, camera {camera_address('ur', host, mount)} (arm {arm}, "
+             f"seed {seed}, time scale {time_scale:g}{setup}); Ctrl-C to stop")
 
     try:
         with _terminate_cleanly():
             serve_ur(host, time_scale=time_scale, robot=arm, seed=seed, shared_state_name=name,
-                          verbose=verbose, ready=ready)
+                          verbose=verbose, ready=ready, q0=q0)
     except OSError as e:  # a port taken between the check and the bind
         raise StationError(f"--host {host}: cannot bind the UR ports: {e}") from e
     finally:
@@ -185,6 +216,7 @@ def kuka(
     port: int = typer.Option(49152, "--port", help="The driver's RSI UDP port."),
     seed: int = typer.Option(0, "--seed", help="Seed of the simulated world (the fixture config is for seed 0)."),
     time_scale: float = typer.Option(1.0, "--time-scale", help="Simulated seconds per wall second (keep it <= 2: RSI's cycle is real time)."),
+    mount: str = typer.Option("eye-in-hand", "--mount", help=MOUNT_HELP),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="Print the RSI state every second."),
 ) -> None:
     import logging
@@ -194,7 +226,7 @@ def kuka(
 
     if not 1 <= port <= 65535:
         raise StationError(f"--port must be a UDP port 1..65535, got {port}")
-    _check(time_scale)
+    _check(time_scale, mount=mount)
     _check_loopback(host)
     try:
         from station.simulated import (
@@ -211,15 +243,17 @@ def kuka(
         _not_available("KUKA RSI", e)
     key = f"{host}:{port}"
     arm = DEFAULT_ARM["kuka"]
-    world = world_for(arm, seed)
+    world = world_for(arm, seed, mount)  # eye-to-hand: RSI starts at that world's home
     name = shared_state_name("kuka", key)
     # The simulator attaches to this block and publishes its true joints there for the camera.
     shm = shared_joint_state(name, world.n_joints, world.q_home)
-    path = announce("kuka", key, arm=arm, seed=seed, time_scale=time_scale, shared_state=name)
+    path = announce("kuka", key, arm=arm, seed=seed, time_scale=time_scale, shared_state=name, mount=mount)
     log = logging.getLogger("station.sim")
-    log.info("KUKA RSI simulator for the driver at %s (arm %s, seed %d, time scale %g)", key, arm, seed, time_scale)
-    _say(f"KUKA RSI simulator sending to kuka-rsi://{key}: camera {camera_address('kuka', key)} (arm {arm}, seed {seed}, "
-         f"time scale {time_scale:g}); Ctrl-C to stop")
+    log.info("KUKA RSI simulator for the driver at %s (arm %s, seed %d, time scale %g, %s)", key, arm, seed, time_scale,
+             mount)
+    setup = "" if mount == "eye-in-hand" else f", {mount}"
+    _say(f"KUKA RSI simulator sending to kuka-rsi://{key}: camera {camera_address('kuka', key, mount)} (arm {arm}, "
+         f"seed {seed}, time scale {time_scale:g}{setup}); Ctrl-C to stop")
 
     def report(line: str) -> None:
         log.debug("%s", line)
