@@ -6,7 +6,9 @@
     station calibrate DS
 
 as subprocesses of the console script, the simulator in the background (faster than life and
-with fewer views, the only liberties taken: --time-scale and --views)."""
+with fewer views, the only liberties taken: --time-scale and --views); and the same eye-to-hand
+(`station sim ur|kuka --mount eye-to-hand`, fixtures/stations/*_sim_eye_to_hand.toml: the camera
+fixed in the cell, the board on the flange), calibrated against the simulator's truth."""
 
 from __future__ import annotations
 
@@ -23,6 +25,8 @@ import pytest
 
 from mocks.standalone_camera import announcement_path, standalone_config_toml
 
+E2H = "eye-to-hand"
+
 ROOT = Path(__file__).resolve().parents[2]
 STATIONS = ROOT / "fixtures" / "stations"
 _SCRIPT = Path(sys.executable).parent / "station"
@@ -34,10 +38,13 @@ pytestmark = [pytest.mark.realtime, pytest.mark.flaky(reruns=2, reruns_delay=1)]
 
 def test_the_fixture_configs_are_the_generators_output():
     for kind in ("ur", "kuka"):
-        text = (STATIONS / f"{kind}_sim.toml").read_text()
-        assert text == standalone_config_toml(kind), (
-            f"regenerate: python -c \"from mocks.standalone_camera import standalone_config_toml as t; "
-            f"open('fixtures/stations/{kind}_sim.toml', 'w').write(t('{kind}'))\"")
+        for name, mount in ((f"{kind}_sim.toml", "eye-in-hand"), (f"{kind}_sim_eye_to_hand.toml", E2H)):
+            text = (STATIONS / name).read_text()
+            assert text == standalone_config_toml(kind, mount=mount), (
+                f"regenerate: python -c \"from mocks.standalone_camera import standalone_config_toml as t; "
+                f"open('fixtures/stations/{name}', 'w').write(t('{kind}', mount='{mount}'))\"")
+    e2h = (STATIONS / "ur_sim_eye_to_hand.toml").read_text()
+    assert 'address = "simcam://ur/127.0.0.2?mount=eye-to-hand"' in e2h and 'kind = "eye-to-hand"' in e2h
 
 
 def _wait_for_line(proc: subprocess.Popen, words: str, timeout_s: float) -> str:
@@ -58,19 +65,19 @@ def _wait_for_line(proc: subprocess.Popen, words: str, timeout_s: float) -> str:
     return got[-1]
 
 
-def _host_and_config(tmp_path: Path) -> tuple[str, Path]:
+def _host_and_config(tmp_path: Path, fixture: str = "ur_sim.toml") -> tuple[str, Path]:
     """The fixture as it is when its host is free (127.0.0.2); else the same config on a free one
     (another simulator of this machine may hold 127.0.0.2's fixed UR ports)."""
     from mocks.ur_controller import ports_free
 
-    cfg = STATIONS / "ur_sim.toml"
+    cfg = STATIONS / fixture
     if ports_free("127.0.0.2"):
         return "127.0.0.2", cfg
     for last in range(60, 250):
         host = f"127.0.0.{last}"
         if ports_free(host):
             text = cfg.read_text().replace("127.0.0.2", host).replace('urdf = "../robots/', f'urdf = "{STATIONS.parent}/robots/')
-            alt = tmp_path / "ur_sim.toml"
+            alt = tmp_path / fixture
             alt.write_text(text)
             return host, alt
     pytest.skip("no free loopback address for a UR simulator")
@@ -131,3 +138,89 @@ def test_the_camera_says_when_no_simulator_runs(tmp_path):
     assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1
     assert "no UR simulator on 127.0.0.199 is running; start it first: station sim ur --host 127.0.0.199" in r.stderr
     assert not (tmp_path / "x.png").exists()
+
+
+# -- eye-to-hand: the camera fixed in the cell, the board on the flange ---------------------------------
+
+
+def _station_runner(env: dict[str, str]):
+    def station(*argv: str, timeout: float = 120, fails: bool = False) -> subprocess.CompletedProcess:
+        r = subprocess.run(STATION + list(argv), cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+        assert (r.returncode != 0) if fails else (r.returncode == 0), (argv, r.stdout[-2000:], r.stderr[-2000:])
+        assert "Traceback" not in r.stderr
+        return r
+    return station
+
+
+def _stop(sim: subprocess.Popen) -> None:
+    sim.send_signal(signal.SIGTERM)
+    try:
+        sim.wait(15)
+    except subprocess.TimeoutExpired:
+        sim.kill()
+        raise
+
+
+def _assert_eye_to_hand_calibration(ds: Path, views: int) -> None:
+    """The dataset is eye-to-hand (station.dataset/2) and every combined mode beats Shah's
+    hand-eye-world against the simulator's truth: the fixed camera saw the board on the flange
+    move as the arm really moved, through the real driver and the controller's noisy encoders."""
+    meta = json.loads((ds / "dataset.json").read_text())
+    assert meta["format"] == "station.dataset/2" and meta["mount"] == {"kind": E2H}
+    cal = json.loads((ds / "calibration" / "calibration.json").read_text())
+    assert cal["mount"] == E2H and cal["shots"]["used"] == views
+    shah = cal["methods"][0]["truth"]
+    combined = [m["truth"] for m in cal["methods"] if m["name"].startswith("combined") and "," not in m["name"]]  # not do-no-harm candidates
+    assert combined and all(c["position_m"] < 0.25 * shah["position_m"] for c in combined), (shah, combined)
+    assert min(c["position_m"] for c in combined) < 80e-6, combined  # Shah: ~350 um on nominal kinematics
+
+
+def test_sim_ur_eye_to_hand_then_acquire_calibrate(tmp_path):
+    env = {**os.environ, "XDG_STATE_HOME": str(tmp_path / "state")}
+    host, cfg = _host_and_config(tmp_path, "ur_sim_eye_to_hand.toml")
+    sim = subprocess.Popen(STATION + ["sim", "ur", "--host", host, "--time-scale", "20", "--mount", E2H], cwd=ROOT,
+                           env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        ready = _wait_for_line(sim, "Ctrl-C to stop", 30)
+        assert f"simcam://ur/{host}?mount=eye-to-hand" in ready and E2H in ready
+        station = _station_runner(env)
+        # An eye-in-hand camera address against the eye-to-hand simulator: refused in one line.
+        r = station("camera", "capture", "--address", f"simcam://ur/{host}", "--out", str(tmp_path / "x.png"), fails=True)
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert f"simulates the eye-to-hand station, this address the eye-in-hand one; use camera address " \
+               f"simcam://ur/{host}?mount=eye-to-hand" in r.stderr and not (tmp_path / "x.png").exists()
+        ds = tmp_path / "DS"
+        r = station("acquire", "--config", str(cfg), "--out", str(ds), "--yes", "--views", "8")
+        assert "8 of 8 planned views recorded" in r.stdout
+        station("calibrate", str(ds), "--report", "md")
+        _assert_eye_to_hand_calibration(ds, 8)
+    finally:
+        _stop(sim)
+    assert not announcement_path("ur", host).exists()
+
+
+def test_sim_kuka_eye_to_hand_then_acquire_calibrate(tmp_path):
+    import socket
+
+    env = {**os.environ, "XDG_STATE_HOME": str(tmp_path / "state")}
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # a free port for the driver (RSI's listener)
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    text = (STATIONS / "kuka_sim_eye_to_hand.toml").read_text()
+    cfg = tmp_path / "kuka_sim_eye_to_hand.toml"
+    cfg.write_text(text.replace("127.0.0.1:49152", f"127.0.0.1:{port}")
+                   .replace('urdf = "../robots/', f'urdf = "{STATIONS.parent}/robots/'))
+    sim = subprocess.Popen(STATION + ["sim", "kuka", "--port", str(port), "--time-scale", "2", "--mount", E2H], cwd=ROOT,
+                           env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        ready = _wait_for_line(sim, "Ctrl-C to stop", 30)
+        assert f"simcam://kuka/127.0.0.1:{port}?mount=eye-to-hand" in ready
+        station = _station_runner(env)
+        ds = tmp_path / "DS"
+        r = station("acquire", "--config", str(cfg), "--out", str(ds), "--yes", "--views", "8", timeout=180)
+        assert "8 of 8 planned views recorded" in r.stdout
+        station("calibrate", str(ds), "--report", "md")
+        _assert_eye_to_hand_calibration(ds, 8)
+    finally:
+        _stop(sim)
+    assert not announcement_path("kuka", f"127.0.0.1:{port}").exists()

@@ -200,11 +200,50 @@ def test_station_acquire_sim_eye_to_hand_then_calibrate(tmp_path, capsys):
     assert shah["position_m"] / comb["position_m"] >= 20, (shah, comb)
 
 
+def test_station_demo_mount_eye_to_hand(tmp_path, capsys):
+    """`station demo --mount eye-to-hand`: the eye-to-hand world end to end, its error against the
+    truth printed; the default demo stays eye-in-hand (its dataset format 1)."""
+    rc = cli.run(["demo", "--mount", E2H, "--views", "12", "--time-scale", "60", "--dir", str(tmp_path / "d")])
+    out = capsys.readouterr().out
+    assert rc == 0, out[-2000:]
+    meta = json.loads((tmp_path / "d" / "dataset" / "dataset.json").read_text())
+    assert meta["format"] == FORMAT_V2 and meta["mount"] == {"kind": E2H} and meta["sim"]["mount"] == E2H
+    assert "simulated acquisition (sim, eye-to-hand): 12 of 12 planned views" in out
+    cal = json.loads((tmp_path / "d" / "calibration" / "calibration.json").read_text())
+    shah, comb = cal["methods"][0]["truth"], next(m for m in cal["methods"] if m["name"] == "combined weighted")["truth"]
+    assert cal["mount"] == E2H and comb["position_m"] < 60e-6 and shah["position_m"] / comb["position_m"] >= 5, (shah, comb)
+    m = re.search(r"held-out camera position error against the truth: Shah ([\d.]+) µm, combined ([\d.]+) µm", out)
+    assert m is not None, out[-1500:]
+    rc = cli.run(["demo", "--views", "8", "--time-scale", "60", "--dir", str(tmp_path / "e")])
+    assert rc == 0 and "simulated acquisition (sim): 8 of 8" in capsys.readouterr().out
+    assert json.loads((tmp_path / "e" / "dataset" / "dataset.json").read_text())["format"] == FORMAT
+
+
+def test_eye_to_hand_through_the_ur_and_kuka_drivers(tmp_path):
+    """--robot ur|kuka with the eye-to-hand world: the arms start at that world's home (the board on
+    the flange in the fixed camera's view) and the recorded shots see the board (the calibration
+    against the truth through ur_rtde / RSI: tests/station/test_cli_hardware_path.py)."""
+    from drivers.protocols import TRUTH_KEY
+    from station.simulated import acquire_simulated, sim_world
+
+    for kind, ts in (("ur", 20.0), ("kuka", 2.0)):
+        r = acquire_simulated(tmp_path / kind, robot=kind, views=2, time_scale=ts, mount=E2H)
+        assert r.new_shots == 2, kind
+        ds = load_dataset(tmp_path / kind)
+        assert ds.mount == E2H and ds.extra["sim"]["robot"] == kind
+        assert ds.extra["station_config"]["plan"]["standoff_m"] == 0.3
+        world = sim_world(ds.extra["sim"]["arm"], 0, mount=E2H)
+        for s in ds.shots:
+            q_true = np.array(s.extra["sim_q_true"])
+            assert np.max(np.abs(s.q - q_true)) < 1e-4 and s.extra["n_corners"] >= 8
+            # the camera rendered the eye-to-hand world at the simulator's true joints
+            assert np.allclose(s.extra[TRUTH_KEY], world.true_T_board_camera(q_true), atol=1e-9)
+
+
 @pytest.mark.parametrize("argv, words", [
-    (["--sim", "--mount", E2H, "--robot", "ur"], "--mount eye-to-hand simulates the in-process robot only"),
     (["--sim", "--mount", "sideways"], "--mount must be eye-in-hand or eye-to-hand, got 'sideways'"),
     (["--config", "fixtures/stations/sim.toml", "--mount", E2H], "apply to --sim only"),
-], ids=["e2h-ur", "unknown-mount", "mount-with-config"])
+], ids=["unknown-mount", "mount-with-config"])
 def test_acquire_mount_misuse_is_one_line(tmp_path, capsys, argv, words):
     rc = cli.run(["acquire", *argv, "--out", str(tmp_path / "ds")])
     err = capsys.readouterr().err.strip().splitlines()
