@@ -254,7 +254,8 @@ class NoiseFamily:
 STEP_NOISE_GRID = 41  # values of v tried: 0 and a log grid over six decades up to v_max (sigma x1.19)
 
 
-def _step_designs(r: F64, J: F64, steps: Mapping[str, F64], splits: Sequence[int]):
+def _step_designs(r: F64, J: F64, steps: Mapping[str, F64],
+                  splits: Sequence[int]) -> tuple[float, float, list[tuple[str, int, int, float, float]]]:
     """For whitened r (N, d), J (N, d, p) and jump blocks: the null fit's residual sum of squares
     and log det(J^T J); then per (cause, split) its rank, explained sum of squares and the log det
     its columns add (what an F statistic and a REML likelihood need)."""

@@ -170,7 +170,8 @@ def _assert_eye_to_hand_calibration(ds: Path, views: int) -> None:
     cal = json.loads((ds / "calibration" / "calibration.json").read_text())
     assert cal["mount"] == E2H and cal["shots"]["used"] == views
     shah = cal["methods"][0]["truth"]
-    combined = [m["truth"] for m in cal["methods"] if m["name"].startswith("combined") and "," not in m["name"]]  # not do-no-harm candidates
+    # the combined modes (not the do-no-harm candidates, "combined weighted, + joint offsets")
+    combined = [m["truth"] for m in cal["methods"] if m["name"].startswith("combined") and "," not in m["name"]]
     assert combined and all(c["position_m"] < 0.25 * shah["position_m"] for c in combined), (shah, combined)
     assert min(c["position_m"] for c in combined) < 80e-6, combined  # Shah: ~350 um on nominal kinematics
 
