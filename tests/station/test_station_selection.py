@@ -89,3 +89,45 @@ def test_a_recalibration_does_not_export_a_simpler_class_than_the_model_in_use(t
     assert held.selection is not None and held.selection.chosen == 2
     assert len(held.chosen.result.params) > len(free.chosen.result.params)
     assert any("does not export a simpler one" in s for s in held.selection.steps)
+
+
+def _noisy_fit(N, v_true, step_at=None, jump=0.0, seed=0):
+    """Residual rows of a linear 4-parameter fit whose noise is base + v * extra: the last 6 shots
+    far out on the levers (a large extra: a tour ending in an optimal design's extreme views), the
+    joint noise v_true."""
+    from calib.selection import NoiseFamily
+
+    rng = np.random.default_rng(seed)
+    J = rng.normal(size=(N, 6, 4))
+    lever = np.where(np.arange(N) >= N - 6, 3.0, 0.3)
+    A = rng.normal(size=(N, 6, 2)) * lever[:, None, None]
+    extra = A @ np.swapaxes(A, 1, 2)
+    base = np.broadcast_to(np.eye(6), (N, 6, 6)).copy()
+    C = base + v_true * extra
+    y = (np.linalg.cholesky(C) @ rng.normal(size=(N, 6, 1)))[:, :, 0]
+    if step_at is not None:
+        y[step_at:] += jump * np.array([1.0, -0.5, 0.2, 0, 0, 0])
+    W = np.linalg.inv(np.linalg.cholesky(C))
+    Jw = (W @ J).reshape(-1, 4)
+    beta, *_ = np.linalg.lstsq(Jw, (W @ y[:, :, None]).reshape(-1), rcond=None)
+    e = y - (J @ beta)
+    return e, J, {"board": np.broadcast_to(np.eye(6), (N, 6, 6)).copy()}, NoiseFamily(base, extra, 4.0), C
+
+
+def test_step_change_noise_estimates_the_joint_noise_and_keeps_its_power():
+    """A noise model without the joint-reading part makes the far-out shots look like a jump (the
+    fixed-weight test cries wolf); estimated under each alternative it does not, and a real jump is
+    still found at its split."""
+    from calib.selection import step_change_noise
+
+    fixed = noisy = 0
+    for s in range(30):
+        e, J, steps, fam, _ = _noisy_fit(20, 1.0, seed=s)
+        Wb = np.linalg.inv(np.linalg.cholesky(fam.base))  # the joint noise left out
+        fixed += step_change((Wb @ e[:, :, None])[:, :, 0], Wb @ J, {k: Wb @ c for k, c in steps.items()}).p_value < 0.01
+        noisy += step_change_noise(e, J, steps, fam).p_value < 0.01
+    assert fixed >= 5 and noisy <= 2, (fixed, noisy)
+    e, J, steps, fam, _ = _noisy_fit(20, 1.0, step_at=9, jump=4.0, seed=1)
+    st = step_change_noise(e, J, steps, fam)
+    assert st.split == 9 and st.what == "board" and st.p_value < 1e-4, st
+    assert step_change_noise(*_noisy_fit(4, 1.0)[:4]).p_value == 1.0  # too few shots to split
