@@ -163,7 +163,7 @@ def acquire_simulated(
     identification (``station.acquire.plan_acquisition``). The dataset records how to rebuild the station
     and which faults fired ("sim" in dataset.json) so ``resume_simulated`` / ``--resume`` can
     continue it without repeating them. mount: "eye-to-hand" for the world with the camera fixed in
-    the cell and the board on the flange (robot "sim" only; a station.dataset/2 folder). plan_seed:
+    the cell and the board on the flange (any robot kind; a station.dataset/2 folder). plan_seed:
     the planner's seed ([plan] seed): another seed plans other views of the same world (an
     independent verification set for ``station calibrate --verify-dataset``).
     """

@@ -31,9 +31,9 @@ KIND@VIEW[:ARG], repeatable, fires a fault as the acquisition reaches that view 
 number, from 1); a fault that fired does not fire again on --resume.
 
 With --sim the station is simulated (20 views unless --views says otherwise); --mount
-eye-to-hand simulates a camera fixed in the cell looking at the board on the flange (the
-in-process robot only; the dataset is a station.dataset/2 folder, which `station calibrate`
-calibrates as eye-to-hand). A config says its setup in [camera.mount] kind. The same --seed
+eye-to-hand simulates a camera fixed in the cell looking at the board on the flange (every
+--robot; the dataset is a station.dataset/2 folder, which `station calibrate` calibrates as
+eye-to-hand). A config says its setup in [camera.mount] kind. The same --seed
 gives the same world, plan and views; the numbers are not bit-exact from run to run: the
 simulated arm runs on a clock that follows wall time (times --time-scale), so where it is
 sampled at each exposure and the encoder noise drawn at each joint reading depend on the
@@ -46,6 +46,7 @@ Examples:
   station acquire --sim --out /tmp/sim-ds        # simulated, no config
   station acquire --sim --robot ur --seed 3 --out /tmp/sim-ur
   station acquire --sim --mount eye-to-hand --out /tmp/sim-e2h
+  station acquire --sim --robot ur --mount eye-to-hand --out /tmp/ur-e2h
   station acquire --sim --sim-fault pstop@4 --out /tmp/sim-pstop
   station acquire --sim --robot ur --sim-fault drop@3:1 --out /tmp/sim-drop
   station acquire --sim --robot kuka --sim-fault rsi-late@2 --out /tmp/rsi
@@ -77,9 +78,9 @@ class _LazyHelp(TyperCommand):
         super().format_help(ctx, formatter)
 
 
-def register(app: typer.Typer) -> None:  # noqa: C901 -- only through the nested acquire_cmd below
+def register(app: typer.Typer) -> None:
     @app.command("acquire", cls=_LazyHelp, help=HELP, short_help="Plan views, move the robot through them and record a dataset (--config, --sim or --resume).")
-    def acquire_cmd(  # noqa: C901 -- one branch per mode (--config, --sim, --resume) and option check; split pending (issue 10)
+    def acquire_cmd(
         config: Path | None = typer.Option(None, "--config", "-c", help="Station config (TOML)."),
         out: Path | None = typer.Option(None, "--out", "-o", help="New dataset folder."),
         resume_dir: Path | None = typer.Option(None, "--resume", help="Continue the dataset in this folder."),
@@ -92,39 +93,14 @@ def register(app: typer.Typer) -> None:  # noqa: C901 -- only through the nested
         yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before the first motion (hardware)."),
         fault: list[str] | None = typer.Option(None, "--sim-fault", help="With --sim: fire a fault KIND@VIEW[:ARG] (repeatable; kinds below)."),
         optimize: str | None = typer.Option(None, "--optimize", help="Choose the views for the identification from a large feasible pool: d (D-optimal) or o1 (observability index); default random views."),
-        mount: str = typer.Option("eye-in-hand", "--mount", help="With --sim: eye-in-hand (camera on the flange) | eye-to-hand (camera fixed, board on the flange; --robot sim)."),
+        mount: str = typer.Option("eye-in-hand", "--mount", help="With --sim: eye-in-hand (camera on the flange) | eye-to-hand (camera fixed, board on the flange)."),
         plan_seed: int | None = typer.Option(None, "--plan-seed", help="Seed of the view planner (default: the config's [plan] seed; 0 with --sim). Another seed plans other views of the same station: an independent verification set (station calibrate --verify-dataset)."),
     ) -> None:
         from station.errors import StationError
 
-        modes = [m for m, on in (("--config", config is not None and resume_dir is None), ("--sim", sim), ("--resume", resume_dir is not None)) if on]
-        if len(modes) != 1:
-            raise StationError("give exactly one of --config FILE, --sim or --resume DATASET (see station acquire --help)")
-        if sim and config is not None:
-            raise StationError("--sim needs no --config (the simulated station makes its own)")
-        if not sim and (robot != "sim" or arm is not None or seed != 0 or fault is not None or mount != "eye-in-hand"):
-            raise StationError("--robot, --arm, --seed, --mount and --sim-fault apply to --sim only (a config names its "
-                               "devices and says its setup in [camera.mount] kind)")
-        if mount not in ("eye-in-hand", "eye-to-hand"):
-            raise StationError(f"--mount must be eye-in-hand or eye-to-hand, got {mount!r}")
-        if mount == "eye-to-hand" and robot != "sim":
-            raise StationError(f"--mount eye-to-hand simulates the in-process robot only (--robot sim, not {robot!r})")
-        if resume_dir is not None and out is not None:
-            raise StationError("--resume continues the dataset where it is: drop --out")
-        if resume_dir is None and out is None:
-            raise StationError("--out DATASET is required for a new acquisition")
-        if views is not None and views < 1:
-            raise StationError(f"--views must be >= 1, got {views}")
-        if optimize is not None and optimize not in ("d", "o1"):
-            raise StationError(f"--optimize must be d or o1, got {optimize!r}")
-        if optimize is not None and resume_dir is not None:
-            raise StationError("--optimize plans a new acquisition; a resumed one keeps the plan saved in its dataset")
-        if time_scale is not None and not time_scale > 0:
-            raise StationError(f"--time-scale must be > 0, got {time_scale}")
-        if plan_seed is not None and resume_dir is not None:
-            raise StationError("--plan-seed plans a new acquisition; a resumed one keeps the plan saved in its dataset")
-        if plan_seed is not None and plan_seed < 0:
-            raise StationError(f"--plan-seed must be >= 0, got {plan_seed}")
+        _check_options(config=config, out=out, sim=sim, resume_dir=resume_dir, robot=robot, arm=arm, seed=seed,
+                       fault=fault, mount=mount, views=views, optimize=optimize, time_scale=time_scale,
+                       plan_seed=plan_seed)
         if resume_dir is not None:  # checked first: --resume DATASET --config FILE is a resume
             run_resume(resume_dir, config=config, yes=yes, time_scale=time_scale)
             return
@@ -149,6 +125,37 @@ def register(app: typer.Typer) -> None:  # noqa: C901 -- only through the nested
         else:
             assert config is not None
             run_config(config, out, views=views, yes=yes, optimize=optimize, plan_seed=plan_seed)
+
+
+def _check_options(*, config: Path | None, out: Path | None, sim: bool, resume_dir: Path | None, robot: str,
+                   arm: str | None, seed: int, fault: list[str] | None, mount: str, views: int | None,
+                   optimize: str | None, time_scale: float | None, plan_seed: int | None) -> None:
+    """StationError (exit 2) naming the first option `station acquire` cannot run with, before
+    anything is planned, started or moved."""
+    from station.errors import StationError
+
+    modes = [on for on in (config is not None and resume_dir is None, sim, resume_dir is not None) if on]
+    rules = (  # (refused, why), in the order an operator reads the options
+        (len(modes) != 1, "give exactly one of --config FILE, --sim or --resume DATASET (see station acquire --help)"),
+        (sim and config is not None, "--sim needs no --config (the simulated station makes its own)"),
+        (not sim and (robot != "sim" or arm is not None or seed != 0 or fault is not None or mount != "eye-in-hand"),
+         "--robot, --arm, --seed, --mount and --sim-fault apply to --sim only (a config names its "
+         "devices and says its setup in [camera.mount] kind)"),
+        (mount not in ("eye-in-hand", "eye-to-hand"), f"--mount must be eye-in-hand or eye-to-hand, got {mount!r}"),
+        (resume_dir is not None and out is not None, "--resume continues the dataset where it is: drop --out"),
+        (resume_dir is None and out is None, "--out DATASET is required for a new acquisition"),
+        (views is not None and views < 1, f"--views must be >= 1, got {views}"),
+        (optimize is not None and optimize not in ("d", "o1"), f"--optimize must be d or o1, got {optimize!r}"),
+        (optimize is not None and resume_dir is not None,
+         "--optimize plans a new acquisition; a resumed one keeps the plan saved in its dataset"),
+        (time_scale is not None and not time_scale > 0, f"--time-scale must be > 0, got {time_scale}"),
+        (plan_seed is not None and resume_dir is not None,
+         "--plan-seed plans a new acquisition; a resumed one keeps the plan saved in its dataset"),
+        (plan_seed is not None and plan_seed < 0, f"--plan-seed must be >= 0, got {plan_seed}"),
+    )
+    for refused, why in rules:
+        if refused:
+            raise StationError(why)
 
 
 # ----------------------------------------------------------------------------------------------
