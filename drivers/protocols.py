@@ -8,12 +8,17 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Protocol, TypeAlias, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
 
 from calib.camera import CameraModel
+
+# A JSON document (what json.load returns and json.dump takes). The one alias for JSON across the
+# code: defined here, the lowest module that both drivers/ and station/ may import.
+JsonValue: TypeAlias = "None | bool | int | float | str | list[JsonValue] | dict[str, JsonValue]"
+JsonObject: TypeAlias = "dict[str, JsonValue]"
 
 
 @dataclass(frozen=True)
@@ -110,7 +115,7 @@ class Still:
     # Extra facts the device reports with the frame (sensor temperature, frame number...). A simulated
     # camera also puts its ground truth here (under TRUTH_KEY), which the acquisition
     # records in the shot so reports can show the error against the truth.
-    meta: Mapping[str, Any] = field(default_factory=dict)
+    meta: Mapping[str, JsonValue] = field(default_factory=dict)
 
 
 @runtime_checkable
