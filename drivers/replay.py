@@ -26,7 +26,6 @@ import re
 import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 from urllib.parse import parse_qsl, unquote, urlsplit
 
 import cv2
@@ -35,7 +34,7 @@ from numpy.typing import NDArray
 
 from calib.camera import CameraModel
 from drivers.errors import DriverError
-from drivers.protocols import CameraSettings, Still
+from drivers.protocols import CameraSettings, JsonObject, JsonValue, Still
 from drivers.registry import register
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp")
@@ -50,15 +49,15 @@ class ReplayItem:
     path: Path
     timestamp_s: float | None = None
     settings: CameraSettings | None = None
-    meta: dict[str, Any] | None = None
+    meta: JsonObject | None = None
 
 
-def _natural_key(name: str) -> list[Any]:
+def _natural_key(name: str) -> list[int | str]:
     """img2.png before img10.png: digit runs compare as numbers."""
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
 
-def parse_camera_block(block: Any, where: str) -> CameraModel:
+def parse_camera_block(block: JsonValue, where: str) -> CameraModel:
     """A dataset.json ``camera`` block ({width, height, K, dist}) as a CameraModel.
 
     Raises DriverError naming ``where`` (the file) and the field at fault.
@@ -79,17 +78,26 @@ def parse_camera_block(block: Any, where: str) -> CameraModel:
         raise DriverError(f"{where}: bad camera block: {e}") from e
 
 
-def _settings_from(record: dict[str, Any]) -> CameraSettings | None:
-    vals = {k: record.get(k) for k in ("exposure_us", "iso", "focus")}
-    if all(v is None for v in vals.values()):
+def _int_or_none(v: JsonValue) -> int | None:
+    if v is None:
+        return None
+    if not isinstance(v, (int, float, str)):
+        raise TypeError(f"not a number: {v!r}")
+    return int(v)
+
+
+def _settings_from(record: JsonObject) -> CameraSettings | None:
+    vals = [record.get(k) for k in ("exposure_us", "iso", "focus")]
+    if all(v is None for v in vals):
         return None
     try:
-        return CameraSettings(**{k: None if v is None else int(v) for k, v in vals.items()})
+        exposure_us, iso, focus = (_int_or_none(v) for v in vals)
     except (TypeError, ValueError):
         return None
+    return CameraSettings(exposure_us=exposure_us, iso=iso, focus=focus)
 
 
-def _read_json(path: Path) -> Any:
+def _read_json(path: Path) -> JsonValue:
     try:
         return json.loads(path.read_text(encoding="utf-8"))
     except OSError as e:
