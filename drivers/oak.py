@@ -38,6 +38,8 @@ import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, fields, replace
+# Any only for option values (from the address query or keyword options) that go by field name into
+# OakOptions (constructor, dataclasses.replace): mypy cannot match a **mapping to the fields.
 from typing import Any
 from urllib.parse import parse_qsl, urlsplit
 
@@ -47,7 +49,7 @@ from numpy.typing import NDArray
 
 from calib.camera import VALID_DIST_LENGTHS, CameraModel
 from drivers.errors import AddressError, ConnectionLostError, DriverError, DriverTimeoutError
-from drivers.protocols import CameraSettings, Still
+from drivers.protocols import CameraSettings, JsonObject, Still
 from drivers.registry import register
 
 # The station runs on lab machines that must not phone home; the user's own setting wins.
@@ -327,21 +329,28 @@ class OakLink:
     or None; has_autofocus: the camera has a focus motor. Tests build one from host queues.
     """
 
-    frames: Any
-    control: Any
-    request: Any | None = None
-    calibration: Any | None = None
+    frames: dai.MessageQueue
+    control: dai.InputQueue | dai.MessageQueue
+    request: dai.InputQueue | dai.MessageQueue | None = None
+    calibration: dai.CalibrationHandler | None = None
     has_autofocus: bool = True
     sensor: str = ""
     device_id: str = ""
-    pipeline: Any | None = None
-    device: Any | None = None
+    pipeline: dai.Pipeline | None = None
+    device: dai.Device | None = None
 
     def close(self) -> None:
-        for thing, how in ((self.pipeline, "stop"), (self.device, "close")):
-            if thing is not None:
-                with contextlib.suppress(Exception):
-                    getattr(thing, how)()
+        _stop_quietly(self.pipeline, self.device)
+
+
+def _stop_quietly(pipeline: dai.Pipeline | None, device: dai.Device | None) -> None:
+    """Stop the pipeline, then close the device; errors ignored (the link is going anyway)."""
+    if pipeline is not None:
+        with contextlib.suppress(Exception):
+            pipeline.stop()
+    if device is not None:
+        with contextlib.suppress(Exception):
+            device.close()
 
 
 def _describe_search(target: str | None, opts: OakOptions) -> str:
@@ -381,22 +390,23 @@ def _find_device(address: str, target: str | None, opts: OakOptions) -> dai.Devi
 def open_link(address: str, target: str | None, opts: OakOptions) -> OakLink:
     """Connect, build and start the full-resolution pipeline for one camera socket."""
     device = _find_device(address, target, opts)
-    link = OakLink(frames=None, control=None, device=device)
+    device_id = ""
+    pipeline: dai.Pipeline | None = None
     try:
-        link.device_id = device.getDeviceId()
+        device_id = device.getDeviceId()
         socket = opts.board_socket
         features = {f.socket: f for f in device.getConnectedCameraFeatures()}
         if socket not in features:
             have = ", ".join(s.name for s in features) or "none"
-            raise DriverError(f"camera {address}: device {link.device_id} has no camera on {socket.name} (has {have})")
-        link.has_autofocus = bool(features[socket].hasAutofocus)
-        link.sensor = str(features[socket].sensorName)
+            raise DriverError(f"camera {address}: device {device_id} has no camera on {socket.name} (has {have})")
+        has_autofocus = bool(features[socket].hasAutofocus)
+        sensor = str(features[socket].sensorName)
+        calibration: dai.CalibrationHandler | None = None
         try:
-            link.calibration = device.readCalibration()
+            calibration = device.readCalibration()
         except RuntimeError as e:
             log.warning("camera %s: no readable factory calibration: %s", address, e)
         pipeline = dai.Pipeline(device)
-        link.pipeline = pipeline
         cam = pipeline.create(dai.node.Camera).build(socket)
         out = cam.requestFullResolutionOutput(fps=opts.fps, useHighestResolution=opts.highest)
         if opts.gate == "device":
@@ -405,19 +415,22 @@ def open_link(address: str, target: str | None, opts: OakOptions) -> OakLink:
             out.link(script.inputs["frames"])
             script.inputs["frames"].setBlocking(False)
             script.inputs["frames"].setMaxSize(1)
-            link.request = script.inputs["request"].createInputQueue()
-            link.frames = script.outputs["still"].createOutputQueue(4, False)
+            request: dai.InputQueue | None = script.inputs["request"].createInputQueue()
+            frames = script.outputs["still"].createOutputQueue(4, False)
         else:
-            link.frames = out.createOutputQueue(2, False)
-        link.control = cam.inputControl.createInputQueue()
+            request = None
+            frames = out.createOutputQueue(2, False)
+        control = cam.inputControl.createInputQueue()
         pipeline.start()
-        return link
+        return OakLink(frames=frames, control=control, request=request, calibration=calibration,
+                       has_autofocus=has_autofocus, sensor=sensor,
+                       device_id=device_id, pipeline=pipeline, device=device)
     except DriverError:
-        link.close()
+        _stop_quietly(pipeline, device)
         raise
     except RuntimeError as e:
-        link.close()
-        raise DriverError(f"camera {address}: could not start the capture pipeline on {link.device_id}: {e}") from e
+        _stop_quietly(pipeline, device)
+        raise DriverError(f"camera {address}: could not start the capture pipeline on {device_id}: {e}") from e
 
 
 class OakCamera:
@@ -525,10 +538,10 @@ class OakCamera:
                 meta=self._frame_meta(frame),
             )
 
-    def _frame_meta(self, frame: dai.ImgFrame) -> dict[str, Any]:
+    def _frame_meta(self, frame: dai.ImgFrame) -> JsonObject:
         """JSON-friendly per-frame facts for the shot record."""
         link = self._require()
-        meta: dict[str, Any] = {
+        meta: JsonObject = {
             "camera": "oak",
             "device_id": link.device_id,
             "sensor": link.sensor,
@@ -558,7 +571,7 @@ class OakCamera:
             return camera_model_from_calibration(link.calibration, sock, *self._size, source=f"camera {self.address}")
 
     # --- the gate ---------------------------------------------------------------------------
-    def _send(self, queue: Any, msg: Any, what: str) -> None:
+    def _send(self, queue: dai.InputQueue | dai.MessageQueue, msg: dai.ADatatype, what: str) -> None:
         try:
             queue.send(msg)
         except _LINK_ERRORS as e:
