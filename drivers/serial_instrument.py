@@ -27,6 +27,8 @@ import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, fields, replace
+# Any only for option values (from the address query or keyword options) that go by field name into
+# SerialOptions (constructor, dataclasses.replace): mypy cannot match a **mapping to the fields.
 from typing import Any
 from urllib.parse import parse_qsl, urlsplit
 
@@ -97,7 +99,7 @@ class SerialOptions:
 _BOOL = {"1": True, "true": True, "yes": True, "on": True, "0": False, "false": False, "no": False, "off": False}
 
 
-def _coerce(name: str, raw: str) -> Any:
+def _coerce(name: str, raw: str) -> int | float | bool | str | None:
     """Convert one address query value to the SerialOptions field type."""
     if name in ("baudrate", "bytesize"):
         return int(raw)
