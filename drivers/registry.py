@@ -8,6 +8,7 @@ Schemes are registered by the modules that implement them; simulators register t
 from __future__ import annotations
 
 from collections.abc import Callable
+# Any only in register()'s implementation signature: its overloads carry the types.
 from typing import Any, Literal, TypeVar, overload
 from urllib.parse import urlsplit
 
@@ -46,7 +47,7 @@ def register(kind: Kind, scheme: str, factory: Callable[..., Any]) -> None:
         raise ValueError(f"unknown device kind {kind!r} (robot, camera or instrument)")
 
 
-def _open(kind: Kind, factories: dict[str, Callable[..., D]], address: str, **options: Any) -> D:
+def _open(kind: Kind, factories: dict[str, Callable[..., D]], address: str, **options: object) -> D:
     scheme = urlsplit(address).scheme
     if not scheme:
         raise AddressError(f"{kind} address {address!r} has no scheme (expected e.g. 'ur://127.0.0.1')")
@@ -63,16 +64,16 @@ def _open(kind: Kind, factories: dict[str, Callable[..., D]], address: str, **op
     return factory(address, **options)
 
 
-def open_robot(address: str, **options: Any) -> Robot:
+def open_robot(address: str, **options: object) -> Robot:
     """The robot at ``address`` (not yet connected); AddressError for an unknown scheme."""
     return _open("robot", _ROBOTS, address, **options)
 
 
-def open_camera(address: str, **options: Any) -> Camera:
+def open_camera(address: str, **options: object) -> Camera:
     """The camera at ``address`` (not yet opened); AddressError for an unknown scheme."""
     return _open("camera", _CAMERAS, address, **options)
 
 
-def open_instrument(address: str, **options: Any) -> Instrument:
+def open_instrument(address: str, **options: object) -> Instrument:
     """The instrument at ``address`` (not yet connected); AddressError for an unknown scheme."""
     return _open("instrument", _INSTRUMENTS, address, **options)
