@@ -32,6 +32,8 @@ import time
 from collections.abc import Callable
 from multiprocessing.connection import Connection
 from pathlib import Path
+# Any only for what ur_rtde's (untyped, compiled) methods return through the proxy: the values
+# cross the process boundary as pickled and drivers/ur.py reads them as ur_rtde documents them.
 from typing import Any
 
 from drivers.errors import ConnectionLostError
@@ -61,7 +63,7 @@ class _AsyncStatus:
         return self._value
 
 
-def _plain(v: Any) -> Any:
+def _plain(v: Any) -> object:
     """A result that can cross the process boundary."""
     if hasattr(v, "isAsyncOperationRunning"):
         return _AsyncStatus(bool(v.isAsyncOperationRunning()), int(v.operationId()), int(v.value()))
@@ -78,18 +80,18 @@ def _serve(fd: int) -> None:
     from concurrent.futures import ThreadPoolExecutor
 
     conn = Connection(fd)
-    objects: dict[int, Any] = {}
+    objects: dict[int, object] = {}  # ur_rtde's interface objects
     send_lock = threading.Lock()
     pool = ThreadPoolExecutor(max_workers=16, thread_name_prefix="rtde-call")
 
-    def reply(rid: int, ok: bool, value: Any) -> None:
+    def reply(rid: int, ok: bool, value: object) -> None:
         with send_lock:
             try:
                 conn.send((rid, ok, value))
             except (OSError, ValueError):
                 pass
 
-    def run(rid: int, op: str, oid: int, name: str, args: tuple[Any, ...]) -> None:
+    def run(rid: int, op: str, oid: int, name: str, args: tuple[object, ...]) -> None:
         try:
             if op == "new":
                 mod, cls = name.split(":")
@@ -130,7 +132,7 @@ class Remote:
         if name.startswith("_"):
             raise AttributeError(name)
 
-        def call(*args: Any) -> Any:
+        def call(*args: object) -> Any:
             return self._host.call(self._oid, name, args)
 
         return call
@@ -215,7 +217,7 @@ class RtdeHost:
             return f"the {self.label} process died ({'signal ' + signal.Signals(-rc).name if rc < 0 else f'exit code {rc}'})"
         return self._dead
 
-    def _request(self, op: str, oid: int, name: str, args: tuple[Any, ...]) -> Any:
+    def _request(self, op: str, oid: int, name: str, args: tuple[object, ...]) -> Any:
         if self._dead:
             raise HostDied(self._dead)
         rid = next(self._ids)
@@ -238,7 +240,7 @@ class RtdeHost:
             raise HostDied(text)
         raise RuntimeError(text)
 
-    def new(self, module: str, cls: str, *args: Any) -> Remote:
+    def new(self, module: str, cls: str, *args: object) -> Remote:
         """Build ``module.cls(*args)`` in the child (module: one of rtde_receive, rtde_control,
         dashboard_client); raises RuntimeError with ur_rtde's message when it throws."""
         if module not in _MODULES:
@@ -249,7 +251,7 @@ class RtdeHost:
         self._objects.append(r)
         return r
 
-    def call(self, oid: int, name: str, args: tuple[Any, ...]) -> Any:
+    def call(self, oid: int, name: str, args: tuple[object, ...]) -> Any:
         return self._request("call", oid, name, args)
 
     def close(self, disconnect_timeout_s: float = 2.0) -> None:
@@ -289,7 +291,7 @@ class RtdeHost:
         self._conn.close()
 
 
-def _quietly(fn: Callable[[], Any]) -> None:
+def _quietly(fn: Callable[[], object]) -> None:
     try:
         fn()
     except Exception:  # disconnecting a dead object: nothing to do
