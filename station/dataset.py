@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 from calib.board import BoardSpec
 from calib.camera import VALID_DIST_LENGTHS, CameraModel
 from calib.se3 import is_rigid
+from drivers.protocols import JsonObject, JsonValue
 from station.errors import DatasetError
 from station.fileio import atomic_write_bytes as _atomic_write
 from station.fileio import dumps
@@ -97,7 +98,7 @@ class Shot:
     q: F64
     image: Path | None = None
     T_board_camera: F64 | None = None
-    extra: Mapping[str, Any] = field(default_factory=dict)
+    extra: Mapping[str, JsonValue] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if isinstance(self.id, bool) or not isinstance(self.id, (int, np.integer)) or self.id < 0:
@@ -134,6 +135,7 @@ class Dataset:
     robot: RobotInfo
     camera: CameraModel | None
     board: BoardSpec | None
+    # Any, not JsonValue, while station/simulated.py reads its "sim" block without narrowing (issue 10).
     extra: Mapping[str, Any]
     shots: tuple[Shot, ...]
     warnings: tuple[str, ...] = ()
@@ -201,7 +203,7 @@ def _err(file: Path, fld: str | None, msg: str, line: int | None = None) -> Data
     return DatasetError(f"{_where(file, fld, line)}: {msg}")
 
 
-def _number(v: Any, file: Path, fld: str, line: int | None = None) -> float:
+def _number(v: object, file: Path, fld: str, line: int | None = None) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise _err(file, fld, f"expected a number, got {json.dumps(v)}", line)
     if not math.isfinite(v):
@@ -209,7 +211,7 @@ def _number(v: Any, file: Path, fld: str, line: int | None = None) -> float:
     return float(v)
 
 
-def _int(v: Any, file: Path, fld: str, line: int | None = None, minimum: int | None = None) -> int:
+def _int(v: object, file: Path, fld: str, line: int | None = None, minimum: int | None = None) -> int:
     if isinstance(v, bool) or not isinstance(v, int):
         raise _err(file, fld, f"expected an integer, got {json.dumps(v)}", line)
     if minimum is not None and v < minimum:
@@ -217,7 +219,7 @@ def _int(v: Any, file: Path, fld: str, line: int | None = None, minimum: int | N
     return v
 
 
-def _matrix(v: Any, rows: int, cols: int, file: Path, fld: str, line: int | None = None) -> F64:
+def _matrix(v: object, rows: int, cols: int, file: Path, fld: str, line: int | None = None) -> F64:
     if not isinstance(v, list) or len(v) != rows or not all(isinstance(r, list) and len(r) == cols for r in v):
         shape = _shape_of(v)
         raise _err(file, fld, f"expected a {rows}x{cols} nested list, got shape {shape}", line)
@@ -227,7 +229,7 @@ def _matrix(v: Any, rows: int, cols: int, file: Path, fld: str, line: int | None
     )
 
 
-def _shape_of(v: Any) -> str:
+def _shape_of(v: object) -> str:
     if not isinstance(v, list):
         return type(v).__name__
     inner = {len(r) if isinstance(r, list) else -1 for r in v}
@@ -236,13 +238,13 @@ def _shape_of(v: Any) -> str:
     return f"list of {len(v)}"
 
 
-def _str(v: Any, file: Path, fld: str) -> str:
+def _str(v: object, file: Path, fld: str) -> str:
     if not isinstance(v, str) or not v:
         raise _err(file, fld, f"expected a non-empty string, got {json.dumps(v)}")
     return v
 
 
-def _block(meta: Mapping, key: str, file: Path) -> Mapping:
+def _block(meta: Mapping[str, JsonValue], key: str, file: Path) -> JsonObject:
     if key not in meta:
         raise _err(file, key, "missing")
     b = meta[key]
@@ -251,7 +253,7 @@ def _block(meta: Mapping, key: str, file: Path) -> Mapping:
     return b
 
 
-def _req(block: Mapping, key: str, file: Path, prefix: str) -> Any:
+def _req(block: Mapping[str, JsonValue], key: str, file: Path, prefix: str) -> JsonValue:
     if key not in block:
         raise _err(file, f"{prefix}.{key}", "missing")
     return block[key]
@@ -371,7 +373,7 @@ def _check_q(q: F64, robot: RobotInfo, chain: _Chain, file: Path, line: int | No
 # dataset.json
 
 
-def _parse_robot(meta: Mapping, folder: Path, file: Path) -> tuple[RobotInfo, _Chain]:
+def _parse_robot(meta: Mapping[str, JsonValue], folder: Path, file: Path) -> tuple[RobotInfo, _Chain]:
     b = _block(meta, "robot", file)
     urdf_rel = _relative_inside(_str(_req(b, "urdf", file, "robot"), file, "robot.urdf"), folder, file, "robot.urdf")
     base = _str(_req(b, "base_frame", file, "robot"), file, "robot.base_frame")
@@ -379,8 +381,7 @@ def _parse_robot(meta: Mapping, folder: Path, file: Path) -> tuple[RobotInfo, _C
     joints = _req(b, "joints", file, "robot")
     if not isinstance(joints, list) or not joints:
         raise _err(file, "robot.joints", f"expected a non-empty list of joint names, got {json.dumps(joints)}")
-    for i, n in enumerate(joints):
-        _str(n, file, f"robot.joints[{i}]")
+    names = tuple(_str(n, file, f"robot.joints[{i}]") for i, n in enumerate(joints))
     urdf_path = folder / urdf_rel
     try:
         text = urdf_path.read_text()
@@ -388,13 +389,13 @@ def _parse_robot(meta: Mapping, folder: Path, file: Path) -> tuple[RobotInfo, _C
         raise _err(file, "robot.urdf", f"{urdf_path} not found (the dataset keeps its own copy of the URDF)") from None
     except (OSError, UnicodeDecodeError) as e:
         raise _err(file, "robot.urdf", f"cannot read {urdf_path}: {e}") from e
-    robot = RobotInfo(urdf_rel, base, flange, tuple(joints))
+    robot = RobotInfo(urdf_rel, base, flange, names)
     chain = _inspect_chain(text, base, flange, file, str(urdf_rel))
     _check_listed_joints(robot.joints, chain, file, str(urdf_rel), base, flange)
     return robot, chain
 
 
-def _parse_camera(b: Mapping, file: Path) -> CameraModel:
+def _parse_camera(b: Mapping[str, JsonValue], file: Path) -> CameraModel:
     w = _int(_req(b, "width", file, "camera"), file, "camera.width", minimum=1)
     h = _int(_req(b, "height", file, "camera"), file, "camera.height", minimum=1)
     K = _matrix(_req(b, "K", file, "camera"), 3, 3, file, "camera.K")
@@ -412,7 +413,7 @@ def _parse_camera(b: Mapping, file: Path) -> CameraModel:
         raise _err(file, "camera", str(e)) from e
 
 
-def _parse_board(b: Mapping, file: Path) -> BoardSpec:
+def _parse_board(b: Mapping[str, JsonValue], file: Path) -> BoardSpec:
     kind = _req(b, "kind", file, "board")
     if kind not in ("charuco", "chessboard"):
         raise _err(file, "board.kind", f"unknown board kind {json.dumps(kind)} (supported: \"charuco\", \"chessboard\")")
@@ -449,7 +450,7 @@ def _parse_board(b: Mapping, file: Path) -> BoardSpec:
         raise _err(file, "board.detection" if "detection" in str(e) else "board", str(e)) from e
 
 
-def _read_json_file(path: Path) -> tuple[dict, bytes]:
+def _read_json_file(path: Path) -> tuple[JsonObject, bytes]:
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
@@ -467,7 +468,7 @@ def _read_json_file(path: Path) -> tuple[dict, bytes]:
     return meta, raw
 
 
-def _parse_mount(meta: Mapping, file: Path) -> str:
+def _parse_mount(meta: Mapping[str, JsonValue], file: Path) -> str:
     """The mount kind: "eye-in-hand" for version 1 (which has no mount block), the block's kind for
     version 2. A version-1 file with a mount block is refused rather than read as eye-in-hand."""
     if meta["format"] == FORMAT:
@@ -489,7 +490,7 @@ def _parse_mount(meta: Mapping, file: Path) -> str:
     return str(kind)
 
 
-def _parse_meta(folder: Path) -> tuple[dict, bytes, RobotInfo, _Chain, CameraModel | None, BoardSpec | None, str]:
+def _parse_meta(folder: Path) -> tuple[JsonObject, bytes, RobotInfo, _Chain, CameraModel | None, BoardSpec | None, str]:
     file = folder / META_FILE
     meta, raw = _read_json_file(file)
     if "format" not in meta:
@@ -508,7 +509,7 @@ def _parse_meta(folder: Path) -> tuple[dict, bytes, RobotInfo, _Chain, CameraMod
 
 
 def _parse_shot(  # noqa: C901 -- one check per shot field, each with its own message; split pending (issue 10)
-    obj: Any,
+    obj: JsonValue,
     line: int,
     folder: Path,
     robot: RobotInfo,
@@ -637,18 +638,18 @@ def load_dataset(folder: Path | str, *, check_images: bool = True) -> Dataset:
 # Writing
 
 
-def _dumps(obj: Any, what: str, **kw: Any) -> str:
+def _dumps(obj: object, what: str, separators: tuple[str, str] | None = None) -> str:
     try:
-        return dumps(obj, indent=None, strict=True, **kw)  # NaN and unknown objects refused
+        return dumps(obj, indent=None, strict=True, separators=separators)  # NaN and unknown objects refused
     except (TypeError, ValueError) as e:
         raise DatasetError(f"{what}: cannot be written as JSON: {e}") from e
 
 
-def _is_scalar(v: Any) -> bool:
+def _is_scalar(v: JsonValue) -> bool:
     return v is None or isinstance(v, (bool, int, float, str))
 
 
-def _pretty(v: Any, level: int = 0) -> str:
+def _pretty(v: JsonValue, level: int = 0) -> str:
     """JSON for people: objects one key a line, number lists on one line, matrices one row a line."""
     ind, ind1 = "  " * level, "  " * (level + 1)
     if isinstance(v, dict):
@@ -666,16 +667,16 @@ def _pretty(v: Any, level: int = 0) -> str:
     return json.dumps(v)
 
 
-def _dumps_pretty(obj: Any, what: str) -> str:
-    plain = json.loads(_dumps(obj, what))  # numpy -> plain types, NaN refused
+def _dumps_pretty(obj: object, what: str) -> str:
+    plain: JsonValue = json.loads(_dumps(obj, what))  # numpy -> plain types, NaN refused
     return _pretty(plain) + "\n"
 
 
-def _camera_block(c: CameraModel) -> dict:
+def _camera_block(c: CameraModel) -> JsonObject:
     return {"width": int(c.width), "height": int(c.height), "K": c.K.tolist(), "dist": c.dist.tolist()}
 
 
-def _board_block(b: BoardSpec) -> dict:
+def _board_block(b: BoardSpec) -> JsonObject:
     return b.to_dict()
 
 
@@ -692,7 +693,7 @@ class DatasetWriter:
         robot: RobotInfo,
         camera: CameraModel | None,
         board: BoardSpec | None,
-        extra: Mapping[str, Any],
+        extra: Mapping[str, JsonValue],
         chain: _Chain,
         ids: set[int],
         warnings: tuple[str, ...] = (),
@@ -720,7 +721,7 @@ class DatasetWriter:
 
     # -- state
     @property
-    def extra(self) -> Mapping[str, Any]:
+    def extra(self) -> Mapping[str, JsonValue]:
         return MappingProxyType(self._extra)
 
     @property
@@ -742,7 +743,7 @@ class DatasetWriter:
         if shot.id in self._ids:
             raise DatasetError(f"{where}: id {shot.id} is already recorded (next free id {self.next_id})")
         _check_q(shot.q, self.robot, self._chain, self._shots_path, None, shot_id=shot.id)
-        rec: dict[str, Any] = {"id": shot.id, "q": [float(v) for v in shot.q]}
+        rec: dict[str, object] = {"id": shot.id, "q": [float(v) for v in shot.q]}
         if shot.image is not None:
             if self.camera is None or self.board is None:
                 raise DatasetError(f"{where}: carries an image but the dataset has no camera/board in {META_FILE}")
@@ -764,7 +765,7 @@ class DatasetWriter:
         os.fsync(self._fd)
         self._ids.add(shot.id)
 
-    def save_image(self, shot_id: int, image: NDArray) -> Path:
+    def save_image(self, shot_id: int, image: NDArray[np.uint8 | np.uint16]) -> Path:
         """Write a shot's image as PNG atomically (temp file + fsync + rename); return its path
         relative to the folder (``images/000042.png``). image: (H, W) or (H, W, 3|4) uint8/uint16, BGR."""
         if shot_id in self._ids:
@@ -797,15 +798,15 @@ class DatasetWriter:
         _fsync_dir(final.parent)
         return rel
 
-    def update_extra(self, key: str, value: Any) -> None:
+    def update_extra(self, key: str, value: object) -> None:
         """Set one optional top-level key of dataset.json (e.g. a saved plan), rewriting the file
         atomically. Keys inside the file this writer does not know about are kept."""
         if not isinstance(key, str) or not key or key in RESERVED_KEYS:
             raise DatasetError(f"{self.folder / META_FILE}: cannot set key {key!r} (reserved: {', '.join(RESERVED_KEYS)})")
         path = self.folder / META_FILE
         meta, _ = _read_json_file(path)
-        meta[key] = value
-        _atomic_write(path, _dumps_pretty(meta, f"{path}, field {key}").encode())
+        updated: dict[str, object] = {**meta, key: value}  # an existing key keeps its place
+        _atomic_write(path, _dumps_pretty(updated, f"{path}, field {key}").encode())
         self._extra[key] = json.loads(_dumps(value, key))
 
     def dataset(self, *, check_images: bool = True) -> Dataset:
@@ -861,7 +862,7 @@ def create_dataset(
     robot: RobotInfo,
     camera: CameraModel | None,
     board: BoardSpec | None,
-    extra: Mapping[str, Any] | None = None,
+    extra: Mapping[str, object] | None = None,
     *,
     urdf_source: Path | str,
     overwrite: bool = False,
@@ -889,7 +890,7 @@ def create_dataset(
     clash = sorted(set(extra) & set(RESERVED_KEYS))
     if clash:
         raise DatasetError(f"{meta_path}: extra keys {clash} are reserved")
-    meta: dict[str, Any] = {
+    meta: dict[str, object] = {
         "format": FORMAT if mount == EYE_IN_HAND else FORMAT_V2,
         "robot": {
             "urdf": PurePosixPath(urdf_rel).as_posix(),
