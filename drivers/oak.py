@@ -38,8 +38,6 @@ import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, fields, replace
-# Any only for option values (from the address query or keyword options) that go by field name into
-# OakOptions (constructor, dataclasses.replace): mypy cannot match a **mapping to the fields.
 from typing import Any
 from urllib.parse import parse_qsl, urlsplit
 
@@ -51,6 +49,9 @@ from calib.camera import VALID_DIST_LENGTHS, CameraModel
 from drivers.errors import AddressError, ConnectionLostError, DriverError, DriverTimeoutError
 from drivers.protocols import CameraSettings, JsonObject, Still
 from drivers.registry import register
+
+# Any only for option values (from the address query or keyword options) that go by field name into
+# OakOptions (constructor, dataclasses.replace): mypy cannot match a **mapping to the fields.
 
 # The station runs on lab machines that must not phone home; the user's own setting wins.
 for _k, _v in {

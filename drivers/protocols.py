@@ -17,7 +17,7 @@ from calib.camera import CameraModel
 
 # A JSON document (what json.load returns and json.dump takes). The one alias for JSON across the
 # code: defined here, the lowest module that both drivers/ and station/ may import.
-JsonValue: TypeAlias = "None | bool | int | float | str | list[JsonValue] | dict[str, JsonValue]"
+JsonValue: TypeAlias = "bool | int | float | str | list[JsonValue] | dict[str, JsonValue] | None"
 JsonObject: TypeAlias = "dict[str, JsonValue]"
 
 

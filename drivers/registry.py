@@ -8,12 +8,13 @@ Schemes are registered by the modules that implement them; simulators register t
 from __future__ import annotations
 
 from collections.abc import Callable
-# Any only in register()'s implementation signature: its overloads carry the types.
 from typing import Any, Literal, TypeVar, overload
 from urllib.parse import urlsplit
 
 from drivers.errors import AddressError
 from drivers.protocols import Camera, Instrument, Robot
+
+# Any only in register()'s implementation signature: its overloads carry the types.
 
 Kind = Literal["robot", "camera", "instrument"]
 D = TypeVar("D", Robot, Camera, Instrument)

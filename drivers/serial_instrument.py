@@ -27,8 +27,6 @@ import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, fields, replace
-# Any only for option values (from the address query or keyword options) that go by field name into
-# SerialOptions (constructor, dataclasses.replace): mypy cannot match a **mapping to the fields.
 from typing import Any
 from urllib.parse import parse_qsl, urlsplit
 
@@ -37,6 +35,9 @@ import serial
 from drivers.errors import AddressError, ConnectionLostError, DriverError, DriverTimeoutError
 from drivers.protocols import Instrument
 from drivers.registry import register
+
+# Any only for option values (from the address query or keyword options) that go by field name into
+# SerialOptions (constructor, dataclasses.replace): mypy cannot match a **mapping to the fields.
 
 log = logging.getLogger(__name__)
 

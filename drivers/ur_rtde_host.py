@@ -32,11 +32,12 @@ import time
 from collections.abc import Callable
 from multiprocessing.connection import Connection
 from pathlib import Path
-# Any only for what ur_rtde's (untyped, compiled) methods return through the proxy: the values
-# cross the process boundary as pickled and drivers/ur.py reads them as ur_rtde documents them.
 from typing import Any
 
 from drivers.errors import ConnectionLostError
+
+# Any only for what ur_rtde's (untyped, compiled) methods return through the proxy: the values
+# cross the process boundary as pickled and drivers/ur.py reads them as ur_rtde documents them.
 
 log = logging.getLogger("drivers.ur.rtde")
 _WARN = re.compile(r"exception|error|refused|fail|lost|timeout|timed out|cancel", re.IGNORECASE)
