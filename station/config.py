@@ -48,7 +48,7 @@ from numpy.typing import NDArray
 from calib.board import BoardSpec
 from calib.camera import CameraModel
 from calib.se3 import R_to_rpy, make_T, rpy_to_R  # rpy: one home, re-exported here
-from drivers.protocols import CameraSettings
+from drivers.protocols import CameraSettings, JsonObject, JsonValue
 from station.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -83,7 +83,7 @@ class Pose:
         x, y, z = (float(v) for v in T[:3, 3])
         return Pose((x, y, z), R_to_rpy(T[:3, :3]))
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         return {"xyz_m": list(self.xyz_m), "rpy_deg": [v / DEG for v in self.rpy]}
 
 
@@ -219,12 +219,13 @@ class StationConfig:
         """True when the robot is the in-process simulator (no confirmation needed before motion)."""
         return urlsplit(self.robot.address).scheme == "sim"
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         """A JSON/TOML-compatible dict in SI keys that ``parse_config`` reads back to an equal config
         (paths absolute). Stored in the dataset so ``--resume`` needs no config file."""
-        cam: dict[str, Any] = {"address": self.camera.address, "mount": self.camera.mount.to_dict()}
+        mount = self.camera.mount.to_dict()
         if self.camera.eye_to_hand:
-            cam["mount"]["kind"] = self.camera.kind
+            mount["kind"] = self.camera.kind
+        cam: JsonObject = {"address": self.camera.address, "mount": mount}
         s = self.camera.settings
         for k in ("exposure_us", "iso", "focus"):
             if getattr(s, k) is not None:
@@ -242,7 +243,7 @@ class StationConfig:
                 "dist": [float(v) for v in m.dist],
             }
         b = self.board.spec
-        d: dict[str, Any] = {
+        d: JsonObject = {
             "robot": {
                 "address": self.robot.address,
                 "urdf": str(self.robot.urdf),
@@ -294,7 +295,8 @@ class StationConfig:
 
 
 def _default(cls: type[DataclassInstance], name: str) -> Any:
-    """The dataclass default of cls.name: every config default is written once, on its dataclass."""
+    """The dataclass default of cls.name: every config default is written once, on its dataclass.
+    (Untyped: the field's type, which mypy cannot look up by name; the accessor it goes to checks it.)"""
     (f,) = [f for f in fields(cls) if f.name == name]
     return f.default
 
@@ -302,10 +304,10 @@ def _default(cls: type[DataclassInstance], name: str) -> Any:
 class _Section:
     """One table of the TOML file, tracking which keys were read so unknown keys can be reported."""
 
-    def __init__(self, data: Any, source: str, name: str) -> None:
+    def __init__(self, data: object, source: str, name: str) -> None:
         if not isinstance(data, Mapping):
             raise ConfigError(f"{source}: [{name}] must be a table, got {type(data).__name__}")
-        self.data = data
+        self.data: Mapping[str, object] = data
         self.source = source
         self.name = name
         self.known: set[str] = set()
@@ -318,7 +320,7 @@ class _Section:
     def has(self, key: str) -> bool:
         return key in self.data
 
-    def raw(self, key: str, default: Any = None, required: bool = False) -> Any:
+    def raw(self, key: str, default: object = None, required: bool = False) -> object:
         self.known.add(key)
         if key not in self.data:
             if required:
@@ -348,7 +350,7 @@ class _Section:
             raise ConfigError(f"{self.where(key)}: must not be empty")
         return v
 
-    def number(self, key: str, v: Any) -> float:
+    def number(self, key: str, v: object) -> float:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
             raise ConfigError(f"{self.where(key)}: expected a finite number, got {v!r}")
         return float(v)
@@ -477,15 +479,17 @@ def _given(sec: _Section, key: str, units: Mapping[str, float]) -> tuple[str, fl
     return None
 
 
-def _fmt(v: Any) -> str:
+def _fmt(v: object) -> str:
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_fmt(x) for x in v) + "]"
     return f"{v:g}" if isinstance(v, float) else str(v)
 
 
-def _scaled(v: Any, f: float) -> Any:
+def _scaled(v: object, f: float) -> JsonValue:
+    """v (a number or list of numbers, already checked by the accessor that read it) times f."""
     if isinstance(v, (list, tuple)):
         return [_scaled(x, f) for x in v]
+    assert isinstance(v, (int, float)), v
     return round(float(v) * f, 9)
 
 
@@ -667,7 +671,7 @@ def _intrinsics(sec: _Section) -> CameraModel:
         raise ConfigError(f"{sec.source}: [{sec.name}] {e}") from e
 
 
-def parse_config(data: Mapping[str, Any], source: str = "<config>", base_dir: Path | None = None) -> StationConfig:
+def parse_config(data: Mapping[str, object], source: str = "<config>", base_dir: Path | None = None) -> StationConfig:
     """Validate a parsed TOML document (or ``StationConfig.to_dict()`` output) into a StationConfig.
 
     source names the file in error messages; base_dir resolves relative paths (default: cwd).
@@ -884,7 +888,7 @@ class AcceptanceConfig:
     max_change_rad: float = 10e-3
     min_shots: int = 0
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         """SI keys ``parse_acceptance`` reads back to an equal config."""
         return {
             "max_position_error_m": self.max_position_error_m,
@@ -899,7 +903,7 @@ class AcceptanceConfig:
             "min_shots": self.min_shots,
         }
 
-    def to_toml_dict(self) -> dict[str, Any]:
+    def to_toml_dict(self) -> JsonObject:
         """The same in the units an operator writes (mm, mrad), for station.toml."""
         return {
             "max_position_error_mm": self.max_position_error_m * 1e3,
@@ -915,7 +919,7 @@ class AcceptanceConfig:
         }
 
 
-def parse_acceptance(data: Any, source: str = "<config>") -> AcceptanceConfig:
+def parse_acceptance(data: object, source: str = "<config>") -> AcceptanceConfig:
     """Validate an [acceptance] table (TOML units or ``AcceptanceConfig.to_dict`` SI keys)."""
     sec = _Section(data if data is not None else {}, source, "acceptance")
     d = AcceptanceConfig()
@@ -986,7 +990,7 @@ class SimConfig:
     faults: tuple[str, ...] = ()
 
 
-def parse_sim(data: Any, source: str = "<config>") -> SimConfig:
+def parse_sim(data: object, source: str = "<config>") -> SimConfig:
     """Validate a [sim] table with its optional [sim.drift] and [sim.fault] sub-tables."""
     import re
 
@@ -1025,7 +1029,7 @@ def parse_sim(data: Any, source: str = "<config>") -> SimConfig:
     return SimConfig(robot, arm, int(seed or 0), ts, drift, faults)
 
 
-def dataset_acceptance(extra: Mapping[str, Any], source: str = "dataset.json") -> tuple[AcceptanceConfig, str]:
+def dataset_acceptance(extra: Mapping[str, object], source: str = "dataset.json") -> tuple[AcceptanceConfig, str]:
     """The [acceptance] thresholds a dataset carries from its acquisition (its saved
     station_config), or the defaults; and which ("acquisition" | "defaults")."""
     sc = extra.get("station_config") if isinstance(extra, Mapping) else None
