@@ -16,74 +16,24 @@ reported (calibration.json "model_selection", report.md).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import CalibrationError
+from calib.handeye import HandEye
 from calib.identify import identify
 from calib.model import KinematicModel
 from calib.precondition import Measurements, Preconditioner
 from calib.selection import choose_nested, kfold
+from station.dataset import Dataset
+from station.results import SELECTION_ALPHA, CalibrateOptions, Candidate, MethodResult, Selection, ShotObservation
 
 F64 = NDArray[np.float64]
 
 CV_FOLDS = 5
-ALPHA = 0.05
+ALPHA = SELECTION_ALPHA
 NAMES = ("hand-eye-world (nominal kinematics)", "+ joint offsets", "full identifiable set")
-
-
-@dataclass(frozen=True)
-class Candidate:
-    """One nested candidate: its parameters and errors (means in m / rad; None when not fitted)."""
-
-    name: str
-    params: tuple[int, ...]
-    cv_position_m: float | None
-    cv_rotation_rad: float | None
-    verification_position_m: float | None = None
-    verification_rotation_rad: float | None = None
-    note: str = ""
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "name": self.name,
-            "n_params": len(self.params),
-            "params": list(self.params),
-            "cv_position_m": self.cv_position_m,
-            "cv_rotation_rad": self.cv_rotation_rad,
-            "verification_position_m": self.verification_position_m,
-            "verification_rotation_rad": self.verification_rotation_rad,
-            "note": self.note,
-        }
-
-
-@dataclass(frozen=True)
-class Selection:
-    """candidates simplest first; chosen: index into them; steps: the selection's reasoning."""
-
-    candidates: tuple[Candidate, ...]
-    chosen: int
-    steps: tuple[str, ...] = ()
-    folds: int = 0
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def chosen_name(self) -> str:
-        return self.candidates[self.chosen].name
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "rule": "simplest nested model that no richer one beats significantly in "
-                    f"{self.folds}-fold cross-validation over the identification shots (paired test, "
-                    f"alpha {ALPHA}); never worse than hand-eye-world on the verification shots",
-            "chosen": self.chosen_name,
-            "folds": self.folds,
-            "candidates": [c.to_dict() for c in self.candidates],
-            "steps": list(self.steps),
-        }
 
 
 def nested_sets(model: KinematicModel, kept: Sequence[int]) -> list[tuple[str, tuple[int, ...]]]:
@@ -145,12 +95,12 @@ def choose_model(
     T0fc: F64,
     pre: Preconditioner,
     kept: Sequence[int],
-    full: Any,
-    fit: Callable[[str, tuple[int, ...]], Any | None],
+    full: MethodResult,
+    fit: Callable[[str, tuple[int, ...]], MethodResult | None],
     *,
     seed: int = 0,
     floor: int = 0,
-) -> tuple[Any, Selection]:
+) -> tuple[MethodResult, Selection]:
     """Choose the exported model (see the module docstring).
 
     full: the full model's MethodResult (already fitted); fit(name, cols): the MethodResult of a
@@ -170,9 +120,9 @@ def choose_model(
         return full, Selection(tuple(Candidate(nm, cols, None, None) for nm, cols in sets), len(sets) - 1,
                                ("too few identification shots to cross-validate",), k)
     choice = choose_nested(names, [c[0] if c else None for c in cv], [c[1] if c else None for c in cv], ALPHA)
-    fitted: dict[int, Any] = {len(sets) - 1: full}
+    fitted: dict[int, MethodResult | None] = {len(sets) - 1: full}
 
-    def result(j: int) -> Any:
+    def result(j: int) -> MethodResult | None:
         if j not in fitted:
             fitted[j] = fit(sets[j][0], sets[j][1])
         return fitted[j]
@@ -216,21 +166,21 @@ def choose_model(
 __all__ = ["Candidate", "Selection", "choose_model", "cross_validate", "nested_sets", "pose_errors", "subset"]
 
 
-def select_for_run(model: KinematicModel, ds: Any, ident: Sequence[Any], ver: Sequence[Any], meas: Measurements,
-                   he: Any, kept: Sequence[int], options: Any, full: Any) -> tuple[Any, Selection]:
+def select_for_run(model: KinematicModel, ds: Dataset, ident: Sequence[ShotObservation], ver: Sequence[ShotObservation],
+                   meas: Measurements, he: HandEye, kept: Sequence[int], options: CalibrateOptions,
+                   full: MethodResult) -> tuple[MethodResult, Selection]:
     """``choose_model`` wired to ``station.calibrate``'s pieces: ident / ver the identification and
     verification ShotObservations, meas the identification measurements the exported mode fits
     (with its noise model), he Shah's guess, options the CalibrateOptions, full the full model's
     MethodResult."""
     from station.calibrate import split_metrics
-    from station.results import MethodResult
 
     mode = options.preconditioning
     pre = options.preconditioner(mode)
     q_id = np.stack([s.q for s in ident])
     Tbb, Tfc, L = he.T_board_base, he.T_flange_camera, options.L
 
-    def fit(name: str, cols: tuple[int, ...]) -> Any | None:
+    def fit(name: str, cols: tuple[int, ...]) -> MethodResult | None:
         try:
             r = identify(model, q_id, meas, Tbb, Tfc, preconditioner=pre, params=list(cols))
         except CalibrationError:

@@ -25,15 +25,20 @@ from calib.precondition import (
     weighted,
 )
 from calib.reprojection import ReprojectionResult
-from drivers.protocols import TRUTH_KEY  # the shot extra a simulated camera puts its truth in
+from drivers.protocols import TRUTH_KEY, JsonObject  # TRUTH_KEY: the shot extra a simulated camera puts its truth in
 from station.dataset import Dataset
 from station.errors import StationError
 
 F64 = NDArray[np.float64]
+# Any for MethodResult.details and CalibrationRun.uncertainty (station.ml's records) while
+# station/ml_report.py reads them unnarrowed (issue 10); station.ml itself imports no station module.
 
 PRECONDITIONINGS = ("standard", "spherical", "weighted", "reprojection", "variance")
 NEEDS_COVARIANCE = frozenset({"weighted"})  # modes that need per-shot PnP covariances (image shots)
 # reprojection: corner pixels (image shots); variance: noise levels from the residuals (station.ml)
+
+# Significance of the do-no-harm choice's paired test (station.modelselect).
+SELECTION_ALPHA = 0.05
 
 Progress = Callable[[str, int, int], None]
 """progress(stage, done, total): stage "detect" | "identify"."""
@@ -164,6 +169,57 @@ class ShotObservation:
 
 
 @dataclass(frozen=True)
+class Candidate:
+    """One nested candidate: its parameters and errors (means in m / rad; None when not fitted)."""
+
+    name: str
+    params: tuple[int, ...]
+    cv_position_m: float | None
+    cv_rotation_rad: float | None
+    verification_position_m: float | None = None
+    verification_rotation_rad: float | None = None
+    note: str = ""
+
+    def to_dict(self) -> JsonObject:
+        return {
+            "name": self.name,
+            "n_params": len(self.params),
+            "params": list(self.params),
+            "cv_position_m": self.cv_position_m,
+            "cv_rotation_rad": self.cv_rotation_rad,
+            "verification_position_m": self.verification_position_m,
+            "verification_rotation_rad": self.verification_rotation_rad,
+            "note": self.note,
+        }
+
+
+@dataclass(frozen=True)
+class Selection:
+    """candidates simplest first; chosen: index into them; steps: the selection's reasoning."""
+
+    candidates: tuple[Candidate, ...]
+    chosen: int
+    steps: tuple[str, ...] = ()
+    folds: int = 0
+    extra: JsonObject = field(default_factory=dict)
+
+    @property
+    def chosen_name(self) -> str:
+        return self.candidates[self.chosen].name
+
+    def to_dict(self) -> JsonObject:
+        return {
+            "rule": "simplest nested model that no richer one beats significantly in "
+                    f"{self.folds}-fold cross-validation over the identification shots (paired test, "
+                    f"alpha {SELECTION_ALPHA}); never worse than hand-eye-world on the verification shots",
+            "chosen": self.chosen_name,
+            "folds": self.folds,
+            "candidates": [c.to_dict() for c in self.candidates],
+            "steps": list(self.steps),
+        }
+
+
+@dataclass(frozen=True)
 class CalibrationRun:
     """Everything a calibration produced (no files: ``station.report.write_outputs`` writes them).
     ``methods[0]`` is Shah-only; the exported one is ``chosen``."""
@@ -185,8 +241,8 @@ class CalibrationRun:
     encoder_sigma_rad: float | None = None
     # station.ml.VerificationUncertainty of the exported model (None without verification shots)
     uncertainty: Any = None
-    # The do-no-harm choice among nested models (station.modelselect.Selection); None if not made.
-    selection: Any = None
+    # The do-no-harm choice among nested models (station.modelselect); None if not made.
+    selection: Selection | None = None
 
 
 __all__ = [
@@ -195,8 +251,10 @@ __all__ = [
     "TRUTH_KEY",
     "CalibrateOptions",
     "CalibrationRun",
+    "Candidate",
     "MethodResult",
     "Progress",
+    "Selection",
     "ShotObservation",
     "SplitMetrics",
 ]
