@@ -8,12 +8,17 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from calib.model import KinematicModel
+from drivers.protocols import JsonObject
+
+if TYPE_CHECKING:  # imported where used: station.dataset and station.results load cv2 and pinocchio
+    from station.dataset import Dataset
+    from station.results import CalibrationRun, Progress
 
 F64 = NDArray[np.float64]
 
@@ -36,7 +41,7 @@ class RunFacts:
     """What a calibration produced, as the lifecycle needs it (SI units)."""
 
     model: KinematicModel
-    dataset: Any  # station.dataset.Dataset
+    dataset: Dataset
     fingerprint: str
     shots: tuple[Shot, ...]
     identification_ids: tuple[int, ...]
@@ -58,7 +63,7 @@ class RunFacts:
     sigma_floor_m: float
     sigma_floor_rad: float
     L: float
-    selection: dict[str, Any] | None
+    selection: JsonObject | None
     truth_position_m: float | None
     truth_rotation_rad: float | None
     files: dict[str, Path]
@@ -77,8 +82,8 @@ def min_identification_shots(n_params: int, equations_per_shot: int = 6) -> int:
     return n_params // equations_per_shot + 1
 
 
-def calibrate_into(dataset: Path, out_dir: Path | None, *, seed: int = 0, progress: Any = None,
-                   min_nested: int = 0) -> tuple[Any, dict[str, Path]]:
+def calibrate_into(dataset: Path, out_dir: Path | None, *, seed: int = 0, progress: Progress | None = None,
+                   min_nested: int = 0) -> tuple[CalibrationRun, dict[str, Path]]:
     """Calibrate ``dataset`` with the station's defaults (the do-no-harm choice included, never
     simpler than nested class ``min_nested``, see CalibrateOptions) and write the outputs to
     out_dir (when given). Returns (the calibration run, the files written); ``facts`` reads them."""
@@ -96,7 +101,7 @@ def calibrate_into(dataset: Path, out_dir: Path | None, *, seed: int = 0, progre
     return run, dict(files)
 
 
-def facts(run: Any, files: dict[str, Path] | None = None) -> RunFacts:
+def facts(run: CalibrationRun, files: dict[str, Path] | None = None) -> RunFacts:
     """The facts of a ``station.calibrate`` run (files: what ``calibrate_into`` wrote)."""
     from calib.identify import SolverStatus
     from calib.precondition import DEFAULT_SIGMA_FLOOR_M, DEFAULT_SIGMA_FLOOR_RAD
@@ -104,6 +109,7 @@ def facts(run: Any, files: dict[str, Path] | None = None) -> RunFacts:
     shah = run.methods[0]
     ch = run.chosen
     r = ch.result
+    assert r is not None, f"{ch.name}: the exported method carries its solver result"
     params = tuple(int(i) for i in r.params)
     sd = np.asarray(r.std, dtype=np.float64)[list(params)]
     cov = np.asarray(r.corr, dtype=np.float64) * np.outer(sd, sd)
@@ -116,7 +122,7 @@ def facts(run: Any, files: dict[str, Path] | None = None) -> RunFacts:
         for s in run.used
     )
     o = run.options
-    sel = run.selection.to_dict() if getattr(run, "selection", None) is not None else None
+    sel = run.selection.to_dict() if run.selection is not None else None
     return RunFacts(
         model=run.model, dataset=run.dataset, fingerprint=run.fingerprint, shots=shots,
         identification_ids=tuple(run.identification_ids), verification_ids=tuple(run.verification_ids),
@@ -134,7 +140,7 @@ def facts(run: Any, files: dict[str, Path] | None = None) -> RunFacts:
     )
 
 
-def observe(dataset: Path | Any) -> tuple[Any, list[Shot], list[tuple[int, str]]]:
+def observe(dataset: Path | Dataset) -> tuple[Dataset, list[Shot], list[tuple[int, str]]]:
     """(dataset, usable shots, excluded (id, reason)) of a dataset's images, as calibrate sees them."""
     from station.calibrate import observe_dataset
     from station.dataset import Dataset, load_dataset
