@@ -18,19 +18,25 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, NotRequired, TypedDict
 
 import numpy as np
 from numpy.typing import NDArray
 
 from calib.model import KinematicModel
+from drivers.protocols import JsonObject
 from station.fileio import fsync_dir
 from station.stationdir import StationDir, StationDirError, iso, read_json, utc_now, write_json
 
+if TYPE_CHECKING:
+    from station.calibadapter import RunFacts
+
 F64 = NDArray[np.float64]
+# Any for StoredModel's model.json and verdict.json (and what is read from them: held_out, summary)
+# while station/lifecycle.py and station/commands/models.py read their fields unnarrowed (issue 10).
 
 MODEL_JSON = "model.json"
 VERDICT_JSON = "verdict.json"
@@ -43,7 +49,7 @@ class ModelStoreError(StationDirError):
     """A model folder is missing or corrupted. Names the folder and the file at fault."""
 
 
-def _arr(d: dict[str, Any], key: str, shape: tuple[int, ...] | None, where: Path) -> F64:
+def _arr(d: Mapping[str, object], key: str, shape: tuple[int, ...] | None, where: Path) -> F64:
     try:
         a = np.asarray(d[key], dtype=np.float64)
     except KeyError as e:
@@ -249,14 +255,14 @@ def new_model_id(sd: StationDir) -> str:
     return f"{base}-{n}"
 
 
-def model_record(facts: Any, model_id: str, run_rel: str, dataset_rel: str) -> dict[str, Any]:
+def model_record(facts: RunFacts, model_id: str, run_rel: str, dataset_rel: str) -> JsonObject:
     """model.json for the exported model of a calibration (``station.calibadapter.RunFacts``)."""
     from station import __version__
     from station.fileio import to_jsonable
 
     f = facts
     ver = f.split(f.verification_ids)
-    held: dict[str, Any] = {"n": len(ver)}
+    held: dict[str, float] = {"n": len(ver)}
     if ver:
         from station.modelselect import pose_errors
 
@@ -264,7 +270,7 @@ def model_record(facts: Any, model_id: str, run_rel: str, dataset_rel: str) -> d
         dp, dr = pose_errors(T, np.stack([s.T_board_camera for s in ver]))
         held.update(position_m=float(dp.mean()), rotation_rad=float(dr.mean()))
     ds = f.dataset
-    rec = {
+    rec: dict[str, object] = {
         "format": MODEL_FORMAT,
         "id": model_id,
         "created": iso(),
@@ -297,7 +303,7 @@ def model_record(facts: Any, model_id: str, run_rel: str, dataset_rel: str) -> d
     return to_jsonable(rec)
 
 
-def publish_model(sd: StationDir, model_id: str, record: dict[str, Any], verdict: dict[str, Any],
+def publish_model(sd: StationDir, model_id: str, record: Mapping[str, object], verdict: Mapping[str, object],
                   urdf_text: str, outputs: Sequence[Path] = ()) -> StoredModel:
     """Write models/<id>/ completely under a temporary name, then rename it into place."""
     sd.models_dir.mkdir(parents=True, exist_ok=True)
@@ -337,10 +343,51 @@ def _rot_angle(R: F64) -> float:
     return float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
-def part_changes(a: ModelKinematics, b: ModelKinematics) -> list[dict[str, Any]]:
+class PartChange(TypedDict):
+    """The change of one physical part (``ModelKinematics.parts``) between two models."""
+
+    part: str
+    translation_m: float
+    rotation_rad: float
+
+
+class ParameterChange(TypedDict):
+    """One identified parameter's change between two models, in ``unit`` (m or rad), with the std
+    of the change and how many of them it is (None without an uncertainty); flag: beyond 3 sigma."""
+
+    name: str
+    unit: str
+    change: float
+    std: float
+    sigmas: float | None
+    flag: bool
+
+
+class CameraPoseChange(TypedDict):
+    """How far the camera pose predicted by two models differs at a set of views (m, rad)."""
+
+    views: int
+    mean_position_m: float
+    max_position_m: float
+    mean_rotation_rad: float
+    max_rotation_rad: float
+
+
+class ModelDiff(TypedDict):
+    """``diff_models``: model ids a -> b, parameter and part changes, camera pose change at views."""
+
+    a: str
+    b: str
+    parameters: list[ParameterChange]
+    parts: list[PartChange]
+    camera_pose_change: NotRequired[CameraPoseChange]
+    views_from: NotRequired[str]  # set by `station models diff`: where the views came from
+
+
+def part_changes(a: ModelKinematics, b: ModelKinematics) -> list[PartChange]:
     """Per physical part, the change from a to b: translation (m) and rotation (rad)."""
     pa, pb = a.parts(), b.parts()
-    out = []
+    out: list[PartChange] = []
     for name in pa:
         if name not in pb:
             continue
@@ -349,7 +396,7 @@ def part_changes(a: ModelKinematics, b: ModelKinematics) -> list[dict[str, Any]]
     return out
 
 
-def diff_models(a: StoredModel, b: StoredModel, q_views: F64 | None = None) -> dict[str, Any]:
+def diff_models(a: StoredModel, b: StoredModel, q_views: F64 | None = None) -> ModelDiff:
     """Parameter changes from a to b with their uncertainties (|change| > 3 sigma flagged), the
     change of every physical part, and the camera pose change at the views q_views (N, n)."""
     from calib.se3 import log6
@@ -370,7 +417,7 @@ def diff_models(a: StoredModel, b: StoredModel, q_views: F64 | None = None) -> d
     for i, p in enumerate(cand):
         if p.group == "joint" and (i in sa or i in sb):
             rows.append((p, float(kb.x[i] - ka.x[i]), sa.get(i), sb.get(i)))
-    params = []
+    params: list[ParameterChange] = []
     for p, d, s1, s2 in rows:
         if s1 is None and s2 is None:
             continue
@@ -378,7 +425,7 @@ def diff_models(a: StoredModel, b: StoredModel, q_views: F64 | None = None) -> d
         angular = p.kind.startswith("r") or (p.kind == "offset" and ka.model.joint_types[ka.model.joint_names.index(p.joint)] == "revolute")
         params.append({"name": p.name, "unit": "rad" if angular else "m", "change": d, "std": s,
                        "sigmas": abs(d) / s if s > 0 else None, "flag": bool(s > 0 and abs(d) > 3 * s)})
-    out: dict[str, Any] = {"a": a.id, "b": b.id, "parameters": params, "parts": part_changes(ka, kb)}
+    out: ModelDiff = {"a": a.id, "b": b.id, "parameters": params, "parts": part_changes(ka, kb)}
     if q_views is not None and len(q_views):
         from station.modelselect import pose_errors
 
@@ -389,15 +436,19 @@ def diff_models(a: StoredModel, b: StoredModel, q_views: F64 | None = None) -> d
     return out
 
 
-def dumps(obj: Any) -> str:
+def dumps(obj: object) -> str:
     from station.fileio import to_jsonable
 
     return json.dumps(to_jsonable(obj), indent=2)
 
 
 __all__ = [
+    "CameraPoseChange",
+    "ModelDiff",
     "ModelKinematics",
     "ModelStoreError",
+    "ParameterChange",
+    "PartChange",
     "StoredModel",
     "current_model",
     "diff_models",
