@@ -33,8 +33,8 @@ import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
+from drivers.protocols import JsonObject
 from station.errors import ConfigError, StationError
 from station.fileio import atomic_write_bytes
 
@@ -71,11 +71,11 @@ def atomic_write(path: Path, data: bytes | str) -> None:
     atomic_write_bytes(Path(path), data.encode() if isinstance(data, str) else data)
 
 
-def write_json(path: Path, obj: Any) -> None:
+def write_json(path: Path, obj: object) -> None:
     atomic_write(path, json.dumps(obj, indent=2, allow_nan=False) + "\n")
 
 
-def read_json(path: Path, what: str = "file") -> dict[str, Any]:
+def read_json(path: Path, what: str = "file") -> JsonObject:
     """A JSON object from ``path``; StationDirError naming the file when missing or malformed."""
     try:
         text = Path(path).read_text()
@@ -108,8 +108,9 @@ def process_start(pid: int) -> str | None:
     return fields[19] if len(fields) > 19 else None
 
 
-def process_alive(pid: int, start: str | None) -> bool:
-    """True when ``pid`` runs and (if ``start`` is known) is the process that started then."""
+def process_alive(pid: int, start: object) -> bool:
+    """True when ``pid`` runs and (if ``start``, a ``process_start`` identifier, is known) is the
+    process that started then (a start of any other type never matches a known one)."""
     try:
         os.kill(int(pid), 0)
     except ProcessLookupError:
@@ -229,16 +230,15 @@ class RunFolder:
     def id(self) -> str:
         return self.path.name
 
-    def info(self) -> dict[str, Any]:
+    def info(self) -> JsonObject:
         return read_json(self.path / RUN_JSON, "run record")
 
-    def update(self, **fields: Any) -> None:
+    def update(self, **fields: object) -> None:
         try:
             d = self.info()
         except StationDirError:
             d = {}
-        d.update(fields)
-        write_json(self.path / RUN_JSON, d)
+        write_json(self.path / RUN_JSON, {**d, **fields})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -282,7 +282,7 @@ class StationDir:
             raise StationDirError(f"{root}: not a station folder ({STATION_TOML} missing); {hint}")
         return StationDir(root.resolve())
 
-    def raw_config(self) -> dict[str, Any]:
+    def raw_config(self) -> dict[str, object]:
         """station.toml as a dict (ConfigError naming the file when it is not valid TOML)."""
         try:
             with self.toml.open("rb") as f:
@@ -313,15 +313,15 @@ class StationDir:
         atomic_write(self.current_file, model_id + "\n")
         self.log_event({"event": "current", "model": model_id, "previous": previous, "reason": reason})
 
-    def log_event(self, event: Mapping[str, Any]) -> None:
+    def log_event(self, event: Mapping[str, object]) -> None:
         line = json.dumps({"time": iso(), "pid": os.getpid(), **dict(event)}) + "\n"
         with open(self.history_file, "a") as f:
             f.write(line)
             f.flush()
             os.fsync(f.fileno())
 
-    def history(self) -> list[dict[str, Any]]:
-        out = []
+    def history(self) -> list[JsonObject]:
+        out: list[JsonObject] = []
         try:
             lines = self.history_file.read_text().splitlines()
         except FileNotFoundError:
@@ -404,7 +404,7 @@ def init_station(root: str | Path, toml_text: str) -> StationDir:
     return StationDir(root.resolve())
 
 
-def localise_config(data: dict[str, Any], config_path: Path, root: Path) -> dict[str, Any]:
+def localise_config(data: dict[str, object], config_path: Path, root: Path) -> dict[str, object]:
     """A copy of a config document whose files (robot.urdf, board.file) are copied into
     ROOT/robot/ and referred to relative to ROOT, so the folder stands alone."""
     import copy
