@@ -19,8 +19,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from drivers.protocols import JsonObject
 from station.errors import StationError
 from station.stationdir import StationDir, atomic_write, read_json, write_json
+
+# Any for the schedule.json record install/show/remove return, while station/commands/schedule.py
+# reads its fields unnarrowed (issue 10).
 
 SCHEDULE_JSON = "schedule.json"
 LOG = "schedule.log"
@@ -171,9 +175,10 @@ class Plan:
     cron: str = ""
     user: bool = False
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         return {"backend": self.backend, "name": self.name, "every": self.every.text,
-                "at": f"{self.at[0]:02d}:{self.at[1]:02d}", "files": sorted(self.files), "commands": self.commands,
+                "at": f"{self.at[0]:02d}:{self.at[1]:02d}", "files": [*sorted(self.files)],
+                "commands": [[*c] for c in self.commands],
                 "cron": self.cron, "user": self.user}
 
 
@@ -239,7 +244,7 @@ def show(sd: StationDir) -> dict[str, Any] | None:
     p = sd.root / SCHEDULE_JSON
     if not p.exists():
         return None
-    rec = read_json(p, "schedule record")
+    rec: dict[str, Any] = read_json(p, "schedule record")
     if rec.get("backend") == "systemd" and systemd_running():
         ctl = ["systemctl"] + (["--user"] if rec.get("user") else [])
         try:
