@@ -8,11 +8,15 @@ import contextlib
 import json
 import sys
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import TYPE_CHECKING
 
 import typer
 
 from station.exitcodes import ExitCode
+
+if TYPE_CHECKING:  # imported where used: the lifecycle loads the pipelines
+    from station.lifecycle import Outcome
+    from station.stationdir import StationDir
 
 
 def exit_code_for(e: BaseException) -> int:
@@ -39,7 +43,7 @@ def exit_code_for(e: BaseException) -> int:
     return int(ExitCode.INTERNAL)
 
 
-def emit_json(obj: Any) -> None:
+def emit_json(obj: object) -> None:
     """The one JSON object of --json, on stdout."""
     from station.fileio import to_jsonable
 
@@ -55,7 +59,7 @@ def note_fn(as_json: bool) -> Callable[[str], None]:
 
 
 @contextlib.contextmanager
-def outcome_handling(as_json: bool, station: Any = None) -> Iterator[None]:
+def outcome_handling(as_json: bool, station: StationDir | None = None) -> Iterator[None]:
     """Turn an error into one line on stderr (and, with --json, the failed-verdict object on
     stdout) and its exit code."""
     try:
@@ -80,14 +84,14 @@ def outcome_handling(as_json: bool, station: Any = None) -> Iterator[None]:
         raise typer.Exit(code) from None
 
 
-def prompt_or_none() -> Any:
+def prompt_or_none() -> Callable[[str], bool] | None:
     """A yes/no question when a person is at a terminal, else None (then --yes is required)."""
     from station.commands.acquire import _prompt
 
     return _prompt()
 
 
-def print_outcome(o: Any) -> None:
+def print_outcome(o: Outcome) -> None:
     """A few human lines on stdout for a check / recalibration outcome."""
     e = o.errors or {}
     head = {"in_tolerance": "IN TOLERANCE", "drifted": "DRIFTED", "recalibrated": "RECALIBRATED",
