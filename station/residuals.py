@@ -10,11 +10,11 @@ Works on a ``station.results.CalibrationRun``; never imports the pipeline or the
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers.protocols import JsonObject
 from station.results import CalibrationRun, MethodResult
 
 F64 = NDArray[np.float64]
@@ -33,7 +33,7 @@ class ShotResidual:
     reprojection_px: float
     camera_board_m: F64
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         rp = self.reprojection_px
         return {"id": self.id, "position_m": self.position_m, "rotation_rad": self.rotation_rad,
                 "reprojection_px": rp if np.isfinite(rp) else None}
@@ -95,11 +95,11 @@ def corner_residuals(run: CalibrationRun, method: MethodResult | None = None) ->
     return np.concatenate(uv), np.concatenate(err)
 
 
-def residuals_json(run: CalibrationRun) -> dict[str, Any]:
+def residuals_json(run: CalibrationRun) -> JsonObject:
     """calibration.json's "residuals": per-shot errors of the exported model and of Shah's guess,
     identification and verification shots apart, by shot id (SI units, px)."""
 
-    def block(method: MethodResult) -> dict[str, Any]:
+    def block(method: MethodResult) -> JsonObject:
         rs = shot_residuals(run, method)
         return {
             "method": method.name,
