@@ -5,12 +5,17 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Literal, overload
 
 import typer
 
-if TYPE_CHECKING:  # numpy is imported where used: `station --help` does not need it
+if TYPE_CHECKING:  # numpy and the app are imported where used: `station --help` does not need them
     import numpy as np
+    from numpy.typing import NDArray
+
+    from drivers.protocols import Robot
+    from station.acquire import Clock, StopRequest
+    from station.config import StationConfig
 
 STATUS_HELP = """Connect read-only and print the robot's state, joint positions and flange pose.
 
@@ -46,23 +51,30 @@ Examples:
 """
 
 
-def _config_and_address(config: Path | None, address: str | None, need_config: bool) -> tuple[Any, str]:
+@overload
+def _config_and_address(config: Path | None, address: str | None,
+                        need_config: Literal[True]) -> tuple[StationConfig, str]: ...
+@overload
+def _config_and_address(config: Path | None, address: str | None,
+                        need_config: bool) -> tuple[StationConfig | None, str]: ...
+def _config_and_address(config: Path | None, address: str | None,
+                        need_config: bool) -> tuple[StationConfig | None, str]:
     from station.config import load_config, replace_addresses
     from station.errors import StationError
 
-    if config is None and address is None:
-        raise StationError("give --config FILE or --address ADDRESS")
     if config is None:
+        if address is None:
+            raise StationError("give --config FILE or --address ADDRESS")
         if need_config:
             raise StationError("moving needs --config FILE (URDF, limits, workspace box and caps come from it)")
-        return None, address  # type: ignore[return-value]
+        return None, address
     cfg = load_config(config)
     if address is not None:
         cfg = replace_addresses(cfg, robot=address)
     return cfg, cfg.robot.address
 
 
-def _open_robot(address: str) -> Any:
+def _open_robot(address: str) -> Robot:
     from urllib.parse import urlsplit
 
     from drivers.registry import open_robot
@@ -74,7 +86,7 @@ def _open_robot(address: str) -> Any:
     return open_robot(address)
 
 
-def parse_joints(text: str, n: int | None, deg: bool) -> np.ndarray:
+def parse_joints(text: str, n: int | None, deg: bool) -> NDArray[np.float64]:
     """"j1,j2,..." -> (n,) rad (degrees when deg)."""
     import numpy as np
 
@@ -91,17 +103,17 @@ def parse_joints(text: str, n: int | None, deg: bool) -> np.ndarray:
 
 
 def move_robot(
-    cfg: Any,
-    robot: Any,
-    target: np.ndarray,
+    cfg: StationConfig,
+    robot: Robot,
+    target: NDArray[np.float64],
     *,
     speed: float | None = None,
     accel: float | None = None,
     yes: bool = False,
     prompt: Callable[[str], bool] | None = None,
-    clock: Any = None,
-    stop: Any = None,
-) -> np.ndarray:
+    clock: Clock | None = None,
+    stop: StopRequest | None = None,
+) -> NDArray[np.float64]:
     """Check and perform one joint move (rad; speed rad/s, accel rad/s^2; None = the config caps).
     Connects the robot read-only first; nothing is sent when a check fails (SafetyError).
     Returns the joints read after the move."""
@@ -142,7 +154,7 @@ def move_robot(
     return np.asarray(robot.read_joints(), dtype=np.float64)
 
 
-def _move_or_exit_130(robot: Any, fn: Callable[[], np.ndarray]) -> np.ndarray:
+def _move_or_exit_130(robot: Robot, fn: Callable[[], NDArray[np.float64]]) -> NDArray[np.float64]:
     from station.acquire import stop_and_wait
 
     try:
@@ -207,7 +219,7 @@ def register(app: typer.Typer) -> None:
         robot = _open_robot(addr)
         stop = StopRequest()
         try:
-            def go() -> np.ndarray:
+            def go() -> NDArray[np.float64]:
                 return move_robot(
                     cfg, robot, target,
                     speed=None if speed is None else speed * f,
