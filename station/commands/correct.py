@@ -11,8 +11,12 @@ from typing import TYPE_CHECKING, Any
 import typer
 from typer.core import TyperCommand
 
-if TYPE_CHECKING:  # numpy is imported where it is used: `station --help` does not need it
+if TYPE_CHECKING:  # numpy and calib are imported where used: `station --help` does not need them
     import numpy as np
+    from numpy.typing import NDArray
+
+    from calib.correct import CommandModel
+    from drivers.protocols import JsonObject, JsonValue
 
 HELP = """Command the robot through the corrected model: print the joint values that put the camera, or any frame of the corrected URDF, at a pose, to send to a controller that runs its own nominal kinematics. With --joints, the other way: the pose the corrected model predicts.
 
@@ -47,8 +51,8 @@ URDF_FILE = "corrected.urdf"
 class Models:
     """The corrected model, and the nominal baseline when calibration.json is at hand."""
 
-    corrected: Any  # calib.correct.CommandModel
-    nominal: Any | None
+    corrected: CommandModel
+    nominal: CommandModel | None
     source: Path
 
 
@@ -106,7 +110,7 @@ def load_models(path: Path, *, need_nominal: bool = False) -> Models:
     return Models(corrected, nominal, path)
 
 
-def pose_to_T(values: tuple[float, ...], mm: bool, deg: bool) -> np.ndarray:
+def pose_to_T(values: tuple[float, ...], mm: bool, deg: bool) -> NDArray[np.float64]:
     """(x, y, z, rx, ry, rz) in m|mm and rad|deg (rotation vector) -> (4, 4)."""
     import numpy as np
 
@@ -118,19 +122,20 @@ def pose_to_T(values: tuple[float, ...], mm: bool, deg: bool) -> np.ndarray:
     return make_T(rotvec_to_R(w), p)
 
 
-def T_to_pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def T_to_pose(T: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """(4, 4) -> (xyz m, rotation vector rad)."""
     from calib.se3 import R_to_rotvec
 
     return T[:3, 3].copy(), R_to_rotvec(T[:3, :3])
 
 
-def _fmt_vals(v: np.ndarray, digits: int) -> str:
+def _fmt_vals(v: NDArray[np.float64], digits: int) -> str:
     return " ".join(f"{x: .{digits}f}" for x in v)
 
 
-def _solve(model: Any, poses: np.ndarray, q_start: np.ndarray | None, frame: str, target: str, given: list[str],
-           path: bool, q_each: np.ndarray | None = None) -> np.ndarray:
+def _solve(model: CommandModel, poses: NDArray[np.float64], q_start: NDArray[np.float64] | None, frame: str,
+           target: str, given: list[str], path: bool,
+           q_each: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
     """(N, n) joint values: one continuous branch through the poses (path), or each pose on its own
     nearest q_start (q_each[i] when given)."""
     import numpy as np
@@ -158,6 +163,8 @@ class _SixValuePose(TyperCommand):
     values, so the six tokens after each ``--pose`` are joined into one value before parsing (the
     option is a repeatable string, split again by ``_parse_pose``)."""
 
+    # Any: typer vendors click privately (typer._click), so the context's type has no public name
+    # (typer.Context is a subclass: too narrow for an override).
     def parse_args(self, ctx: Any, args: list[str]) -> list[str]:
         out: list[str] = []
         i = 0
@@ -241,8 +248,9 @@ def register(app: typer.Typer) -> None:
         ang = np.degrees if deg else (lambda a: a)
         lin_unit, ang_unit = ("mm" if mm else "m"), ("deg" if deg else "rad")
         lin = 1e3 if mm else 1.0
-        out: dict[str, Any] = {
-            "model": str(models.source), "frame": frame, "target": target, "joint_names": list(names), "results": [],
+        results: list[JsonValue] = []
+        out: JsonObject = {
+            "model": str(models.source), "frame": frame, "target": target, "joint_names": list(names), "results": results,
         }
         lines: list[str] = []
         if pose:
@@ -259,7 +267,7 @@ def register(app: typer.Typer) -> None:
             width = 9 if nominal else 0
             for i in range(len(Ts)):
                 xyz, w = T_to_pose(Ts[i])
-                res: dict[str, Any] = {"pose": {"xyz_m": xyz.tolist(), "rotvec_rad": w.tolist()},
+                res: JsonObject = {"pose": {"xyz_m": xyz.tolist(), "rotvec_rad": w.tolist()},
                                        "corrected": {"q_rad": q_c[i].tolist()}}
                 lines.append(f"pose {i + 1} {'corrected:':<{width + 1}} {_fmt_vals(ang(q_c[i]), 7 if deg else 9)}")
                 if q_n is not None:
@@ -267,7 +275,7 @@ def register(app: typer.Typer) -> None:
                     d = float(np.max(np.abs(q_n[i] - q_c[i])))
                     lines.append(f"pose {i + 1} {'nominal:':<{width + 1}} {_fmt_vals(ang(q_n[i]), 7 if deg else 9)}"
                                  f"   (largest difference {ang(d):.6f} {ang_unit})")
-                out["results"].append(res)
+                results.append(res)
         else:
             for k, text in enumerate(joints or []):
                 q = parse_joints(text, len(names), deg)
@@ -283,7 +291,7 @@ def register(app: typer.Typer) -> None:
                         f"joints {k + 1} {label + ':':<11} {where}: xyz ({lin_unit}) = {_fmt_vals(xyz * lin, 6 if mm else 9)}"
                         f"   rotvec ({ang_unit}) = {_fmt_vals(ang(w), 7 if deg else 9)}"
                     )
-                out["results"].append(res)
+                results.append(res)
         if as_json:
             typer.echo(json.dumps(out, indent=2))
         else:
