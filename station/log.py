@@ -41,7 +41,7 @@ _HELD_MAX = 20_000  # records held before the log is opened (oldest dropped beyo
 
 
 class _Formatter(logging.Formatter):
-    converter = time.gmtime  # type: ignore[assignment]  # UTC stamps; typeshed's signature is narrower
+    converter = staticmethod(time.gmtime)  # UTC stamps
 
 
 class _LogHandler(logging.Handler):
