@@ -21,7 +21,7 @@ from __future__ import annotations
 import sys
 import traceback
 from importlib import import_module
-from typing import Any
+from typing import Protocol, TypeGuard
 
 import typer
 
@@ -116,12 +116,20 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
-def _is_click_error(e: BaseException) -> bool:
+class _ClickError(Protocol):
+    """What the station uses of a click exception (usage errors, NoArgsIsHelpError)."""
+
+    exit_code: int
+
+    def format_message(self) -> str: ...
+
+
+def _is_click_error(e: BaseException) -> TypeGuard[_ClickError]:
     # typer vendors click; its exceptions are recognised by their interface, not imported privately.
     return hasattr(e, "exit_code") and hasattr(e, "format_message") and hasattr(e, "show")
 
 
-def _command_path(e: Any, argv: list[str]) -> str:
+def _command_path(e: _ClickError, argv: list[str]) -> str:
     ctx = getattr(e, "ctx", None)
     if ctx is not None and getattr(ctx, "command_path", None):
         return str(ctx.command_path)
@@ -185,15 +193,16 @@ def _run(argv: list[str]) -> int:
     except Exception as e:
         if type(e).__name__ == "Exit":  # typer.Exit / --help / --version: the command's own code
             return int(getattr(e, "exit_code", 0) or 0)
-        if type(e).__name__ == "NoArgsIsHelpError":  # `station robot` alone: show the group's help
-            typer.echo(e.format_message(), err=True)  # type: ignore[attr-defined]
+        # `station robot` alone: show the group's help
+        if type(e).__name__ == "NoArgsIsHelpError" and _is_click_error(e):
+            typer.echo(e.format_message(), err=True)
             return int(ExitCode.USAGE)
         if type(e).__name__ == "Abort":  # Ctrl-C or end of input at a question
             _error("aborted at the question: nothing was done")
             return int(ExitCode.INTERRUPTED)
         if _is_click_error(e):
             path = _command_path(e, argv)
-            msg = e.format_message()  # type: ignore[attr-defined]
+            msg = e.format_message()
             logger.error("%s: %s", path, msg)
             _error(f"error: {path}: {msg} (see: {path} --help)")
             return int(getattr(e, "exit_code", ExitCode.USAGE))
