@@ -116,7 +116,8 @@ class OakOptions:
 
     @property
     def board_socket(self) -> dai.CameraBoardSocket:
-        return dai.CameraBoardSocket.__members__[self.socket]
+        sock: dai.CameraBoardSocket = dai.CameraBoardSocket.__members__[self.socket]
+        return sock
 
 
 def parse_address(address: str) -> tuple[str | None, OakOptions]:

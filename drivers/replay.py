@@ -99,11 +99,12 @@ def _settings_from(record: JsonObject) -> CameraSettings | None:
 
 def _read_json(path: Path) -> JsonValue:
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        doc: JsonValue = json.loads(path.read_text(encoding="utf-8"))
     except OSError as e:
         raise DriverError(f"{path}: cannot read: {e}") from e
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DriverError(f"{path}: not valid JSON: {e}") from e
+    return doc
 
 
 def scan_dataset(folder: Path) -> list[ReplayItem]:

@@ -264,7 +264,8 @@ class SerialInstrument:
     def _read_some(self, command: str) -> bytes:
         ser = self._port()
         try:
-            return ser.read(max(1, ser.in_waiting))
+            data: bytes = ser.read(max(1, ser.in_waiting))
+            return data
         except _IO_ERRORS as e:
             self.close()
             raise ConnectionLostError(f"instrument {self.port}: connection lost awaiting reply to {command!r}: {e}") from e

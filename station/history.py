@@ -300,7 +300,8 @@ def model_record(facts: RunFacts, model_id: str, run_rel: str, dataset_rel: str)
     }
     if f.truth_position_m is not None:
         rec["truth"] = {"position_m": f.truth_position_m, "rotation_rad": f.truth_rotation_rad}
-    return to_jsonable(rec)
+    plain: JsonObject = to_jsonable(rec)
+    return plain
 
 
 def publish_model(sd: StationDir, model_id: str, record: Mapping[str, object], verdict: Mapping[str, object],

@@ -88,7 +88,8 @@ def prompt_or_none() -> Callable[[str], bool] | None:
     """A yes/no question when a person is at a terminal, else None (then --yes is required)."""
     from station.commands.acquire import _prompt
 
-    return _prompt()
+    ask: Callable[[str], bool] | None = _prompt()
+    return ask
 
 
 def print_outcome(o: Outcome) -> None:
