@@ -161,7 +161,7 @@ class RtdeHost:
         self._conn = Connection(os.dup(a.fileno()))
         a.close()
         self._send_lock = threading.Lock()
-        self._pending: dict[int, tuple[threading.Event, list[Any]]] = {}
+        self._pending: dict[int, tuple[threading.Event, list[object]]] = {}  # rid -> (set, [ok, value])
         self._pending_lock = threading.Lock()
         self._ids = itertools.count(1)
         self._oids = itertools.count(1)
@@ -222,7 +222,7 @@ class RtdeHost:
         if self._dead:
             raise HostDied(self._dead)
         rid = next(self._ids)
-        ev, out = threading.Event(), list[Any]()
+        ev, out = threading.Event(), list[object]()
         with self._pending_lock:
             self._pending[rid] = (ev, out)
         try:
@@ -236,6 +236,7 @@ class RtdeHost:
         ok, value = out
         if ok:
             return value
+        assert isinstance(value, tuple), value  # (exception name, text), as _serve and _read_replies send
         kind, text = value
         if kind == "HostDied":
             raise HostDied(text)
