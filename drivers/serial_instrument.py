@@ -477,7 +477,7 @@ class LabInstrument:
         self.close()
 
 
-def open_lab_instrument(address: str, commands: InstrumentCommands | None = None, **options: Any) -> LabInstrument:
+def open_lab_instrument(address: str, commands: InstrumentCommands | None = None, **options: object) -> LabInstrument:
     """A LabInstrument over the SerialInstrument at address (opened)."""
     inst = SerialInstrument(address, **options)
     inst.open()
