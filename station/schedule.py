@@ -244,7 +244,7 @@ def show(sd: StationDir) -> dict[str, Any] | None:
     p = sd.root / SCHEDULE_JSON
     if not p.exists():
         return None
-    rec: dict[str, Any] = read_json(p, "schedule record")
+    rec = read_json(p, "schedule record")
     if rec.get("backend") == "systemd" and systemd_running():
         ctl = ["systemctl"] + (["--user"] if rec.get("user") else [])
         try:
@@ -253,7 +253,7 @@ def show(sd: StationDir) -> dict[str, Any] | None:
             rec["status"] = str(e)
     log = sd.root / LOG
     if log.exists():
-        rec["last_outcomes"] = log.read_text().strip().splitlines()[-5:]
+        rec["last_outcomes"] = [*log.read_text().strip().splitlines()[-5:]]
     return rec
 
 
