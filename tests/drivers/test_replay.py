@@ -129,6 +129,26 @@ def test_dataset_in_shots_order_with_camera_block(tmp_path):
             cam.capture()
 
 
+def test_recorded_settings_are_read_as_integers_and_unusable_ones_dropped(tmp_path):
+    # Numbers (and numeric strings) become ints; a record with an unusable value reports none at all,
+    # so the still carries the settings last configured instead.
+    shots = [
+        {"id": 0, "q": [0.0], "image": "images/000000.png", "exposure_us": 8000.7, "iso": "200"},
+        {"id": 1, "q": [0.0], "image": "images/000001.png", "focus": 12},
+        {"id": 2, "q": [0.0], "image": "images/000002.png", "exposure_us": [8000], "iso": 200},
+        {"id": 3, "q": [0.0], "image": "images/000003.png", "exposure_us": "fast"},
+    ]
+    d = _dataset(tmp_path, shots)
+    for i in range(4):
+        _write(d / "images" / f"{i:06d}.png", _img(10 * i))
+    cam = ReplayCamera(f"replay://{d}")
+    cam.open()
+    cam.configure(CameraSettings(exposure_us=500))
+    got = [cam.capture().settings for _ in range(4)]
+    assert got == [CameraSettings(exposure_us=8000, iso=200), CameraSettings(focus=12),
+                   CameraSettings(exposure_us=500), CameraSettings(exposure_us=500)]
+
+
 def test_dataset_written_by_the_station_replays(tmp_path):
     ds = pytest.importorskip("station.dataset")
     repo = Path(__file__).resolve().parents[2]
