@@ -36,6 +36,9 @@ from drivers.errors import AddressError, ConnectionLostError, DriverError, Drive
 from drivers.protocols import Instrument
 from drivers.registry import register
 
+# Any only for option values (from the address query or keyword options) that go by field name into
+# SerialOptions (constructor, dataclasses.replace): mypy cannot match a **mapping to the fields.
+
 log = logging.getLogger(__name__)
 
 try:  # a vanished pty or USB adapter also surfaces as termios.error (no OSError subclass)
@@ -97,7 +100,7 @@ class SerialOptions:
 _BOOL = {"1": True, "true": True, "yes": True, "on": True, "0": False, "false": False, "no": False, "off": False}
 
 
-def _coerce(name: str, raw: str) -> Any:
+def _coerce(name: str, raw: str) -> int | float | bool | str | None:
     """Convert one address query value to the SerialOptions field type."""
     if name in ("baudrate", "bytesize"):
         return int(raw)
@@ -261,7 +264,8 @@ class SerialInstrument:
     def _read_some(self, command: str) -> bytes:
         ser = self._port()
         try:
-            return ser.read(max(1, ser.in_waiting))
+            data: bytes = ser.read(max(1, ser.in_waiting))
+            return data
         except _IO_ERRORS as e:
             self.close()
             raise ConnectionLostError(f"instrument {self.port}: connection lost awaiting reply to {command!r}: {e}") from e
@@ -473,7 +477,7 @@ class LabInstrument:
         self.close()
 
 
-def open_lab_instrument(address: str, commands: InstrumentCommands | None = None, **options: Any) -> LabInstrument:
+def open_lab_instrument(address: str, commands: InstrumentCommands | None = None, **options: object) -> LabInstrument:
     """A LabInstrument over the SerialInstrument at address (opened)."""
     inst = SerialInstrument(address, **options)
     inst.open()
