@@ -51,6 +51,7 @@ class SolverStatus(IntEnum):
     GTOL = 1  # converged: gradient (cosine between residual and every column) below gtol
     FTOL = 2  # converged: relative cost decrease below ftol
     XTOL = 3  # converged: scaled step below xtol
+    STEP_SIGMA = 4  # converged: the next Gauss-Newton step is below step_sigma_tol standard deviations
     MAX_ITER = 0  # stopped: max_iter reached before any convergence test held
     RANK_DEFICIENT = -1  # some requested parameters are not identifiable from these shots
     DIVERGED = -2  # non-finite values, parameters out of their validity range, or no descent
@@ -73,6 +74,7 @@ STATUS_TEXT = {
     SolverStatus.GTOL: "converged (gradient below gtol)",
     SolverStatus.FTOL: "converged (relative cost change below ftol)",
     SolverStatus.XTOL: "converged (step below xtol)",
+    SolverStatus.STEP_SIGMA: "converged (the next step is below step_sigma_tol standard deviations)",
     SolverStatus.MAX_ITER: "not converged: max_iter reached",
     SolverStatus.RANK_DEFICIENT: "rank-deficient",
     SolverStatus.DIVERGED: "diverged",
@@ -365,6 +367,12 @@ class SolverOptions:
 
     max_iter: outer iterations. xtol: stop when |dz| <= xtol (|z| + xtol). ftol: stop when the
     accepted cost decrease <= ftol * cost. gtol: stop when max_j |J_j . r| / (|J_j| |r|) <= gtol.
+    step_sigma_tol: when > 0, also stop (before evaluating a trial point) when the next undamped
+    Gauss-Newton step dx is shorter than step_sigma_tol standard deviations of the estimate:
+    dx^T Cov_x^-1 dx = g^T A^-1 g / sigma^2 <= step_sigma_tol^2 (sigma^2 = cost / (m - k)), i.e. the
+    iterate is already within that fraction of its own uncertainty of the solution; it saves the
+    evaluations that the strict gtol / xtol defaults spend on digits far below the noise. 0 (default)
+    disables the test.
     damping_*: LM damping lambda of (A + lambda I) dz = -g on the scaled normal matrix A; starts at
     damping_init (0 = pure Gauss-Newton), is multiplied by damping_up on a rejected step (first
     rejection sets it to damping_start x max diag A), divided by damping_down on an accepted one.
@@ -384,6 +392,7 @@ class SolverOptions:
     damping_down: float = 10.0
     max_tries: int = 30
     rank_tol: float = DEFAULT_TOL
+    step_sigma_tol: float = 0.0
     max_rotation_rad: float = 0.5
     max_translation_m: float = 0.5
 
@@ -565,12 +574,26 @@ def _damped_step(prob: _Problem, it: _Iterate, D: F64, ca: NDArray[np.intp], g: 
     return None, small, lam
 
 
+def _step_below_sigma(A: F64, g: F64, cost: float, dof: int, tol: float) -> bool:
+    """True when the undamped Gauss-Newton step -A^-1 g (scaled normal matrix A, gradient g) is
+    within tol standard deviations of the estimate (Mahalanobis length g^T A^-1 g / sigma^2, sigma^2 =
+    cost / dof): see ``SolverOptions.step_sigma_tol``."""
+    if tol <= 0 or dof <= 0 or cost <= 0:
+        return False
+    try:
+        dz = np.linalg.solve(A, g)
+    except np.linalg.LinAlgError:
+        return False
+    return bool(float(g @ dz) <= tol * tol * cost / dof)
+
+
 def _gauss_newton(prob: _Problem, it: _Iterate, D: F64, cols: list[int], names: tuple[str, ...],
                   lim: F64, opts: SolverOptions, hist: list[float]) -> tuple[_Iterate, _Outcome]:
     """Iterate ``_damped_step`` until a convergence test holds, max_iter, or divergence; appends
     each accepted cost to hist. Returns the last iterate and the outcome."""
     ca = np.asarray(cols)
     lam = opts.damping_init
+    dof = prob.n_equations - len(cols)
     n = 0
     for n in range(1, opts.max_iter + 1):
         A = it.normal_matrix()
@@ -578,6 +601,8 @@ def _gauss_newton(prob: _Problem, it: _Iterate, D: F64, cols: list[int], names: 
         rn = float(np.sqrt(it.cost))
         if rn == 0.0 or float((np.abs(g) / np.maximum(np.sqrt(A.diagonal()) * rn, 1e-300)).max()) <= opts.gtol:
             return it, _Outcome(SolverStatus.GTOL, SolverStatus.GTOL.text, n - 1)
+        if _step_below_sigma(A, g, it.cost, dof, opts.step_sigma_tol):
+            return it, _Outcome(SolverStatus.STEP_SIGMA, SolverStatus.STEP_SIGMA.text, n - 1)
         new, small, lam = _damped_step(prob, it, D, ca, g, lam, opts)
         if new is not None:
             decrease = it.cost - new.cost

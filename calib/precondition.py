@@ -363,6 +363,10 @@ class Weighted:
                 "images); these measurements have none"
             )
         C = 0.5 * (meas.cov + np.swapaxes(meas.cov, 1, 2))
+        if self.eig_floor == 0 and self.sigma_floor_m == 0 and self.sigma_floor_rad == 0:
+            # no floor at all: the covariances as given (an indefinite one fails in ``whitening``, as
+            # its clamped-to-singular version would); saves the batched eigen-decomposition
+            return C
         s = np.r_[np.ones(3), np.full(3, STANDOFF_M)]  # rotation block to m: unit-balanced eigenvalues
         w, V = np.linalg.eigh(C * np.outer(s, s))
         w = np.maximum(w, self.eig_floor * np.maximum(w[:, -1:], 0.0))

@@ -264,40 +264,71 @@ def encoder_sigma_unit_variance(
     hi: float = 1e-3,
     rtol: float = 1e-3,
     max_outer: int = 8,
+    step_sigma_tol: float = 1e-3,
 ) -> tuple[float, IdentificationResult]:
     """The joint-reading noise sigma_q (rad) for which the weighted fit with sigma_q^2 J_q J_q^T added
     to the PnP covariances has normalised residual variance 1 — the same definition as
-    ``station.calibrate.estimate_encoder_sigma`` (bisection, ~14 solves), found in a few solves:
-    with the residuals e_i of the current fit held fixed, sigma^2_hat(s) = sum_i e_i^T (C_i + s^2 Q_i)^-1
-    e_i / (m - k) is monotone in s, so its root is a cheap 1-D search; the fit is then redone at that
-    s (warm start) and the two steps alternate until s settles. 0 when the PnP covariances alone give
-    sigma^2_hat <= 1, hi when even hi does not. Returns (sigma_q, the fit at sigma_q)."""
+    ``station.calibrate.estimate_encoder_sigma`` (bisection, ~14 solves), found in two solves.
+
+    The fit at s = 0 gives the residuals e and their Jacobian J at its solution. Linearised there,
+    the refit at any s costs nothing to evaluate: sigma^2_hat(s) = min_dx sum_i (e_i + J_i dx)^T
+    (C_i + s^2 Q_i)^-1 (e_i + J_i dx) / (m - k), a small k x k solve per trial s, and monotone in s
+    (each term shrinks as s grows, and so does their minimum over dx), so its root is a cheap 1-D
+    search. The fit at that root starts at the linearised solution x + dx, which is already within
+    the model's nonlinearity of the answer (one or two evaluations); the linearisation is redone at
+    the new solution only while sigma^2_hat there is off 1 by more than rtol. Both fits stop when the
+    next Gauss-Newton step is below ``step_sigma_tol`` standard deviations of the estimate
+    (``SolverOptions.step_sigma_tol``: digits far below the noise are not computed). 0 when the PnP
+    covariances alone give sigma^2_hat <= 1, hi when even hi does not. Returns (sigma_q, the fit at
+    sigma_q)."""
     from scipy.optimize import brentq
 
+    from calib.identify import SolverOptions
+
     q = np.asarray(q, dtype=np.float64)
+    T0bb = np.asarray(T0_board_base, dtype=np.float64)
+    T0fc = np.asarray(T0_flange_camera, dtype=np.float64)
     cols = list(params.kept) if isinstance(params, Identifiability) else list(params)
     C = pre.covariance(meas)
-    Jq = _joint_jacobian(model, q, model.zeros(), np.asarray(T0_board_base, float), np.asarray(T0_flange_camera, float))
+    Jq = _joint_jacobian(model, q, model.zeros(), T0bb, T0fc)
     Q = Jq @ np.swapaxes(Jq, 1, 2)
-    floors = Weighted(0.0, 0.0, pre.eig_floor)  # C already holds the floors
+    floors = Weighted(0.0, 0.0, 0.0)  # C already holds the floors (and Q is a Gram matrix: C + s^2 Q stays PD)
+    opts = SolverOptions(step_sigma_tol=step_sigma_tol)
+    Tm = meas.T_board_camera
 
     def fit(s: float, x0: F64 | None) -> IdentificationResult:
-        m = Measurements(meas.T_board_camera, cov=C + s * s * Q)
-        return identify(model, q, m, T0_board_base, T0_flange_camera, preconditioner=floors, params=cols, x0=x0)
+        m = Measurements(Tm, cov=C + s * s * Q)
+        return identify(model, q, m, T0bb, T0fc, preconditioner=floors, params=cols, x0=x0, options=opts)
 
     r = fit(0.0, None)
     if not r.success or r.sigma2 <= 1.0:
         return 0.0, r
     dof = r.n_equations - len(cols)
     s = 0.0
+    # C_i + s^2 Q_i = L_i (I + s^2 U_i Lam_i U_i^T) L_i^T (C_i = L_i L_i^T, L_i^-1 Q_i L_i^-T = U_i Lam_i U_i^T):
+    # in the rotated whitened rows V_i = U_i^T L_i^-1 the weight of each row is 1 / (1 + s^2 lam), so a
+    # trial s costs one weighted (6N x (1 + k)) Gram product
+    Li = np.linalg.inv(np.linalg.cholesky(C))
+    lam, U = np.linalg.eigh(Li @ Q @ np.swapaxes(Li, 1, 2))
+    V = np.swapaxes(U, 1, 2) @ Li  # (N, 6, 6)
+    lam = np.maximum(lam, 0.0).reshape(-1)
     for _ in range(max_outer):
-        T = model.predict(q, r.x, T0_board_base, T0_flange_camera)
-        Tm = meas.T_board_camera
-        e = np.concatenate([T[:, :3, 3] - Tm[:, :3, 3], _rotvec(T[:, :3, :3] @ np.swapaxes(Tm[:, :3, :3], 1, 2))], axis=1)
+        # the residuals and their Jacobian at this fit's solution (the weighted error's rows)
+        T, Jm = model.jacobian(q, r.x, T0bb, T0fc, cols=cols)
+        e = np.concatenate([T[:, :3, 3] - Tm[:, :3, 3], _rotvec(T[:, :3, :3] @ np.swapaxes(Tm[:, :3, :3], 1, 2))],
+                           axis=1)
+        Je = Jm.copy()
+        Je[:, 3:] = so3_left_jacobian_inv(e[:, 3:]) @ Jm[:, 3:]
+        Z = (V @ np.concatenate([e[:, :, None], Je], axis=2)).reshape(-1, 1 + len(cols))  # (6N, 1 + k)
 
-        def g(log_s: float, e: F64 = e) -> float:  # e bound now: g belongs to this iteration
-            S = C + np.exp(2.0 * log_s) * Q
-            return float(np.einsum("ni,ni->", e, np.linalg.solve(S, e[:, :, None])[:, :, 0])) / dof - 1.0
+        def linearised(log_s: float, Z: F64 = Z) -> tuple[float, F64]:  # Z bound: this iteration's
+            """(sigma^2_hat - 1 of the linearised refit at s = exp(log_s), its step dx (k,))."""
+            G = Z.T @ (Z / (1.0 + np.exp(2.0 * log_s) * lam)[:, None])  # [[e'Se, e'SJ], [J'Se, J'SJ]]
+            dx = -np.linalg.solve(G[1:, 1:], G[1:, 0])
+            return float(G[0, 0] + G[1:, 0] @ dx) / dof - 1.0, dx
+
+        def g(log_s: float) -> float:
+            return linearised(log_s)[0]
 
         lo_l, hi_l = np.log(1e-9), np.log(hi)
         if g(hi_l) > 0:
@@ -306,10 +337,11 @@ def encoder_sigma_unit_variance(
             s_new = 0.0
         else:
             s_new = float(np.exp(brentq(g, lo_l, hi_l, xtol=1e-6)))
-        if s > 0 and abs(s_new / s - 1.0) < rtol:
-            break  # the fit at s already has sigma^2_hat = 1 to within rtol: no refit
-        r = fit(s_new, r.x)
+        x0 = r.x.copy()
+        if s_new > 0:
+            x0[cols] += linearised(np.log(s_new))[1]
+        r = fit(s_new, x0)
         s = s_new
-        if s == 0.0 or s == hi:
+        if not r.success or s == 0.0 or s == hi or abs(r.sigma2 - 1.0) <= rtol:
             break
     return float(s), r

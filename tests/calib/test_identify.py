@@ -181,6 +181,25 @@ def test_std_matches_the_actual_errors():
     assert 0.2 < np.mean(chi) < 5.0, chi
 
 
+def test_step_sigma_stop_lands_within_that_fraction_of_the_std_in_fewer_evaluations():
+    """SolverOptions.step_sigma_tol: the statistical stopping rule ends the iteration once the next
+    Gauss-Newton step is below that many standard deviations; the answer differs from the strict
+    default's by less than that (per parameter, in its own std) and takes fewer evaluations."""
+    P = make_problem("ur5e", 20, 24, enc_noise=1e-5, pos_noise=1e-5, rot_noise=2e-5)
+    m = P.model
+    he = _shah(P)
+    args = (m, P.q, Measurements(P.T_meas), he.T_board_base, he.T_flange_camera)
+    strict = identify(*args)
+    quick = identify(*args, options=SolverOptions(step_sigma_tol=1e-3))
+    assert strict.success and quick.success
+    assert quick.status is SolverStatus.STEP_SIGMA and "standard deviations" in quick.message
+    p = list(strict.params)
+    assert np.max(np.abs(quick.x[p] - strict.x[p]) / strict.std[p]) < 1e-3
+    assert len(quick.cost_history) < len(strict.cost_history)
+    # a tolerance far above the noise stops at once (no step is smaller than 1e9 std)
+    assert identify(*args, options=SolverOptions(step_sigma_tol=1e9)).n_iter == 0
+
+
 # -- failures -----------------------------------------------------------------------------------
 
 

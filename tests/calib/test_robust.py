@@ -175,4 +175,4 @@ def test_fast_encoder_sigma_matches_the_bisection():
     slow = estimate_encoder_sigma(model, q, meas, he.T_board_base, he.T_flange_camera, weighted(), sel)
     fast, res = encoder_sigma_unit_variance(model, q, meas, he.T_board_base, he.T_flange_camera, weighted(), sel)
     assert fast == pytest.approx(slow, rel=0.01) and 3e-6 < fast < 3e-5
-    assert res.sigma2 == pytest.approx(1.0, abs=0.01)
+    assert res.sigma2 == pytest.approx(1.0, abs=2e-3)  # the defining equation holds to rtol (1e-3)
