@@ -58,8 +58,15 @@ tasks:
 
 
 class FigarohFit:
-    """One FIGAROH calibration. predict(q) -> (N, 4, 4) T_board_camera; solve_s: the solver's time
-    (``solve()``), init_s: its set-up (config, data, parameter selection); n_params."""
+    """One FIGAROH calibration. predict(q) -> (N, 4, 4) T_board_camera; solve_s: the time of its
+    ``solve()`` call as a user makes it (its closed-form base / tool frame guess, the least-squares
+    fits with the outlier rounds, then its evaluation, statistics, provenance records — git
+    subprocesses — and quality report); solver_s: the least-squares fits alone (``least_squares``,
+    LM with finite differences, every outlier round), the part that does what our identification
+    does; fits: how many rounds ran; init_s: its set-up (config, data, parameter selection: the QR
+    analysis our ``select_identifiable`` does, untimed on our side too); n_params.
+    ``time_solver(reps)``: the median of ``reps`` more runs of the least-squares fits alone from the
+    same start."""
 
     def __init__(self, urdf_path: str, base_frame: str, flange_frame: str, joint_names, q: np.ndarray,
                  T_board_camera: np.ndarray) -> None:
@@ -91,13 +98,54 @@ class FigarohFit:
             c.calib_config["known_tipframe"] = False  # so is the camera mount
             c.initialize()
             self.init_s = time.perf_counter() - t
-            t = time.perf_counter()
-            c.solve(enable_logging=False)
-            self.solve_s = time.perf_counter() - t
+            inner = c._optimize_with_outlier_removal  # the least-squares rounds: timed on their own
+            self._calls: list[tuple[np.ndarray, float]] = []
+
+            def timed(var_init, *a, **k):
+                t0 = time.perf_counter()
+                out = inner(var_init, *a, **k)
+                self._calls.append((np.array(var_init, dtype=float), time.perf_counter() - t0))
+                return out
+
+            import figaroh.calibration.base_calibration as bc
+
+            lsq = bc.least_squares
+            self.fits = 0
+
+            def counted(*a, **k):
+                self.fits += 1
+                return lsq(*a, **k)
+
+            c._optimize_with_outlier_removal = timed
+            bc.least_squares = counted
+            try:
+                t = time.perf_counter()
+                c.solve(enable_logging=False)
+                self.solve_s = time.perf_counter() - t
+            finally:
+                c._optimize_with_outlier_removal = inner
+                bc.least_squares = lsq
+        self.solver_s = float(sum(dt for _, dt in self._calls))
+        self._inner = inner
         self.calib = c
         self.x = np.array(c.LM_result.x)
         self.n_params = len(self.x)
         self.success = bool(getattr(c.LM_result, "success", True))
+
+    def time_solver(self, reps: int = 3) -> float:
+        """Median time (s) of ``reps`` re-runs of FIGAROH's least-squares fits (all outlier rounds)
+        from the start its ``solve()`` used; the fit it keeps is not changed."""
+        var0 = self._calls[0][0]
+        ts = [self.solver_s]
+        saved = getattr(self.calib, "_excluded_rows", None)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for _ in range(max(0, reps - 1)):
+                t = time.perf_counter()
+                self._inner(var0.copy())
+                ts.append(time.perf_counter() - t)
+        self.calib._excluded_rows = saved
+        return float(np.median(ts))
 
     def _write_csv(self, path: Path, q: np.ndarray, T: np.ndarray) -> None:
         pin = self.pin

@@ -4,12 +4,16 @@ Per arm and seed: a fresh simulated world, N identification shots (rendered 1920
 detected as the station does: ChArUco + refinement + PnP; --synthetic: simulated detections with
 the renders' pixel noise, much faster) and 30 verification views planned independently (own random
 stream). Every method gets the same joint readings and PnP poses; reprojection also the corners.
-Errors against the simulator's TRUTH on the 30 verification views: "position"/"rotation" =
-mean over views of the camera pose predicted at the joint READINGS (what a calibrated cell
-delivers: it includes the readings' own encoder noise, ~7 µm / 24 µrad on the UR5e); "model" =
-the same at the TRUE joint values (what the calibration itself leaves); "reproj" = RMS over the
-verification views' corners (simulated detections) against their projection with the predicted
-pose. Times: the identification alone (after detection and Shah's guess), median over seeds.
+Errors against the simulator's TRUTH on the 30 verification views, two definitions side by side:
+"at readings" = mean over views of the camera pose predicted at the joint READINGS (what a
+calibrated cell delivers: it includes the readings' own encoder noise, ~7 µm / 24 µrad on the
+UR5e, which the row "(truth at the readings: the floor)" — the true robot fed the readings —
+measures); "at true q" = predicted at the TRUE joint values: the model's own error, the one a
+calibration can be judged by. "reproj" = RMS over the verification views' corners (simulated
+detections at the true pose) against their projection with the pose predicted at the readings.
+Times: the identification alone (after detection and Shah's guess, which FIGAROH's timed part
+excludes too: its least-squares fits with every outlier round; its whole solve() call is printed
+beside), medians of 3 runs per seed, median over seeds.
 
 Methods: Shah (hand-eye-world on nominal kinematics, the seed's baseline); the combined model
 with standard / spherical (the seed's deltas), weighted (the station's default for images:
@@ -19,7 +23,8 @@ the weighted residual with the same analytic Jacobian and x_scale="jac"; FIGAROH
 ``pip install -e '.[bench]'``) on the same PnP poses and nominal URDF.
 
     .venv/bin/python tests/benchmarks/bench_ml.py [--seeds 10] [--robots ur5e,iiwa7] [--shots 20]
-        [--long-shots 60] [--long-seeds 10] [--synthetic] [--skip-intrinsics] [--skip-timing] [--quick]
+        [--long-shots 60] [--long-seeds 10] [--synthetic] [--skip-intrinsics] [--skip-timing]
+        [--skip-seed-claims] [--quick]
 """
 
 from __future__ import annotations
@@ -55,12 +60,18 @@ def _fit_all(c, with_figaroh: bool):
         t = time.perf_counter()
         r = identify(m, q, meas, Tbb, Tfc, preconditioner=pre, params=sel)
         out[name] = (r.x, time.perf_counter() - t)
-    t = time.perf_counter()  # the station's weighted mode: encoder noise estimated, then the fit
-    sw, fw = encoder_sigma_unit_variance(m, q, meas, Tbb, Tfc, weighted(), sel)
-    mw = with_encoder_noise(meas, encoder_covariance(m, q, Tbb, Tfc), sw) if sw > 0 else meas
-    # the station takes the estimate's last fit as the weighted fit (the same covariances)
-    rw = fw if fw.success else identify(m, q, mw, Tbb, Tfc, preconditioner=weighted(), params=sel)
-    out["weighted"] = (rw.x, time.perf_counter() - t)
+    def weighted_mode():  # the station's weighted mode: encoder noise estimated, then the fit
+        sw, fw = encoder_sigma_unit_variance(m, q, meas, Tbb, Tfc, weighted(), sel)
+        mw = with_encoder_noise(meas, encoder_covariance(m, q, Tbb, Tfc), sw) if sw > 0 else meas
+        # the station takes the estimate's last fit as the weighted fit (the same covariances)
+        rw = fw if fw.success else identify(m, q, mw, Tbb, Tfc, preconditioner=weighted(), params=sel)
+        return mw, rw
+
+    t = time.perf_counter()
+    mw, rw = weighted_mode()
+    t_first = time.perf_counter() - t
+    # median of 3 (the first, cold, call included), as FIGAROH's solver below
+    out["weighted"] = (rw.x, float(np.median([t_first, _time(weighted_mode, reps=1), _time(weighted_mode, reps=1)])))
     out["_weighted_bisection"] = (None, _time(lambda: estimate_encoder_sigma(m, q, meas, Tbb, Tfc, weighted(), sel), reps=1))
     t = time.perf_counter()
     rr = identify_reprojection(m, q, meas, Tbb, Tfc, params=sel)
@@ -93,8 +104,27 @@ def _fit_all(c, with_figaroh: bool):
         w = c.world
         with contextlib.redirect_stdout(io.StringIO()):
             f = FigarohFit(w.urdf_path, w.base_frame, w.flange_frame, m.joint_names, q, meas.T_board_camera)
-        out["FIGAROH"] = (f, f.solve_s)
+        # like for like: its least-squares fits (every outlier round) against our identification; its
+        # solve() call as a whole (frame guess, fits, evaluation, provenance, report) beside it
+        out["FIGAROH"] = (f, f.time_solver(3))
+        out["_figaroh_solve_call"] = (None, f.solve_s)
+        out["_figaroh_fits"] = (None, float(f.fits))
+    out[FLOOR] = (_TruthAtReadings(c.world), 0.0)
     return out
+
+
+FLOOR = "(truth at the readings: the floor)"
+
+
+class _TruthAtReadings:
+    """The simulator's TRUE kinematics evaluated at the joint readings: what a perfect model
+    delivers when it is fed the readings (its error is the readings' own encoder noise)."""
+
+    def __init__(self, world) -> None:
+        self.world = world
+
+    def predict(self, q):
+        return np.stack([self.world.true_T_board_camera(qi) for qi in q])
 
 
 def _time(fn, reps: int = 3) -> float:
@@ -157,12 +187,16 @@ def run_block(robot: str, seeds: int, shots: int, render: bool, with_figaroh: bo
 
 def print_block(title: str, rows, times) -> None:
     print(f"\n{title}\n")
-    print(f"{'method':<44}{'position µm':>12}{'rotation µrad':>14}{'model µm':>10}{'model µrad':>11}{'reproj px':>10}"
+    print("  at readings: the camera pose predicted at the verification views' joint READINGS (what a")
+    print("  calibrated cell delivers; includes those readings' own encoder noise, see the floor row);")
+    print("  at true q: predicted at the TRUE joint values (the model's own error). Both against the truth.")
+    print(f"{'':<44}{'--- at readings ---':>26}{'--- at true q ---':>21}")
+    print(f"{'method':<44}{'position µm':>12}{'rotation µrad':>14}{'pos. µm':>10}{'rot. µrad':>11}{'reproj px':>10}"
           f"{'worst µm':>10}{'vs Shah':>9}{'ident s':>10}")
     base = np.mean(rows["Shah HEW (nominal)"]["pos"])
     for name, r in rows.items():
         t = np.median(times[name]) if name in times else float("nan")
-        ts = "—" if name.startswith("Shah") else f"{t:.4f}"
+        ts = "—" if name.startswith(("Shah", "(")) else f"{t:.4f}"
         print(f"{name:<44}{np.mean(r['pos']) * 1e6:>12.2f}{np.mean(r['rot']) * 1e6:>14.1f}{np.mean(r['model_pos']) * 1e6:>10.2f}"
               f"{np.mean(r['model_rot']) * 1e6:>11.1f}{np.mean(r['reproj']):>10.4f}{np.mean(r['worst']) * 1e6:>10.1f}"
               f"{base / np.mean(r['pos']):>8.1f}x{ts:>10}")
@@ -171,37 +205,57 @@ def print_block(title: str, rows, times) -> None:
 def verdicts(robot: str, shots: int, rows, times, with_figaroh: bool) -> list[str]:
     out = []
     mean = lambda n, k: float(np.mean(rows[n][k]))  # noqa: E731
+    med = lambda n: float(np.median(times[n]))  # noqa: E731
     default = "weighted"
     if with_figaroh:
-        fp, fr = mean("FIGAROH", "pos"), mean("FIGAROH", "rot")
-        dp, dr = mean(default, "pos"), mean(default, "rot")
-        out.append(f"{robot} {shots} shots: default ({default}) <= FIGAROH in position {dp * 1e6:.2f} vs {fp * 1e6:.2f} µm: "
-                   f"{'met' if dp <= fp else 'NOT met'}; rotation {dr * 1e6:.1f} vs {fr * 1e6:.1f} µrad: "
-                   f"{'met' if dr <= fr else 'NOT met'}")
-        ours = np.median(times[default])
-        theirs = np.median(times["FIGAROH"])
-        out.append(f"{robot} {shots} shots: identification {ours * 1e3:.1f} ms (weighted, incl. the encoder-noise estimate; "
-                   f"{np.median(times['_weighted_solve_only']) * 1e3:.1f} ms for the solve alone) vs FIGAROH's solver "
-                   f"{theirs * 1e3:.0f} ms: {theirs / ours:.0f}x faster ({'met' if theirs / ours >= 10 else 'NOT met'}, "
-                   "target >= 10x)")
+        for tag, kp, kr in (("at readings", "pos", "rot"), ("at true q", "model_pos", "model_rot")):
+            fp, fr = mean("FIGAROH", kp), mean("FIGAROH", kr)
+            dp, dr = mean(default, kp), mean(default, kr)
+            out.append(f"{robot} {shots} shots: default ({default}) <= FIGAROH ({tag}) in position {dp * 1e6:.2f} vs "
+                       f"{fp * 1e6:.2f} µm: {'met' if dp <= fp else 'NOT met'}; rotation {dr * 1e6:.1f} vs "
+                       f"{fr * 1e6:.1f} µrad: {'met' if dr <= fr else 'NOT met'}")
+        ours, theirs, call = med(default), med("FIGAROH"), med("_figaroh_solve_call")
+        out.append(f"{robot} {shots} shots: identification {ours * 1e3:.1f} ms (weighted incl. the encoder-noise "
+                   f"estimate; {med('_weighted_solve_only') * 1e3:.1f} ms for one weighted solve) vs FIGAROH's "
+                   f"least-squares fits {theirs * 1e3:.0f} ms ({np.median(times['_figaroh_fits']):.0f} fit(s), "
+                   f"outlier rounds included): {theirs / ours:.0f}x faster ({'met' if theirs / ours >= 10 else 'NOT met'},"
+                   f" target >= 10x; medians of 3 runs each, neither side's initial guess or parameter selection "
+                   f"timed); its whole solve() call {call * 1e3:.0f} ms ({call / ours:.0f}x)")
     sc = "scipy least_squares (weighted, analytic J)"
-    out.append(f"{robot} {shots} shots: weighted solve {np.median(times['_weighted_solve_only']) * 1e3:.2f} ms vs scipy "
-               f"least_squares with the same analytic Jacobian {np.median(times['_scipy_excl_sigma']) * 1e3:.2f} ms "
-               f"({np.median(times['_scipy_excl_sigma']) / np.median(times['_weighted_solve_only']):.1f}x); accuracy "
+    out.append(f"{robot} {shots} shots: weighted solve {med('_weighted_solve_only') * 1e3:.2f} ms vs scipy "
+               f"least_squares with the same analytic Jacobian {med('_scipy_excl_sigma') * 1e3:.2f} ms "
+               f"({med('_scipy_excl_sigma') / med('_weighted_solve_only'):.1f}x); accuracy "
                f"{mean('weighted', 'pos') * 1e6:.2f} vs {mean(sc, 'pos') * 1e6:.2f} µm")
-    others = [n for n in rows if n not in ("reprojection", "Shah HEW (nominal)")]
-    for k, label in (("pos", "position"), ("rot", "rotation"), ("reproj", "reprojection")):
-        best = min(others, key=lambda n: mean(n, k))
-        ok = mean("reprojection", k) <= mean(best, k)
-        out.append(f"{robot} {shots} shots: reprojection <= every other mode in {label}: {'met' if ok else 'NOT met'} "
-                   f"({mean('reprojection', k) * (1e6 if k != 'reproj' else 1):.4g} vs best other {best} "
-                   f"{mean(best, k) * (1e6 if k != 'reproj' else 1):.4g})")
+    others = [n for n in rows if n not in ("reprojection", "Shah HEW (nominal)", FLOOR)]
+    for k, label in (("pos", "position at readings"), ("rot", "rotation at readings"),
+                     ("model_pos", "position at true q"), ("model_rot", "rotation at true q"),
+                     ("reproj", "reprojection")):
+        best = min(others, key=lambda n, k=k: mean(n, k))
+        a, b = mean("reprojection", k), mean(best, k)
+        unit = 1 if k == "reproj" else 1e6
+        # paired over the seeds (same worlds, same shots): is the difference larger than its noise?
+        d = np.asarray(rows["reprojection"][k]) / np.asarray(rows[best][k]) - 1.0
+        se = float(np.std(d, ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("nan")
+        sig = ("too few seeds to tell" if d.size < 5 else "significant" if abs(float(np.mean(d))) > 2 * se
+               else "not significant: a tie within the seeds' noise")
+        out.append(f"{robot} {shots} shots: reprojection <= every other mode in {label}: "
+                   f"{'met' if a <= b else 'NOT met'} ({a * unit:.4g} vs best other, {best}, {b * unit:.4g}: "
+                   f"{100 * (a / b - 1):+.2f} %; paired per seed {100 * float(np.mean(d)):+.2f} ± {100 * se:.2f} % (SE), "
+                   f"better on {int(np.sum(d < 0))}/{d.size} seeds, {sig})")
     shah = mean("Shah HEW (nominal)", "pos")
-    out.append(f"{robot} {shots} shots: the seed's claims as ratios: combined (standard) vs Shah-only position "
-               f"{shah / mean('standard', 'pos'):.1f}x better (talk: 2.9x); spherical vs standard "
+    out.append(f"{robot} {shots} shots: the seed's claims as ratios (at readings): combined (standard) vs Shah-only "
+               f"position {shah / mean('standard', 'pos'):.1f}x better (talk: 2.9x); spherical vs standard "
                f"{mean('standard', 'pos') / mean('spherical', 'pos'):.2f}x (talk: 1.73x better); best mode "
                f"(reprojection) vs Shah {shah / mean('reprojection', 'pos'):.1f}x, vs spherical "
                f"{mean('spherical', 'pos') / mean('reprojection', 'pos'):.2f}x")
+    if shots >= 60:
+        mp, mm = mean("reprojection", "pos"), mean("reprojection", "model_pos")
+        fl = mean(FLOOR, "pos")
+        out.append(f"{robot} {shots} shots: reprojection <= 4 µm mean held-out position error against the truth: "
+                   f"the model's error (predicted at the TRUE joint values of the verification views) {mm * 1e6:.2f} µm: "
+                   f"{'met' if mm <= 4e-6 else 'NOT met'}; at the joint READINGS {mp * 1e6:.2f} µm: "
+                   f"{'met' if mp <= 4e-6 else 'NOT met'} — the readings' own encoder noise alone gives "
+                   f"{fl * 1e6:.2f} µm there (the true robot at the readings), which no model removes")
     return out
 
 
@@ -246,6 +300,71 @@ def intrinsics_block(seeds: int, shots: int, render: bool) -> list[str]:
             f"{'met' if ok else 'NOT met'}); without refinement {b[0] * 1e6:.0f} µm / {b[1] * 1e6:.0f} µrad"]
 
 
+def seed_claims_block(seeds: int, robot: str = "kr6_r900") -> list[str]:
+    """The talk's spherical-vs-standard comparison under the talk's own conditions: a 6-axis KUKA
+    (the KR6 R900 fixture), 20 shots of one plan split 15 identification / 5 verification, Shah's
+    hand-eye-world start from the identification shots, the position error of the 5 verification
+    shots against their PnP poses (the only reference on a real cell, as in the talk) and against
+    the simulator's truth; simulated detections at the renders' pixel noise and at noisier,
+    real-camera-like levels. Both readings of the talk's rotation rows: L x MRP (as in its standard
+    delta) and L x the rotation angle (its "Euler angles", 4x the MRP's weight: lever 4 L)."""
+    from calib.handeye import shah
+    from calib.identify import identify, select_identifiable
+    from calib.model import KinematicModel
+    from calib.observations import Detection, estimate_pose
+    from calib.precondition import DEFAULT_L, Measurements, spherical, standard
+    from mocks.corners import RENDER_PIXEL_SIGMA_PX, detect_corners
+    from mocks.world import SimWorld
+
+    pres = {"standard": standard(), "spherical": spherical(), "spherical (L x angle)": spherical(4 * DEFAULT_L)}
+    out = []
+    for spx in (RENDER_PIXEL_SIGMA_PX, 0.05, 0.15):
+        e: dict[str, list[tuple[float, float]]] = {n: [] for n in ["Shah", *pres]}
+        aniso = []
+        for seed in range(seeds):
+            w = SimWorld.create(robot, seed)
+            m = KinematicModel.from_urdf(w.urdf_text, w.base_frame, w.flange_frame)
+            rng = np.random.default_rng([seed, 99])
+            qt = w.views(20, rng)
+            q = np.stack([w.encoder_reading(x, rng) for x in qt])
+            poses = []
+            for x in qt:
+                ids, px = detect_corners(w, x, rng, spx)
+                poses.append(estimate_pose(Detection(ids.astype(np.int32), px), w.camera, w.board))
+            T = np.stack([p.T_board_camera for p in poses])
+            for p in poses:  # PnP position noise along / across the line from the board origin
+                u = p.T_board_camera[:3, 3] / np.linalg.norm(p.T_board_camera[:3, 3])
+                rad = float(u @ p.cov[:3, :3] @ u)
+                aniso.append(np.sqrt((np.trace(p.cov[:3, :3]) - rad) / 2 / rad))
+            Ttrue = np.stack([w.true_T_board_camera(x) for x in qt])
+            ident, ver = slice(0, 15), slice(15, 20)
+            he = shah(m.fk_base_flange(q[ident]), T[ident])
+            sel = select_identifiable(m, q[ident], he.T_board_base, he.T_flange_camera)
+            xs = {"Shah": m.zeros()}
+            for name, pre in pres.items():
+                xs[name] = identify(m, q[ident], Measurements(T[ident]), he.T_board_base, he.T_flange_camera,
+                                    preconditioner=pre, params=sel).x
+            for name, x in xs.items():
+                Tp = m.predict(q[ver], x, he.T_board_base, he.T_flange_camera)
+                e[name].append((float(np.mean(np.linalg.norm(Tp[:, :3, 3] - T[ver, :3, 3], axis=1))),
+                                float(np.mean(np.linalg.norm(Tp[:, :3, 3] - Ttrue[ver, :3, 3], axis=1)))))
+        M = {n: np.mean(v, axis=0) for n, v in e.items()}
+        st = np.array(e["standard"])
+        parts = []
+        for name in ("spherical", "spherical (L x angle)"):
+            sp = np.array(e[name])
+            parts.append(f"{name} {M[name][0] * 1e6:.2f} / {M[name][1] * 1e6:.2f} µm: {M['standard'][0] / M[name][0]:.2f}x"
+                         f" / {M['standard'][1] / M[name][1]:.2f}x, better on {int(np.sum(sp[:, 0] < st[:, 0]))}/{seeds}")
+        out.append(f"seed claims under the talk's conditions ({robot}, 20 shots = 15 identification + 5 verification, "
+                   f"{seeds} seeds, pixel noise {spx:g} px; verification position error against PnP / against the "
+                   f"truth): Shah {M['Shah'][0] * 1e6:.1f} / {M['Shah'][1] * 1e6:.1f} µm, standard "
+                   f"{M['standard'][0] * 1e6:.2f} / {M['standard'][1] * 1e6:.2f} µm (combined vs Shah "
+                   f"{M['Shah'][0] / M['standard'][0]:.1f}x against PnP; talk 2.9x); spherical vs standard (talk: "
+                   f"1.73x better against PnP): " + "; ".join(parts)
+                   + f"; PnP position noise across / along the line from the board origin: {np.median(aniso):.2f}x (median)")
+    return out
+
+
 def timing_block() -> list[str]:
     from calib.handeye import shah
     from calib.identify import select_identifiable
@@ -287,6 +406,8 @@ def main() -> int:
     ap.add_argument("--synthetic", action="store_true", help="simulated detections instead of rendered images")
     ap.add_argument("--skip-intrinsics", action="store_true")
     ap.add_argument("--skip-timing", action="store_true")
+    ap.add_argument("--skip-seed-claims", action="store_true",
+                    help="leave out the spherical-vs-standard comparison under the talk's conditions")
     ap.add_argument("--quick", action="store_true",
                     help="a few minutes: 3 seeds per arm, 2 seeds of the long block, 3 for the intrinsics")
     args = ap.parse_args()
@@ -304,15 +425,10 @@ def main() -> int:
         print_block(f"{robot}, {shots} {'rendered' if render else 'simulated-detection'} identification shots, {seeds} "
                     "seeds, 30 independent verification views each (means over seeds):", rows, times)
         lines += verdicts(robot, shots, rows, times, fig is not None)
-        if shots >= 60:
-            mp = float(np.mean(rows["reprojection"]["pos"]))
-            mm = float(np.mean(rows["reprojection"]["model_pos"]))
-            lines.append(f"{robot} {shots} shots: reprojection <= 4 µm mean held-out position error: at the joint readings "
-                         f"{mp * 1e6:.2f} µm ({'met' if mp <= 4e-6 else 'NOT met'}: the readings' own encoder noise alone "
-                         f"is ~7 µm here); model error at the true joint values {mm * 1e6:.2f} µm "
-                         f"({'met' if mm <= 4e-6 else 'NOT met'})")
     if not args.skip_intrinsics:
         lines += intrinsics_block(min(args.seeds, 10), args.shots, render)
+    if not args.skip_seed_claims:
+        lines += seed_claims_block(min(args.seeds, 10))
     if not args.skip_timing:
         lines += timing_block()
     print("\nTargets and claims:")
