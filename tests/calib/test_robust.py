@@ -176,3 +176,27 @@ def test_fast_encoder_sigma_matches_the_bisection():
     fast, res = encoder_sigma_unit_variance(model, q, meas, he.T_board_base, he.T_flange_camera, weighted(), sel)
     assert fast == pytest.approx(slow, rel=0.01) and 3e-6 < fast < 3e-5
     assert res.sigma2 == pytest.approx(1.0, abs=2e-3)  # the defining equation holds to rtol (1e-3)
+
+
+def test_fast_encoder_sigma_fit_is_the_strict_fit_at_that_sigma():
+    """The estimate's returned fit (linearised root, statistical stopping rule) is the fully
+    converged weighted fit at the returned sigma to within 1e-3 of each parameter's std; with exact
+    joint readings the PnP covariances explain the residuals and the estimate is 0."""
+    from calib.variance import encoder_sigma_unit_variance
+    from station.calibrate import encoder_covariance, with_encoder_noise
+
+    _w, model, _ident, _ver, q, meas, he = _setup(seed=1, n=20)
+    Tbb, Tfc = he.T_board_base, he.T_flange_camera
+    sel = select_identifiable(model, q, Tbb, Tfc)
+    s, res = encoder_sigma_unit_variance(model, q, meas, Tbb, Tfc, weighted(), sel)
+    strict = identify(model, q, with_encoder_noise(meas, encoder_covariance(model, q, Tbb, Tfc), s), Tbb, Tfc,
+                      preconditioner=weighted(), params=sel)
+    assert res.success and strict.success and s > 0
+    p = list(strict.params)
+    assert np.max(np.abs(res.x[p] - strict.x[p]) / strict.std[p]) < 1e-3
+    assert res.sigma2 == pytest.approx(strict.sigma2, rel=1e-4)
+
+    _w, model, _ident, _ver, q, meas, he = _setup(seed=1, n=20, encoder=False)
+    sel = select_identifiable(model, q, he.T_board_base, he.T_flange_camera)
+    s0, r0 = encoder_sigma_unit_variance(model, q, meas, he.T_board_base, he.T_flange_camera, weighted(), sel)
+    assert s0 == 0.0 and r0.success and r0.sigma2 <= 1.0
