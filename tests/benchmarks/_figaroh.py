@@ -65,8 +65,8 @@ class FigarohFit:
     LM with finite differences, every outlier round), the part that does what our identification
     does; fits: how many rounds ran; init_s: its set-up (config, data, parameter selection: the QR
     analysis our ``select_identifiable`` does, untimed on our side too); n_params.
-    ``time_solver(reps)``: the median of ``reps`` more runs of the least-squares fits alone from the
-    same start."""
+    ``time_solver(reps)``: the medians (wall, CPU) of ``reps`` more runs of the least-squares fits
+    alone from the same start."""
 
     def __init__(self, urdf_path: str, base_frame: str, flange_frame: str, joint_names, q: np.ndarray,
                  T_board_camera: np.ndarray) -> None:
@@ -132,20 +132,21 @@ class FigarohFit:
         self.n_params = len(self.x)
         self.success = bool(getattr(c.LM_result, "success", True))
 
-    def time_solver(self, reps: int = 3) -> float:
-        """Median time (s) of ``reps`` re-runs of FIGAROH's least-squares fits (all outlier rounds)
-        from the start its ``solve()`` used; the fit it keeps is not changed."""
+    def time_solver(self, reps: int = 3) -> tuple[float, float]:
+        """Medians (wall s, CPU s of this process) of ``reps`` re-runs of FIGAROH's least-squares fits
+        (all outlier rounds) from the start its ``solve()`` used; the fit it keeps is not changed."""
         var0 = self._calls[0][0]
-        ts = [self.solver_s]
+        wall, cpu = [], []
         saved = getattr(self.calib, "_excluded_rows", None)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            for _ in range(max(0, reps - 1)):
-                t = time.perf_counter()
+            for _ in range(reps):
+                t, c = time.perf_counter(), time.process_time()
                 self._inner(var0.copy())
-                ts.append(time.perf_counter() - t)
+                wall.append(time.perf_counter() - t)
+                cpu.append(time.process_time() - c)
         self.calib._excluded_rows = saved
-        return float(np.median(ts))
+        return float(np.median(wall)), float(np.median(cpu))
 
     def _write_csv(self, path: Path, q: np.ndarray, T: np.ndarray) -> None:
         pin = self.pin

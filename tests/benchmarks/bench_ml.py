@@ -67,11 +67,15 @@ def _fit_all(c, with_figaroh: bool):
         rw = fw if fw.success else identify(m, q, mw, Tbb, Tfc, preconditioner=weighted(), params=sel)
         return mw, rw
 
-    t = time.perf_counter()
-    mw, rw = weighted_mode()
-    t_first = time.perf_counter() - t
-    # median of 3 (the first, cold, call included), as FIGAROH's solver below
-    out["weighted"] = (rw.x, float(np.median([t_first, _time(weighted_mode, reps=1), _time(weighted_mode, reps=1)])))
+    wall, cpu = [], []
+    for _ in range(3):  # median of 3 (the first, cold, call included), as FIGAROH's solver below
+        t, tc = time.perf_counter(), time.process_time()
+        mw, rw = weighted_mode()
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - tc)
+    out["weighted"] = (rw.x, float(np.median(wall)))
+    # CPU time too: on a loaded machine a few-ms job's wall time is mostly waiting for the core
+    out["_weighted_cpu"] = (None, float(np.median(cpu)))
     out["_weighted_bisection"] = (None, _time(lambda: estimate_encoder_sigma(m, q, meas, Tbb, Tfc, weighted(), sel), reps=1))
     t = time.perf_counter()
     rr = identify_reprojection(m, q, meas, Tbb, Tfc, params=sel)
@@ -106,7 +110,9 @@ def _fit_all(c, with_figaroh: bool):
             f = FigarohFit(w.urdf_path, w.base_frame, w.flange_frame, m.joint_names, q, meas.T_board_camera)
         # like for like: its least-squares fits (every outlier round) against our identification; its
         # solve() call as a whole (frame guess, fits, evaluation, provenance, report) beside it
-        out["FIGAROH"] = (f, f.time_solver(3))
+        fw_wall, fw_cpu = f.time_solver(3)
+        out["FIGAROH"] = (f, fw_wall)
+        out["_figaroh_cpu"] = (None, fw_cpu)
         out["_figaroh_solve_call"] = (None, f.solve_s)
         out["_figaroh_fits"] = (None, float(f.fits))
     out[FLOOR] = (_TruthAtReadings(c.world), 0.0)
@@ -219,8 +225,10 @@ def verdicts(robot: str, shots: int, rows, times, with_figaroh: bool) -> list[st
                    f"estimate; {med('_weighted_solve_only') * 1e3:.1f} ms for one weighted solve) vs FIGAROH's "
                    f"least-squares fits {theirs * 1e3:.0f} ms ({np.median(times['_figaroh_fits']):.0f} fit(s), "
                    f"outlier rounds included): {theirs / ours:.0f}x faster ({'met' if theirs / ours >= 10 else 'NOT met'},"
-                   f" target >= 10x; medians of 3 runs each, neither side's initial guess or parameter selection "
-                   f"timed); its whole solve() call {call * 1e3:.0f} ms ({call / ours:.0f}x)")
+                   f" target >= 10x; wall time, medians of 3 runs each, neither side's initial guess or parameter "
+                   f"selection timed); CPU time {med('_weighted_cpu') * 1e3:.1f} vs {med('_figaroh_cpu') * 1e3:.0f} ms: "
+                   f"{med('_figaroh_cpu') / med('_weighted_cpu'):.0f}x; its whole solve() call {call * 1e3:.0f} ms "
+                   f"({call / ours:.0f}x)")
     sc = "scipy least_squares (weighted, analytic J)"
     out.append(f"{robot} {shots} shots: weighted solve {med('_weighted_solve_only') * 1e3:.2f} ms vs scipy "
                f"least_squares with the same analytic Jacobian {med('_scipy_excl_sigma') * 1e3:.2f} ms "
