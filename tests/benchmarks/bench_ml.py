@@ -314,8 +314,12 @@ def seed_claims_block(seeds: int, robot: str = "kr6_r900") -> list[str]:
     hand-eye-world start from the identification shots, the position error of the 5 verification
     shots against their PnP poses (the only reference on a real cell, as in the talk) and against
     the simulator's truth; simulated detections at the renders' pixel noise and at noisier,
-    real-camera-like levels. Both readings of the talk's rotation rows: L x MRP (as in its standard
-    delta) and L x the rotation angle (its "Euler angles", 4x the MRP's weight: lever 4 L)."""
+    real-camera-like levels, and PnP through intrinsics off by 1 % in focal length and 3 px in
+    principal point (a real cell's largest error, which biases the PnP distance: what a weighting
+    that trusts the line of sight less than the directions across it could profit from). Both
+    readings of the talk's rotation rows: L x MRP (as in its standard delta) and L x the rotation
+    angle (its "Euler angles", 4x the MRP's weight: lever 4 L)."""
+    from calib.camera import CameraModel
     from calib.handeye import shah
     from calib.identify import identify, select_identifiable
     from calib.model import KinematicModel
@@ -326,11 +330,18 @@ def seed_claims_block(seeds: int, robot: str = "kr6_r900") -> list[str]:
 
     pres = {"standard": standard(), "spherical": spherical(), "spherical (L x angle)": spherical(4 * DEFAULT_L)}
     out = []
-    for spx in (RENDER_PIXEL_SIGMA_PX, 0.05, 0.15):
+    for spx, dfocal, dpp in ((RENDER_PIXEL_SIGMA_PX, 0.0, 0.0), (0.05, 0.0, 0.0), (0.15, 0.0, 0.0),
+                             (RENDER_PIXEL_SIGMA_PX, 0.01, 3.0)):
         e: dict[str, list[tuple[float, float]]] = {n: [] for n in ["Shah", *pres]}
         aniso = []
         for seed in range(seeds):
             w = SimWorld.create(robot, seed)
+            K = w.camera.K.copy()  # the intrinsics PnP uses (off by dfocal, dpp px when asked)
+            K[0, 0] *= 1.0 + dfocal
+            K[1, 1] *= 1.0 + dfocal
+            K[0, 2] += dpp
+            K[1, 2] -= dpp
+            cam = CameraModel(w.camera.width, w.camera.height, K, w.camera.dist)
             m = KinematicModel.from_urdf(w.urdf_text, w.base_frame, w.flange_frame)
             rng = np.random.default_rng([seed, 99])
             qt = w.views(20, rng)
@@ -338,7 +349,7 @@ def seed_claims_block(seeds: int, robot: str = "kr6_r900") -> list[str]:
             poses = []
             for x in qt:
                 ids, px = detect_corners(w, x, rng, spx)
-                poses.append(estimate_pose(Detection(ids.astype(np.int32), px), w.camera, w.board))
+                poses.append(estimate_pose(Detection(ids.astype(np.int32), px), cam, w.board))
             T = np.stack([p.T_board_camera for p in poses])
             for p in poses:  # PnP position noise along / across the line from the board origin
                 u = p.T_board_camera[:3, 3] / np.linalg.norm(p.T_board_camera[:3, 3])
@@ -364,7 +375,9 @@ def seed_claims_block(seeds: int, robot: str = "kr6_r900") -> list[str]:
             parts.append(f"{name} {M[name][0] * 1e6:.2f} / {M[name][1] * 1e6:.2f} µm: {M['standard'][0] / M[name][0]:.2f}x"
                          f" / {M['standard'][1] / M[name][1]:.2f}x, better on {int(np.sum(sp[:, 0] < st[:, 0]))}/{seeds}")
         out.append(f"seed claims under the talk's conditions ({robot}, 20 shots = 15 identification + 5 verification, "
-                   f"{seeds} seeds, pixel noise {spx:g} px; verification position error against PnP / against the "
+                   f"{seeds} seeds, pixel noise {spx:g} px"
+                   + (f", PnP intrinsics off by {dfocal:.0%} focal / {dpp:g} px principal point" if dfocal or dpp else "")
+                   + f"; verification position error against PnP / against the "
                    f"truth): Shah {M['Shah'][0] * 1e6:.1f} / {M['Shah'][1] * 1e6:.1f} µm, standard "
                    f"{M['standard'][0] * 1e6:.2f} / {M['standard'][1] * 1e6:.2f} µm (combined vs Shah "
                    f"{M['Shah'][0] / M['standard'][0]:.1f}x against PnP; talk 2.9x); spherical vs standard (talk: "
