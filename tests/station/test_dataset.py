@@ -285,6 +285,38 @@ def test_shot_line_errors(tmp_path, index, fn, parts):
     _expect(folder, str(folder / "shots.jsonl"), *parts)
 
 
+@pytest.mark.parametrize(
+    "index,fn,tail",
+    [
+        (0, lambda o: o.update(q=1.5), "line 1, field q: expected a list of joint positions (rad), got 1.5"),
+        (1, lambda o: o.update(image=""), 'line 2, field image: expected a relative path string, got ""'),
+        (1, lambda o: o.update(image=7), "line 2, field image: expected a relative path string, got 7"),
+        (0, lambda o: o.update(T_board_camera=np.eye(4).tolist()),
+         "line 1, field image/T_board_camera: a shot carries either an image or a measured T_board_camera, not both"),
+        (0, lambda o: o.pop("image") and None,
+         "line 1, field image/T_board_camera: a shot must carry an image or a measured T_board_camera"),
+        (2, lambda o: o.update(T_board_camera=[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0.5, 0, 0, 1]]),
+         "line 3, field T_board_camera: not a rigid transform (|R^T R - I| = 0, det R = 1, last row [0.5, 0.0, 0.0, 1.0])"),
+        (1, lambda o: '"just a string"', 'line 2: expected a JSON object, got "just a string"'),
+    ],
+)
+def test_shot_line_messages_verbatim(tmp_path, index, fn, tail):
+    """The whole message after the file name, as users read it (pins each shot field's check)."""
+    folder = _make(tmp_path)
+    objs = _lines(folder)
+    r = fn(objs[index])
+    if isinstance(r, str):
+        objs[index] = r
+    _write_lines(folder, objs)
+    assert _expect(folder) == f"{folder / 'shots.jsonl'} {tail}"
+
+
+def test_image_shot_without_camera_names_both_files(tmp_path):
+    folder = _mutate_meta(tmp_path, lambda m: m.pop("board"))
+    assert _expect(folder) == (f"{folder / 'dataset.json'}, field board: missing, but {folder / 'shots.jsonl'} "
+                               "line 1 (shot 0) carries an image")
+
+
 def test_degrees_instead_of_radians_is_named(tmp_path):
     folder = _make(tmp_path, n_img=2, n_pose=5)
     objs = _lines(folder)
