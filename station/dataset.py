@@ -508,7 +508,93 @@ def _parse_meta(folder: Path) -> tuple[JsonObject, bytes, RobotInfo, _Chain, Cam
 # shots.jsonl
 
 
-def _parse_shot(  # noqa: C901 -- one check per shot field, each with its own message; split pending (issue 10)
+def _shot_id(obj: Mapping[str, JsonValue], file: Path, line: int) -> int:
+    """The shot's "id": a non-negative integer."""
+    if "id" not in obj:
+        raise _err(file, "id", "missing", line)
+    return _int(obj["id"], file, "id", line, minimum=0)
+
+
+def _shot_q(obj: Mapping[str, JsonValue], file: Path, line: int, robot: RobotInfo, chain: _Chain) -> F64:
+    """The shot's "q": (n,) joint positions, rad, checked against the chain's joints and limits."""
+    if "q" not in obj:
+        raise _err(file, "q", "missing", line)
+    qv = obj["q"]
+    if not isinstance(qv, list):
+        raise _err(file, "q", f"expected a list of joint positions (rad), got {json.dumps(qv)[:40]}", line)
+    q = np.array([_number(x, file, f"q[{k}]", line) for k, x in enumerate(qv)], dtype=np.float64)
+    _check_q(q, robot, chain, file, line)
+    return q
+
+
+def _shot_has_image(obj: Mapping[str, JsonValue], file: Path, line: int) -> bool:
+    """True for an image shot, False for a measured-pose shot; a shot carries exactly one of them."""
+    has_img, has_T = obj.get("image") is not None, obj.get("T_board_camera") is not None
+    if has_img and has_T:
+        raise _err(file, "image/T_board_camera", "a shot carries either an image or a measured T_board_camera, not both", line)
+    if not has_img and not has_T:
+        raise _err(file, "image/T_board_camera", "a shot must carry an image or a measured T_board_camera", line)
+    return has_img
+
+
+def _shot_image(
+    obj: Mapping[str, JsonValue],
+    sid: int,
+    line: int,
+    folder: Path,
+    camera: CameraModel | None,
+    board: BoardSpec | None,
+    check_images: bool,
+) -> Path:
+    """The shot's "image": a path relative to the folder of an existing file; with check_images
+    also decoded and its size checked against the camera. The dataset must have camera and board."""
+    file = folder / SHOTS_FILE
+    for what, val in (("camera", camera), ("board", board)):
+        if val is None:
+            raise _err(folder / META_FILE, what, f"missing, but {file} line {line} (shot {sid}) carries an image")
+    rel = obj["image"]
+    if not isinstance(rel, str) or not rel:
+        raise _err(file, "image", f"expected a relative path string, got {json.dumps(rel)}", line)
+    image = _relative_inside(rel, folder, file, "image", line)
+    path = folder / image
+    if not path.is_file():
+        raise _err(file, "image", f"{path} not found", line)
+    if check_images:
+        assert camera is not None
+        _check_image_file(path, camera, file, line)
+    return image
+
+
+def _check_image_file(path: Path, camera: CameraModel, file: Path, line: int) -> None:
+    """The image at path decodes (cv2.imread) and is camera.width x camera.height px."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise _err(file, "image", f"{path} cannot be read as an image (cv2.imread failed)", line)
+    if img.shape[:2] != (camera.height, camera.width):
+        raise _err(
+            file,
+            "image",
+            f"{path} is {img.shape[1]}x{img.shape[0]} px but camera is {camera.width}x{camera.height}",
+            line,
+        )
+
+
+def _shot_pose(obj: Mapping[str, JsonValue], file: Path, line: int) -> F64:
+    """The shot's measured "T_board_camera": a (4, 4) rigid transform, m."""
+    T = _matrix(obj["T_board_camera"], 4, 4, file, "T_board_camera", line)
+    if not is_rigid(T, RIGID_TOL):
+        R = T[:3, :3]
+        dev = float(np.max(np.abs(R.T @ R - np.eye(3))))
+        raise _err(
+            file,
+            "T_board_camera",
+            f"not a rigid transform (|R^T R - I| = {dev:.2g}, det R = {np.linalg.det(R):.6g}, last row {T[3].tolist()})",
+            line,
+        )
+    return T
+
+
+def _parse_shot(
     obj: JsonValue,
     line: int,
     folder: Path,
@@ -518,58 +604,19 @@ def _parse_shot(  # noqa: C901 -- one check per shot field, each with its own me
     board: BoardSpec | None,
     check_images: bool,
 ) -> Shot:
+    """One shots.jsonl line (parsed JSON, 1-based line number) -> Shot: one step per field, each
+    with its own message; keys outside SHOT_KEYS are kept in extra."""
     file = folder / SHOTS_FILE
     if not isinstance(obj, dict):
         raise _err(file, None, f"expected a JSON object, got {json.dumps(obj)[:40]}", line)
-    if "id" not in obj:
-        raise _err(file, "id", "missing", line)
-    sid = _int(obj["id"], file, "id", line, minimum=0)
-    if "q" not in obj:
-        raise _err(file, "q", "missing", line)
-    qv = obj["q"]
-    if not isinstance(qv, list):
-        raise _err(file, "q", f"expected a list of joint positions (rad), got {json.dumps(qv)[:40]}", line)
-    q = np.array([_number(x, file, f"q[{k}]", line) for k, x in enumerate(qv)], dtype=np.float64)
-    _check_q(q, robot, chain, file, line)
-    has_img, has_T = obj.get("image") is not None, obj.get("T_board_camera") is not None
-    if has_img and has_T:
-        raise _err(file, "image/T_board_camera", "a shot carries either an image or a measured T_board_camera, not both", line)
-    if not has_img and not has_T:
-        raise _err(file, "image/T_board_camera", "a shot must carry an image or a measured T_board_camera", line)
-    image = T = None
-    if has_img:
-        for what, val in (("camera", camera), ("board", board)):
-            if val is None:
-                raise _err(folder / META_FILE, what, f"missing, but {file} line {line} (shot {sid}) carries an image")
-        if not isinstance(obj["image"], str) or not obj["image"]:
-            raise _err(file, "image", f"expected a relative path string, got {json.dumps(obj['image'])}", line)
-        image = _relative_inside(obj["image"], folder, file, "image", line)
-        path = folder / image
-        if not path.is_file():
-            raise _err(file, "image", f"{path} not found", line)
-        if check_images:
-            img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-            if img is None:
-                raise _err(file, "image", f"{path} cannot be read as an image (cv2.imread failed)", line)
-            assert camera is not None
-            if img.shape[:2] != (camera.height, camera.width):
-                raise _err(
-                    file,
-                    "image",
-                    f"{path} is {img.shape[1]}x{img.shape[0]} px but camera is {camera.width}x{camera.height}",
-                    line,
-                )
+    sid = _shot_id(obj, file, line)
+    q = _shot_q(obj, file, line, robot, chain)
+    image: Path | None = None
+    T: F64 | None = None
+    if _shot_has_image(obj, file, line):
+        image = _shot_image(obj, sid, line, folder, camera, board, check_images)
     else:
-        T = _matrix(obj["T_board_camera"], 4, 4, file, "T_board_camera", line)
-        if not is_rigid(T, RIGID_TOL):
-            R = T[:3, :3]
-            dev = float(np.max(np.abs(R.T @ R - np.eye(3))))
-            raise _err(
-                file,
-                "T_board_camera",
-                f"not a rigid transform (|R^T R - I| = {dev:.2g}, det R = {np.linalg.det(R):.6g}, last row {T[3].tolist()})",
-                line,
-            )
+        T = _shot_pose(obj, file, line)
     extra = {k: v for k, v in obj.items() if k not in SHOT_KEYS}
     return Shot(sid, q, image, T, extra)
 
