@@ -173,6 +173,42 @@ def test_more_refusals(tmp_path):
         ImportOptions(rotation="euler")
 
 
+def test_refusals_verbatim(tmp_path):
+    """Whole messages, as users read them (pins each input check of import_poses)."""
+    def message(call) -> str:
+        with pytest.raises(DatasetError) as e:
+            call()
+        return str(e.value)
+
+    src = _table(tmp_path, [GOOD, {**GOOD, "q3": "200"}])
+    assert message(lambda: import_poses(src, tmp_path / "imp", URDF)) == (
+        f"{src} row 2 (line 3), column q3: 200 rad is outside the limits of elbow_joint [-3.1416, 3.1416]"
+        " (degrees? use --joint-unit deg)")
+    assert message(lambda: import_poses(src, tmp_path / "imp", URDF, ImportOptions(joint_unit="deg"))) == (
+        f"{src} row 2 (line 3), column q3: 3.49066 rad is outside the limits of elbow_joint [-3.1416, 3.1416]")
+    assert message(lambda: import_poses(src, tmp_path / "imp", URDF, ImportOptions(joint_columns=("q1", "q2")))) == (
+        "2 joint columns given (q1, q2) for the 6 joints of base_link -> flange (shoulder_pan_joint, "
+        "shoulder_lift_joint, elbow_joint, wrist_1_joint, wrist_2_joint, wrist_3_joint)")
+    src = _table(tmp_path, [{**GOOD, "id": "4"}, {**GOOD, "id": "4"}])
+    assert message(lambda: import_poses(src, tmp_path / "imp", URDF)) == (
+        f"{src} row 2 (line 3), column id: shot id 4 repeats row 1")
+    src = _table(tmp_path, [{**GOOD, "id": "1.5"}])
+    assert message(lambda: import_poses(src, tmp_path / "imp", URDF)) == (
+        f"{src} row 1 (line 2), column id: expected a non-negative integer, got '1.5'")
+    j = tmp_path / "ids.json"
+    j.write_text(json.dumps([{"q": [0.1, -1.5, 1.2, -1.0, 1.4, 0.2], "xyz": [0.1, 0.0, 0.2], "quat": [1, 0, 0, 0],
+                              "id": True}]))
+    assert message(lambda: import_poses(j, tmp_path / "imp", URDF)) == (
+        f"{j} row 1, column id: expected a non-negative integer, got True")
+    empty = tmp_path / "empty.csv"
+    empty.write_text("q1,q2\n")
+    assert message(lambda: import_poses(empty, tmp_path / "imp", URDF)) == f"{empty}: no rows"
+    (tmp_path / "held").mkdir()
+    (tmp_path / "held" / "dataset.json").write_text("{}")
+    assert message(lambda: import_poses(src, tmp_path / "held", URDF)) == (
+        f"{tmp_path / 'held'}: already holds a dataset (overwrite it with --overwrite)")
+
+
 def test_cli_imports_the_fixture_and_refuses_in_one_line(tmp_path):
     fx = ROOT / "fixtures" / "imports"
     r = subprocess.run(STATION + ["import", str(fx / "ur5e_poses.csv"), "--urdf", str(URDF), "--out", str(tmp_path / "a"),
