@@ -254,7 +254,77 @@ def _chain(urdf_text: str, base: str, flange: str) -> tuple[tuple[str, ...], F64
     return km.joint_names, lo, hi
 
 
-def import_poses(  # noqa: C901 -- one check per input column kind; split pending (issue 10)
+def _joint_columns(rows: Sequence[_Row], joints: tuple[str, ...], options: ImportOptions, base_frame: str,
+                   flange_frame: str) -> tuple[str, ...]:
+    """The columns read as joints, in chain order: options.joint_columns, else the joint names
+    when the first row has them all (or a "q" list), else q1..qn; one per joint of the chain."""
+    jcols = options.joint_columns
+    if jcols is None:
+        first = rows[0].values
+        jcols = joints if all(j in first for j in joints) or "q" in first else tuple(f"q{i + 1}" for i in range(len(joints)))
+    jcols = tuple(jcols)
+    if len(jcols) != len(joints):
+        raise DatasetError(f"{len(jcols)} joint columns given ({', '.join(jcols)}) for the {len(joints)} joints of "
+                           f"{base_frame} -> {flange_frame} ({', '.join(joints)})")
+    return jcols
+
+
+def _row_q(row: _Row, source: Path, jcols: tuple[str, ...], joints: tuple[str, ...], lower: F64, upper: F64,
+           options: ImportOptions) -> F64:
+    """The row's (n,) joint values, rad, each within its joint's limits (a hint when the values
+    look like degrees read as radians)."""
+    q = _vector(row, source, "q", jcols) * options.rad_per_joint
+    for k, name in enumerate(joints):
+        if not (lower[k] - 1e-9 <= q[k] <= upper[k] + 1e-9):
+            col = jcols[k] if jcols[k] in row.values else f"q[{k}]"
+            hint = " (degrees? use --joint-unit deg)" if options.rad_per_joint == 1.0 and abs(q[k]) > 2 * math.pi else ""
+            raise DatasetError(f"{_where(source, row, col)}: {q[k]:.6g} rad is outside the limits of {name} "
+                               f"[{lower[k]:.4f}, {upper[k]:.4f}]{hint}")
+    return q
+
+
+def _row_T(row: _Row, source: Path, options: ImportOptions) -> F64:
+    """The row's pose as (4, 4) T_board_camera, m (rotation and position read by options, inverted
+    when the source gives T_camera_board)."""
+    R, p_T = _rotation(row, source, options)
+    p = p_T if p_T is not None else _vector(row, source, "xyz", POS_COLUMNS)
+    T = make_T(R, p * options.m_per_length)
+    return inv(T) if options.pose == "T_camera_board" else T
+
+
+def _row_id(row: _Row, source: Path) -> int:
+    """The row's shot id: its "id" column (a non-negative integer), else the row's index from 0."""
+    if "id" not in row.values:
+        return row.number - 1
+    v = row.values["id"]
+    try:
+        sid = int(v) if not isinstance(v, (bool, float)) else -1
+    except (TypeError, ValueError):
+        sid = -1
+    if sid < 0:
+        raise DatasetError(f"{_where(source, row, 'id')}: expected a non-negative integer, got {v!r}")
+    return sid
+
+
+def _import_meta(source: Path, fmt: str, options: ImportOptions, jcols: tuple[str, ...]) -> dict[str, Any]:
+    """The dataset's "import" block: where the poses came from and how they were read."""
+    return {
+        "import": {
+            "source": str(source),
+            "sha256": hashlib.sha256(source.read_bytes()).hexdigest(),
+            "format": fmt,
+            "rotation": options.rotation,
+            "pose": options.pose,
+            "length_unit": options.length_unit,
+            "angle_unit": options.angle_unit,
+            "joint_unit": options.joint_unit or options.angle_unit,
+            "joint_columns": list(jcols),
+            "mount": options.mount,
+        }
+    }
+
+
+def import_poses(
     source: Path | str,
     out: Path | str,
     urdf: Path | str,
@@ -287,60 +357,22 @@ def import_poses(  # noqa: C901 -- one check per input column kind; split pendin
     rows = _read_rows(source, fmt)
     if not rows:
         raise DatasetError(f"{source}: no rows")
-    jcols = options.joint_columns
-    if jcols is None:
-        first = rows[0].values
-        jcols = joints if all(j in first for j in joints) or "q" in first else tuple(f"q{i + 1}" for i in range(len(joints)))
-    jcols = tuple(jcols)
-    if len(jcols) != len(joints):
-        raise DatasetError(f"{len(jcols)} joint columns given ({', '.join(jcols)}) for the {len(joints)} joints of "
-                           f"{base_frame} -> {flange_frame} ({', '.join(joints)})")
+    jcols = _joint_columns(rows, joints, options, base_frame, flange_frame)
     known = set(jcols) | set(POS_COLUMNS) | set(ROT_COLUMNS[options.rotation]) | {"id", "q", "xyz", "T",
                                                                                    ROT_KEYS[options.rotation]}
     shots: list[Shot] = []
     seen: dict[int, int] = {}
     for row in rows:
-        q = _vector(row, source, "q", jcols) * options.rad_per_joint
-        for k, name in enumerate(joints):
-            if not (lower[k] - 1e-9 <= q[k] <= upper[k] + 1e-9):
-                col = jcols[k] if jcols[k] in row.values else f"q[{k}]"
-                hint = " (degrees? use --joint-unit deg)" if options.rad_per_joint == 1.0 and abs(q[k]) > 2 * math.pi else ""
-                raise DatasetError(f"{_where(source, row, col)}: {q[k]:.6g} rad is outside the limits of {name} "
-                                   f"[{lower[k]:.4f}, {upper[k]:.4f}]{hint}")
-        R, p_T = _rotation(row, source, options)
-        p = p_T if p_T is not None else _vector(row, source, "xyz", POS_COLUMNS)
-        T = make_T(R, p * options.m_per_length)
-        if options.pose == "T_camera_board":
-            T = inv(T)
-        sid = row.number - 1
-        if "id" in row.values:
-            v = row.values["id"]
-            try:
-                sid = int(v) if not isinstance(v, (bool, float)) else -1
-            except (TypeError, ValueError):
-                sid = -1
-            if sid < 0:
-                raise DatasetError(f"{_where(source, row, 'id')}: expected a non-negative integer, got {v!r}")
+        q = _row_q(row, source, jcols, joints, lower, upper, options)
+        T = _row_T(row, source, options)
+        sid = _row_id(row, source)
         if sid in seen:
             raise DatasetError(f"{_where(source, row, 'id')}: shot id {sid} repeats row {seen[sid]}")
         seen[sid] = row.number
         extra = {k: v for k, v in row.values.items() if k not in known}
         shots.append(Shot(sid, q, T_board_camera=T, extra={"import_row": row.number, **({"import_extra": extra} if extra else {})}))
     info = RobotInfo(Path(urdf.name if urdf.suffix == ".urdf" else "robot.urdf"), base_frame, flange_frame, joints)
-    meta = {
-        "import": {
-            "source": str(source),
-            "sha256": hashlib.sha256(source.read_bytes()).hexdigest(),
-            "format": fmt,
-            "rotation": options.rotation,
-            "pose": options.pose,
-            "length_unit": options.length_unit,
-            "angle_unit": options.angle_unit,
-            "joint_unit": options.joint_unit or options.angle_unit,
-            "joint_columns": list(jcols),
-            "mount": options.mount,
-        }
-    }
+    meta = _import_meta(source, fmt, options, jcols)
     writer = create_dataset(out, info, None, None, meta, urdf_source=urdf, overwrite=overwrite, mount=options.mount)
     with writer:
         for i, s in enumerate(shots):
