@@ -90,7 +90,7 @@ def _check_T(T: ArrayLike, what: str) -> F64:
     return A
 
 
-def corrected_urdf(  # noqa: C901 -- one pass of checks and edits over the URDF; split into named steps pending (issue 10)
+def corrected_urdf(
     nominal_urdf: str,
     *,
     base_frame: str,
@@ -127,16 +127,34 @@ def corrected_urdf(  # noqa: C901 -- one pass of checks and edits over the URDF;
     e2h = mount == "eye-to-hand"
     T_bb = _check_T(T_board_base, "T_camera_base" if e2h else "T_board_base")
     T_fc = _check_T(T_flange_camera, "T_flange_board" if e2h else "T_flange_camera")
+    robot = _parse_nominal(nominal_urdf)
+    links, joints, parent_joint = _tree(robot)
+    _check_names(links, base_frame, flange_frame, board_link, camera_link)
+    chain = _chain_joints(parent_joint, base_frame, flange_frame)
+    # Eye-to-hand nothing hangs on the root, so the root -> base chain is not needed (nor checked).
+    root_link, T_root_base = (base_frame, np.eye(4)) if e2h else _root_to_base(parent_joint, base_frame)
+    _apply_corrections(joints, set(chain), origin_corrections, base_frame, flange_frame)
+    if e2h:
+        return _eye_to_hand_links(robot, nominal_urdf, joints, base_frame, flange_frame, T_bb, T_fc,
+                                  board_link, camera_link, comment)
+    return _eye_in_hand_links(robot, nominal_urdf, joints, root_link, T_root_base, flange_frame, T_bb, T_fc,
+                              board_link, camera_link, comment)
 
+
+def _parse_nominal(nominal_urdf: str) -> ET.Element:
+    """The nominal URDF's <robot> element, its comments kept (they often carry provenance)."""
     try:
-        # Keep the nominal file's comments: they often carry provenance.
         parser = ET.XMLParser(target=ET.TreeBuilder(insert_comments=True))
         robot = ET.fromstring(nominal_urdf, parser=parser)
     except ET.ParseError as e:
         raise ModelError(f"nominal URDF is not well-formed XML: {e}") from e
     if robot.tag != "robot":
         raise ModelError(f"nominal URDF root element is <{robot.tag}>, expected <robot>")
+    return robot
 
+
+def _tree(robot: ET.Element) -> tuple[dict[str, ET.Element], dict[str, ET.Element], dict[str, ET.Element]]:
+    """(link name -> <link>, joint name -> <joint>, child link name -> the <joint> it hangs on)."""
     links = {lk.get("name", ""): lk for lk in robot.findall("link")}
     joints = {j.get("name", ""): j for j in robot.findall("joint")}
     parent_joint: dict[str, ET.Element] = {}
@@ -145,7 +163,12 @@ def corrected_urdf(  # noqa: C901 -- one pass of checks and edits over the URDF;
         if c is None or p is None:
             raise ModelError(f"URDF joint {name!r} lacks a <parent> or <child>")
         parent_joint[c.get("link", "")] = j
+    return links, joints, parent_joint
 
+
+def _check_names(links: Mapping[str, ET.Element], base_frame: str, flange_frame: str, board_link: str,
+                 camera_link: str) -> None:
+    """base_frame and flange_frame are links of the URDF; the two new links are not yet."""
     for frame, role in ((base_frame, "base_frame"), (flange_frame, "flange_frame")):
         if frame not in links:
             raise ModelError(f"{role} {frame!r} is not a link of the URDF (links: {', '.join(sorted(links))})")
@@ -153,7 +176,9 @@ def corrected_urdf(  # noqa: C901 -- one pass of checks and edits over the URDF;
         if new in links:
             raise ModelError(f"{role} {new!r} already exists in the URDF; choose another name")
 
-    # The base -> flange chain (walk up from the flange).
+
+def _chain_joints(parent_joint: Mapping[str, ET.Element], base_frame: str, flange_frame: str) -> list[str]:
+    """The joint names of the base -> flange chain, from the flange up."""
     chain: list[str] = []
     link = flange_frame
     while link != base_frame:
@@ -162,12 +187,15 @@ def corrected_urdf(  # noqa: C901 -- one pass of checks and edits over the URDF;
             raise ModelError(f"flange_frame {flange_frame!r} is not below base_frame {base_frame!r} in the URDF tree")
         chain.append(pj.get("name", ""))
         link = _parent_link(pj)
-    chain_set = set(chain)
+    return chain
 
-    # root -> base: fixed joints only, so the board pose of the root is a constant.
+
+def _root_to_base(parent_joint: Mapping[str, ET.Element], base_frame: str) -> tuple[str, F64]:
+    """(the URDF's root link, (4, 4) T_root_base, m): fixed joints only between them, so the board
+    pose of the root is a constant."""
     T_root_base = np.eye(4)
     link = base_frame
-    while not e2h and link in parent_joint:
+    while link in parent_joint:
         j = parent_joint[link]
         if j.get("type") != "fixed":
             raise ModelError(
@@ -176,20 +204,26 @@ def corrected_urdf(  # noqa: C901 -- one pass of checks and edits over the URDF;
             )
         T_root_base = _origin_T(j, f"joint {j.get('name')!r}") @ T_root_base
         link = _parent_link(j)
-    root_link = link
+    return link, T_root_base
 
+
+def _apply_corrections(joints: Mapping[str, ET.Element], chain: set[str], origin_corrections: Mapping[str, ArrayLike],
+                       base_frame: str, flange_frame: str) -> None:
+    """Each corrected joint's <origin> <- origin @ C, in place; the joints must be on the chain."""
     for name, C in origin_corrections.items():
         if name not in joints:
             raise ModelError(f"origin correction for unknown joint {name!r}")
-        if name not in chain_set:
+        if name not in chain:
             raise ModelError(f"origin correction for joint {name!r}, which is not on the {base_frame} -> {flange_frame} chain")
         C = _check_T(C, f"origin correction of joint {name!r}")
         j = joints[name]
         _set_origin(j, _origin_T(j, f"joint {name!r}") @ C)
 
-    if e2h:
-        return _eye_to_hand_links(robot, nominal_urdf, joints, base_frame, flange_frame, T_bb, T_fc,
-                                  board_link, camera_link, comment)
+
+def _eye_in_hand_links(robot: ET.Element, nominal_urdf: str, joints: Mapping[str, ET.Element], root_link: str,
+                       T_root_base: F64, flange_frame: str, T_board_base: F64, T_flange_camera: F64, board_link: str,
+                       camera_link: str, comment: str | None) -> str:
+    """The eye-in-hand tail of ``corrected_urdf``: the board as the new root, the camera on the flange."""
     new_joint_names = (f"{board_link}-{root_link}", f"{flange_frame}-{camera_link}")
     for jn in new_joint_names:
         if jn in joints:
@@ -200,7 +234,7 @@ def corrected_urdf(  # noqa: C901 -- one pass of checks and edits over the URDF;
     j_board = ET.Element("joint", {"name": new_joint_names[0], "type": "fixed"})
     ET.SubElement(j_board, "parent", {"link": board_link})
     ET.SubElement(j_board, "child", {"link": root_link})
-    _set_origin(j_board, T_bb @ inv(T_root_base))
+    _set_origin(j_board, T_board_base @ inv(T_root_base))
     head: list[ET.Element[Any]] = []
     if comment:
         head.append(ET.Comment(f" {comment.replace('--', '- -')} "))
@@ -211,7 +245,7 @@ def corrected_urdf(  # noqa: C901 -- one pass of checks and edits over the URDF;
     j_cam = ET.Element("joint", {"name": new_joint_names[1], "type": "fixed"})
     ET.SubElement(j_cam, "parent", {"link": flange_frame})
     ET.SubElement(j_cam, "child", {"link": camera_link})
-    _set_origin(j_cam, T_fc)
+    _set_origin(j_cam, T_flange_camera)
     tail = [j_cam, ET.Element("link", {"name": camera_link})]
 
     # Indent only what we add, so the nominal file's own layout survives byte for byte.
