@@ -21,7 +21,7 @@ listed instead (``strict=False``).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,7 +32,7 @@ from numpy.typing import NDArray
 from calib.board import BoardSpec
 from calib.camera import CameraModel
 from calib.errors import CalibrationError
-from calib.observations import detect
+from calib.observations import Detection, detect
 
 F64 = NDArray[np.float64]
 
@@ -158,50 +158,33 @@ def _coverage(points: Sequence[F64], width: int, height: int) -> tuple[float, ND
     return float(np.count_nonzero(grid)) / grid.size, grid, empty
 
 
-def calibrate_intrinsics(  # noqa: C901 -- detection, two solves and the quality gates in sequence; split pending (issue 10)
-    images: Sequence[tuple[str, NDArray[Any]]],
-    board: BoardSpec,
-    options: IntrinsicsOptions = IntrinsicsOptions(),
-    *,
-    strict: bool = True,
-    progress: Callable[[int, int], None] | None = None,
-) -> IntrinsicsResult:
-    """Intrinsics from (name, grey or BGR image) pairs of one camera (module docstring). All
-    images must have the same size. strict: raise CalibrationError listing the problems (what to
-    add or retake) when a quality gate fails; else return them in ``problems``. progress(done,
-    total): called after each detection (two passes: total = 2 x images)."""
-    if not images:
-        raise CalibrationError("no images given")
-    shapes = {np.asarray(im).shape[:2] for _, im in images}
-    if len(shapes) != 1:
-        raise CalibrationError(f"images of different sizes: {sorted(shapes)}")
-    h, w = shapes.pop()
-    P = board.corners_board()
+_Points = tuple[list[NDArray[np.float32]], list[NDArray[np.float32]]]
+
+
+def _points(P: F64, dets: Sequence[tuple[str, Detection]], idx: Sequence[int], which: Mapping[int, F64]) -> _Points:
+    """(object points (m, 1, 3) m, image points (m, 1, 2) px) of images idx, float32 for OpenCV;
+    which: image index -> (m, 2) corners, px."""
+    obj = [P[dets[i][1].ids].astype(np.float32).reshape(-1, 1, 3) for i in idx]
+    img = [which[i].astype(np.float32).reshape(-1, 1, 2) for i in idx]
+    return obj, img
+
+
+def _detect_each(images: Sequence[tuple[str, NDArray[Any]]], board: BoardSpec,
+                 progress: Callable[[int, int], None] | None, total: int) -> list[tuple[str, Detection]]:
+    """(name, detection) per image, on the raw image (first pass; progress after each)."""
     dets = []
-    total = 2 * len(images)
     for name, im in images:
-        d = detect(im, board)
-        dets.append((name, d))
+        dets.append((name, detect(im, board)))
         if progress:
             progress(len(dets), total)
-    ok = [i for i, (_, d) in enumerate(dets) if len(d.ids) >= options.min_corners]
-    problems: list[str] = []
-    if len(ok) < 4:
-        raise CalibrationError(
-            f"poor intrinsics image set: {len(ok)} of {len(images)} images show >= {options.min_corners} ChArUco "
-            f"corners, too few to calibrate: add at least {options.min_images - len(ok)} images with the whole board "
-            "in view")
+    return dets
 
-    def pts(idx: Sequence[int], which: dict[int, F64]) -> tuple[list[NDArray[np.float32]], list[NDArray[np.float32]]]:
-        obj = [P[dets[i][1].ids].astype(np.float32).reshape(-1, 1, 3) for i in idx]
-        img = [which[i].astype(np.float32).reshape(-1, 1, 2) for i in idx]
-        return obj, img
 
-    px = {i: dets[i][1].corners_px for i in ok}
-    obj, img = pts(ok, px)
-    first = _calibrate(obj, img, (w, h), None)
-    cam = CameraModel(w, h, first.K, first.dist)
-    # second pass: refinement in undistorted coordinates with the first model; outliers out
+def _redetect(images: Sequence[tuple[str, NDArray[Any]]], board: BoardSpec, cam: CameraModel, ok: Sequence[int],
+              progress: Callable[[int, int], None] | None) -> dict[int, Detection]:
+    """Second-pass detections of images ok, refined in undistorted coordinates with cam (progress
+    counts on from the first pass's len(images), then reports done)."""
+    total = 2 * len(images)
     dets2 = {}
     for n_done, i in enumerate(ok):
         dets2[i] = detect(images[i][1], board, camera=cam)
@@ -209,31 +192,38 @@ def calibrate_intrinsics(  # noqa: C901 -- detection, two solves and the quality
             progress(len(images) + n_done + 1, total)
     if progress:
         progress(total, total)
-    ok2 = [i for i in ok if len(dets2[i].ids) >= options.min_corners]
-    px = {i: dets2[i].corners_px for i in ok2}
-    for i in ok2:
-        dets[i] = (dets[i][0], dets2[i])
-    obj, img = pts(ok2, px)
-    second = _calibrate(obj, img, (w, h), first.K)
+    return dets2
+
+
+def _leave_out_blurred(P: F64, dets: Sequence[tuple[str, Detection]], ok2: list[int], px: Mapping[int, F64],
+                       second: _Pass, size: tuple[int, int],
+                       options: IntrinsicsOptions) -> tuple[list[int], list[int], _Pass, float]:
+    """(used, bad, final pass, median per-image RMS px of the second pass): images whose RMS exceeds
+    blur_factor x the median and blur_floor_px are bad and left out of a third solve, unless fewer
+    than 4 would remain (then all of ok2 are used and the second pass is final)."""
     per = second.per_view
     med = float(np.median(per))
     thr = max(options.blur_factor * med, options.blur_floor_px)
     bad = [ok2[j] for j in range(len(ok2)) if per[j] > thr]
     used = [i for i in ok2 if i not in bad]
     if bad and len(used) >= 4:
-        obj, img = pts(used, px)
-        final = _calibrate(obj, img, (w, h), second.K)
-    else:
-        used = ok2
-        final = second
-    K, std, per_used = final.K, final.std, final.per_view
-    cam = CameraModel(w, h, K, final.dist)
-    rms_map = {i: float(per[j]) for j, i in enumerate(ok2)}
-    rms_map.update({i: float(per_used[j]) for j, i in enumerate(used)})
+        return used, bad, _calibrate(*_points(P, dets, used, px), size, second.K), med
+    return ok2, bad, second, med
+
+
+def _tilts(final: _Pass, used: Sequence[int]) -> dict[int, float]:
+    """Image index -> the board's tilt against the optical axis, deg, from the final pass."""
     tilt = {}
     for j, i in enumerate(used):
         R, _ = cv2.Rodrigues(final.rvecs[j])
         tilt[i] = float(np.degrees(np.arccos(np.clip(abs(R[2, 2]), 0.0, 1.0))))
+    return tilt
+
+
+def _image_reports(dets: Sequence[tuple[str, Detection]], used: Sequence[int], bad: Sequence[int],
+                   rms_map: Mapping[int, float], tilt: Mapping[int, float], med: float,
+                   min_corners: int) -> list[ImageReport]:
+    """One report per given image: used, left out as blurred, or too few corners."""
     reports = []
     for i, (name, d) in enumerate(dets):
         if i in used:
@@ -244,10 +234,15 @@ def calibrate_intrinsics(  # noqa: C901 -- detection, two solves and the quality
                                        "mis-detected"))
         else:
             reports.append(ImageReport(name, len(d.ids), float("nan"), float("nan"), False,
-                                       f"only {len(d.ids)} corners (need {options.min_corners})"))
-    stds = {n: float(v) for n, v in zip(NAMES, std[:9], strict=True)}
-    cov, grid, empty = _coverage([px[i] for i in used], w, h)
-    # -- quality gates: say what to add
+                                       f"only {len(d.ids)} corners (need {min_corners})"))
+    return reports
+
+
+def _quality_problems(options: IntrinsicsOptions, used: Sequence[int], cov: float, empty: tuple[str, ...],
+                      tilt: Mapping[int, float], stds: Mapping[str, float], K: F64,
+                      reports: Sequence[ImageReport]) -> list[str]:
+    """The quality gates (module docstring), each failed one saying what to add or retake."""
+    problems: list[str] = []
     if len(used) < options.min_images:
         problems.append(f"{len(used)} usable images (need {options.min_images}): add {options.min_images - len(used)} "
                         "more, with the whole board in view")
@@ -268,6 +263,52 @@ def calibrate_intrinsics(  # noqa: C901 -- detection, two solves and the quality
     if blurred:
         problems.append(f"{len(blurred)} image(s) blurred or mis-detected ({', '.join(blurred[:5])}"
                         f"{'...' if len(blurred) > 5 else ''}): retake them sharp, or leave them out")
+    return problems
+
+
+def calibrate_intrinsics(
+    images: Sequence[tuple[str, NDArray[Any]]],
+    board: BoardSpec,
+    options: IntrinsicsOptions = IntrinsicsOptions(),
+    *,
+    strict: bool = True,
+    progress: Callable[[int, int], None] | None = None,
+) -> IntrinsicsResult:
+    """Intrinsics from (name, grey or BGR image) pairs of one camera (module docstring). All
+    images must have the same size. strict: raise CalibrationError listing the problems (what to
+    add or retake) when a quality gate fails; else return them in ``problems``. progress(done,
+    total): called after each detection (two passes: total = 2 x images)."""
+    if not images:
+        raise CalibrationError("no images given")
+    shapes = {np.asarray(im).shape[:2] for _, im in images}
+    if len(shapes) != 1:
+        raise CalibrationError(f"images of different sizes: {sorted(shapes)}")
+    h, w = shapes.pop()
+    P = board.corners_board()
+    dets = _detect_each(images, board, progress, 2 * len(images))
+    ok = [i for i, (_, d) in enumerate(dets) if len(d.ids) >= options.min_corners]
+    if len(ok) < 4:
+        raise CalibrationError(
+            f"poor intrinsics image set: {len(ok)} of {len(images)} images show >= {options.min_corners} ChArUco "
+            f"corners, too few to calibrate: add at least {options.min_images - len(ok)} images with the whole board "
+            "in view")
+    first = _calibrate(*_points(P, dets, ok, {i: dets[i][1].corners_px for i in ok}), (w, h), None)
+    # second pass: refinement in undistorted coordinates with the first model; outliers out
+    dets2 = _redetect(images, board, CameraModel(w, h, first.K, first.dist), ok, progress)
+    ok2 = [i for i in ok if len(dets2[i].ids) >= options.min_corners]
+    px = {i: dets2[i].corners_px for i in ok2}
+    for i in ok2:
+        dets[i] = (dets[i][0], dets2[i])
+    second = _calibrate(*_points(P, dets, ok2, px), (w, h), first.K)
+    used, bad, final, med = _leave_out_blurred(P, dets, ok2, px, second, (w, h), options)
+    cam = CameraModel(w, h, final.K, final.dist)
+    rms_map = {i: float(second.per_view[j]) for j, i in enumerate(ok2)}
+    rms_map.update({i: float(final.per_view[j]) for j, i in enumerate(used)})
+    tilt = _tilts(final, used)
+    reports = _image_reports(dets, used, bad, rms_map, tilt, med, options.min_corners)
+    stds = {n: float(v) for n, v in zip(NAMES, final.std[:9], strict=True)}
+    cov, grid, empty = _coverage([px[i] for i in used], w, h)
+    problems = _quality_problems(options, used, cov, empty, tilt, stds, final.K, reports)
     res = IntrinsicsResult(cam, stds, final.rms, tuple(reports), cov, grid, empty, tuple(problems))
     if strict and problems:
         raise CalibrationError("poor intrinsics image set: " + "; ".join(problems))
