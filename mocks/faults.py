@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import re
 import threading
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -142,48 +142,86 @@ class FaultInjector:
                 with self._lock:
                     self.fired.append(spec)
 
-    def _fire(self, s: FaultSpec) -> None:  # noqa: C901 -- one branch per fault kind; a dispatch table pending (issue 10)
+    def _fire(self, s: FaultSpec) -> None:
+        """Fire one spec: its kind's injector from _INJECTORS."""
+        injector = _INJECTORS.get(s.kind)
+        if injector is None:  # KINDS and _INJECTORS change together
+            raise ValueError(f"fault kind {s.kind!r} has no injector")
+        injector(self, 0.0 if s.arg is None else float(s.arg))  # parse_fault_specs gives every kind needing one its ARG
+
+    # -- one injector per kind: (the injector, ARG or 0.0)
+    def _pstop(self, arg: float) -> None:
         st = self.station
-        arg = 0.0 if s.arg is None else float(s.arg)  # parse_fault_specs gives every kind needing one its ARG
-        kind = s.kind
-        if kind == "pstop":
-            if st.kind == "sim":
-                st.sim_robot.inject_protective_stop(at_fraction=0.5, on_move=1)
-            else:
-                st.ur_sim.control.set_faults(protective_stop_at_fraction=0.5)
-        elif kind == "drop":
-            if st.kind == "sim":
-                st.sim_robot.inject_outage(arg, at_fraction=0.5, on_move=1)
-            else:
-                st.ur_sim.control.set_faults(drop_at_fraction=0.5, down_for_s=arg)
-        elif kind == "stall":
-            st.ur_sim.control.set_faults(stall_at_fraction=0.5, stall_for_s=arg)
-        elif kind == "slow":
-            st.ur_sim.control.set_faults(command_delay_s=arg)
-        elif kind == "kill":
-            if st.kind == "ur":
-                st.ur_sim.control.set_faults(kill_at_fraction=0.5)
-            else:
-                st.kuka_sim.arm_fault("kill")
-        elif kind == "camera":
-            st.camera.fail_next(1)
-        elif kind == "camera-stuck":
-            st.camera.freeze()
-        elif kind == "rsi-loss":
-            st.kuka_sim.arm_fault("loss", arg)
-        elif kind == "rsi-off":
-            st.kuka_sim.arm_fault("off")
-        elif kind == "rsi-late":
-            st.kuka_sim.arm_fault("late")
-        elif kind == "serial-garbage":
-            st.serial_sim.fail_next("garbage")
-        elif kind == "serial-silent":
-            st.serial_sim.fail_next("no_reply")
-        elif kind == "serial-disconnect":
-            st.serial_sim.fail_next("disconnect")
-        elif kind == "board-bump":
-            bumps = sum(1 for f in self.fired if f.kind == "board-bump")  # each bump its own direction
-            st.world = st.world.with_board_moved(arg * 1e-3, k=bumps)
-            st.camera.world = st.world
-        else:  # pragma: no cover - KINDS and this table change together
-            raise ValueError(f"fault kind {kind!r} has no injector")
+        if st.kind == "sim":
+            st.sim_robot.inject_protective_stop(at_fraction=0.5, on_move=1)
+        else:
+            st.ur_sim.control.set_faults(protective_stop_at_fraction=0.5)
+
+    def _drop(self, arg: float) -> None:
+        st = self.station
+        if st.kind == "sim":
+            st.sim_robot.inject_outage(arg, at_fraction=0.5, on_move=1)
+        else:
+            st.ur_sim.control.set_faults(drop_at_fraction=0.5, down_for_s=arg)
+
+    def _stall(self, arg: float) -> None:
+        self.station.ur_sim.control.set_faults(stall_at_fraction=0.5, stall_for_s=arg)
+
+    def _slow(self, arg: float) -> None:
+        self.station.ur_sim.control.set_faults(command_delay_s=arg)
+
+    def _kill(self, arg: float) -> None:
+        st = self.station
+        if st.kind == "ur":
+            st.ur_sim.control.set_faults(kill_at_fraction=0.5)
+        else:
+            st.kuka_sim.arm_fault("kill")
+
+    def _camera_fail(self, arg: float) -> None:
+        self.station.camera.fail_next(1)
+
+    def _camera_stuck(self, arg: float) -> None:
+        self.station.camera.freeze()
+
+    def _rsi_loss(self, arg: float) -> None:
+        self.station.kuka_sim.arm_fault("loss", arg)
+
+    def _rsi_off(self, arg: float) -> None:
+        self.station.kuka_sim.arm_fault("off")
+
+    def _rsi_late(self, arg: float) -> None:
+        self.station.kuka_sim.arm_fault("late")
+
+    def _serial_garbage(self, arg: float) -> None:
+        self.station.serial_sim.fail_next("garbage")
+
+    def _serial_silent(self, arg: float) -> None:
+        self.station.serial_sim.fail_next("no_reply")
+
+    def _serial_disconnect(self, arg: float) -> None:
+        self.station.serial_sim.fail_next("disconnect")
+
+    def _board_bump(self, arg: float) -> None:
+        st = self.station
+        bumps = sum(1 for f in self.fired if f.kind == "board-bump")  # each bump its own direction
+        st.world = st.world.with_board_moved(arg * 1e-3, k=bumps)
+        st.camera.world = st.world
+
+
+# Fault kind -> its FaultInjector method (called with the spec's ARG, 0.0 when it takes none).
+_INJECTORS: dict[str, Callable[[FaultInjector, float], None]] = {
+    "pstop": FaultInjector._pstop,
+    "drop": FaultInjector._drop,
+    "stall": FaultInjector._stall,
+    "slow": FaultInjector._slow,
+    "kill": FaultInjector._kill,
+    "camera": FaultInjector._camera_fail,
+    "camera-stuck": FaultInjector._camera_stuck,
+    "rsi-loss": FaultInjector._rsi_loss,
+    "rsi-off": FaultInjector._rsi_off,
+    "rsi-late": FaultInjector._rsi_late,
+    "serial-garbage": FaultInjector._serial_garbage,
+    "serial-silent": FaultInjector._serial_silent,
+    "serial-disconnect": FaultInjector._serial_disconnect,
+    "board-bump": FaultInjector._board_bump,
+}
