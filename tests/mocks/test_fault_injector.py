@@ -86,5 +86,5 @@ def test_board_bumps_each_move_the_board_their_own_way():
 
 def test_a_kind_without_an_injector_is_an_error():
     st, _ = _station("sim")
-    with pytest.raises(ValueError, match="^fault kind 'nonesuch' has no injector$"):
+    with pytest.raises(ValueError, match=r"^fault kind 'nonesuch' has no injector$"):
         FaultInjector(st, [])._fire(FaultSpec("nonesuch", 1))

@@ -28,6 +28,7 @@ from mocks.ur_controller import (
     ports_free,
     start_ur_simulator,
 )
+from mocks.ur_controller.rtde import text_message
 
 TIME_SCALE = 2.0
 _rng = random.SystemRandom()
@@ -177,6 +178,24 @@ def test_input_recipes_in_use_and_register_writes(sim):
             break
         time.sleep(0.05)
     assert body == b"\x01INT32"
+
+
+def test_refusals_are_text_messages_verbatim(sim):
+    """What the controller answers to packages it cannot take, byte for byte (v2: a text message
+    from "RTDE" at level 1; v1: the level byte, then the text)."""
+    c = Rtde(sim.host)
+    try:
+        assert c.request(ord("V"), struct.pack(">H", 3)) == (86, b"\x00")  # v3 refused: still v1
+        assert c.request(ord("Z"), b"x") == (ord("M"), b"\x01unknown RTDE package type 90")
+        assert c.request(ord("V"), struct.pack(">H", 2)) == (86, b"\x01")
+        assert c.request(ord("S")) == (ord("S"), b"\x00")  # no recipe yet: start refused
+        assert c.request(ord("U"), b"\x05") == (ord("M"), text_message("data package for unknown input recipe 5", "RTDE", 1))
+        assert c.request(ord("I"), b"input_int_register_23") == (ord("I"), b"\x01INT32")
+        assert c.request(ord("U"), b"\x01\x00\x00") == (ord("M"), text_message("input recipe 1: 2 bytes, expected 4", "RTDE", 1))
+        assert c.request(ord("O"), struct.pack(">d", 501.0) + b"timestamp") == (ord("O"), b"\x00DOUBLE")  # > 500 Hz
+        assert c.request(ord("P")) == (ord("P"), b"\x01")
+    finally:
+        c.close()
 
 
 def _dashboard(host: str, lines: list[str]) -> tuple[str, list[str]]:
