@@ -9,6 +9,7 @@ import struct
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import TYPE_CHECKING, Any
@@ -224,76 +225,104 @@ class RtdeSession:
         else:
             self.send(PackageType.TEXT_MESSAGE, bytes([level]) + message.encode())
 
-    def handle(self, kind: int, payload: bytes) -> None:  # noqa: C901 -- one branch per RTDE package type; a dispatch table pending (issue 10)
-        ctrl = self.ctrl
-        if kind == PackageType.REQUEST_PROTOCOL_VERSION:
-            (version,) = struct.unpack_from(">H", payload)
-            ok = version in (1, 2)
-            if ok:
-                self.protocol_version = version
-            self.send(kind, bytes([1 if ok else 0]))
-        elif kind == PackageType.GET_URCONTROL_VERSION:
-            self.send(kind, struct.pack(">IIII", *CONTROLLER_VERSION))
-        elif kind == PackageType.TEXT_MESSAGE:
-            if self.protocol_version >= 2 and payload:
-                n = payload[0]
-                ctrl._log(f"RTDE text from client: {payload[1:1 + n].decode(errors='replace')}")
-            else:
-                ctrl._log(f"RTDE text from client: {payload[1:].decode(errors='replace')}")
-        elif kind == PackageType.CONTROL_PACKAGE_SETUP_OUTPUTS:
-            if self.protocol_version >= 2:
-                (freq,) = struct.unpack_from(">d", payload)
-                names_raw = payload[8:]
-            else:
-                freq, names_raw = MAX_FREQUENCY_HZ, payload
-            names = [n for n in names_raw.decode(errors="replace").split(",") if n]
-            types = [OUTPUT_TYPES.get(n, "NOT_FOUND") for n in names]
-            valid = bool(names) and all(t in TYPE_FMT for t in types) and 0 < freq <= MAX_FREQUENCY_HZ
-            rid = 0
-            if valid:
-                rid = self._next_output_id
-                self._next_output_id += 1
-                every = max(1, round(ctrl.config.frequency_hz / freq))
-                self.outputs.append(_OutputRecipe(rid, names, types, recipe_struct(types), every))
-            ctrl._log(f"RTDE output recipe {rid} at {freq:g} Hz: {len(names)} fields"
-                      + ("" if valid else f" (invalid: {[n for n, t in zip(names, types, strict=True) if t not in TYPE_FMT]})"))
-            body = ",".join(types).encode()
-            self.send(kind, (bytes([rid]) + body) if self.protocol_version >= 2 else body)
-        elif kind == PackageType.CONTROL_PACKAGE_SETUP_INPUTS:
-            names = [n for n in payload.decode(errors="replace").split(",") if n]
-            types = ctrl.claim_inputs(self, names)
-            ctrl._log(f"RTDE input recipe: {len(names)} fields" + (f" ({sorted(set(t for t in types if t not in TYPE_FMT))})"
-                                                                   if not all(t in TYPE_FMT for t in types) else ""))
-            rid = 0
-            if names and all(t in TYPE_FMT for t in types):
-                rid = self._next_input_id
-                self._next_input_id += 1
-                self.inputs[rid] = (names, recipe_struct(types, with_id=False))
-            self.send(kind, bytes([rid]) + ",".join(types).encode())
-        elif kind == PackageType.CONTROL_PACKAGE_START:
-            ok = bool(self.outputs) or bool(self.inputs)
-            ctrl._log(f"RTDE start: {'ok' if ok else 'refused'}")
-            if ok:
-                for rec in self.outputs:
-                    rec.next_cycle = 0  # from the next cycle on
-                self.started = True
-            self.send(kind, bytes([1 if ok else 0]))
-        elif kind == PackageType.CONTROL_PACKAGE_PAUSE:
-            self.started = False
-            self.send(kind, bytes([1]))
-        elif kind == PackageType.DATA_PACKAGE:
-            rid = payload[0] if payload else 0
-            inp = self.inputs.get(rid)
-            if inp is None:
-                self.text(f"data package for unknown input recipe {rid}")
-                return
-            names, fmt = inp
-            if len(payload) - 1 != fmt.size:
-                self.text(f"input recipe {rid}: {len(payload) - 1} bytes, expected {fmt.size}")
-                return
-            ctrl.apply_inputs(names, list(fmt.unpack_from(payload, 1)))
-        else:
+    def handle(self, kind: int, payload: bytes) -> None:
+        """One package from the client: its type's handler from _HANDLERS (an unknown type is
+        answered with a text message)."""
+        handler = _HANDLERS.get(kind)
+        if handler is None:
             self.text(f"unknown RTDE package type {kind}")
+            return
+        handler(self, kind, payload)
+
+    # -- one handler per package type: (the session, the type, its payload); replies carry the type
+    def _protocol_version(self, kind: int, payload: bytes) -> None:
+        (version,) = struct.unpack_from(">H", payload)
+        ok = version in (1, 2)
+        if ok:
+            self.protocol_version = version
+        self.send(kind, bytes([1 if ok else 0]))
+
+    def _urcontrol_version(self, kind: int, payload: bytes) -> None:
+        self.send(kind, struct.pack(">IIII", *CONTROLLER_VERSION))
+
+    def _client_text(self, kind: int, payload: bytes) -> None:
+        if self.protocol_version >= 2 and payload:
+            n = payload[0]
+            self.ctrl._log(f"RTDE text from client: {payload[1:1 + n].decode(errors='replace')}")
+        else:
+            self.ctrl._log(f"RTDE text from client: {payload[1:].decode(errors='replace')}")
+
+    def _setup_outputs(self, kind: int, payload: bytes) -> None:
+        ctrl = self.ctrl
+        if self.protocol_version >= 2:
+            (freq,) = struct.unpack_from(">d", payload)
+            names_raw = payload[8:]
+        else:
+            freq, names_raw = MAX_FREQUENCY_HZ, payload
+        names = [n for n in names_raw.decode(errors="replace").split(",") if n]
+        types = [OUTPUT_TYPES.get(n, "NOT_FOUND") for n in names]
+        valid = bool(names) and all(t in TYPE_FMT for t in types) and 0 < freq <= MAX_FREQUENCY_HZ
+        rid = 0
+        if valid:
+            rid = self._next_output_id
+            self._next_output_id += 1
+            every = max(1, round(ctrl.config.frequency_hz / freq))
+            self.outputs.append(_OutputRecipe(rid, names, types, recipe_struct(types), every))
+        ctrl._log(f"RTDE output recipe {rid} at {freq:g} Hz: {len(names)} fields"
+                  + ("" if valid else f" (invalid: {[n for n, t in zip(names, types, strict=True) if t not in TYPE_FMT]})"))
+        body = ",".join(types).encode()
+        self.send(kind, (bytes([rid]) + body) if self.protocol_version >= 2 else body)
+
+    def _setup_inputs(self, kind: int, payload: bytes) -> None:
+        ctrl = self.ctrl
+        names = [n for n in payload.decode(errors="replace").split(",") if n]
+        types = ctrl.claim_inputs(self, names)
+        ctrl._log(f"RTDE input recipe: {len(names)} fields" + (f" ({sorted(set(t for t in types if t not in TYPE_FMT))})"
+                                                               if not all(t in TYPE_FMT for t in types) else ""))
+        rid = 0
+        if names and all(t in TYPE_FMT for t in types):
+            rid = self._next_input_id
+            self._next_input_id += 1
+            self.inputs[rid] = (names, recipe_struct(types, with_id=False))
+        self.send(kind, bytes([rid]) + ",".join(types).encode())
+
+    def _control_start(self, kind: int, payload: bytes) -> None:
+        ok = bool(self.outputs) or bool(self.inputs)
+        self.ctrl._log(f"RTDE start: {'ok' if ok else 'refused'}")
+        if ok:
+            for rec in self.outputs:
+                rec.next_cycle = 0  # from the next cycle on
+            self.started = True
+        self.send(kind, bytes([1 if ok else 0]))
+
+    def _control_pause(self, kind: int, payload: bytes) -> None:
+        self.started = False
+        self.send(kind, bytes([1]))
+
+    def _data(self, kind: int, payload: bytes) -> None:
+        rid = payload[0] if payload else 0
+        inp = self.inputs.get(rid)
+        if inp is None:
+            self.text(f"data package for unknown input recipe {rid}")
+            return
+        names, fmt = inp
+        if len(payload) - 1 != fmt.size:
+            self.text(f"input recipe {rid}: {len(payload) - 1} bytes, expected {fmt.size}")
+            return
+        self.ctrl.apply_inputs(names, list(fmt.unpack_from(payload, 1)))
+
+
+# RTDE package type -> its RtdeSession handler.
+_HANDLERS: dict[int, Callable[[RtdeSession, int, bytes], None]] = {
+    PackageType.REQUEST_PROTOCOL_VERSION: RtdeSession._protocol_version,
+    PackageType.GET_URCONTROL_VERSION: RtdeSession._urcontrol_version,
+    PackageType.TEXT_MESSAGE: RtdeSession._client_text,
+    PackageType.CONTROL_PACKAGE_SETUP_OUTPUTS: RtdeSession._setup_outputs,
+    PackageType.CONTROL_PACKAGE_SETUP_INPUTS: RtdeSession._setup_inputs,
+    PackageType.CONTROL_PACKAGE_START: RtdeSession._control_start,
+    PackageType.CONTROL_PACKAGE_PAUSE: RtdeSession._control_pause,
+    PackageType.DATA_PACKAGE: RtdeSession._data,
+}
 
 
 def _flatten(snap: dict[str, Any], names: list[str]) -> list[Any]:
