@@ -408,3 +408,63 @@ def test_movel_command_code_over_raw_registers():
     finally:
         c.close()
         sim.stop()
+
+
+def test_script_queries_and_an_unemulated_command_over_raw_registers():
+    """is_steady (47) answers in int register 1, get_tcp_offset (40) in doubles 0-5 what set_tcp
+    (29) set, each then "done"; a command the emulation lacks (set_std_digital_out, 13) stops the program with its
+    name in the runtime error, verbatim."""
+    sim = _start()
+    c = Rtde(sim.host)
+    try:
+        _start_control_program(sim)
+        c.request(ord("V"), struct.pack(">H", 2))
+        outs = ",".join(["output_int_register_24", "output_int_register_25"]
+                        + [f"output_double_register_{24 + i}" for i in range(6)]).encode()
+        c.request(ord("O"), struct.pack(">d", 500.0) + outs)
+        regs = ",".join(["input_int_register_24"] + [f"input_double_register_{24 + i}" for i in range(8)]
+                        + ["input_int_register_25"]).encode()
+        assert c.request(ord("I"), regs)[1].startswith(b"\x01")
+        c.request(ord("S"))
+        fmt = struct.Struct(">B i i 6d")
+
+        def wait_for(pred, timeout_s=3.0):
+            deadline = time.monotonic() + timeout_s
+            while True:
+                k, p = c.recv_frame()
+                if k == ord("U"):
+                    row = fmt.unpack(p)
+                    if pred(row):
+                        return row
+                assert time.monotonic() < deadline
+
+        def send(cmd, vals=(0.0,) * 6):
+            c.s.sendall(frame(ord("U"), struct.pack(">Bi8di", 1, cmd, *vals, 0.0, 0.0, 0)))
+
+        wait_for(lambda r: r[1] == 1)
+        send(47)  # is_steady
+        assert wait_for(lambda r: r[1] == 2)[2] == 1  # at rest
+        send(0)
+        wait_for(lambda r: r[1] == 1)
+        send(29, (0.0, 0.01, 0.15, 0.0, 0.0, 0.5))  # set_tcp
+        wait_for(lambda r: r[1] == 2)
+        send(0)
+        wait_for(lambda r: r[1] == 1)
+        send(40)  # get_tcp_offset
+        row = wait_for(lambda r: r[1] == 2)
+        assert row[3:9] == (0.0, 0.01, 0.15, 0.0, 0.0, 0.5)
+        send(0)
+        wait_for(lambda r: r[1] == 1)
+        send(13)  # set_std_digital_out
+        deadline = time.monotonic() + 2.0
+        while sim.control.status()["runtime_state"] != "STOPPED":
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        assert sim.control.status()["last_error"] == (
+            "runtime error in rtde_control: set_std_digital_out is not emulated by the UR simulator (moveJ, moveL, "
+            "stopJ/stopL, stopScript, kinematics queries and setters are)")
+        assert sim.control.status()["command_counts"] == {"is_steady": 1, "set_tcp": 1, "get_tcp_offset": 1,
+                                                        "set_std_digital_out": 1}
+    finally:
+        c.close()
+        sim.stop()
