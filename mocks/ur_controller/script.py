@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
 from typing import TYPE_CHECKING
@@ -255,96 +256,21 @@ class ControlScript:
         for i in range(6):
             self.fout(i, pose[i])
 
-    def process(self, cmd: int) -> bool:  # noqa: C901 -- one branch per script command; a dispatch table pending (issue 10)
-        """One command; returns False for stop script (which ends the program)."""
+    def process(self, cmd: int) -> bool:
+        """One command; returns False for stop script (which ends the program). The command's
+        handler comes from _HANDLERS; a named command without one is a runtime error."""
         ctrl = self.ctrl
         name = COMMAND_NAMES.get(cmd, f"command {cmd}")
         ctrl._log(f"script command {cmd} ({name})")
         ctrl.command_counts[name] += 1
-        delay = ctrl.faults.command_delay_s
-        if delay > 0:  # a slow controller: the program acts late
-            t_end = time.monotonic() + delay
-            while time.monotonic() < t_end:
-                self.sync()
+        self._act_late()
         if name in ctrl.faults.refuse_commands:
             raise ScriptError(f"{name}: refused by the controller (injected fault)")
         if cmd == Command.STOP_SCRIPT:
             return False
-        if cmd in (Command.MOVEJ, Command.MOVEJ_IK):
-            if cmd == Command.MOVEJ:
-                q = self._q(0)
-            else:
-                q = ctrl.inverse_kinematics(self._q(0))
-            v, a, asynchronous = self.fin(6), self.fin(7), self.rin(IN_ASYNC)
-            self._stop_async_move()
-            ctrl.start_move(q, v, a)
-            if asynchronous == 1:
-                self.async_move = True
-                self.write_async(0)  # the move thread's signal_async_operation_started
-            else:
-                self._wait_until_still()
-        elif cmd in (Command.MOVEL, Command.MOVEL_FK):
-            pose = self._q(0) if cmd == Command.MOVEL else ctrl._pose(self._q(0))  # movel_fk: the pose of joints q
-            v, a, asynchronous = self.fin(6), self.fin(7), self.rin(IN_ASYNC)
-            self._stop_async_move()
-            if ctrl.moving():  # a new move interrupts the one under way: come to rest first
-                ctrl.brake(4.0, reason="movel")
-                self._wait_until_still()
-            path = ctrl.plan_linear(pose, v, a, name)  # refuses (runtime error) before anything moves
-            if path is not None:
-                ctrl.start_linear_move(path, v, a)
-            if asynchronous == 1:
-                self.async_move = True
-                self.write_async(0)
-            else:
-                self._wait_until_still()
-        elif cmd in (Command.STOPL, Command.STOPJ):
-            decel, asynchronous = self.fin(0), self.rin(IN_ASYNC)
-            stop_move = True
-            if self.async_stop:
-                stop_move = False
-                self.async_stop = False
-                self.write_async(-1)
-            if stop_move:
-                self._stop_async_move()
-            ctrl.brake(decel, reason=name)
-            if asynchronous == 1:
-                self.async_stop = True
-                self.write_async(0)
-            else:
-                self._wait_until_still()
-        elif cmd == Command.PROTECTIVE_STOP:
-            ctrl.protective_stop("protective_stop() called by the control script")
-        elif cmd == Command.SET_WATCHDOG:
-            reg = f"input_int_register_{self.io}"
-            min_hz = self.fin(0)
-            if min_hz > 0:
-                with ctrl._lock:
-                    ctrl._in_update_wall.setdefault(reg, time.monotonic())
-                    ctrl._watchdog = (reg, min_hz)
-        elif cmd == Command.SET_TCP:
-            ctrl.tcp_offset = self._q(0)
-        elif cmd == Command.GET_TCP_OFFSET:
-            self._pose_out(ctrl.tcp_offset)
-        elif cmd == Command.GET_FORWARD_KINEMATICS_DEFAULT:
-            self._pose_out(ctrl._pose(ctrl.motion.state()[0]))
-        elif cmd == Command.GET_FORWARD_KINEMATICS_ARGS:
-            self._pose_out(ctrl._pose(self._q(0), self._q(6)))
-        elif cmd == Command.GET_ACTUAL_TOOL_FLANGE_POSE:
-            self._pose_out(ctrl._pose(ctrl.motion.state()[0], np.zeros(6)))
-        elif cmd == Command.IS_STEADY:
-            self.wout(OUT_RESULT, 0 if ctrl.moving() else 1)
-        elif cmd == Command.GET_STEPTIME:
-            self.fout(0, 1.0 / ctrl.config.frequency_hz)
-        elif cmd in (Command.GET_INVERSE_KINEMATICS_ARGS, Command.GET_INVERSE_KINEMATICS_DEFAULT):
-            q = ctrl.inverse_kinematics(self._q(0), self._q(6) if cmd == Command.GET_INVERSE_KINEMATICS_ARGS else None)
-            for i in range(6):
-                self.fout(i, q[i])
-        elif cmd == Command.POSE_TRANS:
-            T = pose_T(self._q(0)) @ pose_T(self._q(6))
-            self._pose_out(np.concatenate([T[:3, 3], se3.R_to_rotvec(T[:3, :3])]))
-        elif cmd in _ACCEPTED_NOOPS:
-            pass
+        handler = _HANDLERS.get(cmd)
+        if handler is not None:
+            handler(self, cmd, name)
         elif cmd in COMMAND_NAMES:
             raise ScriptError(f"{name} is not emulated by the UR simulator (moveJ, moveL, stopJ/stopL, stopScript, "
                                "kinematics queries and setters are)")
@@ -352,3 +278,137 @@ class ControlScript:
         if cmd not in _REALTIME_COMMANDS:
             self.wout(OUT_HANDSHAKE, Handshake.DONE)  # signal_done_with_cmd
         return True
+
+    def _act_late(self) -> None:
+        """A slow controller (the command_delay_s fault): the program acts that much later."""
+        delay = self.ctrl.faults.command_delay_s
+        if delay > 0:
+            t_end = time.monotonic() + delay
+            while time.monotonic() < t_end:
+                self.sync()
+
+    def _finish_move(self, asynchronous: int) -> None:
+        """An asynchronous move runs on (its move thread signals started); else wait for rest."""
+        if asynchronous == 1:
+            self.async_move = True
+            self.write_async(0)  # the move thread's signal_async_operation_started
+        else:
+            self._wait_until_still()
+
+    # -- one handler per command: (the script, the command code, its name)
+    def _movej(self, cmd: int, name: str) -> None:
+        """movej (joints in doubles 0-5) / movej_ik (a pose there); speed 6, acceleration 7."""
+        ctrl = self.ctrl
+        if cmd == Command.MOVEJ:
+            q = self._q(0)
+        else:
+            q = ctrl.inverse_kinematics(self._q(0))
+        v, a, asynchronous = self.fin(6), self.fin(7), self.rin(IN_ASYNC)
+        self._stop_async_move()
+        ctrl.start_move(q, v, a)
+        self._finish_move(asynchronous)
+
+    def _movel(self, cmd: int, name: str) -> None:
+        """movel (a pose in doubles 0-5) / movel_fk (the pose of joints there); speed 6, acceleration 7."""
+        ctrl = self.ctrl
+        pose = self._q(0) if cmd == Command.MOVEL else ctrl._pose(self._q(0))  # movel_fk: the pose of joints q
+        v, a, asynchronous = self.fin(6), self.fin(7), self.rin(IN_ASYNC)
+        self._stop_async_move()
+        if ctrl.moving():  # a new move interrupts the one under way: come to rest first
+            ctrl.brake(4.0, reason="movel")
+            self._wait_until_still()
+        path = ctrl.plan_linear(pose, v, a, name)  # refuses (runtime error) before anything moves
+        if path is not None:
+            ctrl.start_linear_move(path, v, a)
+        self._finish_move(asynchronous)
+
+    def _stop(self, cmd: int, name: str) -> None:
+        """stopl / stopj: brake at the deceleration in double 0 (asynchronously: a stop thread)."""
+        decel, asynchronous = self.fin(0), self.rin(IN_ASYNC)
+        stop_move = True
+        if self.async_stop:
+            stop_move = False
+            self.async_stop = False
+            self.write_async(-1)
+        if stop_move:
+            self._stop_async_move()
+        self.ctrl.brake(decel, reason=name)
+        if asynchronous == 1:
+            self.async_stop = True
+            self.write_async(0)
+        else:
+            self._wait_until_still()
+
+    def _protective_stop(self, cmd: int, name: str) -> None:
+        self.ctrl.protective_stop("protective_stop() called by the control script")
+
+    def _set_watchdog(self, cmd: int, name: str) -> None:
+        """The command register must be written at >= double 0 Hz from now on."""
+        ctrl = self.ctrl
+        reg = f"input_int_register_{self.io}"
+        min_hz = self.fin(0)
+        if min_hz > 0:
+            with ctrl._lock:
+                ctrl._in_update_wall.setdefault(reg, time.monotonic())
+                ctrl._watchdog = (reg, min_hz)
+
+    def _set_tcp(self, cmd: int, name: str) -> None:
+        self.ctrl.tcp_offset = self._q(0)
+
+    def _get_tcp_offset(self, cmd: int, name: str) -> None:
+        self._pose_out(self.ctrl.tcp_offset)
+
+    def _fk_default(self, cmd: int, name: str) -> None:
+        ctrl = self.ctrl
+        self._pose_out(ctrl._pose(ctrl.motion.state()[0]))
+
+    def _fk_args(self, cmd: int, name: str) -> None:
+        self._pose_out(self.ctrl._pose(self._q(0), self._q(6)))
+
+    def _flange_pose(self, cmd: int, name: str) -> None:
+        ctrl = self.ctrl
+        self._pose_out(ctrl._pose(ctrl.motion.state()[0], np.zeros(6)))
+
+    def _is_steady(self, cmd: int, name: str) -> None:
+        self.wout(OUT_RESULT, 0 if self.ctrl.moving() else 1)
+
+    def _get_steptime(self, cmd: int, name: str) -> None:
+        self.fout(0, 1.0 / self.ctrl.config.frequency_hz)
+
+    def _ik(self, cmd: int, name: str) -> None:
+        """Joints for the pose in doubles 0-5 (near the joints in doubles 6-11 for the _args form)."""
+        q = self.ctrl.inverse_kinematics(self._q(0), self._q(6) if cmd == Command.GET_INVERSE_KINEMATICS_ARGS else None)
+        for i in range(6):
+            self.fout(i, q[i])
+
+    def _pose_trans(self, cmd: int, name: str) -> None:
+        T = pose_T(self._q(0)) @ pose_T(self._q(6))
+        self._pose_out(np.concatenate([T[:3, 3], se3.R_to_rotvec(T[:3, :3])]))
+
+    def _accept(self, cmd: int, name: str) -> None:
+        """_ACCEPTED_NOOPS: accepted without effect on the simulated arm."""
+
+
+# Command code -> its ControlScript handler (codes without one: named ones are a runtime error,
+# unknown ones only signal done).
+_HANDLERS: dict[int, Callable[[ControlScript, int, str], None]] = {
+    **{c: ControlScript._accept for c in _ACCEPTED_NOOPS},
+    _C.MOVEJ: ControlScript._movej,
+    _C.MOVEJ_IK: ControlScript._movej,
+    _C.MOVEL: ControlScript._movel,
+    _C.MOVEL_FK: ControlScript._movel,
+    _C.STOPL: ControlScript._stop,
+    _C.STOPJ: ControlScript._stop,
+    _C.PROTECTIVE_STOP: ControlScript._protective_stop,
+    _C.SET_WATCHDOG: ControlScript._set_watchdog,
+    _C.SET_TCP: ControlScript._set_tcp,
+    _C.GET_TCP_OFFSET: ControlScript._get_tcp_offset,
+    _C.GET_FORWARD_KINEMATICS_DEFAULT: ControlScript._fk_default,
+    _C.GET_FORWARD_KINEMATICS_ARGS: ControlScript._fk_args,
+    _C.GET_ACTUAL_TOOL_FLANGE_POSE: ControlScript._flange_pose,
+    _C.IS_STEADY: ControlScript._is_steady,
+    _C.GET_STEPTIME: ControlScript._get_steptime,
+    _C.GET_INVERSE_KINEMATICS_ARGS: ControlScript._ik,
+    _C.GET_INVERSE_KINEMATICS_DEFAULT: ControlScript._ik,
+    _C.POSE_TRANS: ControlScript._pose_trans,
+}
