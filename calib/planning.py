@@ -485,7 +485,7 @@ class PlanningScene:
     Not thread-safe (shared pinocchio/coal scratch data).
     """
 
-    def __init__(  # noqa: C901 -- scene set-up step by step (chain, geometry, pairs); split pending (issue 10)
+    def __init__(
         self,
         urdf_text: str,
         base_frame: str,
@@ -501,6 +501,8 @@ class PlanningScene:
         disable_always_colliding: bool = True,
         mount: str = "eye-in-hand",
     ) -> None:
+        """The scene, step by step: the frames and mounts, the chain, the collision geometry
+        (_add_environment), the collision pairs (_collision_pairs), the reach bound (_set_reach)."""
         if mount not in ("eye-in-hand", "eye-to-hand"):
             raise CalibrationError(f"unknown mount {mount!r} (choose from eye-in-hand, eye-to-hand)")
         self.mount = mount
@@ -520,15 +522,31 @@ class PlanningScene:
         self.corners = board.corners_board()
         model = model_from_urdf(urdf_text)
         self.chain = Chain(model, base_frame, flange_frame, T_tip_tool=T_tool)
-        m = self.chain.model
         # Move-time weights: URDF velocity limits (1 rad/s where the URDF gives none).
         v = self.chain.velocity_limit
         self.vmax = np.where(np.isfinite(v) & (v > 0), v, 1.0)
         try:
-            gm = pin.buildGeomFromUrdfString(m, urdf_text, pin.GeometryType.COLLISION)
+            gm = pin.buildGeomFromUrdfString(self.chain.model, urdf_text, pin.GeometryType.COLLISION)
         except Exception as e:
             raise ModelError(f"cannot read the URDF collision geometry: {e}") from e
         self.robot_geoms = list(range(len(gm.geometryObjects)))
+        self.gmodel = gm
+        self._add_environment(flange_frame, T_fixed, T_tool, table_z_m, camera_body_m)
+        self._set_pairs(self._collision_pairs(), collision_margin_m)
+        if disable_always_colliding:
+            self._drop_always_colliding()
+        self._check_static(gm.geometryObjects)
+        self._set_reach(flange_frame)
+        self.T_camera_flange = se3.inv(T_tool)  # the tool's (eye-to-hand: the board's) flange pose
+        self._batch = _BatchFK(self.chain)
+
+    def _add_environment(self, flange_frame: str, T_fixed: F64, T_tool: F64, table_z_m: float | None,
+                         camera_body_m: tuple[float, float, float]) -> None:
+        """Add to self.gmodel the table (self.env["table"], when table_z_m is given), the object
+        fixed in the cell (self.env["board"]: the board, or eye-to-hand the camera body) and the
+        flange's load (self.camera_geom: the camera body, or eye-to-hand the board), as boxes.
+        T_fixed, T_tool: (4, 4) fixed and tool mounts, m; camera_body_m: the camera box, m."""
+        m, gm = self.chain.model, self.gmodel
         oMb = self.chain.oMbase
         # Environment objects hang on the universe joint (0).
         self.env: dict[str, int] = {}
@@ -536,7 +554,7 @@ class PlanningScene:
             th = 0.05
             M = oMb * pin.SE3(np.eye(3), np.array([0.0, 0.0, table_z_m - th / 2.0]))
             self.env["table"] = gm.addGeometryObject(pin.GeometryObject("__table__", 0, 0, M, coal.Box(4.0, 4.0, th)))
-        w, h = board.size_m
+        w, h = self.board.size_m
         bt = 0.004  # board thickness, below the printed face (board +z points into the board)
         board_box = pin.SE3(np.eye(3), np.array([w / 2.0, h / 2.0, bt / 2.0]))
         bx, by, bz = camera_body_m
@@ -547,24 +565,26 @@ class PlanningScene:
         tool_shape = coal.Box(w, h, bt) if self.eye_to_hand else coal.Box(bx, by, bz)
         fixed_M = oMb * pin.SE3(T_fixed) * (camera_box if self.eye_to_hand else board_box)
         fixed_shape = coal.Box(bx, by, bz) if self.eye_to_hand else coal.Box(w, h, bt)
-        # env["board"]: the object fixed in the cell (the board, or eye-to-hand the camera body);
-        # camera_geom: the flange's load (the camera body, or eye-to-hand the board).
         fixed_name, tool_name = ("__camera_body__", "__board__") if self.eye_to_hand else ("__board__", "__camera_body__")
         self.env["board"] = gm.addGeometryObject(pin.GeometryObject(fixed_name, 0, 0, fixed_M, fixed_shape))
         self.camera_geom = gm.addGeometryObject(
             pin.GeometryObject(tool_name, self.camera_joint, m.getFrameId(flange_frame), tool_M, tool_shape)
         )
-        # The reasons the two objects report: what the arm or the load hits.
-        fixed_reason, tool_reason = (
-            ("collision_camera", "collision_board") if self.eye_to_hand else ("collision_board", "collision_camera"))
-        self._tool_reason = tool_reason
-        # Collision pairs, each tagged with the reason it reports.
-        parents = list(m.parents)
+        # The reason the flange's load reports: what it hits.
+        self._tool_reason = "collision_board" if self.eye_to_hand else "collision_camera"
+
+    def _collision_pairs(self) -> list[tuple[int, int, str]]:
+        """Every pair to check, tagged with the reason it reports: the robot against itself (not
+        adjacent links), the table, the fixed object and the flange's load; the load against the
+        table and the fixed object."""
+        fixed_reason = "collision_camera" if self.eye_to_hand else "collision_board"
+        tool_reason = self._tool_reason
+        parents = list(self.chain.model.parents)
 
         def adjacent(ja: int, jb: int) -> bool:
             return ja == jb or parents[ja] == jb or parents[jb] == ja
 
-        objs = gm.geometryObjects
+        objs = self.gmodel.geometryObjects
         pairs: list[tuple[int, int, str]] = []
         for a in self.robot_geoms:
             for b in self.robot_geoms:
@@ -580,19 +600,17 @@ class PlanningScene:
         for k in ("table", "board"):
             if k in self.env:
                 pairs.append((self.camera_geom, self.env[k], tool_reason))
-        self.gmodel = gm
-        self._set_pairs(pairs, collision_margin_m)
-        if disable_always_colliding:
-            self._drop_always_colliding()
-        self._check_static(objs)
-        # Reach bound (triangle inequality): the flange is never further from the first joint's
-        # origin than the sum of the link offsets after it.
+        return pairs
+
+    def _set_reach(self, flange_frame: str) -> None:
+        """Reach bound (triangle inequality): the flange is never further from the first joint's
+        origin (self.reach_origin, m) than the sum of the link offsets after it (self.reach_m, m)."""
+        m = self.chain.model
+        tip = m.frames[m.getFrameId(flange_frame)]
         jp = [m.jointPlacements[j].translation for j in range(1, m.njoints)]
         pin.framesForwardKinematics(m, self.chain.data, pin.neutral(m))
         self.reach_origin = (self.chain.baseMo * self.chain.data.oMi[1]).translation.copy() if m.njoints > 1 else np.zeros(3)
         self.reach_m = float(sum(np.linalg.norm(p) for p in jp[1:]) + np.linalg.norm(tip.placement.translation))
-        self.T_camera_flange = se3.inv(T_tool)  # the tool's (eye-to-hand: the board's) flange pose
-        self._batch = _BatchFK(self.chain)
 
     def _check_static(self, objs: Any) -> None:  # objs: pinocchio GeometryModel.geometryObjects
         """Fixed robot geometry (on the universe) against the board (eye-to-hand: the camera
