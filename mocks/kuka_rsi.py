@@ -382,7 +382,7 @@ class KukaRsiSimulator:
                 if self._shm_owner:
                     self._shm.unlink()
 
-    def _session(self, sock: socket.socket, perf: Callable[[], float], wall: float) -> None:  # noqa: C901 -- the RSI session loop with its timing branches; split pending (issue 10)
+    def _session(self, sock: socket.socket, perf: Callable[[], float], wall: float) -> None:  # noqa: C901 -- kept whole (issue 10): the branches are the real-time cycle itself (send, reply deadline, axes, stops); steps would add calls to every cycle
         """RSI_ON ... until stopped (late packets, a fault, a limit or stop_rsi())."""
         cfg = self.cfg
         n = self.n
