@@ -26,7 +26,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -41,6 +41,7 @@ from calib.selection import (
     step_change,
     step_change_noise,
 )
+from drivers.protocols import JsonObject, JsonValue, Robot
 from station.calibadapter import RunFacts, Shot, calibrate_into, facts, min_identification_shots, observe
 from station.config import AcceptanceConfig, SimConfig, StationConfig, parse_acceptance, parse_config, parse_sim
 from station.errors import ConfigError, StationError
@@ -54,9 +55,16 @@ from station.history import (
     part_changes,
     publish_model,
 )
-from station.stationdir import RunFolder, StationDir, init_station, iso, localise_config, write_json
+from station.stationdir import RunFolder, StationDir, StationLock, init_station, iso, localise_config, write_json
+
+if TYPE_CHECKING:  # imported where used: the acquisition and the calibration load the drivers and pipelines
+    from station.acquire import AcquireResult, ProgressSink, StopRequest
+    from station.dataset import Dataset
+    from station.results import Progress
 
 F64 = NDArray[np.float64]
+# Any only in _Preflighted.__getattr__: it forwards every other Robot member to the wrapped driver.
+Prompt = Callable[[str], bool]
 
 CHECK_VIEWS = 8
 FULL_VIEWS = 20
@@ -78,7 +86,7 @@ class StationSetup:
     acceptance: AcceptanceConfig
     config: StationConfig | None = None
     sim: SimConfig | None = None
-    plan: Mapping[str, Any] = field(default_factory=dict)
+    plan: Mapping[str, object] = field(default_factory=dict)
 
     @property
     def source(self) -> str:
@@ -89,7 +97,7 @@ def load_setup(sd: StationDir) -> StationSetup:
     return _setup_from(sd, sd.raw_config())
 
 
-def _setup_from(sd: StationDir, data: Mapping[str, Any]) -> StationSetup:
+def _setup_from(sd: StationDir, data: Mapping[str, object]) -> StationSetup:
     """The setup of a folder's config document (ConfigError naming station.toml). A simulated
     folder's world, drift and faults are checked here too, before any run folder is made."""
     src = str(sd.toml)
@@ -154,10 +162,10 @@ def init_folder(root: Path, *, config: Path | None = None, sim: SimConfig | None
         raise StationError("give --config FILE or --sim (see station init --help)")
     from station.simulated import default_arm
 
-    d: dict[str, Any] = {"sim": {"robot": sim.robot, "arm": sim.arm or default_arm(sim.robot), "seed": sim.seed}}
+    sim_table: JsonObject = {"robot": sim.robot, "arm": sim.arm or default_arm(sim.robot), "seed": sim.seed}
     if sim.time_scale is not None:
-        d["sim"]["time_scale"] = sim.time_scale
-    d["acceptance"] = acc.to_toml_dict()
+        sim_table["time_scale"] = sim.time_scale
+    d: JsonObject = {"sim": sim_table, "acceptance": acc.to_toml_dict()}
     text = (
         "# Simulated station folder (station init --sim). Every command on it starts its simulator.\n"
         "# [sim.drift] (mount_shift_mm, mount_tilt_mrad, link_growth_ppm, joint_offset_mrad = { joint = v })\n"
@@ -194,7 +202,7 @@ class _Preflighted:
     """A robot whose connect() also runs the driver's preflight() (when it has one) before anything
     can move: an unattended run refuses with one line and touches nothing."""
 
-    def __init__(self, robot: Any) -> None:
+    def __init__(self, robot: Robot) -> None:
         self._robot = robot
 
     def connect(self) -> None:
@@ -204,13 +212,13 @@ class _Preflighted:
         if problems:
             raise PreflightRefused(f"robot {self._robot.address}: cannot be taken now: {'; '.join(problems)}; nothing moved")
 
-    def __getattr__(self, name: str) -> Any:
+    def __getattr__(self, name: str) -> Any:  # the wrapped driver's member, whatever its type
         return getattr(self._robot, name)
 
 
 def acquire_views(setup: StationSetup, out: Path, views: int, *, plan_seed: int, yes: bool = False,
-                  prompt: Callable[[str], bool] | None = None, progress: Any = None, stop: Any = None,
-                  purpose: str = "", optimize: str | None = None) -> Any:
+                  prompt: Prompt | None = None, progress: ProgressSink | None = None, stop: StopRequest | None = None,
+                  purpose: str = "", optimize: str | None = None) -> AcquireResult:
     """Acquire ``views`` fresh views (plan seed ``plan_seed``) on the folder's station into ``out``;
     optimize: "d" | "o1" picks them for the identification from a feasible pool (calib.design).
     An interrupted or failed acquisition raises as ``station.acquire`` does, but its message says
@@ -232,18 +240,18 @@ def _not_resumed(message: str) -> str:
 
 
 def _acquire_views(setup: StationSetup, out: Path, views: int, *, plan_seed: int, yes: bool,
-                   prompt: Callable[[str], bool] | None, progress: Any, stop: Any, purpose: str,
-                   optimize: str | None = None) -> Any:
+                   prompt: Prompt | None, progress: ProgressSink | None, stop: StopRequest | None, purpose: str,
+                   optimize: str | None = None) -> AcquireResult:
     from station.acquire import acquire
 
-    extra = {"station_folder": {"root": str(setup.dir.root), "purpose": purpose, "plan_seed": int(plan_seed)}}
+    extra: JsonObject = {"station_folder": {"root": str(setup.dir.root), "purpose": purpose, "plan_seed": int(plan_seed)}}
     if setup.sim is not None:
         from station.simulated import arm_folder_faults, open_folder_station
 
         sim = setup.sim
         with open_folder_station(sim, views=views, plan_seed=plan_seed, source=setup.source) as st:
-            d = dict(st.config)
-            d["plan"] = {**d["plan"], **dict(setup.plan), "views": int(views), "seed": int(plan_seed)}
+            d: dict[str, object] = dict(st.config)
+            d["plan"] = {**st.config["plan"], **dict(setup.plan), "views": int(views), "seed": int(plan_seed)}
             d["acceptance"] = setup.acceptance.to_dict()
             cfg = parse_config(d, source=f"{setup.source} (simulated {st.kind}, {st.world.robot}, seed {sim.seed})")
             prog = arm_folder_faults(st, sim.faults, progress)
@@ -312,7 +320,7 @@ class Score:
         return float(tp.mean()), float(tr.mean())
 
 
-def score(T_pred: F64, shots: Sequence[Shot], ds: Any, kin: ModelKinematics | None = None,
+def score(T_pred: F64, shots: Sequence[Shot], ds: Dataset | None, kin: ModelKinematics | None = None,
           noise_floor: tuple[float, float] | None = None) -> Score:
     """Errors of predicted poses T_pred (N, 4, 4) against the measured shots; with ``kin`` (the
     model that predicted them) also the predicted error covariance and the consistency test."""
@@ -322,8 +330,7 @@ def score(T_pred: F64, shots: Sequence[Shot], ds: Any, kin: ModelKinematics | No
 
     T_meas = np.stack([s.T_board_camera for s in shots])
     dp, dr = pose_errors(T_pred, T_meas)
-    with_corners = ds is not None and ds.camera is not None and ds.board is not None and all(s.corners is not None for s in shots)
-    if with_corners:
+    if ds is not None and ds.camera is not None and ds.board is not None and all(s.corners is not None for s in shots):
         pm = pose_metrics(T_pred, T_meas, corners=[s.corners for s in shots if s.corners is not None], camera=ds.camera,
                           board_points=ds.board.corners_board())
         rep = np.asarray(pm.reprojection_rms_per_shot_px, dtype=np.float64)
@@ -342,11 +349,31 @@ def score(T_pred: F64, shots: Sequence[Shot], ds: Any, kin: ModelKinematics | No
     return Score(tuple(s.id for s in shots), dp, dr, rep, e, cov, cons)
 
 
-def _gate(name: str, passed: bool, value: Any, threshold: Any, detail: str, **more: Any) -> dict[str, Any]:
-    return {"name": name, "passed": bool(passed), "value": value, "threshold": threshold, "detail": detail, **more}
+@dataclass(frozen=True, eq=False)
+class Gate:
+    """One test of a check or gate of a new model: its value against its threshold (SI, or as
+    ``extras["unit"]`` says), whether it passed, one sentence; extras: the gate's own further
+    fields (unit, p_value, parts, ...), written after the five common ones."""
+
+    name: str
+    passed: bool
+    value: JsonValue
+    threshold: JsonValue
+    detail: str
+    extras: Mapping[str, JsonValue] = field(default_factory=dict)
+
+    def to_json(self) -> JsonObject:
+        """The gate as verdict.json and --json write it."""
+        return {"name": self.name, "passed": self.passed, "value": self.value, "threshold": self.threshold,
+                "detail": self.detail, **self.extras}
 
 
-def tolerance_tests(sc: Score, acc: AcceptanceConfig) -> list[dict[str, Any]]:
+def _gate(name: str, passed: bool | np.bool_, value: JsonValue, threshold: JsonValue, detail: str,
+          **extras: JsonValue) -> Gate:
+    return Gate(name, bool(passed), value, threshold, detail, extras)
+
+
+def tolerance_tests(sc: Score, acc: AcceptanceConfig) -> list[Gate]:
     """The check's tests: mean position and rotation error within [acceptance], and (when the
     covariances are known) the errors consistent with what the model and the noise predict."""
     tests = [
@@ -381,48 +408,57 @@ class CheckResult:
     the check shots; shots; dataset; folder; excluded (id, reason)."""
 
     in_tolerance: bool
-    tests: list[dict[str, Any]]
+    tests: list[Gate]
     score: Score
     shots: list[Shot]
-    dataset: Any
+    dataset: Dataset
     folder: Path
     excluded: list[tuple[int, str]]
     seconds: float
     plan_seed: int
 
-    def reasons(self) -> list[str]:
-        return [t["detail"] for t in self.tests if not t["passed"]]
+    @property
+    def verdict(self) -> str:
+        return "in_tolerance" if self.in_tolerance else "drifted"
 
-    def to_dict(self) -> dict[str, Any]:
-        sc = self.score
-        sp, sr = sc.predicted_sigma()
+    def reasons(self) -> list[str]:
+        return [t.detail for t in self.tests if not t.passed]
+
+    def to_dict(self) -> JsonObject:
         return {
-            "verdict": "in_tolerance" if self.in_tolerance else "drifted",
+            "verdict": self.verdict,
             "dataset": str(self.folder),
             "plan_seed": self.plan_seed,
             "shots": len(self.shots),
             "excluded": [{"id": i, "reason": r} for i, r in self.excluded],
-            "errors": {
-                "mean_position_m": sc.mean_position_m,
-                "mean_rotation_rad": sc.mean_rotation_rad,
-                "reprojection_rms_px": sc.mean_reprojection_px,
-                "predicted_sigma_position_m": sp,
-                "predicted_sigma_rotation_rad": sr,
-                "per_shot": [
-                    {"id": i, "position_m": float(p), "rotation_rad": float(r), "reprojection_px": float(x),
-                     **({"chi2": float(c)} if sc.consistency is not None else {})}
-                    for i, p, r, x, c in zip(sc.ids, sc.position_m, sc.rotation_rad, sc.reprojection_px,
-                                             sc.consistency.per_shot if sc.consistency is not None else sc.position_m, strict=True)
-                ],
-            },
-            "tests": self.tests,
-            "reasons": self.reasons(),
+            "errors": self.errors(),
+            "tests": [t.to_json() for t in self.tests],
+            "reasons": list(self.reasons()),
             "seconds": round(self.seconds, 2),
+        }
+
+    def errors(self) -> JsonObject:
+        """The current model's errors on the check shots: means, predicted 1-sigma, per shot."""
+        sc = self.score
+        sp, sr = sc.predicted_sigma()
+        return {
+            "mean_position_m": sc.mean_position_m,
+            "mean_rotation_rad": sc.mean_rotation_rad,
+            "reprojection_rms_px": sc.mean_reprojection_px,
+            "predicted_sigma_position_m": sp,
+            "predicted_sigma_rotation_rad": sr,
+            "per_shot": [
+                {"id": i, "position_m": float(p), "rotation_rad": float(r), "reprojection_px": float(x),
+                 **({"chi2": float(c)} if sc.consistency is not None else {})}
+                for i, p, r, x, c in zip(sc.ids, sc.position_m, sc.rotation_rad, sc.reprojection_px,
+                                         sc.consistency.per_shot if sc.consistency is not None else sc.position_m, strict=True)
+            ],
         }
 
 
 def check_model(setup: StationSetup, model: StoredModel, out: Path, views: int, *, plan_seed: int | None = None,
-                yes: bool = False, prompt: Any = None, progress: Any = None, stop: Any = None) -> CheckResult:
+                yes: bool = False, prompt: Prompt | None = None, progress: ProgressSink | None = None,
+                stop: StopRequest | None = None) -> CheckResult:
     """Acquire ``views`` fresh views into ``out`` and score ``model`` on them."""
     t0 = time.monotonic()
     seed = secrets.randbits(31) if plan_seed is None else int(plan_seed)
@@ -436,7 +472,7 @@ def check_model(setup: StationSetup, model: StoredModel, out: Path, views: int, 
     q = np.stack([s.q for s in shots])
     sc = score(kin.predict(q), shots, ds, kin)
     tests = tolerance_tests(sc, setup.acceptance)
-    return CheckResult(all(t["passed"] for t in tests), tests, sc, shots, ds, out, excluded, time.monotonic() - t0, seed)
+    return CheckResult(all(t.passed for t in tests), tests, sc, shots, ds, out, excluded, time.monotonic() - t0, seed)
 
 
 class CheckFailed(StationError):
@@ -530,9 +566,9 @@ def _nested_class(model: StoredModel | None) -> int:
 
 
 def evaluate_gates(f: RunFacts, acc: AcceptanceConfig, current: StoredModel | None,
-                   check: CheckResult | None) -> list[dict[str, Any]]:
+                   check: CheckResult | None) -> list[Gate]:
     """Every acceptance gate of a new model (see the module docstring), in order."""
-    gates: list[dict[str, Any]] = []
+    gates: list[Gate] = []
     ok = f.success and not f.rank_deficient
     gates.append(_gate("solver", ok, f.solver_message, "converged, full rank", f"solver: {f.solver_message}"))
     n_id = len(f.identification_ids)
@@ -575,13 +611,14 @@ def evaluate_gates(f: RunFacts, acc: AcceptanceConfig, current: StoredModel | No
             {"translation_m": acc.max_change_m, "rotation_rad": acc.max_change_rad},
             f"largest change from model {current.id}: {worst_t['part']} {worst_t['translation_m'] * 1e3:.3f} mm, "
             f"{worst_r['part']} {worst_r['rotation_rad'] * 1e3:.3f} mrad (bounds {acc.max_change_m * 1e3:g} mm, "
-            f"{acc.max_change_rad * 1e3:g} mrad)", parts=ch))
+            f"{acc.max_change_rad * 1e3:g} mrad)",
+            parts=[{"part": c["part"], "translation_m": c["translation_m"], "rotation_rad": c["rotation_rad"]} for c in ch]))
     gates.append(_held_out_gate(f, acc, current, check, new_kin))
     return gates
 
 
 def _held_out_gate(f: RunFacts, acc: AcceptanceConfig, current: StoredModel | None, check: CheckResult | None,
-                   new_kin: ModelKinematics) -> dict[str, Any]:
+                   new_kin: ModelKinematics) -> Gate:
     """The decisive gate: the new model against the current one (or hand-eye-world for a first
     model) on held-out shots neither was identified on."""
     held = f.split(f.verification_ids)
@@ -619,7 +656,7 @@ def _held_out_gate(f: RunFacts, acc: AcceptanceConfig, current: StoredModel | No
     better = tp.significant and tr.significant
     rescue = current is not None and not ref_in and new_in
     passed = better or rescue
-    value = {"n": int(rp.size), "reference_position_m": float(rp.mean()), "new_position_m": float(np_.mean()),
+    value: JsonObject = {"n": int(rp.size), "reference_position_m": float(rp.mean()), "new_position_m": float(np_.mean()),
              "reference_rotation_rad": float(rr.mean()), "new_rotation_rad": float(nr.mean()),
              "p_position": tp.p_value, "p_rotation": tr.p_value}
     what = (f"on {rp.size} held-out shots the new model has {np_.mean() * 1e3:.4f} mm / {nr.mean() * 1e3:.4f} mrad "
@@ -649,22 +686,23 @@ class Outcome:
     model: str | None = None  # the new model (accepted or rejected)
     previous: str | None = None
     reason: str = ""
-    check: dict[str, Any] | None = None
-    gates: list[dict[str, Any]] = field(default_factory=list)
-    errors: dict[str, Any] = field(default_factory=dict)
+    check: JsonObject | None = None
+    gates: list[Gate] = field(default_factory=list)
+    errors: JsonObject = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     exit_code: int = int(ExitCode.OK)
     seconds: float = 0.0
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> JsonObject:
         return {
             "verdict": self.verdict, "current": self.current, "model": self.model, "previous": self.previous,
-            "reason": self.reason, "run": self.run, "errors": self.errors, "check": self.check, "gates": self.gates,
-            "notes": self.notes, "exit_code": self.exit_code, "seconds": round(self.seconds, 2),
+            "reason": self.reason, "run": self.run, "errors": self.errors, "check": self.check,
+            "gates": [g.to_json() for g in self.gates],
+            "notes": list(self.notes), "exit_code": self.exit_code, "seconds": round(self.seconds, 2),
         }
 
 
-def _begin(sd: StationDir, lock: Any) -> list[str]:
+def _begin(sd: StationDir, lock: StationLock) -> list[str]:
     notes = []
     msg = lock.stale_message()
     if msg:
@@ -674,8 +712,9 @@ def _begin(sd: StationDir, lock: Any) -> list[str]:
     return notes
 
 
-def run_check(sd: StationDir, *, views: int = CHECK_VIEWS, yes: bool = False, prompt: Any = None,
-              progress: Any = None, stop: Any = None, note: Callable[[str], None] | None = None) -> Outcome:
+def run_check(sd: StationDir, *, views: int = CHECK_VIEWS, yes: bool = False, prompt: Prompt | None = None,
+              progress: ProgressSink | None = None, stop: StopRequest | None = None,
+              note: Callable[[str], None] | None = None) -> Outcome:
     """``station check``: the lock, a run folder, the check, its verdict.json."""
     t0 = time.monotonic()
     with sd.lock("station check") as lock:
@@ -692,9 +731,8 @@ def run_check(sd: StationDir, *, views: int = CHECK_VIEWS, yes: bool = False, pr
         except BaseException as e:
             run.update(status="failed", ended=iso(), error=str(e) or type(e).__name__)
             raise
-        d = res.to_dict()
-        out = Outcome(d["verdict"], cur.id, run=str(run.path), reason="; ".join(res.reasons()) or "every test passed",
-                      check=d, errors=d["errors"], notes=notes,
+        out = Outcome(res.verdict, cur.id, run=str(run.path), reason="; ".join(res.reasons()) or "every test passed",
+                      check=res.to_dict(), errors=res.errors(), notes=notes,
                       exit_code=int(ExitCode.OK if res.in_tolerance else ExitCode.ATTENTION))
         out.seconds = time.monotonic() - t0
         write_json(run.path / "verdict.json", _jsonable(out.to_json()))
@@ -703,8 +741,9 @@ def run_check(sd: StationDir, *, views: int = CHECK_VIEWS, yes: bool = False, pr
 
 
 def run_recalibrate(sd: StationDir, *, views: int = FULL_VIEWS, check_views: int = CHECK_VIEWS, force: bool = False,
-                    yes: bool = False, prompt: Any = None, progress: Any = None, stop: Any = None,
-                    calib_progress: Any = None, note: Callable[[str], None] | None = None,
+                    yes: bool = False, prompt: Prompt | None = None, progress: ProgressSink | None = None,
+                    stop: StopRequest | None = None, calib_progress: Progress | None = None,
+                    note: Callable[[str], None] | None = None,
                     optimize: str | None = None, plan_seed: int | None = None) -> Outcome:
     """``station recalibrate`` (see the module docstring); optimize: "d" | "o1" chooses the full
     acquisition's views for the identification (the check's stay random fresh views); plan_seed:
@@ -732,11 +771,12 @@ def run_recalibrate(sd: StationDir, *, views: int = FULL_VIEWS, check_views: int
 
 
 def _recalibrate(sd: StationDir, setup: StationSetup, cur: StoredModel | None, run: RunFolder, views: int,
-                 check_views: int, force: bool, yes: bool, prompt: Any, progress: Any, stop: Any, calib_progress: Any,
-                 say: Callable[[str], None], optimize: str | None = None, plan_seed: int | None = None) -> Outcome:
+                 check_views: int, force: bool, yes: bool, prompt: Prompt | None, progress: ProgressSink | None,
+                 stop: StopRequest | None, calib_progress: Progress | None, say: Callable[[str], None],
+                 optimize: str | None = None, plan_seed: int | None = None) -> Outcome:
     acc = setup.acceptance
     check = None
-    check_d = None
+    check_d: JsonObject | None = None
     if cur is not None:
         say(f"checking the current model {cur.id} on {check_views} fresh views")
         check = check_model(setup, cur, run.path / "check", check_views, yes=yes, prompt=prompt, progress=progress,
@@ -744,7 +784,7 @@ def _recalibrate(sd: StationDir, setup: StationSetup, cur: StoredModel | None, r
         check_d = check.to_dict()
         if check.in_tolerance and not force:
             return Outcome("in_tolerance", cur.id, run=str(run.path), reason="the check passed: " + "; ".join(
-                t["detail"] for t in check.tests), check=check_d, errors=check_d["errors"])
+                t.detail for t in check.tests), check=check_d, errors=check.errors())
         say(("drift: " + "; ".join(check.reasons())) if not check.in_tolerance else "in tolerance, recalibrating anyway (--force)")
     else:
         say("no model yet: acquiring and calibrating the first one")
@@ -764,27 +804,28 @@ def _recalibrate(sd: StationDir, setup: StationSetup, cur: StoredModel | None, r
                        check=check_d, exit_code=int(ExitCode.ATTENTION))
     f = facts(cal, files)
     gates = evaluate_gates(f, acc, cur, check)
-    failed = [g for g in gates if not g["passed"]]
+    failed = [g for g in gates if not g.passed]
     accepted = not failed
     mid = new_model_id(sd)
     rel_run = str(run.path.relative_to(sd.root))
     record = model_record(f, mid, rel_run, str(acq.relative_to(sd.root)))
-    held = next(g for g in gates if g["name"] == "held_out")
+    held = next(g for g in gates if g.name == "held_out")
     if accepted:
-        reason = held["detail"]
+        reason = held.detail
     else:
         # the step change says most about what happened; else the first failing gate
-        first = next((g for g in failed if g["name"] == "step_change"), failed[0])
-        reason = f"rejected by the {first['name']} gate: {first['detail']}"
-    verdict = {"verdict": "accepted" if accepted else "rejected", "reason": reason,
-               "failed_gates": [g["name"] for g in failed], "gates": gates, "compared_with": cur.id if cur else None,
+        first = next((g for g in failed if g.name == "step_change"), failed[0])
+        reason = f"rejected by the {first.name} gate: {first.detail}"
+    verdict: JsonObject = {"verdict": "accepted" if accepted else "rejected", "reason": reason,
+               "failed_gates": [g.name for g in failed], "gates": [g.to_json() for g in gates],
+               "compared_with": cur.id if cur else None,
                "run": rel_run, "created": iso(), "check": check_d}
     outputs = [p for p in f.files.values()]
     publish_model(sd, mid, record, _jsonable(verdict), f.dataset.urdf_text(), outputs)
-    errors = {"held_out": held["value"], **({"truth": record["truth"]} if "truth" in record else {})}
+    errors: JsonObject = {"held_out": held.value, **({"truth": record["truth"]} if "truth" in record else {})}
     if accepted:
         sd.set_current(mid, f"recalibration {run.id}: {reason}", previous=cur.id if cur else None)
-        in_tol = bool(held.get("new_in_tolerance", True))
+        in_tol = bool(held.extras.get("new_in_tolerance", True))
         return Outcome("recalibrated", mid, run=str(run.path), model=mid, previous=cur.id if cur else None, reason=reason,
                        check=check_d, gates=gates, errors=errors,
                        exit_code=int(ExitCode.OK if in_tol else ExitCode.ATTENTION),
@@ -794,7 +835,7 @@ def _recalibrate(sd: StationDir, setup: StationSetup, cur: StoredModel | None, r
                    notes=short)
 
 
-def _short_acquisition(result: Any, views: int) -> list[str]:
+def _short_acquisition(result: AcquireResult, views: int) -> list[str]:
     """A note when the full acquisition recorded fewer views than asked (views skipped as unsafe,
     not detected, refused): the model then rests on fewer shots, which an unattended run must say."""
     skipped = [o for o in getattr(result, "outcomes", ()) if o.status != "shot"]
@@ -806,16 +847,19 @@ def _short_acquisition(result: Any, views: int) -> list[str]:
             f"{first.reason})"]
 
 
-def _jsonable(v: Any) -> Any:
+def _jsonable(v: JsonObject) -> JsonObject:
+    """v with numpy scalars and arrays as plain JSON types, non-finite numbers None."""
     from station.fileio import to_jsonable
 
-    return to_jsonable(v)
+    plain: JsonObject = to_jsonable(v)
+    return plain
 
 
 __all__ = [
     "CHECK_VIEWS",
     "FULL_VIEWS",
     "CheckResult",
+    "Gate",
     "Outcome",
     "PreflightRefused",
     "Score",

@@ -94,7 +94,7 @@ def prompt_or_none() -> Callable[[str], bool] | None:
 
 def print_outcome(o: Outcome) -> None:
     """A few human lines on stdout for a check / recalibration outcome."""
-    e = o.errors or {}
+    e = {k: v for k, v in (o.errors or {}).items() if isinstance(v, (int, float))}  # the check's errors (numbers)
     head = {"in_tolerance": "IN TOLERANCE", "drifted": "DRIFTED", "recalibrated": "RECALIBRATED",
             "rejected": "REJECTED", "failed": "FAILED"}.get(o.verdict, o.verdict)
     typer.echo(f"{head}: {o.reason}")
@@ -103,7 +103,7 @@ def print_outcome(o: Outcome) -> None:
                    f"reprojection {e['reprojection_rms_px']:.3f} px (model's predicted 1-sigma "
                    f"{e['predicted_sigma_position_m'] * 1e3:.4f} mm, {e['predicted_sigma_rotation_rad'] * 1e3:.4f} mrad)")
     for g in o.gates:
-        typer.echo(f"  [{'pass' if g['passed'] else 'FAIL'}] {g['name']}: {g['detail']}")
+        typer.echo(f"  [{'pass' if g.passed else 'FAIL'}] {g.name}: {g.detail}")
     for n in o.notes:
         typer.echo(f"  note: {n}")
     if o.model and o.verdict in ("recalibrated", "rejected"):

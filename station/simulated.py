@@ -315,7 +315,7 @@ def open_folder_station(sim: SimConfig, *, views: int, plan_seed: int, source: s
         st.close()
 
 
-def arm_folder_faults(st: Any, faults: Iterable[str], progress: ProgressSink) -> ProgressSink:
+def arm_folder_faults(st: Any, faults: Iterable[str], progress: ProgressSink | None) -> ProgressSink | None:
     """The progress sink that fires the folder's [sim.fault] specs on a freshly built station as
     each acquisition reaches their view (counted from 1; a folder's acquisitions are never resumed).
     ConfigError for a malformed or inapplicable spec."""
@@ -326,4 +326,4 @@ def arm_folder_faults(st: Any, faults: Iterable[str], progress: ProgressSink) ->
         injector = _faults.FaultInjector(st, specs)
     except ValueError as e:
         raise ConfigError(f"[sim.fault] {e}") from e
-    return _FaultTrigger(progress, injector)
+    return _FaultTrigger(progress or NullProgress(), injector)

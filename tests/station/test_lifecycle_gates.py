@@ -32,7 +32,7 @@ def two_fits(tmp_path_factory):
 
 
 def _gates(f, acc, current):
-    return {g["name"]: g for g in evaluate_gates(f, acc, current, None)}
+    return {g.name: g for g in evaluate_gates(f, acc, current, None)}
 
 
 def test_default_thresholds_accept_and_report_value_and_threshold(two_fits):
@@ -40,18 +40,18 @@ def test_default_thresholds_accept_and_report_value_and_threshold(two_fits):
     g = _gates(f, AcceptanceConfig(), current)
     assert list(g) == ["solver", "usable_shots", "residual_variance", "joint_noise", "step_change",
                       "parameter_change", "held_out"]
-    assert all(x["passed"] for n, x in g.items() if n != "held_out"), [x["detail"] for x in g.values() if not x["passed"]]
-    assert g["usable_shots"]["value"] == len(f.identification_ids) and g["usable_shots"]["threshold"] == 6
-    assert g["residual_variance"]["threshold"] == [0.2, 5.0] and 0.5 < g["residual_variance"]["value"] < 2
-    assert 5e-6 < g["joint_noise"]["value"] < 2e-5 and g["joint_noise"]["threshold"] == 2e-4  # truth: 10 urad
-    ch = g["parameter_change"]["value"]
+    assert all(x.passed for n, x in g.items() if n != "held_out"), [x.detail for x in g.values() if not x.passed]
+    assert g["usable_shots"].value == len(f.identification_ids) and g["usable_shots"].threshold == 6
+    assert g["residual_variance"].threshold == [0.2, 5.0] and 0.5 < g["residual_variance"].value < 2
+    assert 5e-6 < g["joint_noise"].value < 2e-5 and g["joint_noise"].threshold == 2e-4  # truth: 10 urad
+    ch = g["parameter_change"].value
     assert 0 < ch["translation_m"] < 1e-3 and 0 < ch["rotation_rad"] < 1e-3  # the same cell, refitted
 
 
 def test_each_threshold_tightened_past_its_value_fails_its_gate(two_fits):
     f, current = two_fits
     base = AcceptanceConfig()
-    ch = _gates(f, base, current)["parameter_change"]["value"]
+    ch = _gates(f, base, current)["parameter_change"].value
     s2 = f.sigma2
     cases = {
         "usable_shots": replace(base, min_shots=len(f.identification_ids) + 1),
@@ -61,7 +61,20 @@ def test_each_threshold_tightened_past_its_value_fails_its_gate(two_fits):
     }
     for name, acc in cases.items():
         g = _gates(f, acc, current)
-        failed = [n for n, x in g.items() if not x["passed"] and n != "held_out"]
+        failed = [n for n, x in g.items() if not x.passed and n != "held_out"]
         assert failed == [name], (name, failed)
     g = _gates(f, replace(base, max_change_rad=0.5 * ch["rotation_rad"]), current)
-    assert not g["parameter_change"]["passed"] and "largest change from model m1" in g["parameter_change"]["detail"]
+    assert not g["parameter_change"].passed and "largest change from model m1" in g["parameter_change"].detail
+
+
+def test_gate_json_has_the_common_fields_first_then_its_own(two_fits):
+    """verdict.json's gate objects: name, passed, value, threshold, detail, then the gate's extras
+    in the order it gave them (step_change: split_after_shot, cause, unit; parameter_change: parts)."""
+    f, current = two_fits
+    g = _gates(f, AcceptanceConfig(), current)
+    step = g["step_change"].to_json()
+    assert list(step) == ["name", "passed", "value", "threshold", "detail", "split_after_shot", "cause", "unit"]
+    assert step["unit"] == "p" and step["threshold"] == AcceptanceConfig().step_alpha
+    parts = g["parameter_change"].to_json()["parts"]
+    assert parts[0]["part"] == "board->base" and parts[-1]["part"] == "flange->camera"
+    assert max(p["translation_m"] for p in parts) == g["parameter_change"].value["translation_m"]
