@@ -21,13 +21,13 @@ import shutil
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NotRequired, TypedDict
+from typing import TYPE_CHECKING, NotRequired, TypedDict
 
 import numpy as np
 from numpy.typing import NDArray
 
 from calib.model import KinematicModel
-from drivers.protocols import JsonObject
+from drivers.protocols import JsonObject, JsonValue
 from station.fileio import fsync_dir
 from station.stationdir import StationDir, StationDirError, iso, read_json, utc_now, write_json
 
@@ -35,8 +35,6 @@ if TYPE_CHECKING:
     from station.calibadapter import RunFacts
 
 F64 = NDArray[np.float64]
-# Any for StoredModel's model.json and verdict.json (and what is read from them: held_out, summary)
-# while station/lifecycle.py and station/commands/models.py read their fields unnarrowed (issue 10).
 
 MODEL_JSON = "model.json"
 VERDICT_JSON = "verdict.json"
@@ -123,15 +121,22 @@ class StoredModel:
 
     id: str
     folder: Path
-    data: dict[str, Any]
-    verdict: dict[str, Any]
+    data: JsonObject
+    verdict: JsonObject
 
     @property
     def accepted(self) -> bool:
         return self.verdict.get("verdict") == "accepted"
 
-    def held_out(self) -> dict[str, Any]:
-        return dict(self.data.get("held_out") or {})
+    def held_out(self) -> JsonObject:
+        """model.json's held-out errors: n, position_m, rotation_rad ({} when absent)."""
+        ho = self.data.get("held_out")
+        return dict(ho) if isinstance(ho, dict) else {}
+
+    def dataset_field(self, key: str) -> JsonValue:
+        """A field of model.json's "dataset" record (fingerprint_sha256, run, folder); None when absent."""
+        ds = self.data.get("dataset")
+        return ds.get(key) if isinstance(ds, dict) else None
 
     def kinematics(self) -> ModelKinematics:
         where = self.folder / MODEL_JSON
@@ -145,13 +150,19 @@ class StoredModel:
         except OSError as e:
             raise ModelStoreError(f"{urdf}: cannot read the model's nominal URDF: {e}") from e
         try:
+            joints = rb.get("joints") or []
+            if not isinstance(joints, list):
+                raise TypeError(f"joints {joints!r} is not a list")
             model = KinematicModel.from_urdf(text, str(rb["base_frame"]), str(rb["flange_frame"]),
-                                             tuple(rb.get("joints") or ()) or None)
+                                             tuple(str(j) for j in joints) or None)
         except (KeyError, Exception) as e:  # a URDF pinocchio cannot read is a corrupted folder here
             raise ModelStoreError(f"{urdf}: cannot build the model: {e}") from e
         x = _arr(d, "x", (model.n_candidates,), where)
         try:
-            params = tuple(int(i) for i in d["params"])
+            raw = d["params"]
+            if not isinstance(raw, list):
+                raise TypeError(f"params {raw!r} is not a list")
+            params = tuple(_int(i) for i in raw)
         except (KeyError, TypeError, ValueError) as e:
             raise ModelStoreError(f"{where}: field 'params' missing or malformed") from e
         if any(not 0 <= i < model.n_candidates for i in params):
@@ -159,12 +170,14 @@ class StoredModel:
         cov = _arr(d, "cov", (len(params), len(params)), where)
         return ModelKinematics(
             model, x, params, cov, _arr(d, "T0_board_base", (4, 4), where), _arr(d, "T0_flange_camera", (4, 4), where),
-            float(d.get("encoder_sigma_rad") or 0.0), float(d.get("sigma_floor_m", 1e-6)),
-            float(d.get("sigma_floor_rad", 5e-6)), float(d.get("L_m", 0.8)),
-            int(d["residual_dof"]) if isinstance(d.get("residual_dof"), int) else None,
+            _float(d.get("encoder_sigma_rad") or 0.0), _float(d.get("sigma_floor_m", 1e-6)),
+            _float(d.get("sigma_floor_rad", 5e-6)), _float(d.get("L_m", 0.8)),
+            dof if isinstance(dof := d.get("residual_dof"), int) else None,
         )
 
-    def summary(self, current: str | None) -> dict[str, Any]:
+    def summary(self, current: str | None) -> JsonObject:
+        """One row of ``station models list``: id, verdict, reason, created, current, held-out errors,
+        method, run."""
         ho = self.held_out()
         return {
             "id": self.id,
@@ -176,8 +189,22 @@ class StoredModel:
             "held_out_rotation_rad": ho.get("rotation_rad"),
             "held_out_shots": ho.get("n"),
             "method": self.data.get("method"),
-            "run": (self.data.get("dataset") or {}).get("run"),
+            "run": self.dataset_field("run"),
         }
+
+
+def _float(v: JsonValue) -> float:
+    """A number of model.json as float (TypeError / ValueError as float() raises them)."""
+    if isinstance(v, (int, float, str)):
+        return float(v)
+    raise TypeError(f"{v!r} is not a number")
+
+
+def _int(v: JsonValue) -> int:
+    """An integer of model.json as int (TypeError / ValueError as int() raises them)."""
+    if isinstance(v, (int, float, str)):
+        return int(v)
+    raise TypeError(f"{v!r} is not an integer")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -3,10 +3,19 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from station.exitcodes import EXIT_CODES_HELP
+
+if TYPE_CHECKING:  # imported where used: the CLI starts fast
+    import numpy as np
+    from numpy.typing import NDArray
+
+    from drivers.protocols import JsonObject, JsonValue
+    from station.history import StoredModel
+    from station.stationdir import StationDir
 
 HELP = f"""The models of a station folder, accepted and rejected, each with its data and verdict.
 
@@ -27,12 +36,18 @@ StationOpt = typer.Option(..., "--station", "-s", help="Station folder (station 
 JsonOpt = typer.Option(False, "--json", help="Print one JSON object on stdout, nothing else.")
 
 
-def _open(station: Path, as_json: bool):
+def _open(station: Path, as_json: bool) -> StationDir:
     from station.lifecycle_cli import outcome_handling
     from station.stationdir import StationDir
 
     with outcome_handling(as_json):
-        return StationDir.open(station)
+        sd = StationDir.open(station)
+    return sd
+
+
+def _milli(v: JsonValue) -> str:
+    """A stored value in m or rad as mm or mrad with 4 decimals; "—" when it is not a number."""
+    return f"{v * 1e3:.4f}" if isinstance(v, (int, float)) else "—"
 
 
 @models_app.command("list", help=f"""Every model: id, verdict (accepted / rejected), reason, creation time,
@@ -52,7 +67,7 @@ def list_cmd(station: Path = StationOpt, as_json: bool = JsonOpt) -> None:
     sd = _open(station, as_json)
     with outcome_handling(as_json, sd):
         cur = sd.current_id()
-        rows = []
+        rows: list[JsonObject] = []
         for mid, m, err in list_models(sd):
             if m is None:
                 rows.append({"id": mid, "verdict": "corrupt", "reason": err, "created": None, "current": mid == cur,
@@ -73,9 +88,8 @@ def list_cmd(station: Path = StationOpt, as_json: bool = JsonOpt) -> None:
         t.add_column(c, no_wrap=True)
     t.add_column("reason", overflow="ellipsis", no_wrap=True, max_width=70)
     for r in rows:
-        p, q = r.get("held_out_position_m"), r.get("held_out_rotation_rad")
-        t.add_row("*" if r["current"] else "", r["id"], str(r["verdict"]), str(r.get("created") or "—")[:19],
-                  f"{p * 1e3:.4f}" if p is not None else "—", f"{q * 1e3:.4f}" if q is not None else "—",
+        t.add_row("*" if r["current"] else "", str(r["id"]), str(r["verdict"]), str(r.get("created") or "—")[:19],
+                  _milli(r.get("held_out_position_m")), _milli(r.get("held_out_rotation_rad")),
                   str(r.get("reason") or ""))
     console = Console()
     console = console if console.is_terminal else Console(width=160)
@@ -116,9 +130,12 @@ def show_cmd(model_id: str = typer.Argument(..., help="Model id (see station mod
     typer.echo(f"  created {s['created']}, {m.data.get('method')}, run {s['run']}, folder {m.folder}")
     ho = m.held_out()
     if ho.get("position_m") is not None:
-        typer.echo(f"  held-out error: {ho['position_m'] * 1e3:.4f} mm, {ho['rotation_rad'] * 1e3:.4f} mrad on {ho['n']} shots")
-    for g in m.verdict.get("gates", []):
-        typer.echo(f"  [{'pass' if g['passed'] else 'FAIL'}] {g['name']}: {g['detail']}")
+        typer.echo(f"  held-out error: {_milli(ho.get('position_m'))} mm, {_milli(ho.get('rotation_rad'))} mrad on "
+                   f"{ho.get('n')} shots")
+    gates = m.verdict.get("gates")
+    for g in gates if isinstance(gates, list) else []:
+        if isinstance(g, dict):
+            typer.echo(f"  [{'pass' if g.get('passed') else 'FAIL'}] {g.get('name')}: {g.get('detail')}")
 
 
 @models_app.command("diff", help=f"""Parameter changes from model A to model B with their uncertainties
@@ -160,7 +177,7 @@ def diff_cmd(a: str = typer.Argument(..., help="Model id A (from)."), b: str = t
                    f"(max {c['max_rotation_rad'] * 1e3:.4f})")
 
 
-def _check_views(sd, model):
+def _check_views(sd: StationDir, model: StoredModel) -> tuple[NDArray[np.float64] | None, str]:
     """Joint readings of the latest check's shots (else of model's own dataset), and where from."""
     import numpy as np
 
@@ -176,10 +193,10 @@ def _check_views(sd, model):
                 continue
             if ds.shots:
                 return np.stack([s.q for s in ds.shots]), f"check {r.id}"
-    rel = (model.data.get("dataset") or {}).get("folder")
+    rel = model.dataset_field("folder")
     if rel:
         try:
-            ds = load_dataset(sd.root / rel, check_images=False)
+            ds = load_dataset(sd.root / str(rel), check_images=False)
             return np.stack([s.q for s in ds.shots]), f"dataset of {model.id}"
         except StationError:
             pass
