@@ -17,14 +17,10 @@ import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from drivers.protocols import JsonObject
 from station.errors import StationError
 from station.stationdir import StationDir, atomic_write, read_json, write_json
-
-# Any for the schedule.json record install/show/remove return, while station/commands/schedule.py
-# reads its fields unnarrowed (issue 10).
 
 SCHEDULE_JSON = "schedule.json"
 LOG = "schedule.log"
@@ -215,7 +211,7 @@ def _crontab_without(tag: str) -> list[str]:
     return [ln for ln in lines if not ln.endswith(tag)]
 
 
-def install(sd: StationDir, plan: Plan) -> dict[str, Any]:
+def install(sd: StationDir, plan: Plan) -> JsonObject:
     """Write the units and enable the timer (or add the cron line); record it in schedule.json."""
     if plan.backend == "systemd":
         for path, text in plan.files.items():
@@ -240,7 +236,9 @@ def install(sd: StationDir, plan: Plan) -> dict[str, Any]:
     return rec
 
 
-def show(sd: StationDir) -> dict[str, Any] | None:
+def show(sd: StationDir) -> JsonObject | None:
+    """schedule.json's record (``Plan.to_dict``) with the timer's status and the last 5 outcomes
+    of schedule.log; None when nothing is installed."""
     p = sd.root / SCHEDULE_JSON
     if not p.exists():
         return None
@@ -257,7 +255,13 @@ def show(sd: StationDir) -> dict[str, Any] | None:
     return rec
 
 
-def remove(sd: StationDir) -> dict[str, Any] | None:
+def record_strings(rec: JsonObject, key: str) -> list[str]:
+    """A list field of a schedule record (files, last_outcomes) as strings; [] when absent."""
+    v = rec.get(key)
+    return [str(x) for x in v] if isinstance(v, list) else []
+
+
+def remove(sd: StationDir) -> JsonObject | None:
     rec = show(sd)
     if rec is None:
         return None
@@ -265,7 +269,7 @@ def remove(sd: StationDir) -> dict[str, Any] | None:
         ctl = ["systemctl"] + (["--user"] if rec.get("user") else [])
         if rec.get("commands") and systemd_running():
             _run(ctl + ["disable", "--now", f"{rec['name']}.timer"])
-        for f in rec.get("files", []):
+        for f in record_strings(rec, "files"):
             Path(f).unlink(missing_ok=True)
         if rec.get("commands") and systemd_running():
             _run(ctl + ["daemon-reload"])
@@ -277,4 +281,4 @@ def remove(sd: StationDir) -> dict[str, Any] | None:
 
 
 __all__ = ["Every", "Plan", "cron_line", "install", "on_calendar", "parse_at", "parse_every", "plan_install",
-           "remove", "service_text", "show", "timer_text", "unit_name"]
+           "record_strings", "remove", "service_text", "show", "timer_text", "unit_name"]

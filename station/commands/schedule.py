@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from station.exitcodes import EXIT_CODES_HELP
+
+if TYPE_CHECKING:
+    from drivers.protocols import JsonObject
 
 HELP = f"""Run `station recalibrate --station DIR --yes --json` unattended: a systemd timer and
 service (a cron line where systemd is absent) that append each run's JSON outcome to
@@ -55,8 +59,9 @@ def install_cmd(
     with outcome_handling(as_json):
         sd = StationDir.open(station)
         plan = plan_install(sd, every, at, user=user, backend=backend, units_in=units_in)
+        obj: JsonObject
         if dry_run:
-            obj = {**plan.to_dict(), "dry_run": True, "contents": plan.files}
+            obj = {**plan.to_dict(), "dry_run": True, "contents": dict(plan.files)}
         else:
             obj = install(sd, plan)
     if as_json:
@@ -91,7 +96,7 @@ Examples:
 def show_cmd(station: Path = StationOpt,
              as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout, nothing else.")) -> None:
     from station.lifecycle_cli import emit_json, outcome_handling
-    from station.schedule import show
+    from station.schedule import record_strings, show
     from station.stationdir import StationDir
 
     with outcome_handling(as_json):
@@ -104,13 +109,13 @@ def show_cmd(station: Path = StationOpt,
         typer.echo(f"nothing scheduled for {sd.root}; see station schedule install --help")
         return
     typer.echo(f"{rec['backend']}: {rec['name']} every {rec['every']} at {rec['at']}")
-    for f in rec.get("files", []):
+    for f in record_strings(rec, "files"):
         typer.echo(f"  {f}")
     if rec.get("cron"):
         typer.echo(f"  {rec['cron']}")
     if rec.get("status"):
         typer.echo(rec["status"])
-    for line in rec.get("last_outcomes", []):
+    for line in record_strings(rec, "last_outcomes"):
         typer.echo(f"  last: {line[:200]}")
 
 
