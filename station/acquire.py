@@ -61,10 +61,11 @@ import signal
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Protocol
+from types import FrameType
+from typing import TYPE_CHECKING, Protocol, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -73,14 +74,23 @@ from calib import se3
 from calib.camera import CameraModel
 from calib.errors import StationError
 from drivers.errors import DriverError, DriverTimeoutError, MoveRefusedError
-from drivers.protocols import Camera, Instrument, Robot, Still
+from drivers.protocols import Camera, Instrument, JsonObject, JsonValue, MotionHandle, Robot, Still
 from station.config import RetryConfig, StationConfig, parse_config
 from station.errors import ConfigError, DatasetError
 from station.exitcodes import ExitCode
 from station.fileio import to_jsonable
 from station.safety import SafetyError, SafetyGuard, confirm_motion
 
+if TYPE_CHECKING:  # imported where used: rich, the planner and the dataset writer load on demand
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from calib.observations import Observation
+    from calib.planning import Plan, PlannedView
+    from station.dataset import DatasetWriter, Shot
+
 F64 = NDArray[np.float64]
+T = TypeVar("T")
 log = logging.getLogger("station.acquire")
 log.addHandler(logging.NullHandler())  # where it goes is the application's choice (station.log)
 
@@ -280,12 +290,13 @@ class CallbackProgress(NullProgress):
 class RichProgress:
     """A rich progress bar on stderr: current view, time per view, elapsed and ETA."""
 
-    def __init__(self, console: Any = None) -> None:
+    def __init__(self, console: Console | None = None) -> None:
         from rich.console import Console
+        from rich.progress import TaskID
 
         self.console = console or Console(stderr=True)
-        self._p: Any = None
-        self._task: Any = None
+        self._p: Progress | None = None
+        self._task = TaskID(0)
         self._times: list[float] = []
         self._t0 = 0.0
 
@@ -299,7 +310,7 @@ class RichProgress:
             TimeRemainingColumn,
         )
 
-        self._p = Progress(
+        self._p = p = Progress(
             TextColumn("[bold]{task.description}"),
             BarColumn(),
             MofNCompleteColumn(),
@@ -310,8 +321,8 @@ class RichProgress:
             console=self.console,
             transient=False,
         )
-        self._p.start()
-        self._task = self._p.add_task("acquiring", total=planned, completed=done, per_view="")
+        p.start()
+        self._task = p.add_task("acquiring", total=planned, completed=done, per_view="")
 
     def begin(self, view: int, k: int) -> None:
         self._t0 = time.monotonic()
@@ -419,7 +430,7 @@ class Retries:
         self.notes.append(note)
         log.warning("retry (%s): %s", kind, note)
 
-    def call(self, kind: str, what: str, fn: Callable[[], Any], delay_s: float = 0.0) -> Any:
+    def call(self, kind: str, what: str, fn: Callable[[], T], delay_s: float = 0.0) -> T:
         n = self.attempts(kind)
         first: DriverError | None = None
         for i in range(n):
@@ -469,7 +480,7 @@ def sigint_stops(robot: Robot, stop: StopRequest) -> Iterator[StopRequest]:
         yield stop
         return
 
-    def handler(signum: int, frame: Any) -> None:
+    def handler(signum: int, frame: FrameType | None) -> None:
         if stop.is_set():
             raise KeyboardInterrupt
         stop.set("interrupted (Ctrl-C)")
@@ -543,8 +554,8 @@ def realtime_note(cfg: StationConfig, robot: Robot) -> str | None:
 def plan_acquisition(
     cfg: StationConfig, camera: CameraModel, q_start: F64 | None, joint_limits: tuple[F64, F64] | None = None,
     optimize: str | None = None, pool_size: int | None = None, *, views: int | None = None, seed: int | None = None,
-    avoid: Any = (),
-) -> Any:
+    avoid: Sequence[PlannedView] = (),
+) -> Plan:
     """The plan for this config (calib.planning on the nominal URDF, rough board pose and mount),
     within joint_limits (rad) when the robot driver reaches less than the URDF allows, and within
     what the safety guard allows (``SafetyGuard.from_config``: its joint limits, and its workspace
@@ -621,7 +632,7 @@ def _driver_envelope(robot: Robot, progress: ProgressSink) -> tuple[F64, F64] | 
 
 def estimate_board_pose(
     cfg: StationConfig, camera: Camera, model: CameraModel, q_start: F64
-) -> tuple[StationConfig, dict[str, Any]]:
+) -> tuple[StationConfig, JsonObject]:
     """A rough T_base_board from one detection at the start pose, for configs without [board.pose]:
     T_base_board = T_base_flange(q_start, nominal URDF) @ T_flange_camera (rough mount) @ T_camera_board
     (PnP). Eye-to-hand the board's place on the flange instead: T_flange_board =
@@ -647,7 +658,7 @@ def estimate_board_pose(
         T = kin.fk_base_flange(q_start) @ cfg.camera.mount.T @ inv(obs.T_board_camera)
     pose = Pose.from_T(T)
     new = replace(cfg, board=replace(cfg.board, pose=pose))
-    record = {
+    record: JsonObject = {
         ("T_flange_board" if cfg.camera.eye_to_hand else "T_base_board"): T.tolist(),
         "q_start": [float(v) for v in q_start],
         "n_corners": int(obs.n_corners),
@@ -668,9 +679,13 @@ def _now_iso() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
 
 
+# What a caller adds to the run's record in dataset.json when the run ends (JSON-able values).
+RunInfo = Callable[[], Mapping[str, object]]
+
+
 @dataclass
 class _Run:
-    """The state one run shares between its steps."""
+    """The state one run shares between its steps (writer: the dataset's, plan: the views)."""
 
     cfg: StationConfig
     robot: Robot
@@ -681,10 +696,10 @@ class _Run:
     stop: StopRequest
     progress: ProgressSink
     instrument: Instrument | None
-    writer: Any
-    plan: Any
+    writer: DatasetWriter
+    plan: Plan
     retries: Retries
-    run_info: Callable[[], Mapping[str, Any]] | None = None
+    run_info: RunInfo | None = None
     device: str = "robot"  # which device the current step talks to (for error messages)
     outcomes: list[ViewOutcome] = field(default_factory=list)
     skipped: dict[str, str] = field(default_factory=dict)
@@ -725,10 +740,10 @@ def acquire(
     simulated: bool | None = None,
     progress: ProgressSink | None = None,
     stop: StopRequest | None = None,
-    extra: Mapping[str, Any] | None = None,
+    extra: Mapping[str, object] | None = None,
     optimize: str | None = None,
     preflight: bool = False,
-    run_info: Callable[[], Mapping[str, Any]] | None = None,
+    run_info: RunInfo | None = None,
     top_up_rounds: int = TOP_UP_ROUNDS,
 ) -> AcquireResult:
     """Plan and acquire a new dataset in ``out`` (see the module docstring).
@@ -771,13 +786,14 @@ def acquire(
         )
     _check_start(guard, q_start, robot)
 
-    board_estimate: dict[str, Any] | None = None
+    board_estimate: JsonObject | None = None
     if cfg.board.pose is None:
         cfg, board_estimate = estimate_board_pose(cfg, camera, model, q_start)
+        assert cfg.board.pose is not None  # filled in by the estimate
         progress.note(
             ("board pose on the flange" if cfg.camera.eye_to_hand else "board pose")
             + " estimated from a first detection at the start pose: xyz "
-            + " ".join(f"{v:.4f}" for v in cfg.board.pose.xyz_m) + " m"  # type: ignore[union-attr]
+            + " ".join(f"{v:.4f}" for v in cfg.board.pose.xyz_m) + " m"
         )
         if cfg.camera.eye_to_hand:  # the guard checks the board's place on the flange too
             guard = SafetyGuard.from_config(cfg)
@@ -798,7 +814,7 @@ def acquire(
                           f"nothing moved. First: {first}")
 
     info = RobotInfo(Path(Path(cfg.robot.urdf).name), cfg.robot.base_frame, cfg.robot.flange_frame, tuple(guard.joint_names))
-    meta: dict[str, Any] = {
+    meta: dict[str, object] = {
         "plan": plan.to_dict(),
         "station_config": cfg.to_dict(),
         "acquisition": {"runs": []},
@@ -843,7 +859,7 @@ def resume(
     progress: ProgressSink | None = None,
     stop: StopRequest | None = None,
     preflight: bool = False,
-    run_info: Callable[[], Mapping[str, Any]] | None = None,
+    run_info: RunInfo | None = None,
     top_up_rounds: int = TOP_UP_ROUNDS,
 ) -> AcquireResult:
     """Continue an acquisition from the plan saved in its dataset: the views that have no shot yet
@@ -861,7 +877,10 @@ def resume(
     writer = _open_writer(folder)
     try:
         try:
-            plan = Plan.from_dict(writer.extra["plan"])
+            saved = writer.extra.get("plan")
+            if not isinstance(saved, dict):
+                raise KeyError("plan")
+            plan = Plan.from_dict(saved)
         except (KeyError, StationError) as e:
             raise DatasetError(f"{folder / 'dataset.json'}: no valid saved plan (was it made by `station acquire`?): {e}") from e
         cfg = replace(cfg, robot=replace(cfg.robot, urdf=(folder / writer.robot.urdf).resolve()))
@@ -887,11 +906,12 @@ def resume(
         if q_now.shape != guard.lower.shape:
             raise DriverError(f"robot {robot.address}: reports {q_now.size} joints, the dataset's robot has {guard.lower.size}")
         _check_start(guard, q_now, robot)
-        topup = dict(writer.extra.get("topup", {}))
+        topup = _record(writer.extra, "topup")
         envelope = getattr(robot, "joint_envelope", None)
         limits = None if envelope is None else envelope()
         run = _Run(cfg, robot, camera, model, guard, clock, stop, progress, instrument, writer, plan, retries, run_info,
-                   target=int(topup.get("target", len(plan.views))), retired={int(i) for i in topup.get("retired", ())},
+                   target=_int(topup.get("target", len(plan.views))),
+                   retired={_int(i) for i in _items(topup.get("retired"))},
                    top_up_rounds=int(top_up_rounds),
                    joint_limits=None if limits is None else (np.asarray(limits[0], dtype=np.float64),
                                                              np.asarray(limits[1], dtype=np.float64)))
@@ -923,9 +943,12 @@ def saved_config(folder: str | Path) -> StationConfig:
     d = ds.extra.get("station_config")
     if not isinstance(d, Mapping):
         raise DatasetError(f"{folder / 'dataset.json'}: no saved station_config (was it made by `station acquire`?)")
-    d = to_jsonable(d)  # plain dicts and lists (the loaded extra is read-only)
-    d["robot"]["urdf"] = str(ds.urdf_path.resolve())
-    return parse_config(d, source=f"{folder / 'dataset.json'} [station_config]", base_dir=folder)
+    plain: JsonObject = to_jsonable(d)  # plain dicts and lists (the loaded extra is read-only)
+    robot = plain.get("robot")
+    if not isinstance(robot, dict):
+        raise KeyError("robot")
+    robot["urdf"] = str(ds.urdf_path.resolve())
+    return parse_config(plain, source=f"{folder / 'dataset.json'} [station_config]", base_dir=folder)
 
 
 def _check_start(guard: SafetyGuard, q: F64, robot: Robot) -> None:
@@ -938,15 +961,32 @@ def _check_start(guard: SafetyGuard, q: F64, robot: Robot) -> None:
         raise SafetyError(f"{e}; jog the arm inside first (station robot move); nothing moved") from e
 
 
-def _open_writer(folder: Path) -> Any:
+def _open_writer(folder: Path) -> DatasetWriter:
     from station.dataset import open_for_append
 
     return open_for_append(folder)
 
 
-def _view_of(shot: Any) -> int:
-    v = shot.extra.get("view", shot.id)
-    return int(v)
+def _view_of(shot: Shot) -> int:
+    return _int(shot.extra.get("view", shot.id))
+
+
+def _int(v: JsonValue) -> int:
+    """int(v) of a number the dataset recorded (TypeError / ValueError as int() raises them)."""
+    if isinstance(v, (int, float, str)):
+        return int(v)
+    raise TypeError(f"{v!r} is not an integer")
+
+
+def _record(extra: Mapping[str, JsonValue], key: str) -> JsonObject:
+    """A copy of the object dataset.json keeps under key ({} when there is none yet)."""
+    v = extra.get(key)
+    return dict(v) if isinstance(v, dict) else {}
+
+
+def _items(v: JsonValue) -> list[JsonValue]:
+    """The items of a recorded list ([] when there is none)."""
+    return list(v) if isinstance(v, list) else []
 
 
 # ----------------------------------------------------------------------------------------------
@@ -956,7 +996,7 @@ def _view_of(shot: Any) -> int:
 def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
     t_start = time.monotonic()
     planned = len(run.plan.views)
-    run_record: dict[str, Any] = {"started": _now_iso(), "resumed": resumed, "todo": len(todo)}
+    run_record: dict[str, object] = {"started": _now_iso(), "resumed": resumed, "todo": len(todo)}
     status = "complete"
     error = ""
     interrupted = False
@@ -964,7 +1004,7 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
     run.progress.start(len(todo), planned - len(todo), planned)
     try:
         if run.skipped:
-            run.writer.update_extra("skipped", {**dict(run.writer.extra.get("skipped", {})), **run.skipped})
+            run.writer.update_extra("skipped", {**_record(run.writer.extra, "skipped"), **run.skipped})
         if todo:
             run.device = "robot"
             run.robot.enable_motion()
@@ -1019,8 +1059,8 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
     if run.run_info is not None:
         with contextlib.suppress(Exception):  # extra facts for the record must never mask the outcome
             run_record.update(dict(run.run_info()))
-    acq = dict(run.writer.extra.get("acquisition", {}))
-    acq["runs"] = list(acq.get("runs", [])) + [run_record]
+    before = _record(run.writer.extra, "acquisition")
+    acq: dict[str, object] = {**before, "runs": [*_items(before.get("runs")), run_record]}
     with contextlib.suppress(StationError, OSError):
         run.writer.update_extra("acquisition", to_jsonable(acq))
     where = f"{result.folder}: {len(shot_views)} of {result.planned} views recorded"
@@ -1046,11 +1086,11 @@ def _run_views(run: _Run, todo: list[int]) -> None:
         except _Skip as s:
             o = ViewOutcome(view, "skipped", str(s), time.monotonic() - t0)
             run.skipped[str(view)] = str(s)
-            run.writer.update_extra("skipped", {**dict(run.writer.extra.get("skipped", {})), str(view): str(s)})
+            run.writer.update_extra("skipped", {**_record(run.writer.extra, "skipped"), str(view): str(s)})
         else:
             o = ViewOutcome(view, "shot", "", time.monotonic() - t0)
-            if str(view) in dict(run.writer.extra.get("skipped", {})):
-                left = {kk: vv for kk, vv in dict(run.writer.extra["skipped"]).items() if kk != str(view)}
+            if str(view) in _record(run.writer.extra, "skipped"):
+                left = {kk: vv for kk, vv in _record(run.writer.extra, "skipped").items() if kk != str(view)}
                 run.writer.update_extra("skipped", left)
         run.outcomes.append(o)
         run.progress.end(o)
@@ -1084,8 +1124,8 @@ def _top_up(run: _Run, enabled: bool = True) -> None:
             return
         _check_stop(run)
         replaced = sorted(i for i in range(len(run.plan.views)) if i not in shots and i not in run.retired)
-        topup = dict(run.writer.extra.get("topup", {}))
-        rounds = list(topup.get("rounds", []))
+        topup = _record(run.writer.extra, "topup")
+        rounds = _items(topup.get("rounds"))
         base_seed = int(run.plan.options.seed) if run.plan.options is not None else int(run.cfg.plan.seed)
         seed = (base_seed + _TOP_UP_SEED_STRIDE * (len(rounds) + 1)) % (2**31)
         run.device = "robot"
@@ -1105,7 +1145,7 @@ def _top_up(run: _Run, enabled: bool = True) -> None:
         first = len(run.plan.views)
         run.plan = dc_replace(run.plan, views=tuple(run.plan.views) + tuple(new.views))
         run.retired |= set(replaced)
-        rounds.append({"seed": seed, "replaces": replaced, "views": [first, first + len(new.views) - 1],
+        rounds.append({"seed": seed, "replaces": [*replaced], "views": [first, first + len(new.views) - 1],
                        "message": str(new.message), "at": _now_iso()})
         run.device = "dataset"
         # The plan first: a run killed from here on resumes with the new views known.
@@ -1178,7 +1218,7 @@ def camera_motion_mismatch(
     return None
 
 
-def _wait_move(run: _Run, handle: Any, view: int, timeout: float) -> None:
+def _wait_move(run: _Run, handle: MotionHandle, view: int, timeout: float) -> None:
     """Follow a move until it ends: the driver names a fault as soon as it sees one (done() raises),
     a stop request stops the arm, and the move may not outlast timeout (clock seconds)."""
     clock, robot = run.clock, run.robot
@@ -1194,7 +1234,7 @@ def _wait_move(run: _Run, handle: Any, view: int, timeout: float) -> None:
     handle.wait(max(1.0, timeout))
 
 
-def _capture(run: _Run, view: int) -> tuple[Any, Still, F64, float, float, int, list[str]]:
+def _capture(run: _Run, view: int) -> tuple[Observation, Still, F64, float, float, int, list[str]]:
     """Capture until a fresh frame of the current pose shows the board (1 + retries.capture
     attempts): (observation, still, q at capture, t_capture, joint change, attempt, reasons).
     Raises _Skip when the board is not seen, DriverError when the camera fails or its frames do
@@ -1255,7 +1295,7 @@ def _capture(run: _Run, view: int) -> tuple[Any, Still, F64, float, float, int, 
     raise _Skip(f"board not detected after {tried}: {reasons[-1]}")
 
 
-def _do_view(run: _Run, view: int) -> dict[str, Any]:
+def _do_view(run: _Run, view: int) -> JsonObject:
     """Move to one view, settle, capture (per the retry policy), record. Raises _Skip for a view
     that cannot be done, _Stopped on a stop request, DriverError on a device fault."""
     cfg, robot, clock = run.cfg, run.robot, run.clock
@@ -1316,7 +1356,7 @@ def _do_view(run: _Run, view: int) -> dict[str, Any]:
         inst, query = run.instrument, cfg.instrument.temperature_query
         temperature = run.retries.call("instrument", f"view {view}: {query} to instrument {inst.address}",
                                        lambda: _read_temperature(inst, query))
-    extras: dict[str, Any] = {
+    extras: JsonObject = {
         "view": view,
         "captured_at": _now_iso(),
         "t_capture_s": round(float(t_capture), 6),
@@ -1330,13 +1370,13 @@ def _do_view(run: _Run, view: int) -> dict[str, Any]:
     }
     spent = {k: n - used_before.get(k, 0) for k, n in run.retries.used.items() if n > used_before.get(k, 0)}
     if spent:
-        extras["retries"] = spent
+        extras["retries"] = {**spent}
     if reasons:
-        extras["retry_reasons"] = reasons
+        extras["retry_reasons"] = [*reasons]
     if temperature is not None:
         extras["temperature_c"] = temperature
     st = still.settings
-    cam_settings = {k: getattr(st, k) for k in ("exposure_us", "iso", "focus") if getattr(st, k) is not None}
+    cam_settings: JsonObject = {k: getattr(st, k) for k in ("exposure_us", "iso", "focus") if getattr(st, k) is not None}
     if cam_settings:
         extras["camera_settings"] = cam_settings
     for k, val in dict(still.meta or {}).items():
