@@ -351,7 +351,13 @@ class RichProgress:
 # Interrupts
 
 
-def _safe_stop(robot: Robot) -> None:
+class Stoppable(Protocol):
+    """What a stop needs of a robot (a Robot, or a stand-in whose acquisition stops its own)."""
+
+    def stop(self) -> None: ...
+
+
+def _safe_stop(robot: Stoppable) -> None:
     try:
         robot.stop()
     except Exception:  # stopping is best effort; the caller reports the fault that got us here
@@ -472,7 +478,7 @@ def default_sigint() -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def sigint_stops(robot: Robot, stop: StopRequest) -> Iterator[StopRequest]:
+def sigint_stops(robot: Stoppable, stop: StopRequest) -> Iterator[StopRequest]:
     """While inside: the first Ctrl-C (SIGINT) sets ``stop`` and stops the arm at once (from a
     helper thread, so a driver call in progress is not re-entered); a second one raises
     KeyboardInterrupt. Only installs itself on the main thread."""

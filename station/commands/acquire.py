@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import urlsplit
 
 import typer
 from typer.core import TyperCommand
+
+if TYPE_CHECKING:  # imported where used: the acquisition loads the planner and the drivers
+    from drivers.protocols import Camera, Instrument, Robot
+    from station.acquire import AcquireResult, Clock, RichProgress, Stoppable, StopRequest, ViewOutcome
+    from station.config import StationConfig
+    from station.simulated import FaultSpec
 
 HELP = """Acquire a calibration dataset: plan views of the ChArUco board on the nominal model,
 move the robot through them (every target checked against the joint limits and the workspace
@@ -73,6 +80,7 @@ class _LazyHelp(TyperCommand):
     """Builds its help text when it is shown: the fault list comes from the simulators, whose import
     (pinocchio, the simulated world) would otherwise weigh on every start-up of ``station``."""
 
+    # Any: typer vendors click privately (typer._click), so its Context and HelpFormatter have no public name
     def format_help(self, ctx: Any, formatter: Any) -> None:
         self.help = _help()
         super().format_help(ctx, formatter)
@@ -161,7 +169,7 @@ def _check_options(*, config: Path | None, out: Path | None, sim: bool, resume_d
 # ----------------------------------------------------------------------------------------------
 
 
-def _prompt() -> Any:
+def _prompt() -> Callable[[str], bool] | None:
     """typer.confirm when a person is at a terminal, else None (then --yes is required)."""
     if sys.stdin is not None and sys.stdin.isatty():
         from station.acquire import default_sigint
@@ -174,7 +182,7 @@ def _prompt() -> Any:
     return None
 
 
-def logged_progress(folder: Path | None) -> Any:
+def logged_progress(folder: Path | None) -> RichProgress:
     """The acquisition's rich progress bar that also records to station.log: the log moves into
     the dataset folder as soon as the acquisition has created it (``start`` is called then), so a
     run refused before that leaves no file behind."""
@@ -193,7 +201,7 @@ def logged_progress(folder: Path | None) -> Any:
             logger.info("acquiring %d views (%d of %d planned already recorded)", total, done, planned)
             super().start(total, done, planned)
 
-        def end(self, outcome: Any) -> None:
+        def end(self, outcome: ViewOutcome) -> None:
             logger.info("view %s: %s%s (%.2f s)", outcome.view, outcome.status,
                         f": {outcome.reason}" if outcome.reason else "", outcome.seconds)
             super().end(outcome)
@@ -210,7 +218,7 @@ def _unattended() -> bool:
     return _prompt() is None
 
 
-def _finish(fn: Any, robot: Any) -> None:
+def _finish(fn: Callable[[StopRequest], AcquireResult], robot: Stoppable) -> None:
     """Run an acquisition, turning an interrupt into exit code 130 and a device fault into one
     line and exit code 4 (the arm's stop confirmed) or 5 (not), and printing the summary."""
     from station.acquire import (
@@ -280,7 +288,7 @@ def warn_if_too_few_views(views: int, urdf: Path, base_frame: str, flange_frame:
 
 
 def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, time_scale: float,
-            faults: Any = (), optimize: str | None = None, mount: str = "eye-in-hand", plan_seed: int = 0) -> None:
+            faults: Iterable[str | FaultSpec] = (), optimize: str | None = None, mount: str = "eye-in-hand", plan_seed: int = 0) -> None:
     """`station acquire --sim`: build the simulated station and acquire into out (faults: specs)."""
     from station.simulated import DEFAULT_ARM, acquire_simulated, world_for
 
@@ -289,7 +297,7 @@ def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, ti
         warn_if_too_few_views(views, world.urdf_path, world.base_frame, world.flange_frame)
     progress = logged_progress(out)
 
-    def go(stop: Any) -> Any:
+    def go(stop: StopRequest) -> AcquireResult:
         return acquire_simulated(out, robot=robot, arm=arm, seed=seed, views=views, time_scale=time_scale,
                                  progress=progress, stop=stop, faults=faults, preflight=_unattended(),
                                  optimize=optimize, mount=mount, plan_seed=plan_seed)
@@ -306,7 +314,7 @@ class _ByStopRequest:
         pass
 
 
-def open_devices(cfg: Any) -> tuple[Any, Any, Any]:
+def open_devices(cfg: StationConfig) -> tuple[Robot, Camera, Instrument | None]:
     """(robot, camera, instrument or None) from the config's addresses (sim:// registers the
     simulator schemes: the simulated station is the only reason station imports mocks)."""
     from drivers.registry import open_camera, open_instrument, open_robot
@@ -323,7 +331,7 @@ def open_devices(cfg: Any) -> tuple[Any, Any, Any]:
     return robot, camera, instrument
 
 
-def _close(*devices: Any) -> None:
+def _close(*devices: Robot | Camera | Instrument | None) -> None:
     for d in devices:
         if d is None:
             continue
@@ -333,10 +341,10 @@ def _close(*devices: Any) -> None:
             pass
 
 
-def _clock_for(robot: Any) -> Any:
+def _clock_for(robot: Robot) -> Clock:
     from station.acquire import RealClock
 
-    clock = getattr(robot, "clock", None)  # a simulator brings its own time base
+    clock: Clock | None = getattr(robot, "clock", None)  # a simulator brings its own time base
     return clock if clock is not None and hasattr(clock, "now") and hasattr(clock, "sleep") else RealClock()
 
 
