@@ -30,7 +30,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from types import MappingProxyType
-from typing import Any
 
 import cv2
 import numpy as np
@@ -135,8 +134,7 @@ class Dataset:
     robot: RobotInfo
     camera: CameraModel | None
     board: BoardSpec | None
-    # Any, not JsonValue, while station/simulated.py reads its "sim" block without narrowing (issue 10).
-    extra: Mapping[str, Any]
+    extra: Mapping[str, JsonValue]
     shots: tuple[Shot, ...]
     warnings: tuple[str, ...] = ()
     # The exact bytes loaded, so the fingerprint describes what was validated (None: read disk).

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers.protocols import JsonValue
 from station.dataset import Dataset
 from station.errors import DatasetError
 
@@ -44,7 +45,7 @@ F64 = NDArray[np.float64]
 STATION_PARTS = ("robot", "camera", "board", "mount", "world")
 
 
-def _sha(obj: Any) -> str:
+def _sha(obj: object) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
@@ -59,9 +60,9 @@ def _station_parts(ds: Dataset) -> dict[str, Any]:
     made = ds.extra.get("station")  # a dataset made straight from the world (station.simdata)
     world = None
     if isinstance(sim, dict):
-        world = {"arm": str(sim.get("arm")), "seed": int(sim.get("seed", 0)), "mount": str(sim.get("mount", ds.mount))}
+        world = {"arm": str(sim.get("arm")), "seed": _int(sim.get("seed", 0)), "mount": str(sim.get("mount", ds.mount))}
     elif isinstance(made, dict) and made.get("kind") == "simulated":
-        world = {"arm": str(made.get("robot")), "seed": int(made.get("seed", 0)), "mount": ds.mount}
+        world = {"arm": str(made.get("robot")), "seed": _int(made.get("seed", 0)), "mount": ds.mount}
     return {
         "robot": {"urdf_sha256": urdf, "base": ds.robot.base_frame, "flange": ds.robot.flange_frame,
                   "joints": list(ds.robot.joints)},
@@ -72,6 +73,13 @@ def _station_parts(ds: Dataset) -> dict[str, Any]:
         "mount": ds.mount,
         "world": world,
     }
+
+
+def _int(v: JsonValue) -> int:
+    """int(v) of a number the dataset recorded (TypeError / ValueError as int() raises them)."""
+    if isinstance(v, (int, float, str)):
+        return int(v)
+    raise TypeError(f"{v!r} is not an integer")
 
 
 def station_fingerprint(ds: Dataset) -> str:

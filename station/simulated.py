@@ -18,23 +18,29 @@ from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
+from numpy.typing import ArrayLike
+
 from calib.board import BoardSpec
+from drivers.protocols import JsonObject, JsonValue
 from mocks import faults as _faults
+from mocks.shared_state import SharedJointState
 from mocks.sim_station import (
     DEFAULT_ARM,
     DEFAULT_TIME_SCALE,
     ROBOT_KINDS,
+    SimStation,
     build_sim_station,
     register_sim_schemes,
     world_for,
 )
 from mocks.standalone_camera import announce, camera_address, shared_state_name, withdraw
 from mocks.world import ROBOTS_DIR, SimWorld
-from station.acquire import AcquireResult, NullProgress, ProgressSink, StopRequest, acquire, resume
+from station.acquire import AcquireResult, NullProgress, ProgressSink, StopRequest, ViewOutcome, acquire, resume
 from station.config import SimConfig, parse_config
 from station.errors import ConfigError, DatasetError
 
 FaultSpec = _faults.FaultSpec
+# Any only for serve_ur / serve_kuka's **options, forwarded verbatim to the simulators' serve_forever.
 log = logging.getLogger("station.simulated")
 log.addHandler(logging.NullHandler())
 
@@ -91,14 +97,14 @@ def sim_world(robot: str = "ur5e", seed: int = 0, *, board: BoardSpec | None = N
     (default ``mocks.world.default_board()``); mount: "eye-in-hand" (board on the table, camera on
     the flange) or "eye-to-hand" (camera fixed in the cell, board on the flange); options: the
     other keyword arguments of ``SimWorld.create`` (noise levels)."""
-    return SimWorld.create(robot, seed, board=board, mount=mount, **options)  # type: ignore[arg-type]
+    return SimWorld.create(robot, seed, camera=None, board=board, mount=mount, **options)  # the default camera
 
 
 class _FaultTrigger:
     """A progress sink that fires the faults of a view as the acquisition begins it, then passes
     every call on (views are 0-based in the plan, 1-based in fault specs)."""
 
-    def __init__(self, inner: ProgressSink, injector: Any) -> None:
+    def __init__(self, inner: ProgressSink, injector: _faults.FaultInjector) -> None:
         self.inner = inner
         self.injector = injector
 
@@ -115,7 +121,7 @@ class _FaultTrigger:
             log.warning("simulated fault %s armed as view %d begins", spec, view + 1)
         self.inner.begin(view, k)
 
-    def end(self, outcome: Any) -> None:
+    def end(self, outcome: ViewOutcome) -> None:
         self.inner.end(outcome)
 
     def note(self, text: str) -> None:
@@ -129,7 +135,7 @@ MOUNTS = ("eye-in-hand", "eye-to-hand")
 
 
 def _sim_block(robot: str, arm: str, seed: int, time_scale: float, views: int, instrument: bool,
-               specs: tuple[FaultSpec, ...], mount: str = "eye-in-hand", plan_seed: int = 0) -> dict[str, Any]:
+               specs: tuple[FaultSpec, ...], mount: str = "eye-in-hand", plan_seed: int = 0) -> JsonObject:
     return {"robot": robot, "arm": arm, "seed": int(seed), "time_scale": float(time_scale), "views": int(views),
             "instrument": bool(instrument), "faults": [str(s) for s in specs], "mount": mount,
             "plan_seed": int(plan_seed)}
@@ -190,9 +196,22 @@ def acquire_simulated(
         st.close()
 
 
-def _fired_before(extra: Mapping[str, Any]) -> set[str]:
-    runs = (extra.get("acquisition") or {}).get("runs") or []
-    return {str(s) for r in runs if isinstance(r, Mapping) for s in (r.get(FIRED_KEY) or [])}
+def _fired_before(extra: Mapping[str, JsonValue]) -> set[str]:
+    acq = extra.get("acquisition")
+    runs = (acq.get("runs") if isinstance(acq, dict) else None) or []
+    return {str(s) for r in _items(runs) if isinstance(r, dict) for s in _items(r.get(FIRED_KEY))}
+
+
+def _items(v: JsonValue) -> list[JsonValue]:
+    """The items of a recorded list ([] when there is none)."""
+    return v if isinstance(v, list) else []
+
+
+def _number(v: JsonValue) -> int | float | str:
+    """A recorded number (or numeric text) for int() / float(); TypeError for anything else."""
+    if isinstance(v, (int, float, str)):
+        return v
+    raise TypeError(f"{v!r} is not a number")
 
 
 def resume_simulated(
@@ -216,11 +235,11 @@ def resume_simulated(
         raise DatasetError(f"{folder / 'dataset.json'}: not a simulated acquisition (no 'sim' block); resume it with its config")
     try:
         kind = str(sim["robot"])
-        specs = fault_specs(sim.get("faults", []) if faults is None else faults, kind)
-        ts = float(time_scale or sim.get("time_scale", 20.0))
-        st = build_sim_station(kind, str(sim["arm"]), int(sim["seed"]), ts, views=int(sim.get("views", 20)),
-                               instrument=bool(sim.get("instrument", False)), mount=str(sim.get("mount", ds.mount)),
-                               plan_seed=int(sim.get("plan_seed", 0)))
+        specs = fault_specs([str(s) for s in _items(sim.get("faults", []))] if faults is None else faults, kind)
+        ts = float(time_scale or _number(sim.get("time_scale", 20.0)))
+        st = build_sim_station(kind, str(sim["arm"]), int(_number(sim["seed"])), ts,
+                               views=int(_number(sim.get("views", 20))), instrument=bool(sim.get("instrument", False)),
+                               mount=str(sim.get("mount", ds.mount)), plan_seed=int(_number(sim.get("plan_seed", 0))))
     except (KeyError, TypeError, ValueError) as e:
         raise DatasetError(f"{folder / 'dataset.json'}: malformed 'sim' block: {e}") from e
     fired = _fired_before(ds.extra)
@@ -268,7 +287,7 @@ def serve_serial(*, baudrate: int = 115200, seed: int = 0) -> None:
     serve_forever(baudrate=baudrate, seed=seed)
 
 
-def shared_joint_state(name: str, n_joints: int, q_home: Any) -> Any:
+def shared_joint_state(name: str, n_joints: int, q_home: ArrayLike) -> SharedJointState:
     """A new shared-memory block where a standalone simulator publishes its true joints (for the
     simcam:// camera); the caller closes and unlinks it."""
     from mocks.shared_state import SharedJointState
@@ -305,7 +324,7 @@ def folder_world(sim: SimConfig, source: str) -> SimWorld:
 
 
 @contextlib.contextmanager
-def open_folder_station(sim: SimConfig, *, views: int, plan_seed: int, source: str) -> Iterator[Any]:
+def open_folder_station(sim: SimConfig, *, views: int, plan_seed: int, source: str) -> Iterator[SimStation]:
     """The running simulated station (mocks.sim_station.SimStation) of a folder; closed on exit."""
     st = build_sim_station(sim.robot, sim.arm, sim.seed, sim.time_scale or default_time_scale(sim.robot),
                            views=views, plan_seed=plan_seed, world=folder_world(sim, source))
@@ -315,7 +334,7 @@ def open_folder_station(sim: SimConfig, *, views: int, plan_seed: int, source: s
         st.close()
 
 
-def arm_folder_faults(st: Any, faults: Iterable[str], progress: ProgressSink | None) -> ProgressSink | None:
+def arm_folder_faults(st: SimStation, faults: Iterable[str], progress: ProgressSink | None) -> ProgressSink | None:
     """The progress sink that fires the folder's [sim.fault] specs on a freshly built station as
     each acquisition reaches their view (counted from 1; a folder's acquisitions are never resumed).
     ConfigError for a malformed or inapplicable spec."""
