@@ -35,7 +35,8 @@ lint: $(STAMP)
 	$(BIN)/ruff check --quiet .
 	$(BIN)/mypy
 
-# mypy as configured in pyproject.toml (strict on calib/ and drivers/protocols.py, basic elsewhere)
+# mypy as configured in pyproject.toml (strict on calib/ and the station/ and drivers/ modules its strict
+# override lists, basic elsewhere)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 

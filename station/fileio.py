@@ -19,8 +19,10 @@ from typing import Any
 
 import numpy as np
 
+# Any: to_jsonable's result has the shape of its input (callers name it, e.g. JsonObject for a
+# mapping), and dumps forwards **kw to json.dumps verbatim.
 
-def to_jsonable(v: Any, *, strict: bool = False) -> Any:
+def to_jsonable(v: object, *, strict: bool = False) -> Any:
     """v as plain JSON types: numpy arrays -> (nested) lists, numpy scalars -> bool/int/float,
     paths -> POSIX strings, mappings -> dicts with string keys, tuples -> lists, enums -> their
     value. Non-finite floats become None and other objects their str(), unless ``strict``: then
@@ -55,7 +57,7 @@ def to_jsonable(v: Any, *, strict: bool = False) -> Any:
     return str(v)
 
 
-def dumps(obj: Any, *, indent: int | None = 2, strict: bool = False, **kw: Any) -> str:
+def dumps(obj: object, *, indent: int | None = 2, strict: bool = False, **kw: Any) -> str:
     """``json.dumps(to_jsonable(obj, strict=strict))``, NaN never written (see ``to_jsonable``)."""
     return json.dumps(to_jsonable(obj, strict=strict), indent=indent, allow_nan=False, **kw)
 
