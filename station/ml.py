@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,6 +32,9 @@ from calib.reprojection import IntrinsicsPrior, ReprojectionOptions, Reprojectio
 from calib.robust import Rejection, robust_identify, robust_reprojection
 from calib.uncertainty import estimator_covariance, predict_pose_uncertainty, shot_noise_covariance
 from calib.variance import PoseNoise, identify_variance_components
+
+if TYPE_CHECKING:  # station.results holds this module's records as data; no import at run time
+    from station.results import ShotObservation
 
 F64 = NDArray[np.float64]
 
@@ -207,7 +210,7 @@ def identify_pose_mode(
 
 
 def method_covariance(model: KinematicModel, q: F64, meas: Measurements, T0_board_base: F64,
-                      T0_flange_camera: F64, res: Any, pre: Preconditioner | None,
+                      T0_flange_camera: F64, res: IdentificationResult | ReprojectionResult, pre: Preconditioner | None,
                       encoder_sigma_rad: float | None, details: MethodDetails | None) -> tuple[F64, float, str]:
     """(covariance of x[params], joint-reading sigma, where it comes from) for the uncertainty of a
     method. ML modes: their own. Pose modes: with PnP covariances, the covariance of the estimator
@@ -252,11 +255,13 @@ class VerificationUncertainty:
         """Achieved / predicted RMS position and rotation error (against the truth when known)."""
         ep = self.truth_position_m if self.truth_position_m is not None else self.error_position_m
         er = self.truth_rotation_rad if self.truth_rotation_rad is not None else self.error_rotation_rad
-        rms = lambda v: float(np.sqrt(np.mean(np.asarray(v) ** 2)))  # noqa: E731
+        def rms(v: F64) -> float:
+            return float(np.sqrt(np.mean(np.asarray(v) ** 2)))
+
         return rms(ep) / max(rms(self.predicted_position_m), 1e-300), rms(er) / max(rms(self.predicted_rotation_rad), 1e-300)
 
 
-def verification_uncertainty(model: KinematicModel, shots: Sequence[Any], x: F64, T0_board_base: F64,
+def verification_uncertainty(model: KinematicModel, shots: Sequence[ShotObservation], x: F64, T0_board_base: F64,
                              T0_flange_camera: F64, params: Sequence[int], covariance: F64,
                              encoder_sigma_rad: float, source: str) -> VerificationUncertainty | None:
     """Per verification shot (``station.results.ShotObservation``): predicted 1 sigma and achieved
@@ -270,15 +275,16 @@ def verification_uncertainty(model: KinematicModel, shots: Sequence[Any], x: F64
                                  encoder_sigma_rad=encoder_sigma_rad)
     T = model.predict(q, x, T0_board_base, T0_flange_camera)
 
-    def err(ref):
+    def err(ref: F64) -> tuple[F64, F64]:
         dp = np.linalg.norm(T[:, :3, 3] - ref[:, :3, 3], axis=1)
         dr = np.array([np.linalg.norm(R_to_rotvec(T[i, :3, :3] @ ref[i, :3, :3].T)) for i in range(len(ref))])
         return dp, dr
 
     ep, er = err(np.stack([s.T_board_camera for s in shots]))
     tp = tr = None
-    if all(s.T_true is not None for s in shots):
-        tp, tr = err(np.stack([s.T_true for s in shots]))
+    truth = [s.T_true for s in shots if s.T_true is not None]
+    if len(truth) == len(shots):
+        tp, tr = err(np.stack(truth))
     return VerificationUncertainty(tuple(int(s.id) for s in shots), u.position_m, u.rotation_rad, u.model_position_m,
                                    u.model_rotation_rad, ep, er, tp, tr, float(encoder_sigma_rad), source)
 
