@@ -38,7 +38,7 @@ import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
 from enum import IntEnum, IntFlag
-from typing import Any
+from typing import Any, SupportsInt
 from urllib.parse import parse_qsl, urlsplit
 
 import numpy as np
@@ -138,7 +138,7 @@ FAULT_BITS = SafetyStatusBit.VIOLATION | SafetyStatusBit.FAULT
 CONTROL_SCRIPT_NAME = "rtde_control"
 
 
-def _name(enum: type[IntEnum], value: Any) -> str:
+def _name(enum: type[IntEnum], value: SupportsInt | str) -> str:
     """The enum name of a controller value, or the number when the controller sent an unknown one."""
     try:
         return enum(int(value)).name
@@ -1051,7 +1051,7 @@ class URRobot:
         self.connect()
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
     def __repr__(self) -> str:
