@@ -19,6 +19,12 @@ What one run does:
 Shot ids are the plan's view indices, so a view can never be recorded twice and ``resume``
 simply does the views that have no shot yet.
 
+The plan keeps every view and every move of its tour inside the guard's workspace box
+(``plan_acquisition``), so the guard refuses nothing a plan asks for. Views skipped at run time
+anyway (no board seen, a refused move) are topped up: the run plans as many replacement views
+from where the arm is (``_top_up``, up to TOP_UP_ROUNDS rounds), appends them to the saved plan,
+retires the views they replace (dataset extra "topup": resume leaves those alone) and says so.
+
 Stopping: a stop request (Ctrl-C through ``sigint_stops``) stops the arm at once and ends the
 run after the current step with ``AcquisitionInterrupted``; a DriverError stops the arm and ends
 it with ``AcquisitionFailed``. Either way every recorded line is complete and the run resumes.
@@ -55,10 +61,11 @@ import signal
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Protocol
+from types import FrameType
+from typing import TYPE_CHECKING, Protocol, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -67,14 +74,23 @@ from calib import se3
 from calib.camera import CameraModel
 from calib.errors import StationError
 from drivers.errors import DriverError, DriverTimeoutError, MoveRefusedError
-from drivers.protocols import Camera, Instrument, Robot, Still
+from drivers.protocols import Camera, Instrument, JsonObject, JsonValue, MotionHandle, Robot, Still
 from station.config import RetryConfig, StationConfig, parse_config
 from station.errors import ConfigError, DatasetError
 from station.exitcodes import ExitCode
 from station.fileio import to_jsonable
 from station.safety import SafetyError, SafetyGuard, confirm_motion
 
+if TYPE_CHECKING:  # imported where used: rich, the planner and the dataset writer load on demand
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from calib.observations import Observation
+    from calib.planning import Plan, PlannedView
+    from station.dataset import DatasetWriter, Shot
+
 F64 = NDArray[np.float64]
+T = TypeVar("T")
 log = logging.getLogger("station.acquire")
 log.addHandler(logging.NullHandler())  # where it goes is the application's choice (station.log)
 
@@ -96,6 +112,12 @@ _HEALTH_SCREW_MIN_RAD = math.radians(5.0)
 _HEALTH_LEVER_M = 0.3
 # How long (wall s) the station keeps trying to see the arm at rest after a fault or a stop.
 STOP_CONFIRM_S = 3.0
+# Top-up: when views are skipped at run time (capture failures, refusals, a guard refusal), a run
+# plans replacement views from where the arm is, up to this many rounds, until the plan's number
+# of views is recorded (``acquire(top_up_rounds=...)``; 0: no replacements).
+TOP_UP_ROUNDS = 3
+# Each round's plan seed: the plan's seed plus this many per round (a run repeats from its seed).
+_TOP_UP_SEED_STRIDE = 1_000_003
 
 
 class Clock(Protocol):
@@ -152,7 +174,9 @@ class AcquireResult:
     dataset (all runs, sorted); outcomes: this run's views in order; elapsed_s: wall time;
     interrupted: ended by a stop request; error: the fault that ended it ("" if none);
     retries: device calls repeated by the retry policy, by kind; stop_confirmed: after a fault or
-    a stop request, whether the controller confirmed the arm at rest (None: no stop was needed)."""
+    a stop request, whether the controller confirmed the arm at rest (None: no stop was needed).
+    planned: the views to record (the first plan's; a top-up adds replacement views to the plan
+    for the skipped ones, not to this count)."""
 
     folder: Path
     planned: int
@@ -166,6 +190,7 @@ class AcquireResult:
     resumed: bool = False
     retries: Mapping[str, int] = field(default_factory=dict)
     stop_confirmed: bool | None = None
+    notes: tuple[str, ...] = ()  # what the run said on the way (top-up rounds and their limit)
 
     @property
     def new_shots(self) -> int:
@@ -265,12 +290,13 @@ class CallbackProgress(NullProgress):
 class RichProgress:
     """A rich progress bar on stderr: current view, time per view, elapsed and ETA."""
 
-    def __init__(self, console: Any = None) -> None:
+    def __init__(self, console: Console | None = None) -> None:
         from rich.console import Console
+        from rich.progress import TaskID
 
         self.console = console or Console(stderr=True)
-        self._p: Any = None
-        self._task: Any = None
+        self._p: Progress | None = None
+        self._task = TaskID(0)
         self._times: list[float] = []
         self._t0 = 0.0
 
@@ -284,7 +310,7 @@ class RichProgress:
             TimeRemainingColumn,
         )
 
-        self._p = Progress(
+        self._p = p = Progress(
             TextColumn("[bold]{task.description}"),
             BarColumn(),
             MofNCompleteColumn(),
@@ -295,8 +321,8 @@ class RichProgress:
             console=self.console,
             transient=False,
         )
-        self._p.start()
-        self._task = self._p.add_task("acquiring", total=planned, completed=done, per_view="")
+        p.start()
+        self._task = p.add_task("acquiring", total=planned, completed=done, per_view="")
 
     def begin(self, view: int, k: int) -> None:
         self._t0 = time.monotonic()
@@ -325,7 +351,13 @@ class RichProgress:
 # Interrupts
 
 
-def _safe_stop(robot: Robot) -> None:
+class Stoppable(Protocol):
+    """What a stop needs of a robot (a Robot, or a stand-in whose acquisition stops its own)."""
+
+    def stop(self) -> None: ...
+
+
+def _safe_stop(robot: Stoppable) -> None:
     try:
         robot.stop()
     except Exception:  # stopping is best effort; the caller reports the fault that got us here
@@ -404,7 +436,7 @@ class Retries:
         self.notes.append(note)
         log.warning("retry (%s): %s", kind, note)
 
-    def call(self, kind: str, what: str, fn: Callable[[], Any], delay_s: float = 0.0) -> Any:
+    def call(self, kind: str, what: str, fn: Callable[[], T], delay_s: float = 0.0) -> T:
         n = self.attempts(kind)
         first: DriverError | None = None
         for i in range(n):
@@ -446,7 +478,7 @@ def default_sigint() -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def sigint_stops(robot: Robot, stop: StopRequest) -> Iterator[StopRequest]:
+def sigint_stops(robot: Stoppable, stop: StopRequest) -> Iterator[StopRequest]:
     """While inside: the first Ctrl-C (SIGINT) sets ``stop`` and stops the arm at once (from a
     helper thread, so a driver call in progress is not re-entered); a second one raises
     KeyboardInterrupt. Only installs itself on the main thread."""
@@ -454,7 +486,7 @@ def sigint_stops(robot: Robot, stop: StopRequest) -> Iterator[StopRequest]:
         yield stop
         return
 
-    def handler(signum: int, frame: Any) -> None:
+    def handler(signum: int, frame: FrameType | None) -> None:
         if stop.is_set():
             raise KeyboardInterrupt
         stop.set("interrupted (Ctrl-C)")
@@ -527,23 +559,35 @@ def realtime_note(cfg: StationConfig, robot: Robot) -> str | None:
 
 def plan_acquisition(
     cfg: StationConfig, camera: CameraModel, q_start: F64 | None, joint_limits: tuple[F64, F64] | None = None,
-    optimize: str | None = None, pool_size: int | None = None,
-) -> Any:
+    optimize: str | None = None, pool_size: int | None = None, *, views: int | None = None, seed: int | None = None,
+    avoid: Sequence[PlannedView] = (),
+) -> Plan:
     """The plan for this config (calib.planning on the nominal URDF, rough board pose and mount),
-    within joint_limits (rad) when the robot driver reaches less than the URDF allows. optimize:
-    "d" | "o1" chooses the views from a large feasible pool (pool_size views; default
-    ``plan_optimal_views``'s) for the identification; None plans random non-overlapping views."""
+    within joint_limits (rad) when the robot driver reaches less than the URDF allows, and within
+    what the safety guard allows (``SafetyGuard.from_config``: its joint limits, and its workspace
+    box for every view and every move of the tour from q_start, sampled as the guard samples it).
+    optimize: "d" | "o1" chooses the views from a large feasible pool (pool_size views; default
+    ``plan_optimal_views``'s) for the identification; None plans random non-overlapping views.
+    views, seed: instead of the config's [plan] values; avoid: planned views the new ones must
+    not overlap (random plans only: a top-up's replacements)."""
     from calib.planning import PlanOptions, plan_optimal_views, plan_views
 
+    guard = SafetyGuard.from_config(cfg)
+    # The guard's joint range (the URDF's less [robot] joint_margin), within the driver's envelope.
+    lo, hi = guard.lower, guard.upper
+    if joint_limits is not None:
+        lo, hi = np.maximum(lo, joint_limits[0]), np.minimum(hi, joint_limits[1])
     try:
         opts = PlanOptions(
-            n_views=cfg.plan.views,
+            n_views=cfg.plan.views if views is None else int(views),
             standoff_m=cfg.plan.standoff_m,
             cone_deg=math.degrees(cfg.plan.cone),
             min_corners=cfg.plan.min_corners,
             table_z_m=cfg.plan.table_z_m,
-            seed=cfg.plan.seed,
+            seed=cfg.plan.seed if seed is None else int(seed),
             order=cfg.plan.order,
+            workspace=guard.box,
+            path_step_rad=guard.step,
         )
     except ValueError as e:
         raise ConfigError(f"{cfg.source}: [plan] {e}") from e
@@ -559,8 +603,8 @@ def plan_acquisition(
 
         return plan_optimal_views(
             Path(cfg.robot.urdf).read_text(), cfg.robot.base_frame, cfg.robot.flange_frame, cfg.board.pose.T,
-            cfg.camera.mount.T, camera, cfg.board.spec, opts, DesignOptions(criterion=optimize, seed=cfg.plan.seed),
-            pool_size=pool_size, q_start=q_start, joint_limits=joint_limits,
+            cfg.camera.mount.T, camera, cfg.board.spec, opts, DesignOptions(criterion=optimize, seed=opts.seed),
+            pool_size=pool_size, q_start=q_start, joint_limits=(lo, hi),
         )
     return plan_views(
         Path(cfg.robot.urdf).read_text(),
@@ -572,8 +616,9 @@ def plan_acquisition(
         cfg.board.spec,
         opts,
         q_start=q_start,
-        joint_limits=joint_limits,
+        joint_limits=(lo, hi),
         mount=cfg.camera.kind,
+        avoid=avoid,
     )
 
 
@@ -593,7 +638,7 @@ def _driver_envelope(robot: Robot, progress: ProgressSink) -> tuple[F64, F64] | 
 
 def estimate_board_pose(
     cfg: StationConfig, camera: Camera, model: CameraModel, q_start: F64
-) -> tuple[StationConfig, dict[str, Any]]:
+) -> tuple[StationConfig, JsonObject]:
     """A rough T_base_board from one detection at the start pose, for configs without [board.pose]:
     T_base_board = T_base_flange(q_start, nominal URDF) @ T_flange_camera (rough mount) @ T_camera_board
     (PnP). Eye-to-hand the board's place on the flange instead: T_flange_board =
@@ -619,7 +664,7 @@ def estimate_board_pose(
         T = kin.fk_base_flange(q_start) @ cfg.camera.mount.T @ inv(obs.T_board_camera)
     pose = Pose.from_T(T)
     new = replace(cfg, board=replace(cfg.board, pose=pose))
-    record = {
+    record: JsonObject = {
         ("T_flange_board" if cfg.camera.eye_to_hand else "T_base_board"): T.tolist(),
         "q_start": [float(v) for v in q_start],
         "n_corners": int(obs.n_corners),
@@ -640,9 +685,13 @@ def _now_iso() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
 
 
+# What a caller adds to the run's record in dataset.json when the run ends (JSON-able values).
+RunInfo = Callable[[], Mapping[str, object]]
+
+
 @dataclass
 class _Run:
-    """The state one run shares between its steps."""
+    """The state one run shares between its steps (writer: the dataset's, plan: the views)."""
 
     cfg: StationConfig
     robot: Robot
@@ -653,16 +702,23 @@ class _Run:
     stop: StopRequest
     progress: ProgressSink
     instrument: Instrument | None
-    writer: Any
-    plan: Any
+    writer: DatasetWriter
+    plan: Plan
     retries: Retries
-    run_info: Callable[[], Mapping[str, Any]] | None = None
+    run_info: RunInfo | None = None
     device: str = "robot"  # which device the current step talks to (for error messages)
     outcomes: list[ViewOutcome] = field(default_factory=list)
     skipped: dict[str, str] = field(default_factory=dict)
     # The last accepted view of this run: (view, q rad, T_board_camera, still timestamp), for the
     # camera health check of the next one.
     last_view: tuple[int, F64, F64, float] | None = None
+    # Top-up: views to record (the first plan's count), the plan views replaced (not to be done
+    # again, also on resume), rounds this run may still plan, the driver's joint envelope.
+    target: int = 0
+    retired: set[int] = field(default_factory=set)
+    top_up_rounds: int = TOP_UP_ROUNDS
+    joint_limits: tuple[F64, F64] | None = None
+    notes: list[str] = field(default_factory=list)
 
 
 class _Skip(Exception):
@@ -690,13 +746,16 @@ def acquire(
     simulated: bool | None = None,
     progress: ProgressSink | None = None,
     stop: StopRequest | None = None,
-    extra: Mapping[str, Any] | None = None,
+    extra: Mapping[str, object] | None = None,
     optimize: str | None = None,
     preflight: bool = False,
-    run_info: Callable[[], Mapping[str, Any]] | None = None,
+    run_info: RunInfo | None = None,
+    top_up_rounds: int = TOP_UP_ROUNDS,
 ) -> AcquireResult:
     """Plan and acquire a new dataset in ``out`` (see the module docstring).
     optimize: "d" | "o1" to choose the views for the identification (``plan_acquisition``).
+    top_up_rounds: how many times views skipped at run time may be replaced by newly planned
+    ones (random views, planned from where the arm is; ``_top_up``); 0: never.
 
     The devices are given unconnected; acquire connects them (the caller closes them).
     simulated: skip the operator's confirmation (default: the robot address is sim://);
@@ -733,17 +792,19 @@ def acquire(
         )
     _check_start(guard, q_start, robot)
 
-    board_estimate: dict[str, Any] | None = None
+    board_estimate: JsonObject | None = None
     if cfg.board.pose is None:
         cfg, board_estimate = estimate_board_pose(cfg, camera, model, q_start)
+        assert cfg.board.pose is not None  # filled in by the estimate
         progress.note(
             ("board pose on the flange" if cfg.camera.eye_to_hand else "board pose")
             + " estimated from a first detection at the start pose: xyz "
-            + " ".join(f"{v:.4f}" for v in cfg.board.pose.xyz_m) + " m"  # type: ignore[union-attr]
+            + " ".join(f"{v:.4f}" for v in cfg.board.pose.xyz_m) + " m"
         )
         if cfg.camera.eye_to_hand:  # the guard checks the board's place on the flange too
             guard = SafetyGuard.from_config(cfg)
-    plan = plan_acquisition(cfg, model, q_start, _driver_envelope(robot, progress), optimize=optimize)
+    envelope = _driver_envelope(robot, progress)
+    plan = plan_acquisition(cfg, model, q_start, envelope, optimize=optimize)
     if not plan.views:
         raise StationError(f"{cfg.source}: no view can be planned: {plan.message}")
     progress.note(f"plan: {plan.message} (tour {plan.tour_time_s:.1f} s at the URDF speed limits)")
@@ -759,7 +820,7 @@ def acquire(
                           f"nothing moved. First: {first}")
 
     info = RobotInfo(Path(Path(cfg.robot.urdf).name), cfg.robot.base_frame, cfg.robot.flange_frame, tuple(guard.joint_names))
-    meta: dict[str, Any] = {
+    meta: dict[str, object] = {
         "plan": plan.to_dict(),
         "station_config": cfg.to_dict(),
         "acquisition": {"runs": []},
@@ -780,7 +841,8 @@ def acquire(
         raise AcquisitionInterrupted("interrupted before the first motion: nothing moved, no dataset written", nothing)
     writer = create_dataset(out, info, model, cfg.board.spec, meta, urdf_source=cfg.robot.urdf, mount=cfg.camera.kind)
     try:
-        run = _Run(cfg, robot, camera, model, guard, clock, stop, progress, instrument, writer, plan, retries, run_info)
+        run = _Run(cfg, robot, camera, model, guard, clock, stop, progress, instrument, writer, plan, retries, run_info,
+                   target=len(plan.views), top_up_rounds=int(top_up_rounds), joint_limits=envelope)
         for i, reason in unsafe.items():
             run.outcomes.append(ViewOutcome(i, "skipped", reason))
             run.skipped[str(i)] = reason
@@ -803,11 +865,14 @@ def resume(
     progress: ProgressSink | None = None,
     stop: StopRequest | None = None,
     preflight: bool = False,
-    run_info: Callable[[], Mapping[str, Any]] | None = None,
+    run_info: RunInfo | None = None,
+    top_up_rounds: int = TOP_UP_ROUNDS,
 ) -> AcquireResult:
     """Continue an acquisition from the plan saved in its dataset: the views that have no shot yet
-    are done, in plan order. cfg: default the config saved in the dataset (its URDF: the
-    dataset's copy); preflight, run_info: as for ``acquire``."""
+    and were not replaced by a top-up (dataset extra "topup") are done, in plan order; then, when
+    fewer than the plan's views are recorded, the run tops up like ``acquire``. cfg: default the
+    config saved in the dataset (its URDF: the dataset's copy); preflight, run_info,
+    top_up_rounds: as for ``acquire``."""
     from calib.planning import Plan
 
     folder = Path(folder)
@@ -818,7 +883,10 @@ def resume(
     writer = _open_writer(folder)
     try:
         try:
-            plan = Plan.from_dict(writer.extra["plan"])
+            saved = writer.extra.get("plan")
+            if not isinstance(saved, dict):
+                raise KeyError("plan")
+            plan = Plan.from_dict(saved)
         except (KeyError, StationError) as e:
             raise DatasetError(f"{folder / 'dataset.json'}: no valid saved plan (was it made by `station acquire`?): {e}") from e
         cfg = replace(cfg, robot=replace(cfg.robot, urdf=(folder / writer.robot.urdf).resolve()))
@@ -844,9 +912,17 @@ def resume(
         if q_now.shape != guard.lower.shape:
             raise DriverError(f"robot {robot.address}: reports {q_now.size} joints, the dataset's robot has {guard.lower.size}")
         _check_start(guard, q_now, robot)
-        run = _Run(cfg, robot, camera, model, guard, clock, stop, progress, instrument, writer, plan, retries, run_info)
+        topup = _record(writer.extra, "topup")
+        envelope = getattr(robot, "joint_envelope", None)
+        limits = None if envelope is None else envelope()
+        run = _Run(cfg, robot, camera, model, guard, clock, stop, progress, instrument, writer, plan, retries, run_info,
+                   target=_int(topup.get("target", len(plan.views))),
+                   retired={_int(i) for i in _items(topup.get("retired"))},
+                   top_up_rounds=int(top_up_rounds),
+                   joint_limits=None if limits is None else (np.asarray(limits[0], dtype=np.float64),
+                                                             np.asarray(limits[1], dtype=np.float64)))
         run.skipped = {}
-        todo = [i for i in range(len(plan.views)) if i not in set(done)]
+        todo = [i for i in range(len(plan.views)) if i not in set(done) and i not in run.retired]
         progress.note(f"resuming {folder}: {len(done)} of {len(plan.views)} planned views recorded, {len(todo)} to do")
         for i in list(todo):
             try:
@@ -873,9 +949,12 @@ def saved_config(folder: str | Path) -> StationConfig:
     d = ds.extra.get("station_config")
     if not isinstance(d, Mapping):
         raise DatasetError(f"{folder / 'dataset.json'}: no saved station_config (was it made by `station acquire`?)")
-    d = to_jsonable(d)  # plain dicts and lists (the loaded extra is read-only)
-    d["robot"]["urdf"] = str(ds.urdf_path.resolve())
-    return parse_config(d, source=f"{folder / 'dataset.json'} [station_config]", base_dir=folder)
+    plain: JsonObject = to_jsonable(d)  # plain dicts and lists (the loaded extra is read-only)
+    robot = plain.get("robot")
+    if not isinstance(robot, dict):
+        raise KeyError("robot")
+    robot["urdf"] = str(ds.urdf_path.resolve())
+    return parse_config(plain, source=f"{folder / 'dataset.json'} [station_config]", base_dir=folder)
 
 
 def _check_start(guard: SafetyGuard, q: F64, robot: Robot) -> None:
@@ -888,15 +967,32 @@ def _check_start(guard: SafetyGuard, q: F64, robot: Robot) -> None:
         raise SafetyError(f"{e}; jog the arm inside first (station robot move); nothing moved") from e
 
 
-def _open_writer(folder: Path) -> Any:
+def _open_writer(folder: Path) -> DatasetWriter:
     from station.dataset import open_for_append
 
     return open_for_append(folder)
 
 
-def _view_of(shot: Any) -> int:
-    v = shot.extra.get("view", shot.id)
-    return int(v)
+def _view_of(shot: Shot) -> int:
+    return _int(shot.extra.get("view", shot.id))
+
+
+def _int(v: JsonValue) -> int:
+    """int(v) of a number the dataset recorded (TypeError / ValueError as int() raises them)."""
+    if isinstance(v, (int, float, str)):
+        return int(v)
+    raise TypeError(f"{v!r} is not an integer")
+
+
+def _record(extra: Mapping[str, JsonValue], key: str) -> JsonObject:
+    """A copy of the object dataset.json keeps under key ({} when there is none yet)."""
+    v = extra.get(key)
+    return dict(v) if isinstance(v, dict) else {}
+
+
+def _items(v: JsonValue) -> list[JsonValue]:
+    """The items of a recorded list ([] when there is none)."""
+    return list(v) if isinstance(v, list) else []
 
 
 # ----------------------------------------------------------------------------------------------
@@ -906,7 +1002,7 @@ def _view_of(shot: Any) -> int:
 def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
     t_start = time.monotonic()
     planned = len(run.plan.views)
-    run_record: dict[str, Any] = {"started": _now_iso(), "resumed": resumed, "todo": len(todo)}
+    run_record: dict[str, object] = {"started": _now_iso(), "resumed": resumed, "todo": len(todo)}
     status = "complete"
     error = ""
     interrupted = False
@@ -914,28 +1010,12 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
     run.progress.start(len(todo), planned - len(todo), planned)
     try:
         if run.skipped:
-            run.writer.update_extra("skipped", {**dict(run.writer.extra.get("skipped", {})), **run.skipped})
+            run.writer.update_extra("skipped", {**_record(run.writer.extra, "skipped"), **run.skipped})
         if todo:
             run.device = "robot"
             run.robot.enable_motion()
-        for k, view in enumerate(todo):
-            if run.stop.is_set():
-                raise _Stopped()
-            run.progress.begin(view, k + 1)
-            t0 = time.monotonic()
-            try:
-                _do_view(run, view)
-            except _Skip as s:
-                o = ViewOutcome(view, "skipped", str(s), time.monotonic() - t0)
-                run.skipped[str(view)] = str(s)
-                run.writer.update_extra("skipped", {**dict(run.writer.extra.get("skipped", {})), str(view): str(s)})
-            else:
-                o = ViewOutcome(view, "shot", "", time.monotonic() - t0)
-                if str(view) in dict(run.writer.extra.get("skipped", {})):
-                    left = {kk: vv for kk, vv in dict(run.writer.extra["skipped"]).items() if kk != str(view)}
-                    run.writer.update_extra("skipped", left)
-            run.outcomes.append(o)
-            run.progress.end(o)
+        _run_views(run, todo)
+        _top_up(run, enabled=bool(todo))
     except (_Stopped, KeyboardInterrupt):
         interrupted = True
         status = "interrupted"
@@ -955,7 +1035,7 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
     shot_views = tuple(sorted({_view_of(s) for s in ds.shots}))
     result = AcquireResult(
         folder=run.writer.folder,
-        planned=planned,
+        planned=run.target or planned,
         requested=int(run.plan.requested),
         plan_message=str(run.plan.message),
         shot_views=shot_views,
@@ -966,6 +1046,7 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
         resumed=resumed,
         retries=dict(run.retries.used),
         stop_confirmed=None if stopped is None else stopped.confirmed,
+        notes=tuple(run.notes),
     )
     run_record.update(
         {
@@ -976,6 +1057,7 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
             "elapsed_s": round(elapsed, 3),
             "retries": dict(run.retries.used),
             **({"retry_notes": list(run.retries.notes)} if run.retries.notes else {}),
+            **({"notes": list(run.notes)} if run.notes else {}),
             **({"error": error} if error else {}),
             **({"stop_confirmed": stopped.confirmed, "stop": stopped.text} if stopped is not None else {}),
         }
@@ -983,11 +1065,11 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
     if run.run_info is not None:
         with contextlib.suppress(Exception):  # extra facts for the record must never mask the outcome
             run_record.update(dict(run.run_info()))
-    acq = dict(run.writer.extra.get("acquisition", {}))
-    acq["runs"] = list(acq.get("runs", [])) + [run_record]
+    before = _record(run.writer.extra, "acquisition")
+    acq: dict[str, object] = {**before, "runs": [*_items(before.get("runs")), run_record]}
     with contextlib.suppress(StationError, OSError):
         run.writer.update_extra("acquisition", to_jsonable(acq))
-    where = f"{result.folder}: {len(shot_views)} of {planned} views recorded"
+    where = f"{result.folder}: {len(shot_views)} of {result.planned} views recorded"
     if interrupted:
         assert stopped is not None
         raise AcquisitionInterrupted(f"interrupted: {stopped.text}; {where}; resume with: {result.resume_hint()}", result)
@@ -996,6 +1078,90 @@ def _execute(run: _Run, todo: list[int], resumed: bool) -> AcquireResult:
         raise AcquisitionFailed(f"{error}; {stopped.text}; {where}; resume with: {result.resume_hint()}", result,
                                 stopped=stopped.confirmed)
     return result
+
+
+def _run_views(run: _Run, todo: list[int]) -> None:
+    """Do the views of todo in order (``_do_view``), recording each outcome."""
+    for k, view in enumerate(todo):
+        if run.stop.is_set():
+            raise _Stopped()
+        run.progress.begin(view, k + 1)
+        t0 = time.monotonic()
+        try:
+            _do_view(run, view)
+        except _Skip as s:
+            o = ViewOutcome(view, "skipped", str(s), time.monotonic() - t0)
+            run.skipped[str(view)] = str(s)
+            run.writer.update_extra("skipped", {**_record(run.writer.extra, "skipped"), str(view): str(s)})
+        else:
+            o = ViewOutcome(view, "shot", "", time.monotonic() - t0)
+            if str(view) in _record(run.writer.extra, "skipped"):
+                left = {kk: vv for kk, vv in _record(run.writer.extra, "skipped").items() if kk != str(view)}
+                run.writer.update_extra("skipped", left)
+        run.outcomes.append(o)
+        run.progress.end(o)
+
+
+def _note(run: _Run, text: str) -> None:
+    run.notes.append(text)
+    run.progress.note(text)
+    log.info("%s", text)
+
+
+def _top_up(run: _Run, enabled: bool = True) -> None:
+    """Replace the views skipped at run time until run.target views are recorded: plan the missing
+    number from where the arm is (random views, ``plan_acquisition`` with a seed derived from the
+    plan's, not overlapping the recorded ones), append them to the plan (saved in dataset.json
+    before they are done, so resume knows them), retire the skipped views they replace (dataset
+    extra "topup"), do them; at most run.top_up_rounds rounds, then say how far it got."""
+    from dataclasses import replace as dc_replace
+
+    if not enabled or run.top_up_rounds <= 0:
+        return
+    rounds_done = 0
+    while True:
+        shots = {_view_of(s) for s in run.writer.dataset(check_images=False).shots}
+        need = run.target - len(shots)
+        if need <= 0:
+            return
+        if rounds_done >= run.top_up_rounds:
+            _note(run, f"topping up stopped after {rounds_done} round(s) (the limit): {len(shots)} of {run.target} "
+                       "views recorded")
+            return
+        _check_stop(run)
+        replaced = sorted(i for i in range(len(run.plan.views)) if i not in shots and i not in run.retired)
+        topup = _record(run.writer.extra, "topup")
+        rounds = _items(topup.get("rounds"))
+        base_seed = int(run.plan.options.seed) if run.plan.options is not None else int(run.cfg.plan.seed)
+        seed = (base_seed + _TOP_UP_SEED_STRIDE * (len(rounds) + 1)) % (2**31)
+        run.device = "robot"
+        q_now = np.asarray(run.robot.read_joints(), dtype=np.float64)
+        recorded = [run.plan.views[i] for i in sorted(shots) if i < len(run.plan.views)]
+        try:
+            new = plan_acquisition(run.cfg, run.model, q_now, run.joint_limits, views=need, seed=seed, avoid=recorded)
+        except (StationError, OSError, ValueError) as e:
+            _note(run, f"topping up: no replacement views could be planned ({e}); {len(shots)} of {run.target} "
+                       "views recorded")
+            return
+        rounds_done += 1
+        if not new.views:
+            _note(run, f"topping up: no replacement view can be planned ({new.message}); {len(shots)} of "
+                       f"{run.target} views recorded")
+            return
+        first = len(run.plan.views)
+        run.plan = dc_replace(run.plan, views=tuple(run.plan.views) + tuple(new.views))
+        run.retired |= set(replaced)
+        rounds.append({"seed": seed, "replaces": [*replaced], "views": [first, first + len(new.views) - 1],
+                       "message": str(new.message), "at": _now_iso()})
+        run.device = "dataset"
+        # The plan first: a run killed from here on resumes with the new views known.
+        run.writer.update_extra("plan", to_jsonable(run.plan.to_dict()))
+        run.writer.update_extra("topup", to_jsonable({"target": run.target, "retired": sorted(run.retired),
+                                                      "rounds": rounds}))
+        _note(run, f"topping up (round {rounds_done} of at most {run.top_up_rounds}): {len(shots)} of {run.target} "
+                   f"views recorded, {len(replaced)} skipped; {len(new.views)} replacement view(s) planned as views "
+                   f"{first}..{first + len(new.views) - 1} (seed {seed})")
+        _run_views(run, list(range(first, first + len(new.views))))
 
 
 def _device_message(run: _Run, e: DriverError) -> str:
@@ -1058,7 +1224,7 @@ def camera_motion_mismatch(
     return None
 
 
-def _wait_move(run: _Run, handle: Any, view: int, timeout: float) -> None:
+def _wait_move(run: _Run, handle: MotionHandle, view: int, timeout: float) -> None:
     """Follow a move until it ends: the driver names a fault as soon as it sees one (done() raises),
     a stop request stops the arm, and the move may not outlast timeout (clock seconds)."""
     clock, robot = run.clock, run.robot
@@ -1074,7 +1240,7 @@ def _wait_move(run: _Run, handle: Any, view: int, timeout: float) -> None:
     handle.wait(max(1.0, timeout))
 
 
-def _capture(run: _Run, view: int) -> tuple[Any, Still, F64, float, float, int, list[str]]:
+def _capture(run: _Run, view: int) -> tuple[Observation, Still, F64, float, float, int, list[str]]:
     """Capture until a fresh frame of the current pose shows the board (1 + retries.capture
     attempts): (observation, still, q at capture, t_capture, joint change, attempt, reasons).
     Raises _Skip when the board is not seen, DriverError when the camera fails or its frames do
@@ -1135,7 +1301,7 @@ def _capture(run: _Run, view: int) -> tuple[Any, Still, F64, float, float, int, 
     raise _Skip(f"board not detected after {tried}: {reasons[-1]}")
 
 
-def _do_view(run: _Run, view: int) -> dict[str, Any]:
+def _do_view(run: _Run, view: int) -> JsonObject:
     """Move to one view, settle, capture (per the retry policy), record. Raises _Skip for a view
     that cannot be done, _Stopped on a stop request, DriverError on a device fault."""
     cfg, robot, clock = run.cfg, run.robot, run.clock
@@ -1196,7 +1362,7 @@ def _do_view(run: _Run, view: int) -> dict[str, Any]:
         inst, query = run.instrument, cfg.instrument.temperature_query
         temperature = run.retries.call("instrument", f"view {view}: {query} to instrument {inst.address}",
                                        lambda: _read_temperature(inst, query))
-    extras: dict[str, Any] = {
+    extras: JsonObject = {
         "view": view,
         "captured_at": _now_iso(),
         "t_capture_s": round(float(t_capture), 6),
@@ -1210,13 +1376,13 @@ def _do_view(run: _Run, view: int) -> dict[str, Any]:
     }
     spent = {k: n - used_before.get(k, 0) for k, n in run.retries.used.items() if n > used_before.get(k, 0)}
     if spent:
-        extras["retries"] = spent
+        extras["retries"] = {**spent}
     if reasons:
-        extras["retry_reasons"] = reasons
+        extras["retry_reasons"] = [*reasons]
     if temperature is not None:
         extras["temperature_c"] = temperature
     st = still.settings
-    cam_settings = {k: getattr(st, k) for k in ("exposure_us", "iso", "focus") if getattr(st, k) is not None}
+    cam_settings: JsonObject = {k: getattr(st, k) for k in ("exposure_us", "iso", "focus") if getattr(st, k) is not None}
     if cam_settings:
         extras["camera_settings"] = cam_settings
     for k, val in dict(still.meta or {}).items():
@@ -1248,6 +1414,7 @@ def summary_lines(result: AcquireResult) -> list[str]:
         lines.append(f"plan: {result.plan_message}")
     for o in result.skipped:
         lines.append(f"  skipped view {o.view}: {o.reason}")
+    lines += list(result.notes)
     if result.retries:
         lines.append("retried (policy [retries]): " + ", ".join(f"{n} {k}" for k, n in sorted(result.retries.items())))
     if result.remaining == 0:

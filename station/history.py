@@ -18,17 +18,21 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, NotRequired, TypedDict
 
 import numpy as np
 from numpy.typing import NDArray
 
 from calib.model import KinematicModel
+from drivers.protocols import JsonObject, JsonValue
 from station.fileio import fsync_dir
 from station.stationdir import StationDir, StationDirError, iso, read_json, utc_now, write_json
+
+if TYPE_CHECKING:
+    from station.calibadapter import RunFacts
 
 F64 = NDArray[np.float64]
 
@@ -43,7 +47,7 @@ class ModelStoreError(StationDirError):
     """A model folder is missing or corrupted. Names the folder and the file at fault."""
 
 
-def _arr(d: dict[str, Any], key: str, shape: tuple[int, ...] | None, where: Path) -> F64:
+def _arr(d: Mapping[str, object], key: str, shape: tuple[int, ...] | None, where: Path) -> F64:
     try:
         a = np.asarray(d[key], dtype=np.float64)
     except KeyError as e:
@@ -117,15 +121,22 @@ class StoredModel:
 
     id: str
     folder: Path
-    data: dict[str, Any]
-    verdict: dict[str, Any]
+    data: JsonObject
+    verdict: JsonObject
 
     @property
     def accepted(self) -> bool:
         return self.verdict.get("verdict") == "accepted"
 
-    def held_out(self) -> dict[str, Any]:
-        return dict(self.data.get("held_out") or {})
+    def held_out(self) -> JsonObject:
+        """model.json's held-out errors: n, position_m, rotation_rad ({} when absent)."""
+        ho = self.data.get("held_out")
+        return dict(ho) if isinstance(ho, dict) else {}
+
+    def dataset_field(self, key: str) -> JsonValue:
+        """A field of model.json's "dataset" record (fingerprint_sha256, run, folder); None when absent."""
+        ds = self.data.get("dataset")
+        return ds.get(key) if isinstance(ds, dict) else None
 
     def kinematics(self) -> ModelKinematics:
         where = self.folder / MODEL_JSON
@@ -139,13 +150,19 @@ class StoredModel:
         except OSError as e:
             raise ModelStoreError(f"{urdf}: cannot read the model's nominal URDF: {e}") from e
         try:
+            joints = rb.get("joints") or []
+            if not isinstance(joints, list):
+                raise TypeError(f"joints {joints!r} is not a list")
             model = KinematicModel.from_urdf(text, str(rb["base_frame"]), str(rb["flange_frame"]),
-                                             tuple(rb.get("joints") or ()) or None)
+                                             tuple(str(j) for j in joints) or None)
         except (KeyError, Exception) as e:  # a URDF pinocchio cannot read is a corrupted folder here
             raise ModelStoreError(f"{urdf}: cannot build the model: {e}") from e
         x = _arr(d, "x", (model.n_candidates,), where)
         try:
-            params = tuple(int(i) for i in d["params"])
+            raw = d["params"]
+            if not isinstance(raw, list):
+                raise TypeError(f"params {raw!r} is not a list")
+            params = tuple(_int(i) for i in raw)
         except (KeyError, TypeError, ValueError) as e:
             raise ModelStoreError(f"{where}: field 'params' missing or malformed") from e
         if any(not 0 <= i < model.n_candidates for i in params):
@@ -153,12 +170,14 @@ class StoredModel:
         cov = _arr(d, "cov", (len(params), len(params)), where)
         return ModelKinematics(
             model, x, params, cov, _arr(d, "T0_board_base", (4, 4), where), _arr(d, "T0_flange_camera", (4, 4), where),
-            float(d.get("encoder_sigma_rad") or 0.0), float(d.get("sigma_floor_m", 1e-6)),
-            float(d.get("sigma_floor_rad", 5e-6)), float(d.get("L_m", 0.8)),
-            int(d["residual_dof"]) if isinstance(d.get("residual_dof"), int) else None,
+            _float(d.get("encoder_sigma_rad") or 0.0), _float(d.get("sigma_floor_m", 1e-6)),
+            _float(d.get("sigma_floor_rad", 5e-6)), _float(d.get("L_m", 0.8)),
+            dof if isinstance(dof := d.get("residual_dof"), int) else None,
         )
 
-    def summary(self, current: str | None) -> dict[str, Any]:
+    def summary(self, current: str | None) -> JsonObject:
+        """One row of ``station models list``: id, verdict, reason, created, current, held-out errors,
+        method, run."""
         ho = self.held_out()
         return {
             "id": self.id,
@@ -170,8 +189,22 @@ class StoredModel:
             "held_out_rotation_rad": ho.get("rotation_rad"),
             "held_out_shots": ho.get("n"),
             "method": self.data.get("method"),
-            "run": (self.data.get("dataset") or {}).get("run"),
+            "run": self.dataset_field("run"),
         }
+
+
+def _float(v: JsonValue) -> float:
+    """A number of model.json as float (TypeError / ValueError as float() raises them)."""
+    if isinstance(v, (int, float, str)):
+        return float(v)
+    raise TypeError(f"{v!r} is not a number")
+
+
+def _int(v: JsonValue) -> int:
+    """An integer of model.json as int (TypeError / ValueError as int() raises them)."""
+    if isinstance(v, (int, float, str)):
+        return int(v)
+    raise TypeError(f"{v!r} is not an integer")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -249,14 +282,14 @@ def new_model_id(sd: StationDir) -> str:
     return f"{base}-{n}"
 
 
-def model_record(facts: Any, model_id: str, run_rel: str, dataset_rel: str) -> dict[str, Any]:
+def model_record(facts: RunFacts, model_id: str, run_rel: str, dataset_rel: str) -> JsonObject:
     """model.json for the exported model of a calibration (``station.calibadapter.RunFacts``)."""
     from station import __version__
     from station.fileio import to_jsonable
 
     f = facts
     ver = f.split(f.verification_ids)
-    held: dict[str, Any] = {"n": len(ver)}
+    held: dict[str, float] = {"n": len(ver)}
     if ver:
         from station.modelselect import pose_errors
 
@@ -264,7 +297,7 @@ def model_record(facts: Any, model_id: str, run_rel: str, dataset_rel: str) -> d
         dp, dr = pose_errors(T, np.stack([s.T_board_camera for s in ver]))
         held.update(position_m=float(dp.mean()), rotation_rad=float(dr.mean()))
     ds = f.dataset
-    rec = {
+    rec: dict[str, object] = {
         "format": MODEL_FORMAT,
         "id": model_id,
         "created": iso(),
@@ -294,10 +327,11 @@ def model_record(facts: Any, model_id: str, run_rel: str, dataset_rel: str) -> d
     }
     if f.truth_position_m is not None:
         rec["truth"] = {"position_m": f.truth_position_m, "rotation_rad": f.truth_rotation_rad}
-    return to_jsonable(rec)
+    plain: JsonObject = to_jsonable(rec)
+    return plain
 
 
-def publish_model(sd: StationDir, model_id: str, record: dict[str, Any], verdict: dict[str, Any],
+def publish_model(sd: StationDir, model_id: str, record: Mapping[str, object], verdict: Mapping[str, object],
                   urdf_text: str, outputs: Sequence[Path] = ()) -> StoredModel:
     """Write models/<id>/ completely under a temporary name, then rename it into place."""
     sd.models_dir.mkdir(parents=True, exist_ok=True)
@@ -337,10 +371,51 @@ def _rot_angle(R: F64) -> float:
     return float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
-def part_changes(a: ModelKinematics, b: ModelKinematics) -> list[dict[str, Any]]:
+class PartChange(TypedDict):
+    """The change of one physical part (``ModelKinematics.parts``) between two models."""
+
+    part: str
+    translation_m: float
+    rotation_rad: float
+
+
+class ParameterChange(TypedDict):
+    """One identified parameter's change between two models, in ``unit`` (m or rad), with the std
+    of the change and how many of them it is (None without an uncertainty); flag: beyond 3 sigma."""
+
+    name: str
+    unit: str
+    change: float
+    std: float
+    sigmas: float | None
+    flag: bool
+
+
+class CameraPoseChange(TypedDict):
+    """How far the camera pose predicted by two models differs at a set of views (m, rad)."""
+
+    views: int
+    mean_position_m: float
+    max_position_m: float
+    mean_rotation_rad: float
+    max_rotation_rad: float
+
+
+class ModelDiff(TypedDict):
+    """``diff_models``: model ids a -> b, parameter and part changes, camera pose change at views."""
+
+    a: str
+    b: str
+    parameters: list[ParameterChange]
+    parts: list[PartChange]
+    camera_pose_change: NotRequired[CameraPoseChange]
+    views_from: NotRequired[str]  # set by `station models diff`: where the views came from
+
+
+def part_changes(a: ModelKinematics, b: ModelKinematics) -> list[PartChange]:
     """Per physical part, the change from a to b: translation (m) and rotation (rad)."""
     pa, pb = a.parts(), b.parts()
-    out = []
+    out: list[PartChange] = []
     for name in pa:
         if name not in pb:
             continue
@@ -349,7 +424,7 @@ def part_changes(a: ModelKinematics, b: ModelKinematics) -> list[dict[str, Any]]
     return out
 
 
-def diff_models(a: StoredModel, b: StoredModel, q_views: F64 | None = None) -> dict[str, Any]:
+def diff_models(a: StoredModel, b: StoredModel, q_views: F64 | None = None) -> ModelDiff:
     """Parameter changes from a to b with their uncertainties (|change| > 3 sigma flagged), the
     change of every physical part, and the camera pose change at the views q_views (N, n)."""
     from calib.se3 import log6
@@ -370,7 +445,7 @@ def diff_models(a: StoredModel, b: StoredModel, q_views: F64 | None = None) -> d
     for i, p in enumerate(cand):
         if p.group == "joint" and (i in sa or i in sb):
             rows.append((p, float(kb.x[i] - ka.x[i]), sa.get(i), sb.get(i)))
-    params = []
+    params: list[ParameterChange] = []
     for p, d, s1, s2 in rows:
         if s1 is None and s2 is None:
             continue
@@ -378,7 +453,7 @@ def diff_models(a: StoredModel, b: StoredModel, q_views: F64 | None = None) -> d
         angular = p.kind.startswith("r") or (p.kind == "offset" and ka.model.joint_types[ka.model.joint_names.index(p.joint)] == "revolute")
         params.append({"name": p.name, "unit": "rad" if angular else "m", "change": d, "std": s,
                        "sigmas": abs(d) / s if s > 0 else None, "flag": bool(s > 0 and abs(d) > 3 * s)})
-    out: dict[str, Any] = {"a": a.id, "b": b.id, "parameters": params, "parts": part_changes(ka, kb)}
+    out: ModelDiff = {"a": a.id, "b": b.id, "parameters": params, "parts": part_changes(ka, kb)}
     if q_views is not None and len(q_views):
         from station.modelselect import pose_errors
 
@@ -389,15 +464,19 @@ def diff_models(a: StoredModel, b: StoredModel, q_views: F64 | None = None) -> d
     return out
 
 
-def dumps(obj: Any) -> str:
+def dumps(obj: object) -> str:
     from station.fileio import to_jsonable
 
     return json.dumps(to_jsonable(obj), indent=2)
 
 
 __all__ = [
+    "CameraPoseChange",
+    "ModelDiff",
     "ModelKinematics",
     "ModelStoreError",
+    "ParameterChange",
+    "PartChange",
     "StoredModel",
     "current_model",
     "diff_models",

@@ -8,11 +8,15 @@ import contextlib
 import json
 import sys
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import TYPE_CHECKING
 
 import typer
 
 from station.exitcodes import ExitCode
+
+if TYPE_CHECKING:  # imported where used: the lifecycle loads the pipelines
+    from station.lifecycle import Outcome
+    from station.stationdir import StationDir
 
 
 def exit_code_for(e: BaseException) -> int:
@@ -39,7 +43,7 @@ def exit_code_for(e: BaseException) -> int:
     return int(ExitCode.INTERNAL)
 
 
-def emit_json(obj: Any) -> None:
+def emit_json(obj: object) -> None:
     """The one JSON object of --json, on stdout."""
     from station.fileio import to_jsonable
 
@@ -55,7 +59,7 @@ def note_fn(as_json: bool) -> Callable[[str], None]:
 
 
 @contextlib.contextmanager
-def outcome_handling(as_json: bool, station: Any = None) -> Iterator[None]:
+def outcome_handling(as_json: bool, station: StationDir | None = None) -> Iterator[None]:
     """Turn an error into one line on stderr (and, with --json, the failed-verdict object on
     stdout) and its exit code."""
     try:
@@ -80,16 +84,17 @@ def outcome_handling(as_json: bool, station: Any = None) -> Iterator[None]:
         raise typer.Exit(code) from None
 
 
-def prompt_or_none() -> Any:
+def prompt_or_none() -> Callable[[str], bool] | None:
     """A yes/no question when a person is at a terminal, else None (then --yes is required)."""
     from station.commands.acquire import _prompt
 
-    return _prompt()
+    ask: Callable[[str], bool] | None = _prompt()
+    return ask
 
 
-def print_outcome(o: Any) -> None:
+def print_outcome(o: Outcome) -> None:
     """A few human lines on stdout for a check / recalibration outcome."""
-    e = o.errors or {}
+    e = {k: v for k, v in (o.errors or {}).items() if isinstance(v, (int, float))}  # the check's errors (numbers)
     head = {"in_tolerance": "IN TOLERANCE", "drifted": "DRIFTED", "recalibrated": "RECALIBRATED",
             "rejected": "REJECTED", "failed": "FAILED"}.get(o.verdict, o.verdict)
     typer.echo(f"{head}: {o.reason}")
@@ -98,7 +103,7 @@ def print_outcome(o: Any) -> None:
                    f"reprojection {e['reprojection_rms_px']:.3f} px (model's predicted 1-sigma "
                    f"{e['predicted_sigma_position_m'] * 1e3:.4f} mm, {e['predicted_sigma_rotation_rad'] * 1e3:.4f} mrad)")
     for g in o.gates:
-        typer.echo(f"  [{'pass' if g['passed'] else 'FAIL'}] {g['name']}: {g['detail']}")
+        typer.echo(f"  [{'pass' if g.passed else 'FAIL'}] {g.name}: {g.detail}")
     for n in o.notes:
         typer.echo(f"  note: {n}")
     if o.model and o.verdict in ("recalibrated", "rejected"):

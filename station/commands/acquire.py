@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import urlsplit
 
 import typer
 from typer.core import TyperCommand
+
+if TYPE_CHECKING:  # imported where used: the acquisition loads the planner and the drivers
+    from drivers.protocols import Camera, Instrument, Robot
+    from station.acquire import AcquireResult, Clock, RichProgress, Stoppable, StopRequest, ViewOutcome
+    from station.config import StationConfig
+    from station.simulated import FaultSpec
 
 HELP = """Acquire a calibration dataset: plan views of the ChArUco board on the nominal model,
 move the robot through them (every target checked against the joint limits and the workspace
@@ -31,9 +38,9 @@ KIND@VIEW[:ARG], repeatable, fires a fault as the acquisition reaches that view 
 number, from 1); a fault that fired does not fire again on --resume.
 
 With --sim the station is simulated (20 views unless --views says otherwise); --mount
-eye-to-hand simulates a camera fixed in the cell looking at the board on the flange (the
-in-process robot only; the dataset is a station.dataset/2 folder, which `station calibrate`
-calibrates as eye-to-hand). A config says its setup in [camera.mount] kind. The same --seed
+eye-to-hand simulates a camera fixed in the cell looking at the board on the flange (every
+--robot; the dataset is a station.dataset/2 folder, which `station calibrate` calibrates as
+eye-to-hand). A config says its setup in [camera.mount] kind. The same --seed
 gives the same world, plan and views; the numbers are not bit-exact from run to run: the
 simulated arm runs on a clock that follows wall time (times --time-scale), so where it is
 sampled at each exposure and the encoder noise drawn at each joint reading depend on the
@@ -46,12 +53,14 @@ Examples:
   station acquire --sim --out /tmp/sim-ds        # simulated, no config
   station acquire --sim --robot ur --seed 3 --out /tmp/sim-ur
   station acquire --sim --mount eye-to-hand --out /tmp/sim-e2h
+  station acquire --sim --robot ur --mount eye-to-hand --out /tmp/ur-e2h
   station acquire --sim --sim-fault pstop@4 --out /tmp/sim-pstop
   station acquire --sim --robot ur --sim-fault drop@3:1 --out /tmp/sim-drop
   station acquire --sim --robot kuka --sim-fault rsi-late@2 --out /tmp/rsi
   station acquire --resume runs/2024-04-04        # go on where it stopped
   station acquire --config station.toml --out runs/opt --optimize d
   station acquire --sim --out /tmp/sim-opt --views 12 --optimize d
+  station acquire --sim --plan-seed 7 --views 8 --out /tmp/sim-ver
   station acquire --resume runs/2024-04-04 --config new-ip.toml
 """
 
@@ -71,14 +80,15 @@ class _LazyHelp(TyperCommand):
     """Builds its help text when it is shown: the fault list comes from the simulators, whose import
     (pinocchio, the simulated world) would otherwise weigh on every start-up of ``station``."""
 
+    # Any: typer vendors click privately (typer._click), so its Context and HelpFormatter have no public name
     def format_help(self, ctx: Any, formatter: Any) -> None:
         self.help = _help()
         super().format_help(ctx, formatter)
 
 
-def register(app: typer.Typer) -> None:  # noqa: C901 -- only through the nested acquire_cmd below
+def register(app: typer.Typer) -> None:
     @app.command("acquire", cls=_LazyHelp, help=HELP, short_help="Plan views, move the robot through them and record a dataset (--config, --sim or --resume).")
-    def acquire_cmd(  # noqa: C901 -- one branch per mode (--config, --sim, --resume) and option check; split pending (issue 10)
+    def acquire_cmd(
         config: Path | None = typer.Option(None, "--config", "-c", help="Station config (TOML)."),
         out: Path | None = typer.Option(None, "--out", "-o", help="New dataset folder."),
         resume_dir: Path | None = typer.Option(None, "--resume", help="Continue the dataset in this folder."),
@@ -91,34 +101,14 @@ def register(app: typer.Typer) -> None:  # noqa: C901 -- only through the nested
         yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before the first motion (hardware)."),
         fault: list[str] | None = typer.Option(None, "--sim-fault", help="With --sim: fire a fault KIND@VIEW[:ARG] (repeatable; kinds below)."),
         optimize: str | None = typer.Option(None, "--optimize", help="Choose the views for the identification from a large feasible pool: d (D-optimal) or o1 (observability index); default random views."),
-        mount: str = typer.Option("eye-in-hand", "--mount", help="With --sim: eye-in-hand (camera on the flange) | eye-to-hand (camera fixed, board on the flange; --robot sim)."),
+        mount: str = typer.Option("eye-in-hand", "--mount", help="With --sim: eye-in-hand (camera on the flange) | eye-to-hand (camera fixed, board on the flange)."),
+        plan_seed: int | None = typer.Option(None, "--plan-seed", help="Seed of the view planner (default: the config's [plan] seed; 0 with --sim). Another seed plans other views of the same station: an independent verification set (station calibrate --verify-dataset)."),
     ) -> None:
         from station.errors import StationError
 
-        modes = [m for m, on in (("--config", config is not None and resume_dir is None), ("--sim", sim), ("--resume", resume_dir is not None)) if on]
-        if len(modes) != 1:
-            raise StationError("give exactly one of --config FILE, --sim or --resume DATASET (see station acquire --help)")
-        if sim and config is not None:
-            raise StationError("--sim needs no --config (the simulated station makes its own)")
-        if not sim and (robot != "sim" or arm is not None or seed != 0 or fault is not None or mount != "eye-in-hand"):
-            raise StationError("--robot, --arm, --seed, --mount and --sim-fault apply to --sim only (a config names its "
-                               "devices and says its setup in [camera.mount] kind)")
-        if mount not in ("eye-in-hand", "eye-to-hand"):
-            raise StationError(f"--mount must be eye-in-hand or eye-to-hand, got {mount!r}")
-        if mount == "eye-to-hand" and robot != "sim":
-            raise StationError(f"--mount eye-to-hand simulates the in-process robot only (--robot sim, not {robot!r})")
-        if resume_dir is not None and out is not None:
-            raise StationError("--resume continues the dataset where it is: drop --out")
-        if resume_dir is None and out is None:
-            raise StationError("--out DATASET is required for a new acquisition")
-        if views is not None and views < 1:
-            raise StationError(f"--views must be >= 1, got {views}")
-        if optimize is not None and optimize not in ("d", "o1"):
-            raise StationError(f"--optimize must be d or o1, got {optimize!r}")
-        if optimize is not None and resume_dir is not None:
-            raise StationError("--optimize plans a new acquisition; a resumed one keeps the plan saved in its dataset")
-        if time_scale is not None and not time_scale > 0:
-            raise StationError(f"--time-scale must be > 0, got {time_scale}")
+        _check_options(config=config, out=out, sim=sim, resume_dir=resume_dir, robot=robot, arm=arm, seed=seed,
+                       fault=fault, mount=mount, views=views, optimize=optimize, time_scale=time_scale,
+                       plan_seed=plan_seed)
         if resume_dir is not None:  # checked first: --resume DATASET --config FILE is a resume
             run_resume(resume_dir, config=config, yes=yes, time_scale=time_scale)
             return
@@ -139,16 +129,47 @@ def register(app: typer.Typer) -> None:  # noqa: C901 -- only through the nested
 
             ts = time_scale or DEFAULT_TIME_SCALE.get(robot, 20.0)
             run_sim(out, robot=robot, arm=arm, views=views or DEFAULT_VIEWS, seed=seed, time_scale=ts, faults=specs,
-                    optimize=optimize, mount=mount)
+                    optimize=optimize, mount=mount, plan_seed=plan_seed or 0)
         else:
             assert config is not None
-            run_config(config, out, views=views, yes=yes, optimize=optimize)
+            run_config(config, out, views=views, yes=yes, optimize=optimize, plan_seed=plan_seed)
+
+
+def _check_options(*, config: Path | None, out: Path | None, sim: bool, resume_dir: Path | None, robot: str,
+                   arm: str | None, seed: int, fault: list[str] | None, mount: str, views: int | None,
+                   optimize: str | None, time_scale: float | None, plan_seed: int | None) -> None:
+    """StationError (exit 2) naming the first option `station acquire` cannot run with, before
+    anything is planned, started or moved."""
+    from station.errors import StationError
+
+    modes = [on for on in (config is not None and resume_dir is None, sim, resume_dir is not None) if on]
+    rules = (  # (refused, why), in the order an operator reads the options
+        (len(modes) != 1, "give exactly one of --config FILE, --sim or --resume DATASET (see station acquire --help)"),
+        (sim and config is not None, "--sim needs no --config (the simulated station makes its own)"),
+        (not sim and (robot != "sim" or arm is not None or seed != 0 or fault is not None or mount != "eye-in-hand"),
+         "--robot, --arm, --seed, --mount and --sim-fault apply to --sim only (a config names its "
+         "devices and says its setup in [camera.mount] kind)"),
+        (mount not in ("eye-in-hand", "eye-to-hand"), f"--mount must be eye-in-hand or eye-to-hand, got {mount!r}"),
+        (resume_dir is not None and out is not None, "--resume continues the dataset where it is: drop --out"),
+        (resume_dir is None and out is None, "--out DATASET is required for a new acquisition"),
+        (views is not None and views < 1, f"--views must be >= 1, got {views}"),
+        (optimize is not None and optimize not in ("d", "o1"), f"--optimize must be d or o1, got {optimize!r}"),
+        (optimize is not None and resume_dir is not None,
+         "--optimize plans a new acquisition; a resumed one keeps the plan saved in its dataset"),
+        (time_scale is not None and not time_scale > 0, f"--time-scale must be > 0, got {time_scale}"),
+        (plan_seed is not None and resume_dir is not None,
+         "--plan-seed plans a new acquisition; a resumed one keeps the plan saved in its dataset"),
+        (plan_seed is not None and plan_seed < 0, f"--plan-seed must be >= 0, got {plan_seed}"),
+    )
+    for refused, why in rules:
+        if refused:
+            raise StationError(why)
 
 
 # ----------------------------------------------------------------------------------------------
 
 
-def _prompt() -> Any:
+def _prompt() -> Callable[[str], bool] | None:
     """typer.confirm when a person is at a terminal, else None (then --yes is required)."""
     if sys.stdin is not None and sys.stdin.isatty():
         from station.acquire import default_sigint
@@ -161,7 +182,7 @@ def _prompt() -> Any:
     return None
 
 
-def logged_progress(folder: Path | None) -> Any:
+def logged_progress(folder: Path | None) -> RichProgress:
     """The acquisition's rich progress bar that also records to station.log: the log moves into
     the dataset folder as soon as the acquisition has created it (``start`` is called then), so a
     run refused before that leaves no file behind."""
@@ -180,7 +201,7 @@ def logged_progress(folder: Path | None) -> Any:
             logger.info("acquiring %d views (%d of %d planned already recorded)", total, done, planned)
             super().start(total, done, planned)
 
-        def end(self, outcome: Any) -> None:
+        def end(self, outcome: ViewOutcome) -> None:
             logger.info("view %s: %s%s (%.2f s)", outcome.view, outcome.status,
                         f": {outcome.reason}" if outcome.reason else "", outcome.seconds)
             super().end(outcome)
@@ -197,7 +218,7 @@ def _unattended() -> bool:
     return _prompt() is None
 
 
-def _finish(fn: Any, robot: Any) -> None:
+def _finish(fn: Callable[[StopRequest], AcquireResult], robot: Stoppable) -> None:
     """Run an acquisition, turning an interrupt into exit code 130 and a device fault into one
     line and exit code 4 (the arm's stop confirmed) or 5 (not), and printing the summary."""
     from station.acquire import (
@@ -232,31 +253,42 @@ def _finish(fn: Any, robot: Any) -> None:
         typer.echo(line)
 
 
-def warn_if_too_few_views(views: int, urdf: Path, base_frame: str, flange_frame: str) -> None:
-    """A warning line (before anything moves) when `station calibrate` with its default 25 %
-    held out could not identify the model from this many views (calib.sanity's rule)."""
-    import logging
-
+def views_needed(urdf: Path, base_frame: str, flange_frame: str) -> tuple[int, int] | None:
+    """(parameters, fewest views) for which `station calibrate` with its default 25 % held out can
+    identify the model (calib.sanity's rule); None when the URDF does not load (the acquisition
+    itself reports a bad URDF, with its own message)."""
+    from calib.errors import ModelError
     from calib.model import KinematicModel
     from calib.sanity import min_identification_shots, structural_parameter_count
 
     try:
         model = KinematicModel.from_urdf(Path(urdf).read_text(), base_frame, flange_frame)
-    except Exception:  # the acquisition itself reports a bad URDF, with its own message
-        return
+    except (OSError, ModelError):
+        return None
     p = structural_parameter_count(model)
     need = min_identification_shots(p)
+    enough = next(n for n in range(need, 4 * need + 8) if n - int(round(0.25 * n)) >= need)
+    return p, enough
+
+
+def warn_if_too_few_views(views: int, urdf: Path, base_frame: str, flange_frame: str) -> None:
+    """A warning line (before anything moves) when `station calibrate` with its default 25 %
+    held out could not identify the model from this many views (calib.sanity's rule)."""
+    import logging
+
+    needed = views_needed(urdf, base_frame, flange_frame)
+    if needed is None or views >= needed[1]:
+        return
+    p, enough = needed
     ident = views - int(round(0.25 * views))
-    if ident < need:
-        enough = next(n for n in range(need, 4 * need + 8) if n - int(round(0.25 * n)) >= need)
-        msg = (f"{views} views give {ident} identification shots with calibrate's default 25 % held out; "
-               f"{p} parameters need at least {need}: ask for at least {enough} views")
-        logging.getLogger("station.acquire").warning("%s", msg)
-        typer.secho(f"warning: {msg}", fg=typer.colors.YELLOW, err=True)
+    msg = (f"{views} views give {ident} identification shots with calibrate's default 25 % held out; "
+           f"{p} parameters need more: ask for at least {enough} views")
+    logging.getLogger("station.acquire").warning("%s", msg)
+    typer.secho(f"warning: {msg}", fg=typer.colors.YELLOW, err=True)
 
 
 def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, time_scale: float,
-            faults: Any = (), optimize: str | None = None, mount: str = "eye-in-hand") -> None:
+            faults: Iterable[str | FaultSpec] = (), optimize: str | None = None, mount: str = "eye-in-hand", plan_seed: int = 0) -> None:
     """`station acquire --sim`: build the simulated station and acquire into out (faults: specs)."""
     from station.simulated import DEFAULT_ARM, acquire_simulated, world_for
 
@@ -265,10 +297,10 @@ def run_sim(out: Path, *, robot: str, arm: str | None, views: int, seed: int, ti
         warn_if_too_few_views(views, world.urdf_path, world.base_frame, world.flange_frame)
     progress = logged_progress(out)
 
-    def go(stop: Any) -> Any:
+    def go(stop: StopRequest) -> AcquireResult:
         return acquire_simulated(out, robot=robot, arm=arm, seed=seed, views=views, time_scale=time_scale,
                                  progress=progress, stop=stop, faults=faults, preflight=_unattended(),
-                                 optimize=optimize, mount=mount)
+                                 optimize=optimize, mount=mount, plan_seed=plan_seed)
 
     _finish(go, _ByStopRequest())
 
@@ -282,7 +314,7 @@ class _ByStopRequest:
         pass
 
 
-def open_devices(cfg: Any) -> tuple[Any, Any, Any]:
+def open_devices(cfg: StationConfig) -> tuple[Robot, Camera, Instrument | None]:
     """(robot, camera, instrument or None) from the config's addresses (sim:// registers the
     simulator schemes: the simulated station is the only reason station imports mocks)."""
     from drivers.registry import open_camera, open_instrument, open_robot
@@ -299,7 +331,7 @@ def open_devices(cfg: Any) -> tuple[Any, Any, Any]:
     return robot, camera, instrument
 
 
-def _close(*devices: Any) -> None:
+def _close(*devices: Robot | Camera | Instrument | None) -> None:
     for d in devices:
         if d is None:
             continue
@@ -309,14 +341,15 @@ def _close(*devices: Any) -> None:
             pass
 
 
-def _clock_for(robot: Any) -> Any:
+def _clock_for(robot: Robot) -> Clock:
     from station.acquire import RealClock
 
-    clock = getattr(robot, "clock", None)  # a simulator brings its own time base
+    clock: Clock | None = getattr(robot, "clock", None)  # a simulator brings its own time base
     return clock if clock is not None and hasattr(clock, "now") and hasattr(clock, "sleep") else RealClock()
 
 
-def run_config(config: Path, out: Path, *, views: int | None, yes: bool, optimize: str | None = None) -> None:
+def run_config(config: Path, out: Path, *, views: int | None, yes: bool, optimize: str | None = None,
+               plan_seed: int | None = None) -> None:
     """`station acquire --config FILE --out DATASET`."""
     from dataclasses import replace
 
@@ -326,6 +359,8 @@ def run_config(config: Path, out: Path, *, views: int | None, yes: bool, optimiz
     cfg = load_config(config)
     if views is not None:
         cfg = replace(cfg, plan=replace(cfg.plan, views=views))
+    if plan_seed is not None:
+        cfg = replace(cfg, plan=replace(cfg.plan, seed=plan_seed))
     warn_if_too_few_views(cfg.plan.views, cfg.robot.urdf, cfg.robot.base_frame, cfg.robot.flange_frame)
     robot, camera, instrument = open_devices(cfg)
     try:

@@ -28,6 +28,7 @@ from mocks.ur_controller import (
     ports_free,
     start_ur_simulator,
 )
+from mocks.ur_controller.rtde import text_message
 
 TIME_SCALE = 2.0
 _rng = random.SystemRandom()
@@ -177,6 +178,24 @@ def test_input_recipes_in_use_and_register_writes(sim):
             break
         time.sleep(0.05)
     assert body == b"\x01INT32"
+
+
+def test_refusals_are_text_messages_verbatim(sim):
+    """What the controller answers to packages it cannot take, byte for byte (v2: a text message
+    from "RTDE" at level 1; v1: the level byte, then the text)."""
+    c = Rtde(sim.host)
+    try:
+        assert c.request(ord("V"), struct.pack(">H", 3)) == (86, b"\x00")  # v3 refused: still v1
+        assert c.request(ord("Z"), b"x") == (ord("M"), b"\x01unknown RTDE package type 90")
+        assert c.request(ord("V"), struct.pack(">H", 2)) == (86, b"\x01")
+        assert c.request(ord("S")) == (ord("S"), b"\x00")  # no recipe yet: start refused
+        assert c.request(ord("U"), b"\x05") == (ord("M"), text_message("data package for unknown input recipe 5", "RTDE", 1))
+        assert c.request(ord("I"), b"input_int_register_23") == (ord("I"), b"\x01INT32")
+        assert c.request(ord("U"), b"\x01\x00\x00") == (ord("M"), text_message("input recipe 1: 2 bytes, expected 4", "RTDE", 1))
+        assert c.request(ord("O"), struct.pack(">d", 501.0) + b"timestamp") == (ord("O"), b"\x00DOUBLE")  # > 500 Hz
+        assert c.request(ord("P")) == (ord("P"), b"\x01")
+    finally:
+        c.close()
 
 
 def _dashboard(host: str, lines: list[str]) -> tuple[str, list[str]]:
@@ -386,6 +405,66 @@ def test_movel_command_code_over_raw_registers():
         s = np.linalg.norm(np.array(row[3:6]) - p1[:3]) / L
         assert 0.3 < s < 0.95  # stopped short of p0
         assert st["command_counts"] == {"movel": 2, "stopj": 1}
+    finally:
+        c.close()
+        sim.stop()
+
+
+def test_script_queries_and_an_unemulated_command_over_raw_registers():
+    """is_steady (47) answers in int register 1, get_tcp_offset (40) in doubles 0-5 what set_tcp
+    (29) set, each then "done"; a command the emulation lacks (set_std_digital_out, 13) stops the program with its
+    name in the runtime error, verbatim."""
+    sim = _start()
+    c = Rtde(sim.host)
+    try:
+        _start_control_program(sim)
+        c.request(ord("V"), struct.pack(">H", 2))
+        outs = ",".join(["output_int_register_24", "output_int_register_25"]
+                        + [f"output_double_register_{24 + i}" for i in range(6)]).encode()
+        c.request(ord("O"), struct.pack(">d", 500.0) + outs)
+        regs = ",".join(["input_int_register_24"] + [f"input_double_register_{24 + i}" for i in range(8)]
+                        + ["input_int_register_25"]).encode()
+        assert c.request(ord("I"), regs)[1].startswith(b"\x01")
+        c.request(ord("S"))
+        fmt = struct.Struct(">B i i 6d")
+
+        def wait_for(pred, timeout_s=3.0):
+            deadline = time.monotonic() + timeout_s
+            while True:
+                k, p = c.recv_frame()
+                if k == ord("U"):
+                    row = fmt.unpack(p)
+                    if pred(row):
+                        return row
+                assert time.monotonic() < deadline
+
+        def send(cmd, vals=(0.0,) * 6):
+            c.s.sendall(frame(ord("U"), struct.pack(">Bi8di", 1, cmd, *vals, 0.0, 0.0, 0)))
+
+        wait_for(lambda r: r[1] == 1)
+        send(47)  # is_steady
+        assert wait_for(lambda r: r[1] == 2)[2] == 1  # at rest
+        send(0)
+        wait_for(lambda r: r[1] == 1)
+        send(29, (0.0, 0.01, 0.15, 0.0, 0.0, 0.5))  # set_tcp
+        wait_for(lambda r: r[1] == 2)
+        send(0)
+        wait_for(lambda r: r[1] == 1)
+        send(40)  # get_tcp_offset
+        row = wait_for(lambda r: r[1] == 2)
+        assert row[3:9] == (0.0, 0.01, 0.15, 0.0, 0.0, 0.5)
+        send(0)
+        wait_for(lambda r: r[1] == 1)
+        send(13)  # set_std_digital_out
+        deadline = time.monotonic() + 2.0
+        while sim.control.status()["runtime_state"] != "STOPPED":
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        assert sim.control.status()["last_error"] == (
+            "runtime error in rtde_control: set_std_digital_out is not emulated by the UR simulator (moveJ, moveL, "
+            "stopJ/stopL, stopScript, kinematics queries and setters are)")
+        assert sim.control.status()["command_counts"] == {"is_steady": 1, "set_tcp": 1, "get_tcp_offset": 1,
+                                                        "set_std_digital_out": 1}
     finally:
         c.close()
         sim.stop()
