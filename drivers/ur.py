@@ -38,7 +38,7 @@ import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
 from enum import IntEnum, IntFlag
-from typing import Any, SupportsInt
+from typing import Any, Generic, Protocol, SupportsInt, TypeVar, TypeVarTuple
 from urllib.parse import parse_qsl, urlsplit
 
 import numpy as np
@@ -53,6 +53,61 @@ from drivers.ur_rtde_host import HostDied, RtdeHost
 
 F64 = NDArray[np.float64]
 log = logging.getLogger("drivers.ur")
+_R = TypeVar("_R")
+_R_co = TypeVar("_R_co", covariant=True)
+_Ts = TypeVarTuple("_Ts")
+# Any only in URConfig.from_options: option values (strings from the address query, or any type from
+# keywords) are converted to each field's type at run time and go by name into replace().
+
+
+# The surface of ur_rtde 1.6.5 this driver calls (signatures from the bindings' own docstrings).
+# The objects are drivers.ur_rtde_host.Remote proxies (any method name forwards to the ur_rtde
+# process), so these Protocols only state what we rely on; nothing checks them at run time.
+class _AsyncProgress(Protocol):
+    """rtde_control.AsyncOperationStatus (a picklable copy of it, through the proxy)."""
+
+    def isAsyncOperationRunning(self) -> bool: ...
+    def operationId(self) -> int: ...
+    def value(self) -> int: ...
+
+
+class _Receive(Protocol):
+    """rtde_receive.RTDEReceiveInterface."""
+
+    def isConnected(self) -> bool: ...
+    def getTimestamp(self) -> float: ...
+    def getActualQ(self) -> list[float]: ...
+    def getActualQd(self) -> list[float]: ...
+    def getActualTCPPose(self) -> list[float]: ...
+    def getRobotMode(self) -> int: ...
+    def getSafetyMode(self) -> int: ...
+    def getSafetyStatusBits(self) -> int: ...
+    def getRuntimeState(self) -> int: ...
+
+
+class _Control(Protocol):
+    """rtde_control.RTDEControlInterface."""
+
+    def isConnected(self) -> bool: ...
+    def isProgramRunning(self) -> bool: ...
+    def moveJ(self, q: list[float], speed: float, acceleration: float, asynchronous: bool, /) -> bool: ...
+    def moveL(self, pose: list[float], speed: float, acceleration: float, asynchronous: bool, /) -> bool: ...
+    # 1.6.5 returns None; stop() takes a False as the controller's refusal.
+    def stopJ(self, a: float, asynchronous: bool, /) -> bool | None: ...
+    def stopL(self, a: float, asynchronous: bool, /) -> bool | None: ...
+    def getTCPOffset(self) -> list[float]: ...
+    def reuploadScript(self) -> bool: ...
+    def stopScript(self) -> None: ...
+    def getAsyncOperationProgressEx(self) -> _AsyncProgress: ...
+
+
+class _Dashboard(Protocol):
+    """dashboard_client.DashboardClient (its other commands go by name through URRobot._dashboard)."""
+
+    def connect(self, timeout_ms: int, /) -> None: ...
+    def isConnected(self) -> bool: ...
+    def polyscopeVersion(self) -> str: ...
+
 
 _FLAG_UPLOAD_SCRIPT = 1  # ur_rtde's RTDEControlInterface.FLAG_UPLOAD_SCRIPT
 JOINT_NAMES = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
@@ -235,21 +290,25 @@ def T_to_pose(T: ArrayLike) -> F64:
     return np.concatenate([T[:3, 3], se3.R_to_rotvec(T[:3, :3])])
 
 
-class _Worker:
+class _Worker(Generic[_R_co]):
     """Run one blocking ur_rtde call in a thread with a deadline (the bindings release the GIL)."""
 
-    def __init__(self, fn: Callable[..., Any], *args: Any) -> None:
-        self.result: Any = None
+    def __init__(self, fn: Callable[[*_Ts], _R_co], *args: *_Ts) -> None:
+        self._out: list[_R_co] = []  # fn's result, once it returned
         self.error: BaseException | None = None
-        self._fn, self._args = fn, args
-        self.thread = threading.Thread(target=self._run, daemon=True, name="ur-rtde-call")
+        self.thread = threading.Thread(target=self._run, args=(fn, args), daemon=True, name="ur-rtde-call")
         self.thread.start()
 
-    def _run(self) -> None:
+    def _run(self, fn: Callable[[*_Ts], _R_co], args: tuple[*_Ts]) -> None:
         try:
-            self.result = self._fn(*self._args)
+            self._out.append(fn(*args))
         except BaseException as e:  # handed to the caller
             self.error = e
+
+    @property
+    def result(self) -> _R_co:
+        """fn's result (after wait() returned True with no error)."""
+        return self._out[0]
 
     def wait(self, timeout_s: float) -> bool:
         self.thread.join(timeout_s)
@@ -411,19 +470,19 @@ def line_fraction(T0: ArrayLike, T1: ArrayLike, T: ArrayLike) -> float:
 class URRobot:
     """A UR e-Series arm behind ur_rtde. Thread-safe for one caller plus readers."""
 
-    def __init__(self, address: str, config: URConfig | None = None, **options: Any) -> None:
+    def __init__(self, address: str, config: URConfig | None = None, **options: object) -> None:
         host, query = parse_address(address)
         self.address = address
         self.host = host
         self.config = URConfig.from_options(config, **{**query, **options})
-        self._rx: Any = None
-        self._ctrl: Any = None
-        self._db: Any = None
+        self._rx: _Receive | None = None
+        self._ctrl: _Control | None = None
+        self._db: _Dashboard | None = None
         self._motion: URMotion | None = None
         self._cmd_lock = threading.RLock()
         self._db_lock = threading.Lock()
         self._rx_lock = threading.RLock()
-        self._pending: _Worker | None = None
+        self._pending: _Worker[object] | None = None
         self._rtde: RtdeHost | None = None  # the process holding this robot's ur_rtde objects
         self._link_gen = 0  # increments at every reset of the link (a move started before is void)
         self._link_lost = ""  # why the link was last reset
@@ -477,7 +536,7 @@ class URRobot:
 
     def _connect_dashboard(self) -> None:
         try:
-            db = self._host().new("dashboard_client", "DashboardClient", self.host)
+            db: _Dashboard = self._host().new("dashboard_client", "DashboardClient", self.host)
         except HostDied as e:
             raise ConnectionLostError(f"UR {self.address}: {e}") from e
         try:
@@ -490,8 +549,8 @@ class URRobot:
         self._db = db
         log.info("UR %s: dashboard connected (%s)", self.address, self.polyscope_version)
 
-    def _reconnect_receive(self, first: bool = False) -> None:
-        """(Re)create the receive interface, bounded attempts. ConnectionLostError naming the address
+    def _reconnect_receive(self, first: bool = False) -> _Receive:
+        """(Re)create the receive interface (returned, and kept), bounded attempts. ConnectionLostError naming the address
         when it cannot be made; DriverTimeoutError when the controller accepts the connection but
         sends no data (not answering): that is not retried, a stalled controller stays stalled."""
         with self._rx_lock:
@@ -506,7 +565,7 @@ class URRobot:
                          "connecting" if first else "reconnecting", i + 1, attempts)
                 try:
                     # The constructor connects and waits for the first package (in the ur_rtde process).
-                    rx = self._host().new("rtde_receive", "RTDEReceiveInterface", self.host, self.config.frequency_hz,
+                    rx: _Receive = self._host().new("rtde_receive", "RTDEReceiveInterface", self.host, self.config.frequency_hz,
                                           RECEIVE_VARIABLES, False, False, self.config.rt_priority)
                 except HostDied:
                     self._check_host()
@@ -518,7 +577,7 @@ class URRobot:
                     self._rx = rx
                     self._last_ts = None
                     self._last_ts_wall = time.monotonic()
-                    return
+                    return rx
                 last = RuntimeError("connected, but no data arrived")
                 silent = True
                 break
@@ -531,7 +590,7 @@ class URRobot:
                 f"{'could not be made' if first else 'lost'} ({last}); "
                 f"{attempts} attempt{'s' if attempts > 1 else ''} failed") from last
 
-    def _live_rx(self) -> Any:
+    def _live_rx(self) -> _Receive:
         """The receive interface with fresh data (newer than the last read), reconnecting if needed.
 
         A link in doubt (the connection closed, or no package for stale_after_s) is never left to
@@ -545,6 +604,8 @@ class URRobot:
             self._reconnect_receive()  # after a crash or a reset: connect anew (the dashboard when needed)
         with self._rx_lock:
             rx = self._rx
+            if rx is None:  # reset by another thread since
+                raise ConnectionLostError(f"UR {self.address}: the RTDE connection was reset ({self._link_lost or 'closed'})")
             # Fresh = a package newer than the last one seen, or the last one if it arrived within
             # ~2 periods. Otherwise wait for the next package up to stale_after_s.
             recent = 2.5 / self.config.frequency_hz
@@ -565,7 +626,7 @@ class URRobot:
                 time.sleep(0.0005)
             self._reset_link(why, silent)
             try:
-                self._reconnect_receive()
+                rx = self._reconnect_receive()
             except DriverError as e:
                 err = DriverTimeoutError if silent and isinstance(e, DriverTimeoutError) else ConnectionLostError
                 cause = "the controller is not answering" if silent else "connection lost"
@@ -574,7 +635,7 @@ class URRobot:
                 short = short.replace(f"RTDE connection to {self.host}:30004 lost ", "")
                 short = short.replace(f"(Error: Could not connect to: {self.host} at 30004, verify the IP)", "could not connect")
                 raise err(f"UR {self.address}: {cause}: {why}; connecting again failed: {short}") from e
-            return self._rx
+            return rx
 
     def _reset_link(self, why: str, silent: bool = False) -> None:
         """End the ur_rtde process (every connection of this robot) because its link is in doubt;
@@ -608,20 +669,21 @@ class URRobot:
                     f"UR {self.address}: robot mode is {_name(RobotMode, mode)}, not RUNNING; power it on "
                     "and release the brakes on the pendant, or set power_on=True")
             self.power_on()
-        self._open_control()
+        ctrl = self._open_control()
         # The driver turns the TCP pose into the flange pose: the controller must use the TCP we assume.
-        offset = np.asarray(self._ctrl_call("getTCPOffset", self._ctrl.getTCPOffset), float)
+        offset = np.asarray(self._ctrl_call("getTCPOffset", ctrl.getTCPOffset), dtype=np.float64)
         if offset.shape == (6,) and not np.allclose(offset, self.config.tcp_offset, atol=1e-6):
             raise DriverError(
                 f"UR {self.address}: the controller's TCP offset is {_fmt(offset)} but the driver is configured "
                 f"for {_fmt(self.config.tcp_offset)}; set the TCP on the pendant or configure tcp_offset")
 
-    def _open_control(self) -> None:
+    def _open_control(self) -> _Control:
+        """Create the control interface (kept, and returned)."""
         with self._cmd_lock:
             self._ctrl = None  # an old one stays in the ur_rtde process until close
             try:
                 # Connects, uploads the script and waits for it to run (in the ur_rtde process).
-                ctrl = self._host().new("rtde_control", "RTDEControlInterface", self.host, self.config.frequency_hz,
+                ctrl: _Control = self._host().new("rtde_control", "RTDEControlInterface", self.host, self.config.frequency_hz,
                                         _FLAG_UPLOAD_SCRIPT, 50002, self.config.rt_priority)
             except HostDied:
                 self._check_host()
@@ -631,8 +693,9 @@ class URRobot:
             if not ctrl.isConnected() or not ctrl.isProgramRunning():
                 raise DriverError(f"UR {self.address}: the control script does not run ({self._state_text()})")
             self._ctrl = ctrl
+            return ctrl
 
-    def _live_ctrl(self) -> Any:
+    def _live_ctrl(self) -> _Control:
         """The control interface, connected with its program running (re-created when needed)."""
         self._check_host()
         if self._ctrl is not None and not self._ctrl.isConnected():
@@ -673,7 +736,7 @@ class URRobot:
 
     # ------------------------------------------------------------------ calls with deadlines
 
-    def _call(self, fn: Callable[..., Any], *args: Any, what: str, timeout_s: float | None = None) -> Any:
+    def _call(self, fn: Callable[[*_Ts], _R], *args: *_Ts, what: str, timeout_s: float | None = None) -> _R:
         timeout_s = self.config.command_timeout_s if timeout_s is None else timeout_s
         w = _Worker(fn, *args)
         if not w.wait(timeout_s):
@@ -682,7 +745,7 @@ class URRobot:
             raise _classify(w.error, f"UR {self.address}: {what} failed")
         return w.result
 
-    def _ctrl_call(self, what: str, fn: Callable[..., Any], *args: Any, timeout_s: float | None = None) -> Any:
+    def _ctrl_call(self, what: str, fn: Callable[[*_Ts], _R], *args: *_Ts, timeout_s: float | None = None) -> _R:
         """A control-interface command; on a missed deadline the program is stopped to abort it."""
         timeout_s = self.config.command_timeout_s if timeout_s is None else timeout_s
         with self._cmd_lock:
@@ -703,7 +766,7 @@ class URRobot:
             raise DriverTimeoutError(f"UR {self.address}: the controller did not acknowledge {what} within "
                                      f"{timeout_s:g} s (slow or unresponsive controller); {note}")
 
-    def _dashboard(self, name: str, method: str, *args: Any, timeout_s: float = 3.0) -> Any:
+    def _dashboard(self, name: str, method: str, timeout_s: float = 3.0) -> object:
         if self._db is None and (self._crashed or self._link_lost):
             self._check_host()
             self._connect_dashboard()  # the link was reset: the dashboard client went with it
@@ -713,7 +776,8 @@ class URRobot:
             if not self._db.isConnected():
                 self._call(self._db.connect, int(self.config.connect_timeout_s * 1000), what="dashboard reconnect",
                            timeout_s=self.config.connect_timeout_s + 1.0)
-            return self._call(getattr(self._db, method), *args, what=f"dashboard {name}", timeout_s=timeout_s)
+            fn: Callable[[], object] = getattr(self._db, method)  # powerOn, stop, programState, ... (no arguments)
+            return self._call(fn, what=f"dashboard {name}", timeout_s=timeout_s)
 
     # ------------------------------------------------------------------ reading
 
@@ -1091,9 +1155,9 @@ def _classify(e: BaseException, prefix: str) -> DriverError:
     return DriverError(f"{prefix}: {type(e).__name__}: {text}")
 
 
-def open_ur(address: str, **options: Any) -> URRobot:
+def open_ur(address: str, config: URConfig | None = None, **options: object) -> URRobot:
     """Registry factory: a URRobot for ``ur://HOST`` (not yet connected)."""
-    return URRobot(address, **options)
+    return URRobot(address, config, **options)
 
 
 register("robot", "ur", open_ur)
