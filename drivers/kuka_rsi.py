@@ -48,11 +48,11 @@ import sys
 import threading
 import time
 from array import array
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields, replace
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict, TypeVar, TypeVarTuple, cast
 from urllib.parse import parse_qsl, urlsplit
 
 import numpy as np
@@ -64,6 +64,10 @@ from drivers.protocols import RobotState
 from drivers.registry import register
 
 F64 = NDArray[np.float64]
+_R = TypeVar("_R")
+_Ts = TypeVarTuple("_Ts")
+# Any only for option values (from the address query, keywords or the child's JSON spec) that go by
+# field name into RsiConfig: each is checked by the dataclass (TypeError/ValueError -> AddressError).
 
 DEG = math.pi / 180.0
 
@@ -294,6 +298,24 @@ class RsiStats:
     sent_ns: array[int] = field(default_factory=lambda: array("q"))
 
 
+class RsiSnapshot(TypedDict):
+    """The session's state at one instant (``_RsiCore.snapshot()``; a plain dict across the process)."""
+
+    session: bool  # the controller's first packet arrived
+    lost: str | None  # why the controller stopped RSI (None while it runs)
+    enabled: bool  # enable_motion() was called
+    moving: bool
+    delay: int  # RsiStats.controller_delay
+    missed: int  # RsiStats.missed_packets
+    not_applied: int  # RsiStats.replies_not_applied
+    peer: tuple[str, int] | None  # the controller's (host, port), once it sent
+    last_bad: str  # the last datagram that could not be parsed, as text ("" for none)
+    address: str
+    ref_deg: list[float]  # axis pose at RSI_ON (ASPos), deg
+    packets: int  # RsiStats.packets
+    realtime: dict[str, object]  # realtime_status()
+
+
 _CART = (b"X", b"Y", b"Z", b"A", b"B", b"C")
 _floor = math.floor
 _ERRORS: dict[str, type[DriverError]] = {
@@ -385,7 +407,7 @@ class _RsiCore:
         # The kernel stamps each datagram on arrival: the driver's latency then includes its wake-up.
         self._kernel_ts = realtime.enable_rx_timestamps(s)
         self._sock = s
-        port = s.getsockname()[1]
+        port: int = s.getsockname()[1]  # (host, port) for AF_INET
         self.address = f"kuka-rsi://{self.cfg.host}:{port}"
         self._thread = threading.Thread(target=self._loop, name=f"rsi-{port}", daemon=True)
         self._thread.start()
@@ -483,7 +505,7 @@ class _RsiCore:
         i = self._ring_i
         return self._latest, self._ring[i], self._ring[(i + 1) & 7]
 
-    def snapshot(self) -> dict[str, Any]:
+    def snapshot(self) -> RsiSnapshot:
         mv = self._move or self._pending
         return {
             "session": self._session.is_set(),
@@ -778,7 +800,7 @@ def _serve_child(fd: int, spec: str) -> None:
         except (EOFError, OSError):  # parent gone: stop answering, the controller will stop RSI
             break
         try:
-            res: Any = ("ok", getattr(core, name)(*args))
+            res: tuple[str, object] = ("ok", getattr(core, name)(*args))
         except DriverError as e:
             res = ("err", (type(e).__name__, str(e)))
         except Exception as e:  # a bug: report it rather than hang the parent
@@ -804,7 +826,7 @@ def _config_to_json(cfg: RsiConfig) -> str:
 
 
 def _config_from_json(spec: str) -> RsiConfig:
-    def tup(v: Any) -> Any:
+    def tup(v: object) -> Any:  # JSON arrays back to the config's tuples
         return tuple(tup(x) for x in v) if isinstance(v, list) else v
 
     return RsiConfig(**{k: tup(v) for k, v in json.loads(spec).items()})
@@ -832,7 +854,9 @@ class _CoreProcess:
         self._lock = threading.Lock()
         self._broken = ""
 
-    def _call(self, name: str, *args: Any, timeout_s: float = 30.0) -> Any:
+    def _call(self, method: Callable[[_RsiCore, *_Ts], _R], *args: *_Ts, timeout_s: float = 30.0) -> _R:
+        """Run ``_RsiCore.<method>(*args)`` in the child; its result (pickled) or its DriverError."""
+        name = method.__name__
         with self._lock:
             if self._broken:
                 raise ConnectionLostError(self._broken)
@@ -849,7 +873,7 @@ class _CoreProcess:
                 raise ConnectionLostError(self._broken) from e
         if tag == "err":
             _raise(val)
-        return val
+        return cast(_R, val)  # the child ran the same method: what it returned, unpickled
 
     def start(self) -> int:
         if not self._conn.poll(30.0):
@@ -863,36 +887,36 @@ class _CoreProcess:
         return int(val)
 
     def wait_session(self, timeout_s: float) -> bool:
-        return bool(self._call("wait_session", timeout_s, timeout_s=timeout_s + 30.0))
+        return bool(self._call(_RsiCore.wait_session, timeout_s, timeout_s=timeout_s + 30.0))
 
     def enable(self) -> None:
-        self._call("enable")
+        self._call(_RsiCore.enable)
 
     def plan_move(self, q_deg: list[float], speed: float, accel: float) -> int:
-        return int(self._call("plan_move", q_deg, speed, accel))
+        return int(self._call(_RsiCore.plan_move, q_deg, speed, accel))
 
     def stop(self, wait_s: float) -> None:
-        self._call("stop", wait_s, timeout_s=wait_s + 30.0)
+        self._call(_RsiCore.stop, wait_s, timeout_s=wait_s + 30.0)
 
     def move_status(self, mid: int) -> tuple[bool, float, bool, tuple[str, str] | None]:
-        return self._call("move_status", mid)
+        return self._call(_RsiCore.move_status, mid)
 
     def packets(self) -> tuple[bytes, tuple[int, bytes], tuple[int, bytes]]:
-        return self._call("packets")
+        return self._call(_RsiCore.packets)
 
-    def snapshot(self) -> dict[str, Any]:
-        return self._call("snapshot")
+    def snapshot(self) -> RsiSnapshot:
+        return self._call(_RsiCore.snapshot)
 
     def stats(self) -> RsiStats:
-        return self._call("stats")
+        return self._call(_RsiCore.stats)
 
     def realtime_status(self) -> dict[str, object]:
-        return self._call("realtime_status")
+        return self._call(_RsiCore.realtime_status)
 
     def close(self) -> None:
         if self._proc.poll() is None:
             try:
-                self._call("close", timeout_s=5.0)
+                self._call(_RsiCore.close, timeout_s=5.0)
             except DriverError:
                 pass
             try:
@@ -1086,7 +1110,8 @@ class KukaRsiRobot:
             return np.zeros(self._n)
         a1 = np.asarray(self._attrs(p1, self._b_actual, self._b_names))
         a0 = np.asarray(self._attrs(p0, self._b_actual, self._b_names))
-        return (a1 - a0) * DEG / ((k1 - k0) * self.config.cycle_s)
+        v: F64 = (a1 - a0) * DEG / ((k1 - k0) * self.config.cycle_s)
+        return v
 
     def read_flange_pose(self) -> F64:
         """(4, 4) T_base_flange from RIst: the controller's own nominal model (with its $TOOL/$BASE)."""
@@ -1134,13 +1159,14 @@ class KukaRsiRobot:
             return RobotState(connected=False, moving=False, detail=f"not listening on {self.address}")
         snap = self._core.snapshot()
         connected = bool(snap["session"]) and not snap["lost"]
+        peer = snap["peer"]  # set before the session is (by the receive thread)
         if snap["lost"]:
             detail = f"RSI stopped by controller: {snap['lost']}"
-        elif not snap["session"]:
+        elif not snap["session"] or peer is None:
             detail = f"waiting for RSI packets on {self.address}"
         else:
             detail = (
-                f"{self.config.correction_mode} corrections from {snap['peer'][0]}:{snap['peer'][1]}; "
+                f"{self.config.correction_mode} corrections from {peer[0]}:{peer[1]}; "
                 f"controller Delay={snap['delay']}, missed packets={snap['missed']}, "
                 f"replies not applied={snap['not_applied']}"
             )
@@ -1199,7 +1225,7 @@ class KukaRsiRobot:
             self._core.stop(5.0)
 
 
-def _coerce(v: str, default: Any) -> Any:
+def _coerce(v: str, default: object) -> object:
     if isinstance(default, bool):
         return v.lower() in ("1", "true", "yes")
     if isinstance(default, int):
@@ -1213,8 +1239,8 @@ def _coerce(v: str, default: Any) -> Any:
     return v
 
 
-def _factory(address: str, **options: Any) -> KukaRsiRobot:
-    return KukaRsiRobot(address, **options)
+def _factory(address: str, *, backend: str = "process", **options: object) -> KukaRsiRobot:
+    return KukaRsiRobot(address, backend=backend, **options)
 
 
 register("robot", "kuka-rsi", _factory)
