@@ -36,8 +36,10 @@ from typing import Any
 
 from drivers.errors import ConnectionLostError
 
-# Any only for what ur_rtde's (untyped, compiled) methods return through the proxy: the values
-# cross the process boundary as pickled and drivers/ur.py reads them as ur_rtde documents them.
+# Any only for what ur_rtde's (untyped, compiled) methods return: in the child (_plain, which
+# duck-types it) and through Remote's forwarded methods, whose results cross the process boundary
+# pickled; drivers/ur.py states the surface it reads as Protocols, which a Remote satisfies through
+# __getattr__ only because these return Any. RtdeHost's own calls return object.
 
 log = logging.getLogger("drivers.ur.rtde")
 _WARN = re.compile(r"exception|error|refused|fail|lost|timeout|timed out|cancel", re.IGNORECASE)
@@ -218,7 +220,7 @@ class RtdeHost:
             return f"the {self.label} process died ({'signal ' + signal.Signals(-rc).name if rc < 0 else f'exit code {rc}'})"
         return self._dead
 
-    def _request(self, op: str, oid: int, name: str, args: tuple[object, ...]) -> Any:
+    def _request(self, op: str, oid: int, name: str, args: tuple[object, ...]) -> object:
         if self._dead:
             raise HostDied(self._dead)
         rid = next(self._ids)
@@ -253,7 +255,7 @@ class RtdeHost:
         self._objects.append(r)
         return r
 
-    def call(self, oid: int, name: str, args: tuple[object, ...]) -> Any:
+    def call(self, oid: int, name: str, args: tuple[object, ...]) -> object:
         return self._request("call", oid, name, args)
 
     def close(self, disconnect_timeout_s: float = 2.0) -> None:
