@@ -219,6 +219,14 @@ def stdout_console():
     return console if console.is_terminal else Console(width=150)
 
 
+def iterations_text(n: int) -> str:
+    """"in N iterations", or what 0 means: the solver's warm start (for the weighted mode, the fit
+    its encoder-noise estimate ended on) already met the stopping rule."""
+    if n == 0:
+        return "at its start (already within tolerance: no iteration needed)"
+    return f"in {n} iteration{'s' if n != 1 else ''}"
+
+
 def print_summary(run, console=None, files=None, elapsed_s=None) -> None:
     """The seed-style table on stdout, then where the files are. run: CalibrationRun; files: what
     ``station.report.write_outputs`` wrote; elapsed_s: the wall time to report (default: the
@@ -252,7 +260,7 @@ def print_summary(run, console=None, files=None, elapsed_s=None) -> None:
         f"{len(run.used)}/{len(run.dataset.shots)} shots used "
         f"({len(run.identification_ids)} identification, {len(run.verification_ids)} verification, "
         f"{len(run.excluded)} excluded); {len(run.identifiability.kept)} parameters identified; "
-        f"solver: {r.message} in {r.n_iter} iterations; "
+        f"solver: {r.message} {iterations_text(r.n_iter)}; "
         f"{run.timings_s.get('total', 0) if elapsed_s is None else elapsed_s:.2f} s",
         soft_wrap=True,
     )
