@@ -515,8 +515,9 @@ def independent_verification(vds: Dataset, options: CalibrateOptions, model: Kin
                            + (_reasons(excluded) if excluded else "no shots") + ")")
     Tbb, Tfc = he.T_board_base, he.T_flange_camera  # type: ignore[attr-defined]
     camera = vds.camera
-    if chosen.details is not None and getattr(chosen.details, "intrinsics", None) is not None:
-        camera = chosen.details.intrinsics.camera  # a --refine-intrinsics model projects with its own
+    refined = chosen.details.intrinsics if chosen.details is not None else None
+    if refined is not None:
+        camera = refined.camera  # a --refine-intrinsics model projects with its own
     vds_m = replace(vds, camera=camera) if camera is not vds.camera else vds
     table = tuple((m.name, split_metrics(model, used, m.x, Tbb, Tfc, vds_m, options.L),
                    split_metrics(model, used, m.x, Tbb, Tfc, vds_m, options.L, against_truth=True)) for m in methods)

@@ -26,14 +26,17 @@ import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, TypedDict, cast
 
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.protocols import JsonValue
+from drivers.protocols import JsonObject, JsonValue
 from station.dataset import Dataset
 from station.errors import DatasetError
+
+if TYPE_CHECKING:  # station.results imports this module for its annotations; imported where used
+    from station.results import SplitMetrics
 
 F64 = NDArray[np.float64]
 
@@ -45,11 +48,41 @@ F64 = NDArray[np.float64]
 STATION_PARTS = ("robot", "camera", "board", "mount", "world")
 
 
+class _Robot(TypedDict):
+    urdf_sha256: str
+    base: str
+    flange: str
+    joints: list[str]
+
+
+class _Camera(TypedDict):
+    width: int
+    height: int
+    K: list[list[float]]
+    dist: list[float]
+
+
+class _World(TypedDict):
+    arm: str
+    seed: int
+    mount: str
+
+
+class _StationParts(TypedDict):
+    """The plain data of each of STATION_PARTS (its keys)."""
+
+    robot: _Robot
+    camera: _Camera | None
+    board: dict[str, object] | None  # calib.board.BoardSpec.to_dict()
+    mount: str
+    world: _World | None
+
+
 def _sha(obj: object) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
-def _station_parts(ds: Dataset) -> dict[str, Any]:
+def _station_parts(ds: Dataset) -> _StationParts:
     """The plain data of each of STATION_PARTS for a dataset (None where a part is absent)."""
     try:
         urdf = hashlib.sha256(ds.urdf_path.read_bytes()).hexdigest()
@@ -58,7 +91,7 @@ def _station_parts(ds: Dataset) -> dict[str, Any]:
     cam = ds.camera
     sim = ds.extra.get("sim")  # a simulated acquisition (station acquire --sim, station demo)
     made = ds.extra.get("station")  # a dataset made straight from the world (station.simdata)
-    world = None
+    world: _World | None = None
     if isinstance(sim, dict):
         world = {"arm": str(sim.get("arm")), "seed": _int(sim.get("seed", 0)), "mount": str(sim.get("mount", ds.mount))}
     elif isinstance(made, dict) and made.get("kind") == "simulated":
@@ -82,21 +115,41 @@ def _int(v: JsonValue) -> int:
     raise TypeError(f"{v!r} is not an integer")
 
 
+def _float(v: JsonValue) -> float:
+    """float(v) of a JSON number (TypeError / ValueError as float() raises them)."""
+    if isinstance(v, (int, float, str)):
+        return float(v)
+    raise TypeError(f"{v!r} is not a number")
+
+
+def _obj(v: JsonValue) -> JsonObject:
+    if not isinstance(v, dict):
+        raise TypeError(f"expected an object, got {type(v).__name__}")
+    return v
+
+
+def _list(v: JsonValue) -> list[JsonValue]:
+    if not isinstance(v, list):
+        raise TypeError(f"expected a list, got {type(v).__name__}")
+    return v
+
+
 def station_fingerprint(ds: Dataset) -> str:
     """sha256 (hex) of the station a dataset was acquired on (STATION_PARTS): equal for two
     acquisitions of the same station, whatever their shots."""
-    parts = _station_parts(ds)
-    return _sha({k: parts[k] for k in STATION_PARTS})
+    parts = _station_parts(ds)  # exactly the keys STATION_PARTS
+    return _sha(parts)
 
 
-def _what_differs(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+def _what_differs(a: _StationParts, b: _StationParts) -> list[str]:
     out = []
     ra, rb = a["robot"], b["robot"]
     if ra["urdf_sha256"] != rb["urdf_sha256"]:
         out.append("the robot's URDF")
-    for k, label in (("base", "base frame"), ("flange", "flange frame"), ("joints", "joints")):
-        if ra[k] != rb[k]:
-            out.append(f"the robot's {label} ({ra[k]!r} vs {rb[k]!r})")
+    for label, va, vb in (("base frame", ra["base"], rb["base"]), ("flange frame", ra["flange"], rb["flange"]),
+                          ("joints", ra["joints"], rb["joints"])):
+        if va != vb:
+            out.append(f"the robot's {label} ({va!r} vs {vb!r})")
     ca, cb = a["camera"], b["camera"]
     if (ca is None) != (cb is None):
         out.append("the shots (images in one, measured poses in the other)")
@@ -134,6 +187,43 @@ def check_same_station(ds: Dataset, vds: Dataset) -> None:
 
 # --------------------------------------------------------------------------------------------------
 # The result
+
+
+class PositionRotation(TypedDict):
+    """One figure for the camera position and one for its rotation (dimensionless ratios)."""
+
+    position: float
+    rotation: float
+
+
+class Chi2(TypedDict):
+    """The chi-square test of the whole set: dof (3 per shot), the statistics and their p values."""
+
+    dof: int
+    position: float
+    rotation: float
+    p_position: float
+    p_rotation: float
+
+
+class Summary(TypedDict):
+    """``IndependentVerification.summary()``: the figures the verdict and the reports quote (SI
+    units; means over the shots; reprojection_px the RMS, None for measured-pose shots; truth_*
+    None without the simulator's truth; against: what z and chi2 compare with)."""
+
+    n_shots: int
+    position_m: float
+    rotation_rad: float
+    max_position_m: float
+    max_rotation_rad: float
+    reprojection_px: float | None
+    truth_position_m: float | None
+    truth_rotation_rad: float | None
+    against: str
+    achieved_over_predicted: PositionRotation
+    z_rms: PositionRotation
+    z_max: PositionRotation
+    chi2: Chi2
 
 
 @dataclass(frozen=True, eq=False)
@@ -174,7 +264,7 @@ class IndependentVerification:
     chi2_rotation: float
     nearest_q_rad: F64
     nearest_m: F64
-    methods: tuple[tuple[str, Any, Any], ...]
+    methods: tuple[tuple[str, SplitMetrics | None, SplitMetrics | None], ...]
     encoder_sigma_rad: float
     source: str
 
@@ -192,13 +282,15 @@ class IndependentVerification:
         return (self.position_m / np.maximum(self.predicted_meas_position_m, 1e-300),
                 self.rotation_rad / np.maximum(self.predicted_meas_rotation_rad, 1e-300))
 
-    def summary(self) -> dict[str, Any]:
+    def summary(self) -> Summary:
         """The figures the verdict and the reports quote (SI units)."""
         # The chi-square tail scipy.stats' chi2.sf computes, without that module's ~0.45 s import.
         from scipy.special import chdtrc
 
         zp, zr = self.z()
-        rms = lambda v: float(np.sqrt(np.mean(np.asarray(v, dtype=np.float64) ** 2)))  # noqa: E731
+        def rms(v: F64) -> float:
+            return float(np.sqrt(np.mean(np.asarray(v, dtype=np.float64) ** 2)))
+
         ep = self.truth_position_m if self.truth_position_m is not None else self.position_m
         er = self.truth_rotation_rad if self.truth_rotation_rad is not None else self.rotation_rad
         sp = self.predicted_position_m if self.truth_position_m is not None else self.predicted_meas_position_m
@@ -226,13 +318,15 @@ class IndependentVerification:
                      "p_rotation": float(chdtrc(dof, self.chi2_rotation))},
         }
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> JsonObject:
         """calibration.json's "independent_verification" (read back by ``from_json``)."""
-        def col(v: F64 | None) -> list[float | None] | None:
+        def col(v: F64 | None) -> list[JsonValue] | None:
             return None if v is None else [float(x) if np.isfinite(x) else None for x in v]
 
-        def split(m: Any) -> dict[str, Any] | None:
-            return None if m is None else dict(m.__dict__)
+        def split(m: SplitMetrics | None) -> JsonObject | None:
+            return None if m is None else {"n_shots": m.n_shots, "fitness": m.fitness, "position_m": m.position_m,
+                                           "rotation_rad": m.rotation_rad, "z_rotation_rad": m.z_rotation_rad,
+                                           "reprojection_px": m.reprojection_px}
 
         return {
             "dataset": {"folder": self.folder, "fingerprint_sha256": self.fingerprint, "station_sha256": self.station,
@@ -240,7 +334,8 @@ class IndependentVerification:
             "excluded": [{"id": i, "reason": r} for i, r in self.excluded],
             "source": self.source,
             "encoder_sigma_rad": self.encoder_sigma_rad,
-            "summary": self.summary(),
+            # A TypedDict of JSON values; mypy does not take a TypedDict for a dict[str, JsonValue].
+            "summary": cast(JsonObject, self.summary()),
             "methods": [{"name": n, "measured": split(m), "truth": split(t)} for n, m, t in self.methods],
             "shots": {
                 "ids": list(self.ids), "position_m": col(self.position_m), "rotation_rad": col(self.rotation_rad),
@@ -257,37 +352,44 @@ class IndependentVerification:
         }
 
     @classmethod
-    def from_json(cls, d: dict[str, Any]) -> IndependentVerification:
-        """The inverse of ``to_json`` (``station report`` rebuilding a run)."""
+    def from_json(cls, d: JsonObject) -> IndependentVerification:
+        """The inverse of ``to_json`` (``station report`` rebuilding a run). TypeError / KeyError /
+        ValueError for an entry of the wrong kind (``station.reload`` reports them with the file)."""
         from station.results import SplitMetrics
 
-        s = d["shots"]
+        s = _obj(d["shots"])
 
         def col(k: str) -> F64 | None:
             v = s.get(k)
-            return None if v is None else np.array([np.nan if x is None else float(x) for x in v], dtype=np.float64)
+            return None if v is None else np.array([np.nan if x is None else _float(x) for x in _list(v)],
+                                                   dtype=np.float64)
 
-        def split(m: dict[str, Any] | None) -> Any:
-            if not m:
+        def split(v: JsonValue) -> SplitMetrics | None:
+            if not v:
                 return None
-            f = lambda k: float("nan") if m.get(k) is None else float(m[k])  # noqa: E731
-            return SplitMetrics(int(m["n_shots"]), f("fitness"), f("position_m"), f("rotation_rad"),
+            m = _obj(v)
+            def f(k: str) -> float:
+                return float("nan") if m.get(k) is None else _float(m[k])
+
+            return SplitMetrics(_int(m["n_shots"]), f("fitness"), f("position_m"), f("rotation_rad"),
                                 f("z_rotation_rad"), f("reprojection_px"))
 
-        ds, summ = d["dataset"], d["summary"]
+        ds, chi2 = _obj(d["dataset"]), _obj(_obj(d["summary"])["chi2"])
         def need(k: str) -> F64:
             v = col(k)
             return v if v is not None else np.zeros(0)
 
-        return cls(str(ds["folder"]), str(ds["fingerprint_sha256"]), str(ds["station_sha256"]), int(ds["shots"]),
-                   tuple(int(i) for i in s["ids"]), tuple((int(e["id"]), str(e["reason"])) for e in d["excluded"]),
+        methods = [_obj(m) for m in _list(d["methods"])]
+        excluded = [_obj(e) for e in _list(d["excluded"])]
+        return cls(str(ds["folder"]), str(ds["fingerprint_sha256"]), str(ds["station_sha256"]), _int(ds["shots"]),
+                   tuple(_int(i) for i in _list(s["ids"])), tuple((_int(e["id"]), str(e["reason"])) for e in excluded),
                    need("position_m"), need("rotation_rad"), need("reprojection_px"), col("truth_position_m"),
                    col("truth_rotation_rad"), need("predicted_position_m"), need("predicted_rotation_rad"),
                    need("predicted_meas_position_m"), need("predicted_meas_rotation_rad"),
-                   float(summ["chi2"]["position"]), float(summ["chi2"]["rotation"]),
+                   _float(chi2["position"]), _float(chi2["rotation"]),
                    need("nearest_identification_q_rad"), need("nearest_identification_m"),
-                   tuple((str(m["name"]), split(m.get("measured")), split(m.get("truth"))) for m in d["methods"]),
-                   float(d["encoder_sigma_rad"]), str(d["source"]))
+                   tuple((str(m["name"]), split(m.get("measured")), split(m.get("truth"))) for m in methods),
+                   _float(d["encoder_sigma_rad"]), str(d["source"]))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -307,8 +409,9 @@ def headline(iv: IndependentVerification) -> str:
     z = s["z_rms"]
     line = (f"independent verification ({s['n_shots']} shots of {Path(iv.folder).name}): camera error "
             f"{s['position_m'] * 1e6:.1f} µm / {s['rotation_rad'] * 1e6:.1f} µrad mean against PnP")
-    if s["truth_position_m"] is not None:
-        line += f", {s['truth_position_m'] * 1e6:.1f} µm / {s['truth_rotation_rad'] * 1e6:.1f} µrad against the truth"
+    tp, tr = s["truth_position_m"], s["truth_rotation_rad"]
+    if tp is not None and tr is not None:  # both or neither
+        line += f", {tp * 1e6:.1f} µm / {tr * 1e6:.1f} µrad against the truth"
     return line + f"; achieved / predicted 1σ (RMS z) {z['position']:.2f} position, {z['rotation']:.2f} rotation"
 
 
@@ -342,7 +445,9 @@ def markdown(iv: IndependentVerification, heads: list[str], alpha: float) -> lis
                 t = by.get(h, (None, None))[1]
                 cells.append("—" if t is None else format(getattr(t, key) * sc, spec))
             out.append(f"| {label.replace(' (', ' vs truth (')} | " + " | ".join(cells) + " |")
-    ok = lambda p: "consistent" if p >= alpha else "NOT consistent"  # noqa: E731
+    def ok(p: float) -> str:
+        return "consistent" if p >= alpha else "NOT consistent"
+
     out += ["", f"Stated uncertainty of the exported model on these shots (against {against}; {iv.source}, encoder "
             f"noise {iv.encoder_sigma_rad * 1e6:.3g} µrad): achieved / predicted 1σ, RMS over the shots (z) "
             f"{s['z_rms']['position']:.2f} position, {s['z_rms']['rotation']:.2f} rotation (largest "

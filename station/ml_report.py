@@ -11,13 +11,14 @@ import weakref
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from station.results import CalibrationRun
 
 MAP_POINTS = 400  # configurations of the workspace map
 
 
-def _rms(v) -> float:
+def _rms(v: ArrayLike) -> float:
     return float(np.sqrt(np.mean(np.asarray(v, dtype=np.float64) ** 2)))
 
 
@@ -38,7 +39,7 @@ def ml_json(run: CalibrationRun) -> dict[str, Any]:
                  "model_position_m": float(u.model_position_m[k]), "model_rotation_rad": float(u.model_rotation_rad[k]),
                  "error_position_m": float(u.error_position_m[k]), "error_rotation_rad": float(u.error_rotation_rad[k]),
                  **({"truth_position_m": float(u.truth_position_m[k]), "truth_rotation_rad": float(u.truth_rotation_rad[k])}
-                    if u.truth_position_m is not None else {})}
+                    if u.truth_position_m is not None and u.truth_rotation_rad is not None else {})}
                 for k, i in enumerate(u.ids)
             ],
         }
@@ -95,7 +96,7 @@ def ml_markdown(run: CalibrationRun) -> list[str]:
             row = (f"| {i} | {u.predicted_position_m[k] * 1e6:.2f} ({u.model_position_m[k] * 1e6:.2f}) | "
                    f"{u.predicted_rotation_rad[k] * 1e6:.1f} ({u.model_rotation_rad[k] * 1e6:.1f}) | "
                    f"{u.error_position_m[k] * 1e6:.2f} / {u.error_rotation_rad[k] * 1e6:.1f} |")
-            if u.truth_position_m is not None:
+            if u.truth_position_m is not None and u.truth_rotation_rad is not None:
                 row += f" {u.truth_position_m[k] * 1e6:.2f} / {u.truth_rotation_rad[k] * 1e6:.1f} |"
             out.append(row)
         out += ["", "![Predicted 1σ camera position error over the workspace](uncertainty.png)"]
@@ -110,9 +111,9 @@ def ml_markdown(run: CalibrationRun) -> list[str]:
             if d.pose_noise is not None:
                 out.append(f"- {name}: {d.pose_noise.describe()}")
             else:
-                n = d.noise
-                out.append(f"- {name}: corner pixels {n.get('pixel_sigma_px', float('nan')):.4f} px, joint readings "
-                           f"{n.get('encoder_sigma_rad', float('nan')) * 1e6:.3g} µrad (1σ; estimated from the residuals "
+                lv = d.noise
+                out.append(f"- {name}: corner pixels {lv.get('pixel_sigma_px', float('nan')):.4f} px, joint readings "
+                           f"{lv.get('encoder_sigma_rad', float('nan')) * 1e6:.3g} µrad (1σ; estimated from the residuals "
                            "unless given)")
     for m in run.methods:
         it = m.details.intrinsics if m.details is not None else None

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,9 +29,13 @@ from drivers.protocols import TRUTH_KEY, JsonObject  # TRUTH_KEY: the shot extra
 from station.dataset import Dataset
 from station.errors import StationError
 
+if TYPE_CHECKING:
+    # Annotations only: station.ml and station.independent import this module (ShotObservation,
+    # SplitMetrics), so a runtime import would be a circle.
+    from station.independent import IndependentVerification
+    from station.ml import MethodDetails, VerificationUncertainty
+
 F64 = NDArray[np.float64]
-# Any for MethodResult.details and CalibrationRun.uncertainty (station.ml's records) while
-# station/ml_report.py reads them unnarrowed (issue 10); station.ml itself imports no station module.
 
 PRECONDITIONINGS = ("standard", "spherical", "weighted", "reprojection", "variance")
 NEEDS_COVARIANCE = frozenset({"weighted"})  # modes that need per-shot PnP covariances (image shots)
@@ -149,7 +153,7 @@ class MethodResult:
     T_flange_camera: F64
     x: F64
     result: IdentificationResult | ReprojectionResult | None = None
-    details: Any = None  # station.ml.MethodDetails: rejections, noise levels, refined intrinsics, covariance
+    details: MethodDetails | None = None  # rejections, noise levels, refined intrinsics, covariance
 
 
 @dataclass(frozen=True)
@@ -239,13 +243,13 @@ class CalibrationRun:
     # Joint-reading noise (rad) the weighted mode used: given, or estimated from the residuals;
     # None when the weighted mode did not run.
     encoder_sigma_rad: float | None = None
-    # station.ml.VerificationUncertainty of the exported model (None without verification shots)
-    uncertainty: Any = None
+    # The exported model's predicted and achieved errors (None without verification shots)
+    uncertainty: VerificationUncertainty | None = None
     # The do-no-harm choice among nested models (station.modelselect); None if not made.
     selection: Selection | None = None
-    # station.independent.IndependentVerification: the exported model on a separate acquisition of
-    # the same station (--verify-dataset); None without one.
-    independent: Any = None
+    # The exported model on a separate acquisition of the same station (--verify-dataset); None
+    # without one.
+    independent: IndependentVerification | None = None
 
 
 __all__ = [
