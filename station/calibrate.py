@@ -18,12 +18,13 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import CalibrationError
-from calib.handeye import shah
+from calib.handeye import HandEye, shah
 from calib.identify import Identifiability, SolverOptions, identify, select_identifiable
 from calib.metrics import error_against_truth, pose_metrics
 from calib.model import KinematicModel
@@ -42,6 +43,10 @@ from station.results import (
     ShotObservation,
     SplitMetrics,
 )
+
+if TYPE_CHECKING:  # imported where used (station.ml's fits and the independent verification are lazy)
+    from station.independent import IndependentVerification
+    from station.ml import VerificationUncertainty
 
 F64 = NDArray[np.float64]
 
@@ -471,7 +476,9 @@ def _calibrate_dataset(  # noqa: C901 -- the calibration pipeline; being split b
     return run
 
 
-def _covariance(model, q_id, meas, he, chosen, options, encoder_sigma, results):
+def _covariance(model: KinematicModel, q_id: F64, meas: Measurements, he: HandEye, chosen: MethodResult,
+                options: CalibrateOptions, encoder_sigma: float | None,
+                results: dict[str, MethodResult]) -> tuple[F64, float, str]:
     """(covariance of the exported x[params], joint-reading sigma, where they come from) for the
     predicted uncertainty (station.ml.method_covariance). The joint-reading noise comes from the
     chosen mode, else from the weighted or reprojection estimate of this run."""
@@ -479,27 +486,31 @@ def _covariance(model, q_id, meas, he, chosen, options, encoder_sigma, results):
 
     sq = encoder_sigma
     for m in ("reprojection", "weighted"):
-        if sq is None and m in results and results[m].details is not None:
-            sq = results[m].details.encoder_sigma_rad
+        d = results[m].details if m in results else None
+        if sq is None and d is not None:
+            sq = d.encoder_sigma_rad
     mode = options.preconditioning
     pre = None if mode in ("reprojection", "variance") else options.preconditioner(mode)
+    assert chosen.result is not None  # a combined method: it was identified
     return method_covariance(model, q_id, meas, he.T_board_base, he.T_flange_camera, chosen.result, pre, sq,
                              chosen.details)
 
 
-def _uncertainty(model, he, chosen, ver, C, s_q, src):
+def _uncertainty(model: KinematicModel, he: HandEye, chosen: MethodResult, ver: Sequence[ShotObservation], C: F64,
+                 s_q: float, src: str) -> VerificationUncertainty | None:
     """Predicted vs achieved errors of the exported model on the verification shots (station.ml)."""
     from station.ml import verification_uncertainty
 
     if not ver:
         return None
+    assert chosen.result is not None  # a combined method: it was identified
     return verification_uncertainty(model, ver, chosen.x, he.T_board_base, he.T_flange_camera, chosen.result.params,
                                     C, s_q, src)
 
 
-def independent_verification(vds: Dataset, options: CalibrateOptions, model: KinematicModel, he: object,
+def independent_verification(vds: Dataset, options: CalibrateOptions, model: KinematicModel, he: HandEye,
                              methods: Sequence[MethodResult], chosen: MethodResult, ident: Sequence[ShotObservation],
-                             C: F64, s_q: float, src: str, progress: Progress | None = None):
+                             C: F64, s_q: float, src: str, progress: Progress | None = None) -> IndependentVerification:
     """The exported model (``chosen``; every method for the table) on the shots of an independent
     verification dataset of the same station (``station.independent``): its shots are detected
     like the dataset's, each camera pose predicted at the shot's joint reading. C (k, k): the
@@ -513,7 +524,7 @@ def independent_verification(vds: Dataset, options: CalibrateOptions, model: Kin
     if not used:
         raise DatasetError(f"--verify-dataset {vds.folder}: no usable shot of {len(vds.shots)} ("
                            + (_reasons(excluded) if excluded else "no shots") + ")")
-    Tbb, Tfc = he.T_board_base, he.T_flange_camera  # type: ignore[attr-defined]
+    Tbb, Tfc = he.T_board_base, he.T_flange_camera
     camera = vds.camera
     refined = chosen.details.intrinsics if chosen.details is not None else None
     if refined is not None:
@@ -540,7 +551,10 @@ def independent_verification(vds: Dataset, options: CalibrateOptions, model: Kin
     S = u.cov  # (V, 6, 6): model + reading, the error against the truth
     pnp = _covariances(used)
     S_meas = S + pnp if pnp is not None else S
-    rms = lambda M, sl: np.sqrt(np.maximum(np.trace(M[:, sl, sl], axis1=1, axis2=2), 0.0))  # noqa: E731
+    def rms(M: F64, sl: slice) -> F64:  # (V,) sqrt of the trace of each (V, 6, 6) block
+        tr: F64 = np.asarray(np.trace(M[:, sl, sl], axis1=1, axis2=2), dtype=np.float64)
+        return np.sqrt(np.maximum(tr, 0.0))
+
     P, R = slice(0, 3), slice(3, 6)
     truth = all(s.T_true is not None for s in used)
     # signed error vectors (dP, board-frame rotation vector) for the chi-square, against the reference z uses
