@@ -211,13 +211,35 @@ def calibration_json_light(run: CalibrationRun) -> dict[str, Any]:
                                                                   "dataset": {"folder": iv.folder}}}
 
 
-def report_markdown(run: CalibrationRun, plot: bool = True) -> str:  # noqa: C901 -- one section per optional result; split pending (issue 10)
+def report_markdown(run: CalibrationRun, plot: bool = True) -> str:
     """An operator-readable report: what was used, the seed's table, parameters, exclusions;
     plot: link errors.png (written beside it by ``write_outputs``)."""
-    ds = run.dataset
     heads = [m.name for m in run.methods]
+    out = _md_summary(run) + _md_tables(run, heads)
+    if plot:
+        out += ["", "![Per-shot errors](errors.png)"]
+    out += _md_mounts(run) + _md_parameters(run) + _md_selection(run) + _md_excluded(run)
+    out += ml_markdown(run)
+    out += _md_independent(run, heads)
+    out += [
+        "",
+        "Fitness: mean over shots of Δᵀ·Δ, Δ = (P − P̃, L·MRP(R̃ᵀR)) in m. Position and rotation errors are "
+        "means over shots of |P − P̃| and the angle of R̃ᵀR; the z-axis error is the rotation about the "
+        "camera's optical axis; reprojection is the RMS distance of the detected ChArUco corners to the "
+        "board corners projected with the calibrated pose.",
+        "",
+    ]
+    return "\n".join(out)
+
+
+def _md_summary(run: CalibrationRun) -> list[str]:
+    """report.md's title, verdict and the run's facts (dataset, setup, shots, solver, noise)."""
+    ds = run.dataset
+    _status, sentence = verdict(calibration_json_light(run))
     out = [
         "# Calibration report",
+        "",
+        f"**{sentence}**",
         "",
         f"- Dataset: `{ds.folder}` (sha256 `{run.fingerprint[:16]}…`)",
         f"- Robot: {len(run.model.joint_names)} joints, `{ds.robot.base_frame}` → `{ds.robot.flange_frame}`",
@@ -229,9 +251,6 @@ def report_markdown(run: CalibrationRun, plot: bool = True) -> str:  # noqa: C90
         f"(L = {run.options.L:g} m) → `corrected.urdf`",
         f"- Parameters: {len(run.identifiability.kept)} identified of {run.model.n_candidates} candidates",
     ]
-    _status, sentence = verdict(calibration_json_light(run))
-    out.insert(2, f"**{sentence}**")
-    out.insert(3, "")
     r = run.chosen.result
     if r is not None:
         out.append(f"- Solver: {r.message} ({r.n_iter} iterations, condition number {r.cond:.3g})")
@@ -242,6 +261,12 @@ def report_markdown(run: CalibrationRun, plot: bool = True) -> str:  # noqa: C90
         if r is not None and r.preconditioner == "weighted":
             out.append(f"- Residual variance σ̂² = {r.sigma2:.3g} (whitened by the PnP covariances; ≈ 1 when they "
                        "and the floors account for all the noise, > 1: noise they do not contain)")
+    return out
+
+
+def _md_tables(run: CalibrationRun, heads: list[str]) -> list[str]:
+    """The seed's table per split of shots (identification, verification, truth) that has figures."""
+    out: list[str] = []
     for split, title in (
         ("identification", "Identification shots"),
         ("verification", "Verification shots (held out)"),
@@ -252,24 +277,32 @@ def report_markdown(run: CalibrationRun, plot: bool = True) -> str:  # noqa: C90
             continue
         out += ["", f"## {title}", "", "| | " + " | ".join(heads) + " |", "|---" * (len(heads) + 1) + "|"]
         out += ["| " + " | ".join(row) + " |" for row in rows]
-    if plot:
-        out += ["", "![Per-shot errors](errors.png)"]
+    return out
+
+
+def _md_mounts(run: CalibrationRun) -> list[str]:
+    """The identified fixed and tool mounts, named by the setup."""
     if run.model.mount == "eye-to-hand":
-        out += ["", "## Identified transforms", ""]
+        out = ["", "## Identified transforms", ""]
         for name, _, T in named_mounts(run):
             exyz, erpy = T_to_urdf_origin(T)
             out.append(
                 f"- {name}: xyz = ({', '.join(f'{v * 1e3:.4f}' for v in exyz)}) mm, "
                 f"rpy = ({', '.join(f'{np.rad2deg(v):.5f}' for v in erpy)}) deg"
             )
-    else:
-        out += ["", "## Board pose and camera mount", ""]
-        for name, (xyz, rpy) in (("board in base, T_base_board ([board.pose])", board_pose_text(run.chosen.T_board_base)),
-                                 ("camera in flange, T_flange_camera ([camera.mount])", mount_text(run.chosen.T_flange_camera))):
-            out.append(f"- {name}: xyz = ({', '.join(f'{v:.4f}' for v in xyz)}) mm, "
-                       f"rpy = ({', '.join(f'{v:.5f}' for v in rpy)}) deg")
-        out += ["", POSE_CONVENTION]
-    out += ["", "## Parameters", "", "| parameter | identified | std | status |", "|---|---|---|---|"]
+        return out
+    out = ["", "## Board pose and camera mount", ""]
+    for name, (xyz, rpy) in (("board in base, T_base_board ([board.pose])", board_pose_text(run.chosen.T_board_base)),
+                             ("camera in flange, T_flange_camera ([camera.mount])", mount_text(run.chosen.T_flange_camera))):
+        out.append(f"- {name}: xyz = ({', '.join(f'{v:.4f}' for v in xyz)}) mm, "
+                   f"rpy = ({', '.join(f'{v:.5f}' for v in rpy)}) deg")
+    return out + ["", POSE_CONVENTION]
+
+
+def _md_parameters(run: CalibrationRun) -> list[str]:
+    """Every candidate parameter: identified value and std (µm / µrad), or why it was dropped."""
+    r = run.chosen.result
+    out = ["", "## Parameters", "", "| parameter | identified | std | status |", "|---|---|---|---|"]
     kept = set(int(i) for i in run.identifiability.kept)
     dropped = {d.index: d.message for d in run.identifiability.dropped}
     for i, p in enumerate(run.model.candidates):
@@ -281,39 +314,45 @@ def report_markdown(run: CalibrationRun, plot: bool = True) -> str:  # noqa: C90
             out.append(f"| {p.name} | {run.chosen.x[i] * scale:.2f} {unit} | {std:.2f} {unit} | identified |")
         else:
             out.append(f"| {p.name} | — | — | dropped: {dropped.get(i, '')} |")
-    if run.selection is not None:  # do no harm: every nested candidate's held-out errors
-        sel = run.selection
-        out += ["", "## Model choice (do no harm)", "", f"Exported: **{sel.chosen_name}**. "
-                f"{sel.folds}-fold cross-validation over the identification shots, then never worse than "
-                "hand-eye-world on the verification shots.", "",
-                "| candidate | parameters | CV position (µm) | CV rotation (µrad) | verification position (µm) "
-                "| verification rotation (µrad) |",
-                "|---|---|---|---|---|---|"]
-        for c in sel.candidates:
-            def f(v: float | None) -> str:
-                return "—" if v is None else f"{v * 1e6:.2f}"
-            out.append(f"| {c.name} | {len(c.params)} | {f(c.cv_position_m)} | {f(c.cv_rotation_rad)} | "
-                       f"{f(c.verification_position_m)} | {f(c.verification_rotation_rad)} |")
-        out += [f"- {s}" for s in sel.steps]
-    if run.excluded:
-        out += ["", "## Excluded shots", "", "| shot | reason |", "|---|---|"]
-        out += [f"| {i} | {why} |" for i, why in run.excluded]
-    out += ml_markdown(run)
-    if run.independent is not None:
-        from station.config import dataset_acceptance
-        from station.independent import markdown as independent_markdown
+    return out
 
-        acc, _ = dataset_acceptance(run.dataset.extra, str(run.dataset.folder / "dataset.json"))
-        out += independent_markdown(run.independent, heads, acc.check_alpha)
-    out += [
-        "",
-        "Fitness: mean over shots of Δᵀ·Δ, Δ = (P − P̃, L·MRP(R̃ᵀR)) in m. Position and rotation errors are "
-        "means over shots of |P − P̃| and the angle of R̃ᵀR; the z-axis error is the rotation about the "
-        "camera's optical axis; reprojection is the RMS distance of the detected ChArUco corners to the "
-        "board corners projected with the calibrated pose.",
-        "",
-    ]
-    return "\n".join(out)
+
+def _md_selection(run: CalibrationRun) -> list[str]:
+    """Do no harm: every nested candidate's held-out errors and the choice's steps (none if not made)."""
+    sel = run.selection
+    if sel is None:
+        return []
+    out = ["", "## Model choice (do no harm)", "", f"Exported: **{sel.chosen_name}**. "
+           f"{sel.folds}-fold cross-validation over the identification shots, then never worse than "
+           "hand-eye-world on the verification shots.", "",
+           "| candidate | parameters | CV position (µm) | CV rotation (µrad) | verification position (µm) "
+           "| verification rotation (µrad) |",
+           "|---|---|---|---|---|---|"]
+
+    def f(v: float | None) -> str:
+        return "—" if v is None else f"{v * 1e6:.2f}"
+
+    for c in sel.candidates:
+        out.append(f"| {c.name} | {len(c.params)} | {f(c.cv_position_m)} | {f(c.cv_rotation_rad)} | "
+                   f"{f(c.verification_position_m)} | {f(c.verification_rotation_rad)} |")
+    return out + [f"- {s}" for s in sel.steps]
+
+
+def _md_excluded(run: CalibrationRun) -> list[str]:
+    if not run.excluded:
+        return []
+    return ["", "## Excluded shots", "", "| shot | reason |", "|---|---|"] + [f"| {i} | {why} |" for i, why in run.excluded]
+
+
+def _md_independent(run: CalibrationRun, heads: list[str]) -> list[str]:
+    """The independent verification dataset's section (``station.independent.markdown``), if any."""
+    if run.independent is None:
+        return []
+    from station.config import dataset_acceptance
+    from station.independent import markdown as independent_markdown
+
+    acc, _ = dataset_acceptance(run.dataset.extra, str(run.dataset.folder / "dataset.json"))
+    return independent_markdown(run.independent, heads, acc.check_alpha)
 
 
 def per_shot_errors(run: CalibrationRun, method: MethodResult) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
