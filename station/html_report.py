@@ -401,14 +401,40 @@ def _table(head: list[str], rows: list[list[str]], cls: list[str] | None = None,
     return f'<div class="scroll"><table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table></div>'
 
 
-def build_page(run: CalibrationRun, cj: dict[str, Any]) -> tuple[str, dict[str, dict[str, Any]]]:  # noqa: C901 -- one section per optional result; split pending (issue 10)
+Figures = dict[str, dict[str, Any]]  # {name: {"kind", "data", "alt"}}: what the @@FIGURE:name@@ placeholders show
+
+
+def build_page(run: CalibrationRun, cj: dict[str, Any]) -> tuple[str, Figures]:
     """(page text with @@FIGURE:name@@ placeholders, {name: {"kind", "data", "alt"}}) for report.html."""
+    figures: Figures = {}  # filled by the sections in page order
+    status, sentence = verdict(cj)
+    head_word = {"pass": "In tolerance", "fail": "Out of tolerance", "none": "No verdict"}[status]
+    b = _head_section(run, cj, status, sentence, head_word)
+    b += _warnings_section(run, cj)
+    b += _errors_section(run, cj)
+    b += _poses_section(run)
+    b += _shots_section(run, figures)
+    b += _parameters_section(cj, figures)
+    b += _cameras_section(run, figures)
+    b += _heatmap_section(run, figures)
+    b += _selection_section(cj)
+    b += _history_section(run, cj, figures)
+    b += _excluded_section(run)
+    b.append("<footer>Written by <code>station calibrate</code> (or <code>station report</code>) next to "
+             "calibration.json, which holds every number on this page; report.md is the same in text. "
+             "This page is one file: it loads nothing from the network.</footer>")
+    page = ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">"
+            f"<title>Calibration report — {_e(head_word)}</title><style>{CSS}</style></head>"
+            "<body><main>\n" + "\n".join(b) + "\n</main></body></html>\n")
+    return page, figures
+
+
+def _head_section(run: CalibrationRun, cj: dict[str, Any], status: str, sentence: str, head_word: str) -> list[str]:
+    """Title, the verdict box, the truth sentence (simulations) and the run's facts."""
     from station import __version__
 
     ds = run.dataset
-    figures: dict[str, dict[str, Any]] = {}
-    status, sentence = verdict(cj)
-    head_word = {"pass": "In tolerance", "fail": "Out of tolerance", "none": "No verdict"}[status]
     chosen = _chosen_method(cj) or {}
     b: list[str] = []
     b.append("<h1>Calibration report</h1>")
@@ -436,14 +462,24 @@ def build_page(run: CalibrationRun, cj: dict[str, Any]) -> tuple[str, dict[str, 
                                                        f"({'given' if given else 'estimated from the residuals'})"))
     b.append('<ul class="facts">' + "".join(f"<li><span>{_e(k)}</span>{_e(v)}</li>" for k, v in facts) + "</ul>")
 
+    return b
+
+
+def _warnings_section(run: CalibrationRun, cj: dict[str, Any]) -> list[str]:
     warns = warnings_of(run, cj)
-    b.append("<h2 id='warnings'>Warnings</h2>")
+    b = ["<h2 id='warnings'>Warnings</h2>"]
     if warns:
         b += [f'<div class="{w.level}">{_e(w.text)}</div>' for w in warns]
     else:
         b.append('<p>None: enough shots, no high correlation, every parameter within physical plausibility.</p>')
+    return b
 
-    # the seed-style table
+
+def _errors_section(run: CalibrationRun, cj: dict[str, Any]) -> list[str]:
+    """The seed-style table of every method per split, the independent verification dataset's
+    section and the glossary of the terms."""
+    chosen = _chosen_method(cj) or {}
+    b: list[str] = []
     b.append("<h2 id='errors'>Errors of each method</h2>")
     b.append("<p>Each column is one way of calibrating the same shots; the exported one is marked ★. Errors compare "
              "the camera pose each method predicts from the joint readings with the pose measured on the image.</p>")
@@ -479,8 +515,12 @@ def build_page(run: CalibrationRun, cj: dict[str, Any]) -> tuple[str, dict[str, 
         ("L (lever)", f"{run.options.L:g} m: how much a rotation error weighs against a position error in the fitness."),
     ]
     b.append('<dl class="terms">' + "".join(f"<dt>{_e(t)}</dt><dd>{_e(d)}</dd>" for t, d in terms) + "</dl>")
+    return b
 
-    # poses in the config's convention
+
+def _poses_section(run: CalibrationRun) -> list[str]:
+    """The exported mounts in the config's convention."""
+    b: list[str] = []
     b.append("<h2 id='poses'>Board pose and camera mount</h2>")
     bx, br = board_pose_text(run.chosen.T_board_base)
     cx, cr = mount_text(run.chosen.T_flange_camera)
@@ -489,8 +529,12 @@ def build_page(run: CalibrationRun, cj: dict[str, Any]) -> tuple[str, dict[str, 
         ["T_flange_camera (camera in flange)", ", ".join(f"{v:.3f}" for v in cx), ", ".join(f"{v:.4f}" for v in cr), "[camera.mount]"],
     ]))
     b.append(f"<p>{_e(POSE_CONVENTION)}</p>")
+    return b
 
-    # per-shot residuals
+
+def _shots_section(run: CalibrationRun, figures: Figures) -> list[str]:
+    """Per-shot residuals of the exported model beside Shah's: the figure and the table."""
+    b: list[str] = []
     res = shot_residuals(run)
     shah = shot_residuals(run, run.methods[0])
     b.append("<h2 id='shots'>Per-shot residuals</h2>")
@@ -510,8 +554,12 @@ def build_page(run: CalibrationRun, cj: dict[str, Any]) -> tuple[str, dict[str, 
     body = body.replace("<tr class=\"v\"><td>", "<tr class=\"v\"><td class=\"ver\">")
     b.append(f"<details><summary>Table of the {len(rows)} shots (also in calibration.json, \"residuals\")</summary>"
              f'<div id="shot-table">{body}</div></details>')
+    return b
 
-    # parameters
+
+def _parameters_section(cj: dict[str, Any], figures: Figures) -> list[str]:
+    """The identified corrections (figure) and every candidate parameter (table)."""
+    b: list[str] = []
     pdata = _parameters_data(cj)
     b.append("<h2 id='parameters'>Parameter deltas</h2>")
     b.append("<p>Each identified correction with its ±2σ bar (σ from the fit's covariance); red: larger than "
@@ -533,8 +581,11 @@ def build_page(run: CalibrationRun, cj: dict[str, Any]) -> tuple[str, dict[str, 
             pcls.append("")
     b.append("<details><summary>All " + str(len(prow)) + " candidate parameters</summary>"
              + _table(["parameter", "delta", "σ", "unit", "status"], prow, pcls, raw=True) + "</details>")
+    return b
 
-    # cameras and heat map
+
+def _cameras_section(run: CalibrationRun, figures: Figures) -> list[str]:
+    b: list[str] = []
     cams = _cameras_data(run)
     if cams is not None:
         b.append("<h2 id='cameras'>Where the camera was</h2>")
@@ -542,6 +593,11 @@ def build_page(run: CalibrationRun, cj: dict[str, Any]) -> tuple[str, dict[str, 
                  "the robot base origin as calibrated. Views spread around the board observe the model best.</p>")
         figures["cameras"] = {"kind": "cameras", "data": cams, "alt": "3D view of the camera positions"}
         b.append("@@FIGURE:cameras@@")
+    return b
+
+
+def _heatmap_section(run: CalibrationRun, figures: Figures) -> list[str]:
+    b: list[str] = []
     heat = _heatmap_data(run)
     if heat is not None:
         b.append("<h2 id='heatmap'>Corner reprojection error over the image</h2>")
@@ -550,8 +606,12 @@ def build_page(run: CalibrationRun, cj: dict[str, Any]) -> tuple[str, dict[str, 
                  "distortion model; blank cells saw no corner.</p>")
         figures["heatmap"] = {"kind": "heatmap", "data": heat, "alt": "heat map of corner reprojection errors"}
         b.append("@@FIGURE:heatmap@@")
+    return b
 
-    # model choice
+
+def _selection_section(cj: dict[str, Any]) -> list[str]:
+    """The do-no-harm model choice (calibration.json's "model_selection"), if made."""
+    b: list[str] = []
     sel = cj.get("model_selection")
     if sel:
         b.append("<h2 id='model-choice'>Model choice (do no harm)</h2>")
@@ -566,8 +626,12 @@ def build_page(run: CalibrationRun, cj: dict[str, Any]) -> tuple[str, dict[str, 
                          "verification position (µm)", "verification rotation (µrad)"], srows, scls))
         if sel.get("steps"):
             b.append("<ul>" + "".join(f"<li>{_e(s)}</li>" for s in sel["steps"]) + "</ul>")
+    return b
 
-    # history
+
+def _history_section(run: CalibrationRun, cj: dict[str, Any], figures: Figures) -> list[str]:
+    """Held-out errors of every model of the station folder (none outside one)."""
+    b: list[str] = []
     hist = history_of(run, cj)
     if hist:
         thr = cj["acceptance"]["thresholds"]
@@ -584,18 +648,14 @@ def build_page(run: CalibrationRun, cj: dict[str, Any]) -> tuple[str, dict[str, 
             [h["id"], "accepted" if h["accepted"] else "rejected", _num(h["position_m"], 1e6, ".2f"),
              _num(h["rotation_rad"], 1e6, ".1f"), ("current" if h["current"] else "") + (" this" if h["this"] else "")]
             for h in hist]))
+    return b
 
-    if run.excluded:
-        b.append("<h2 id='excluded'>Excluded shots</h2>")
-        b.append(_table(["shot", "reason"], [[str(i), why] for i, why in run.excluded]))
-    b.append("<footer>Written by <code>station calibrate</code> (or <code>station report</code>) next to "
-             "calibration.json, which holds every number on this page; report.md is the same in text. "
-             "This page is one file: it loads nothing from the network.</footer>")
-    page = ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
-            "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">"
-            f"<title>Calibration report — {_e(head_word)}</title><style>{CSS}</style></head>"
-            "<body><main>\n" + "\n".join(b) + "\n</main></body></html>\n")
-    return page, figures
+
+def _excluded_section(run: CalibrationRun) -> list[str]:
+    if not run.excluded:
+        return []
+    return ["<h2 id='excluded'>Excluded shots</h2>",
+            _table(["shot", "reason"], [[str(i), why] for i, why in run.excluded])]
 
 
 def _independent_section(ivj: dict[str, Any], names: list[str], heads: list[str]) -> list[str]:
