@@ -253,7 +253,7 @@ def _md_summary(run: CalibrationRun) -> list[str]:
     ]
     r = run.chosen.result
     if r is not None:
-        out.append(f"- Solver: {r.message} ({r.n_iter} iterations, condition number {r.cond:.3g})")
+        out.append(f"- Solver: {r.message} ({iterations_text(r.n_iter)}, condition number {r.cond:.3g})")
     if run.encoder_sigma_rad is not None:
         given = run.options.encoder_sigma_rad is not None
         out.append(f"- Encoder noise used by the weighted mode: {run.encoder_sigma_rad * 1e6:.2f} µrad "
@@ -394,6 +394,14 @@ REPORTS = ("md", "html", "all")
 """``write_outputs``'s report choices: "md" report.md alone (text, no plot, no HTML: the fast
 choice); "html" report.html alone (with its figures embedded); "all" (default) every report:
 report.md with errors.png, and report.html."""
+
+
+def iterations_text(n: int) -> str:
+    """"in N iterations", or what 0 means: the solver's warm start (for the weighted mode, the fit
+    its encoder-noise estimate ended on) already met the stopping rule."""
+    if n == 0:
+        return "at its start (already within tolerance: no iteration needed)"
+    return f"in {n} iteration{'s' if n != 1 else ''}"
 
 
 def write_outputs(run: CalibrationRun, out_dir: Path | str, report: str = "all",

@@ -219,21 +219,13 @@ def stdout_console():
     return console if console.is_terminal else Console(width=150)
 
 
-def iterations_text(n: int) -> str:
-    """"in N iterations", or what 0 means: the solver's warm start (for the weighted mode, the fit
-    its encoder-noise estimate ended on) already met the stopping rule."""
-    if n == 0:
-        return "at its start (already within tolerance: no iteration needed)"
-    return f"in {n} iteration{'s' if n != 1 else ''}"
-
-
 def print_summary(run, console=None, files=None, elapsed_s=None) -> None:
     """The seed-style table on stdout, then where the files are. run: CalibrationRun; files: what
     ``station.report.write_outputs`` wrote; elapsed_s: the wall time to report (default: the
     pipeline's own)."""
     from rich.table import Table
 
-    from station.report import table_rows
+    from station.report import iterations_text, table_rows
 
     console = console or stdout_console()
     for split, title in (

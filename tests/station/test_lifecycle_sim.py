@@ -207,7 +207,11 @@ def test_mount_bumped_drifted_kill_9_then_recalibrated_rollback_and_corruption(f
     assert second["check"]["verdict"] == "drifted"
     err2 = truth_error(sd, m2, SimWorld.create("ur5e", SEED).with_drift(mount_shift_m=5e-4, mount_tilt_rad=1e-3))
     sel = json.loads((root / "models" / m2 / "calibration.json").read_text())["model_selection"]
-    assert err2 <= 1.5 * err1 + 2e-6, (err1, err2, sel["chosen"], sel["steps"])  # 2 um: the yardstick's own noise
+    # Two independent 20-view models of the same cell differ by their estimation noise (4.5 against
+    # 8.9 µm seen once with random plans); the failure this guards against was 13x (28.7 against
+    # 2.2 µm), when the safety guard skipped 12 of 20 views. Every planned view is recorded now:
+    assert not any(n.startswith("only ") for n in second["notes"]), second["notes"]
+    assert err2 <= 2.5 * err1 + 2e-6, (err1, err2, sel["chosen"], sel["steps"])  # 2 um: the yardstick's own noise
 
     # diff: the camera moved (flagged beyond 3 sigma), by about the bump at the check views
     code, out, _ = cli("models", "diff", m1, m2, "--station", str(root), "--json")
