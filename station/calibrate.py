@@ -16,7 +16,7 @@ import logging
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -40,13 +40,16 @@ from station.results import (
     CalibrationRun,
     MethodResult,
     Progress,
+    Selection,
     ShotObservation,
     SplitMetrics,
 )
 
 if TYPE_CHECKING:  # imported where used (station.ml's fits and the independent verification are lazy)
+    from calib.identify import IdentificationResult
+    from calib.reprojection import ReprojectionResult
     from station.independent import IndependentVerification
-    from station.ml import VerificationUncertainty
+    from station.ml import MethodDetails, VerificationUncertainty
 
 F64 = NDArray[np.float64]
 
@@ -282,13 +285,114 @@ def calibrate_dataset(
         return _calibrate_dataset(dataset, options, progress, verify_dataset)
 
 
-def _calibrate_dataset(  # noqa: C901 -- the calibration pipeline; being split by the calibrate/report item of issue 10
+def _calibrate_dataset(
     dataset: Path | str | Dataset, options: CalibrateOptions, progress: Progress | None,
     verify_dataset: Path | str | Dataset | None,
 ) -> CalibrationRun:
-    """``calibrate_dataset`` once its options are checked, in its BLAS context."""
+    """``calibrate_dataset`` once its options are checked, in its BLAS context: the named steps
+    below, in order, each timed into ``CalibrationRun.timings`` (s)."""
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
+    ds, vds = _load_inputs(dataset, verify_dataset)
+    timings["load"] = time.perf_counter() - t0
+
+    obs = _observe(ds, options, progress, timings)
+    split = _split(ds, obs, options)
+
+    t = time.perf_counter()
+    if progress:
+        progress("identify", 0, 1)
+    he, q_id, meas, sel = _hand_eye_and_parameters(ds, obs, split, options)
+    options, modes = _resolve_modes(ds, options, meas)
+    prob = _Problem(ds, obs.model, split, options, modes, he, q_id, meas, sel)
+    methods = [_shah_method(prob)]
+    noise = _encoder_noise(prob)
+    results = _identify_methods(prob, noise)
+    methods.extend(results[mode] for mode in PRECONDITIONINGS if mode in results)
+    chosen, selection = _select_model(prob, noise, results[options.preconditioning])
+    if chosen is not results[options.preconditioning]:
+        methods.append(chosen)
+    timings["identify"] = time.perf_counter() - t
+
+    uncertainty = None
+    if split.ver or vds is not None:
+        C, s_q, src = _covariance(obs.model, q_id, _fit_measurements(prob, noise), he, chosen, options,
+                                  noise.encoder_sigma, results)
+        uncertainty = _uncertainty(obs.model, he, chosen, split.ver, C, s_q, src)
+    if progress:
+        progress("identify", 1, 1)
+    independent = None
+    if vds is not None:
+        t = time.perf_counter()
+        independent = independent_verification(vds, options, obs.model, he, methods, chosen, split.ident, C, s_q, src,
+                                               progress)
+        timings["independent_verification"] = time.perf_counter() - t
+
+    run = CalibrationRun(
+        ds, obs.fingerprint, options, obs.model, tuple(obs.used), tuple(obs.excluded), tuple(split.ident_ids),
+        tuple(split.ver_ids), sel, tuple(methods), chosen, timings,
+        encoder_sigma_rad=noise.encoder_sigma if "weighted" in modes else None,
+        uncertainty=uncertainty,
+        selection=selection,
+        independent=independent,
+    )
+    timings["total"] = time.perf_counter() - t0  # the run holds this dict: its total includes building it
+    return run
+
+
+@dataclass(frozen=True)
+class _Observed:
+    """The observation step's output: the usable shots, the excluded ones (id, reason), the
+    nominal model and the dataset's fingerprint."""
+
+    used: list[ShotObservation]
+    excluded: list[tuple[int, str]]
+    model: KinematicModel
+    fingerprint: str
+
+
+@dataclass(frozen=True)
+class _Split:
+    """The identification / verification split of the usable shots (ids and observations)."""
+
+    ident_ids: tuple[int, ...]
+    ver_ids: tuple[int, ...]
+    ident: list[ShotObservation]
+    ver: list[ShotObservation]
+
+
+@dataclass(frozen=True)
+class _Problem:
+    """What every identification of the run shares: options with the preconditioning resolved,
+    the modes to run (the chosen first), Shah's guess, the identification shots' joint readings
+    q_id (N, n) and measurements, and the identifiable parameter set."""
+
+    ds: Dataset
+    model: KinematicModel
+    split: _Split
+    options: CalibrateOptions
+    modes: list[str]
+    he: HandEye
+    q_id: F64
+    meas: Measurements
+    sel: Identifiability
+
+
+@dataclass(frozen=True)
+class _EncoderNoise:
+    """The joint-reading noise of the run: meas_w is meas with sigma^2 J_q J_q^T added to its PnP
+    covariances (meas itself when there is none), encoder_sigma (rad) its estimate or the option,
+    fit_weighted the estimate's last fit (the weighted fit on meas_w) when it succeeded."""
+
+    meas_w: Measurements
+    encoder_sigma: float | None
+    fit_weighted: IdentificationResult | None
+
+
+def _load_inputs(dataset: Path | str | Dataset,
+                 verify_dataset: Path | str | Dataset | None) -> tuple[Dataset, Dataset | None]:
+    """Load the dataset and the verification dataset (if any; DatasetError before any work when it
+    is not this station's)."""
     # Images are decoded once, by the (parallel) detection, which reports unreadable or wrong-size
     # ones as dataset errors; the loader only checks that they exist.
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset, check_images=False)
@@ -299,8 +403,13 @@ def _calibrate_dataset(  # noqa: C901 -- the calibration pipeline; being split b
         vds = verify_dataset if isinstance(verify_dataset, Dataset) else load_dataset(verify_dataset,
                                                                                       check_images=False)
         check_same_station(ds, vds)
-    timings["load"] = time.perf_counter() - t0
+    return ds, vds
 
+
+def _observe(ds: Dataset, options: CalibrateOptions, progress: Progress | None,
+             timings: dict[str, float]) -> _Observed:
+    """Detect every shot (progress "detect"), build the nominal model and hash the dataset;
+    timings["observe"]: the detection's wall time (s)."""
     # The fingerprint (hashing every image) and the model (importing pinocchio, ~0.3 s) are made
     # in two side threads while the images are detected: hashing and the detection release the
     # GIL, so all three overlap.
@@ -313,23 +422,35 @@ def _calibrate_dataset(  # noqa: C901 -- the calibration pipeline; being split b
         timings["observe"] = time.perf_counter() - t
         model = model_f.result()
         fingerprint = fingerprint_f.result()
+    return _Observed(used, excluded, model, fingerprint)
+
+
+def _split(ds: Dataset, obs: _Observed, options: CalibrateOptions) -> _Split:
+    """Split the usable shots into identification and verification; CalibrationError, in words and
+    before any solve, when there are too few of them."""
+    used = obs.used
     if len(used) < 4:
         raise CalibrationError(
             f"{ds.folder}: only {len(used)} usable shot(s) of {len(ds.shots)} (need at least 4; "
-            + (f"excluded: {_reasons(excluded)}" if excluded else "add shots")
+            + (f"excluded: {_reasons(obs.excluded)}" if obs.excluded else "add shots")
             + ")"
         )
     ident_ids, ver_ids = split_shots([s.id for s in used], options)
     by_id = {s.id: s for s in used}
     ident = [by_id[i] for i in ident_ids]
     ver = [by_id[i] for i in ver_ids]
-    # Said in words before any solve: too few shots, and data that does not follow the arm.
-    check_identification_shots(len(ident), structural_parameter_count(model),
+    check_identification_shots(len(ident), structural_parameter_count(obs.model),
                                hint=f"{len(ver)} of {len(used)} usable shots are held out: hold out fewer or add views")
+    return _Split(ident_ids, ver_ids, ident, ver)
 
-    t = time.perf_counter()
-    if progress:
-        progress("identify", 0, 1)
+
+def _hand_eye_and_parameters(ds: Dataset, obs: _Observed, split: _Split,
+                             options: CalibrateOptions) -> tuple[HandEye, F64, Measurements, Identifiability]:
+    """Check that the measured poses follow the arm, make Shah's guess on nominal kinematics (all
+    usable shots) and pick the identifiable parameters on the identification shots: (Shah's
+    guess, q_id (N, n) rad, their measurements, the parameter set). CalibrationError when
+    some parameter cannot be observed from these shots."""
+    model, used, ident = obs.model, obs.used, split.ident
     q_all = np.stack([s.q for s in used])
     # Eye-to-hand: the board turns with the flange as the camera sees it (the chain's poses); the
     # mounts below are then T_camera_base and T_flange_board (calib.model).
@@ -346,6 +467,13 @@ def _calibrate_dataset(  # noqa: C901 -- the calibration pipeline; being split b
         raise CalibrationError(
             f"the {len(ident)} identification shots cannot observe {names}: {unobservable[0].message}"
         )
+    return he, q_id, meas, sel
+
+
+def _resolve_modes(ds: Dataset, options: CalibrateOptions, meas: Measurements) -> tuple[CalibrateOptions, list[str]]:
+    """(options with "auto" preconditioning resolved, the modes to run: the chosen one first, then
+    with --compare every other mode these measurements allow). StationError when the chosen mode
+    needs what the measurements lack (PnP covariances, corners)."""
     if options.preconditioning == "auto":
         # Weighted when the shots carry PnP covariances (images): it beats standard on the simulator
         # (README figures); measured poses without covariances fall back to the seed's standard delta.
@@ -355,7 +483,7 @@ def _calibrate_dataset(  # noqa: C901 -- the calibration pipeline; being split b
             f"{ds.folder}: {options.preconditioning} preconditioning needs per-shot PnP pose covariances, i.e. "
             "image shots; this dataset has measured poses without covariances (choose standard or spherical)"
         )
-    from station.ml import ML_MODES, NEEDS_CORNERS, POSE_ONLY_COMPARE, identify_mode, identify_pose_mode
+    from station.ml import NEEDS_CORNERS, POSE_ONLY_COMPARE
 
     if options.preconditioning in NEEDS_CORNERS and meas.corners is None:
         raise StationError(f"{ds.folder}: {options.preconditioning} mode needs the detected corners, i.e. image shots; "
@@ -370,110 +498,114 @@ def _calibrate_dataset(  # noqa: C901 -- the calibration pipeline; being split b
          and (m not in NEEDS_CORNERS or meas.corners is not None) and (m not in POSE_ONLY_COMPARE or meas.cov is None)]
         if options.compare else []
     )
-    L = options.L
-    shah_x = model.zeros()
-    methods = [
-        MethodResult(
-            "Shah HEW (nominal)",
-            split_metrics(model, ident, shah_x, he.T_board_base, he.T_flange_camera, ds, L),
-            split_metrics(model, ver, shah_x, he.T_board_base, he.T_flange_camera, ds, L),
-            split_metrics(model, ver or ident, shah_x, he.T_board_base, he.T_flange_camera, ds, L, against_truth=True),
-            he.T_board_base,
-            he.T_flange_camera,
-            shah_x,
-        )
-    ]
+    return options, modes
+
+
+def _encoder_noise(prob: _Problem) -> _EncoderNoise:
+    """The joint-reading noise the covariance-weighted modes fit with: --encoder-sigma, else (with
+    PnP covariances and a weighted mode to run) its unit-variance estimate (calib.variance)."""
+    meas, he = prob.meas, prob.he
     meas_w = meas
-    encoder_sigma = options.encoder_sigma_rad
+    encoder_sigma = prob.options.encoder_sigma_rad
     fit_weighted = None  # the estimate's last fit: the weighted fit on meas_w itself
-    if meas.cov is not None and "weighted" in modes:
+    if meas.cov is not None and "weighted" in prob.modes:
         if encoder_sigma is None:
             # the same unit-variance estimate as estimate_encoder_sigma, in a few solves (calib.variance)
             from calib.variance import encoder_sigma_unit_variance
 
-            pre_w = options.preconditioner("weighted")
+            pre_w = prob.options.preconditioner("weighted")
             assert isinstance(pre_w, Weighted)  # what CalibrateOptions.preconditioner("weighted") builds
-            encoder_sigma, fit_w = encoder_sigma_unit_variance(model, q_id, meas, he.T_board_base,
-                                                               he.T_flange_camera, pre_w, sel)
+            encoder_sigma, fit_w = encoder_sigma_unit_variance(prob.model, prob.q_id, meas, he.T_board_base,
+                                                               he.T_flange_camera, pre_w, prob.sel)
             fit_weighted = fit_w if fit_w.success else None
         if encoder_sigma > 0:
-            JJt = encoder_covariance(model, q_id, he.T_board_base, he.T_flange_camera)
+            JJt = encoder_covariance(prob.model, prob.q_id, he.T_board_base, he.T_flange_camera)
             meas_w = with_encoder_noise(meas, JJt, encoder_sigma)
-    results: dict[str, MethodResult] = {}
-    for mode in modes:
-        det = None
-        dsm = ds
-        if mode in ML_MODES:
-            res, det = identify_mode(mode, model, q_id, meas, he.T_board_base, he.T_flange_camera, sel, ident_ids,
-                                     robust=options.robust, encoder_sigma_rad=options.encoder_sigma_rad,
-                                     refine_intrinsics=options.refine_intrinsics and mode == "reprojection")
-            if det.intrinsics is not None:  # its metrics with its own intrinsics
-                dsm = replace(ds, camera=det.intrinsics.camera)
-        elif options.robust:
-            res, det = identify_pose_mode(model, q_id, meas_w if mode in NEEDS_COVARIANCE else meas, he.T_board_base,
-                                          he.T_flange_camera, options.preconditioner(mode), sel, ident_ids, robust=True,
-                                          test_cov=meas_w.cov if meas_w is not meas else None)
-        else:
-            pre = options.preconditioner(mode)
-            if mode == "weighted" and fit_weighted is not None:
-                # the estimate ends with this very fit: PnP covariances (floored) + sigma^2 J_q J_q^T
-                res = fit_weighted
-            else:
-                res = identify(model, q_id, meas_w if mode in NEEDS_COVARIANCE else meas, he.T_board_base,
-                               he.T_flange_camera, preconditioner=pre, params=sel, options=SolverOptions())
-        if not res.success:
-            raise CalibrationError(f"identification ({mode} preconditioning) failed: {res.message}")
-        Tbb, Tfc = res.T_board_base, res.T_flange_camera
-        results[mode] = MethodResult(
-            f"combined {mode}",
-            split_metrics(model, ident, res.x, he.T_board_base, he.T_flange_camera, dsm, L),
-            split_metrics(model, ver, res.x, he.T_board_base, he.T_flange_camera, dsm, L),
-            split_metrics(model, ver or ident, res.x, he.T_board_base, he.T_flange_camera, dsm, L, against_truth=True),
-            Tbb,
-            Tfc,
-            res.x,
-            res,
-            det,
-        )
-    for mode in PRECONDITIONINGS:
-        if mode in results:
-            methods.append(results[mode])
-    chosen = results[options.preconditioning]
-    # Do no harm: export the simplest nested model the held-out evidence supports (station.modelselect).
+    return _EncoderNoise(meas_w, encoder_sigma, fit_weighted)
+
+
+def _fit_measurements(prob: _Problem, noise: _EncoderNoise, mode: str | None = None) -> Measurements:
+    """The measurements a mode (default: the exported one) fits: with the joint-reading noise for
+    the covariance-weighted modes."""
+    return noise.meas_w if (mode or prob.options.preconditioning) in NEEDS_COVARIANCE else prob.meas
+
+
+def _method_result(prob: _Problem, name: str, x: F64, ds: Dataset, T_board_base: F64, T_flange_camera: F64,
+                   result: IdentificationResult | ReprojectionResult | None = None,
+                   details: MethodDetails | None = None) -> MethodResult:
+    """A method's row: its metrics (x (p,) evaluated from Shah's mounts) on the identification and
+    verification shots and against the truth, with its own mounts, x and solver result."""
+    split, he, L = prob.split, prob.he, prob.options.L
+    return MethodResult(
+        name,
+        split_metrics(prob.model, split.ident, x, he.T_board_base, he.T_flange_camera, ds, L),
+        split_metrics(prob.model, split.ver, x, he.T_board_base, he.T_flange_camera, ds, L),
+        split_metrics(prob.model, split.ver or split.ident, x, he.T_board_base, he.T_flange_camera, ds, L,
+                      against_truth=True),
+        T_board_base,
+        T_flange_camera,
+        x,
+        result,
+        details,
+    )
+
+
+def _shah_method(prob: _Problem) -> MethodResult:
+    """The baseline row: Shah's hand-eye/robot-world guess on nominal kinematics (x = 0)."""
+    return _method_result(prob, "Shah HEW (nominal)", prob.model.zeros(), prob.ds, prob.he.T_board_base,
+                          prob.he.T_flange_camera)
+
+
+def _identify_one(prob: _Problem, noise: _EncoderNoise, mode: str) -> MethodResult:
+    """Identify the combined model with one mode on the identification shots; CalibrationError when
+    its solver fails."""
+    from station.ml import ML_MODES, identify_mode, identify_pose_mode
+
+    options, he, meas, model = prob.options, prob.he, prob.meas, prob.model
+    det = None
+    dsm = prob.ds
+    res: IdentificationResult | ReprojectionResult
+    if mode in ML_MODES:
+        res, det = identify_mode(mode, model, prob.q_id, meas, he.T_board_base, he.T_flange_camera, prob.sel,
+                                 prob.split.ident_ids, robust=options.robust,
+                                 encoder_sigma_rad=options.encoder_sigma_rad,
+                                 refine_intrinsics=options.refine_intrinsics and mode == "reprojection")
+        if det.intrinsics is not None:  # its metrics with its own intrinsics
+            dsm = replace(prob.ds, camera=det.intrinsics.camera)
+    elif options.robust:
+        res, det = identify_pose_mode(model, prob.q_id, _fit_measurements(prob, noise, mode), he.T_board_base,
+                                      he.T_flange_camera, options.preconditioner(mode), prob.sel, prob.split.ident_ids,
+                                      robust=True, test_cov=noise.meas_w.cov if noise.meas_w is not meas else None)
+    elif mode == "weighted" and noise.fit_weighted is not None:
+        # the estimate ends with this very fit: PnP covariances (floored) + sigma^2 J_q J_q^T
+        res = noise.fit_weighted
+    else:
+        res = identify(model, prob.q_id, _fit_measurements(prob, noise, mode), he.T_board_base, he.T_flange_camera,
+                       preconditioner=options.preconditioner(mode), params=prob.sel, options=SolverOptions())
+    if not res.success:
+        raise CalibrationError(f"identification ({mode} preconditioning) failed: {res.message}")
+    return _method_result(prob, f"combined {mode}", res.x, dsm, res.T_board_base, res.T_flange_camera, res, det)
+
+
+def _identify_methods(prob: _Problem, noise: _EncoderNoise) -> dict[str, MethodResult]:
+    """Every mode of the run (the exported one first), by mode."""
+    return {mode: _identify_one(prob, noise, mode) for mode in prob.modes}
+
+
+def _select_model(prob: _Problem, noise: _EncoderNoise,
+                  full: MethodResult) -> tuple[MethodResult, Selection | None]:
+    """Do no harm: (the exported method, the model selection) -- the simplest nested model the
+    held-out evidence supports (station.modelselect); full, with no selection, for the pixel-level
+    and variance modes."""
     from station.modelselect import select_for_run
 
-    selection = None
-    if options.preconditioning in ("standard", "spherical", "weighted"):  # the pose modes
-        chosen, selection = select_for_run(model, ds, ident, ver, meas_w if options.preconditioning in NEEDS_COVARIANCE
-                                           else meas, he, sel.kept, options, chosen)
-    else:  # the pixel-level and variance modes are not refitted on nested subsets (yet): say so
-        logging.getLogger("station.calibrate").info(
-            "model selection skipped: the %s mode exports its full identifiable set", options.preconditioning)
-    if chosen is not results[options.preconditioning]:
-        methods.append(chosen)
-    timings["identify"] = time.perf_counter() - t
-    uncertainty = None
-    if ver or vds is not None:
-        C, s_q, src = _covariance(model, q_id, meas_w if options.preconditioning in NEEDS_COVARIANCE else meas, he,
-                                  chosen, options, encoder_sigma, results)
-        uncertainty = _uncertainty(model, he, chosen, ver, C, s_q, src)
-    if progress:
-        progress("identify", 1, 1)
-    independent = None
-    if vds is not None:
-        t = time.perf_counter()
-        independent = independent_verification(vds, options, model, he, methods, chosen, ident, C, s_q, src, progress)
-        timings["independent_verification"] = time.perf_counter() - t
-
-    run = CalibrationRun(
-        ds, fingerprint, options, model, tuple(used), tuple(excluded), tuple(ident_ids), tuple(ver_ids),
-        sel, tuple(methods), chosen, timings, encoder_sigma_rad=encoder_sigma if "weighted" in modes else None,
-        uncertainty=uncertainty,
-        selection=selection,
-        independent=independent,
-    )
-    timings["total"] = time.perf_counter() - t0
-    return run
+    if prob.options.preconditioning in ("standard", "spherical", "weighted"):  # the pose modes
+        return select_for_run(prob.model, prob.ds, prob.split.ident, prob.split.ver, _fit_measurements(prob, noise),
+                              prob.he, prob.sel.kept, prob.options, full)
+    # the pixel-level and variance modes are not refitted on nested subsets (yet): say so
+    logging.getLogger("station.calibrate").info(
+        "model selection skipped: the %s mode exports its full identifiable set", prob.options.preconditioning)
+    return full, None
 
 
 def _covariance(model: KinematicModel, q_id: F64, meas: Measurements, he: HandEye, chosen: MethodResult,
