@@ -335,3 +335,13 @@ def test_a_file_that_is_not_a_urdf_is_one_line_on_the_real_stderr(tmp_path):
     assert r.returncode == ExitCode.USAGE, r.stderr
     assert len(lines) == 1 and "not a URDF" in lines[0], r.stderr
     assert not (tmp_path / "ds").exists()
+
+
+def test_python_dash_m_station_is_the_console_script(tmp_path):
+    """`python -m station` runs the same CLI: its version line, and a user error's one line and exit 2."""
+    ok = subprocess.run([sys.executable, "-m", "station", "--version"], capture_output=True, text=True, timeout=60)
+    assert ok.returncode == 0 and ok.stdout.startswith("station "), ok
+    bad = subprocess.run([sys.executable, "-m", "station", "calibrate", str(tmp_path / "nope")],
+                         capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert bad.returncode == ExitCode.USAGE and bad.stderr.strip().count("\n") == 0, bad
+    assert "dataset folder not found" in bad.stderr
