@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from drivers.protocols import JsonObject, JsonValue
+
 # Any: to_jsonable's result has the shape of its input (callers name it, e.g. JsonObject for a
 # mapping), and dumps forwards **kw to json.dumps verbatim.
 
@@ -99,3 +101,38 @@ def atomic_write_text(path: Path, text: str) -> None:
 
 
 __all__ = ["atomic_write_bytes", "atomic_write_text", "dumps", "fsync_dir", "to_jsonable"]
+
+
+# ----------------------------------------------------------------------------------------------
+# Narrowing a JSON value read back from disk (calibration.json, model.json, a dataset's records) to
+# what the reader expects: one home, so every reader says the same thing about a malformed file.
+# ``where`` prefixes the message (e.g. "calibration.json: "). TypeError for the wrong kind, as the
+# readers' callers turn it into their own error naming the file.
+
+
+def json_object(v: JsonValue, where: str = "") -> JsonObject:
+    """v as a JSON object (dict)."""
+    if not isinstance(v, dict):
+        raise TypeError(f"{where}expected an object, got {type(v).__name__}")
+    return v
+
+
+def json_list(v: JsonValue, where: str = "") -> list[JsonValue]:
+    """v as a JSON list."""
+    if not isinstance(v, list):
+        raise TypeError(f"{where}expected a list, got {type(v).__name__}")
+    return v
+
+
+def json_float(v: JsonValue, where: str = "") -> float:
+    """float(v) of a JSON number (or numeric string); ValueError as float() raises it."""
+    if not isinstance(v, (int, float, str)):
+        raise TypeError(f"{where}expected a number, got {type(v).__name__}")
+    return float(v)
+
+
+def json_int(v: JsonValue, where: str = "") -> int:
+    """int(v) of a JSON number (or numeric string); ValueError as int() raises it."""
+    if not isinstance(v, (int, float, str)):
+        raise TypeError(f"{where}expected an integer, got {type(v).__name__}")
+    return int(v)

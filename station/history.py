@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from calib.model import KinematicModel
 from drivers.protocols import JsonObject, JsonValue
-from station.fileio import fsync_dir
+from station.fileio import fsync_dir, json_float, json_int
 from station.stationdir import StationDir, StationDirError, iso, read_json, utc_now, write_json
 
 if TYPE_CHECKING:
@@ -194,17 +194,11 @@ class StoredModel:
 
 
 def _float(v: JsonValue) -> float:
-    """A number of model.json as float (TypeError / ValueError as float() raises them)."""
-    if isinstance(v, (int, float, str)):
-        return float(v)
-    raise TypeError(f"{v!r} is not a number")
+    return json_float(v, "model.json: ")
 
 
 def _int(v: JsonValue) -> int:
-    """An integer of model.json as int (TypeError / ValueError as int() raises them)."""
-    if isinstance(v, (int, float, str)):
-        return int(v)
-    raise TypeError(f"{v!r} is not an integer")
+    return json_int(v, "model.json: ")
 
 
 # ----------------------------------------------------------------------------------------------

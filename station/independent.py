@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 from drivers.protocols import JsonObject, JsonValue
 from station.dataset import Dataset
 from station.errors import DatasetError
+from station.fileio import json_float, json_int, json_list, json_object
 
 if TYPE_CHECKING:  # station.results imports this module for its annotations; imported where used
     from station.results import SplitMetrics
@@ -108,30 +109,7 @@ def _station_parts(ds: Dataset) -> _StationParts:
     }
 
 
-def _int(v: JsonValue) -> int:
-    """int(v) of a number the dataset recorded (TypeError / ValueError as int() raises them)."""
-    if isinstance(v, (int, float, str)):
-        return int(v)
-    raise TypeError(f"{v!r} is not an integer")
-
-
-def _float(v: JsonValue) -> float:
-    """float(v) of a JSON number (TypeError / ValueError as float() raises them)."""
-    if isinstance(v, (int, float, str)):
-        return float(v)
-    raise TypeError(f"{v!r} is not a number")
-
-
-def _obj(v: JsonValue) -> JsonObject:
-    if not isinstance(v, dict):
-        raise TypeError(f"expected an object, got {type(v).__name__}")
-    return v
-
-
-def _list(v: JsonValue) -> list[JsonValue]:
-    if not isinstance(v, list):
-        raise TypeError(f"expected a list, got {type(v).__name__}")
-    return v
+_int, _float, _obj, _list = json_int, json_float, json_object, json_list  # the JSON narrowing (station.fileio)
 
 
 def station_fingerprint(ds: Dataset) -> str:

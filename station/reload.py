@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 
 from drivers.protocols import JsonObject, JsonValue
 from station.errors import DatasetError, StationError
+from station.fileio import json_float, json_int, json_list, json_object
 from station.results import CalibrateOptions, CalibrationRun, Candidate, MethodResult, Progress, Selection, SplitMetrics
 
 if TYPE_CHECKING:  # imported where used
@@ -37,29 +38,19 @@ class OutputFolderError(StationError):
 
 
 def _obj(v: JsonValue) -> JsonObject:
-    if not isinstance(v, dict):
-        raise TypeError(f"calibration.json: expected an object, got {type(v).__name__}")
-    return v
+    return json_object(v, "calibration.json: ")
 
 
 def _list(v: JsonValue) -> list[JsonValue]:
-    if not isinstance(v, list):
-        raise TypeError(f"calibration.json: expected a list, got {type(v).__name__}")
-    return v
+    return json_list(v, "calibration.json: ")
 
 
 def _float(v: JsonValue) -> float:
-    """float(v) of a JSON number (or numeric string)."""
-    if not isinstance(v, (int, float, str)):
-        raise TypeError(f"calibration.json: expected a number, got {type(v).__name__}")
-    return float(v)
+    return json_float(v, "calibration.json: ")
 
 
 def _int(v: JsonValue) -> int:
-    """int(v) of a JSON number (or numeric string)."""
-    if not isinstance(v, (int, float, str)):
-        raise TypeError(f"calibration.json: expected an integer, got {type(v).__name__}")
-    return int(v)
+    return json_int(v, "calibration.json: ")
 
 
 def _number(v: JsonValue) -> float:

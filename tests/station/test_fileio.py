@@ -71,3 +71,17 @@ def test_atomic_write_failure_keeps_the_old_file_and_leaves_no_temp(tmp_path, mo
         atomic_write_text(target, "new")
     assert target.read_text() == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["b.json"]
+
+
+def test_json_narrowing_names_the_file_and_what_was_expected():
+    from station.fileio import json_float, json_int, json_list, json_object
+
+    assert json_object({"a": 1}) == {"a": 1} and json_list([1, "x"]) == [1, "x"]
+    assert json_float("2.5") == 2.5 and json_float(3) == 3.0 and json_int(4.0) == 4
+    for fn, bad, words in ((json_object, [1], "expected an object, got list"), (json_list, {}, "expected a list, got dict"),
+                           (json_float, None, "expected a number, got NoneType"), (json_int, [2], "expected an integer, got list")):
+        with pytest.raises(TypeError) as e:
+            fn(bad, "calibration.json: ")
+        assert str(e.value) == f"calibration.json: {words}"
+    with pytest.raises(ValueError):
+        json_float("many")
