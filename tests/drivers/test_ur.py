@@ -57,8 +57,18 @@ def truth(sim) -> np.ndarray:
 @pytest.fixture(scope="module")
 def sim():
     h = start_sim()
+    h.home_q = truth(h)  # where the arm starts: the moveL tests set off from here
     yield h
     h.stop()
+
+
+@pytest.fixture
+def at_home(sim, robot):
+    """The module's arm back at its start pose: the moveL tests' lines are offsets from the pose
+    they start at, and the tests before them leave the arm wherever a timed stop caught it (a line
+    from there can leave the reach, and the controller then stops the program: seen once, 3 tests)."""
+    robot.move_joints(sim.home_q, speed=1.0, accel=1.4, timeout_s=10.0)
+    return robot
 
 
 @pytest.fixture(scope="module")
@@ -427,7 +437,7 @@ def _sim_nominal_flange(sim):
     return SimWorld.create("ur5e", 0).nominal_T_base_flange(truth(sim))
 
 
-def test_movel_arrives_on_a_straight_line(sim, robot):
+def test_movel_arrives_on_a_straight_line(sim, robot, at_home):
     T0 = robot.read_flange_pose()
     target = _offset(T0, [0.08, -0.06, 0.05], [0.0, 0.1, 0.05])
     L = float(np.linalg.norm(target[:3, 3] - T0[:3, 3]))
@@ -464,7 +474,7 @@ def test_movel_arrives_on_a_straight_line(sim, robot):
     assert se3.rotation_angle(T[:3, :3].T @ T0[:3, :3]) < 1e-3
 
 
-def test_rotation_dominated_movel_is_paced_in_rad_per_s(sim, robot):
+def test_rotation_dominated_movel_is_paced_in_rad_per_s(sim, robot, at_home):
     T0 = robot.read_flange_pose()
     target = _offset(T0, [0.005, 0.0, 0.0], [0.0, 0.0, 0.6])  # 5 mm, 0.6 rad
     v, a = 0.2, 1.0
@@ -478,7 +488,7 @@ def test_rotation_dominated_movel_is_paced_in_rad_per_s(sim, robot):
     robot.move_linear(T0, 0.25, 1.2, timeout_s=10.0)
 
 
-def test_async_movel_progress_then_stopl_stops_on_the_line(sim, robot):
+def test_async_movel_progress_then_stopl_stops_on_the_line(sim, robot, at_home):
     T0 = robot.read_flange_pose()
     target = _offset(T0, [-0.1, 0.12, 0.0])
     L = float(np.linalg.norm(target[:3, 3] - T0[:3, 3]))
@@ -507,7 +517,7 @@ def test_async_movel_progress_then_stopl_stops_on_the_line(sim, robot):
     robot.move_linear(T0, 0.25, 1.2, timeout_s=10.0)
 
 
-def test_unreachable_line_is_refused_before_moving(sim, robot):
+def test_unreachable_line_is_refused_before_moving(sim, robot, at_home):
     T0 = robot.read_flange_pose()
     q_before = truth(sim)
     far = _offset(T0, [1.0, 0.0, 0.0])  # beyond the UR5e's 0.85 m reach
@@ -525,7 +535,7 @@ def test_unreachable_line_is_refused_before_moving(sim, robot):
     robot.move_linear(T0, 0.25, 1.2, timeout_s=10.0)
 
 
-def test_line_through_the_base_is_refused_although_both_ends_are_reachable(sim, robot):
+def test_line_through_the_base_is_refused_although_both_ends_are_reachable(sim, robot, at_home):
     """Both poses are reachable, the straight line between them passes the shoulder axis."""
     from calib.ik import Chain, solve_ik
     from mocks.world import SimWorld
@@ -543,7 +553,7 @@ def test_line_through_the_base_is_refused_although_both_ends_are_reachable(sim, 
     assert "movel:" in sim.control.status()["last_error"]
 
 
-def test_linear_caps_are_enforced_in_the_driver(sim, robot):
+def test_linear_caps_are_enforced_in_the_driver(sim, robot, at_home):
     T0 = robot.read_flange_pose()
     target = _offset(T0, [0.0, 0.0, 0.02])
     st = sim.control.status()
