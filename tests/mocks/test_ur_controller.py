@@ -249,23 +249,7 @@ def test_control_script_handshake_over_raw_registers():
             while sim.control.status()["runtime_state"] != "PLAYING":
                 assert time.monotonic() < deadline, sim.control.status()["last_error"]
                 time.sleep(0.01)
-        c.request(ord("V"), struct.pack(">H", 2))
-        c.request(ord("O"), struct.pack(">d", 500.0) + b"output_int_register_24,output_int_register_26,actual_q")
-        regs = ",".join(["input_int_register_24"] + [f"input_double_register_{24 + i}" for i in range(8)]
-                        + ["input_int_register_25"]).encode()
-        assert c.request(ord("I"), regs)[1].startswith(b"\x01")
-        c.request(ord("S"))
-        fmt = struct.Struct(">B i i 6d")
-
-        def wait_for(pred, timeout_s=3.0):
-            deadline = time.monotonic() + timeout_s
-            while True:
-                k, p = c.recv_frame()
-                if k == ord("U"):
-                    row = fmt.unpack(p)
-                    if pred(row):
-                        return row
-                assert time.monotonic() < deadline
+        wait_for = _register_session(c, b"output_int_register_24,output_int_register_26,actual_q", ">B i i 6d", timeout_s=3.0)
 
         row = wait_for(lambda r: r[1] == 1)  # ready
         assert not (row[2] & 0x8000)  # no async operation
@@ -336,6 +320,31 @@ def test_simulator_process_lifecycle():
         os.kill(pid, 0)
 
 
+def _register_session(c, outputs: bytes, row_format: str, timeout_s: float):
+    """Protocol v2, an output recipe of ``outputs`` at 500 Hz, the control program's input
+    registers, start; returns wait_for(pred): the first data row (unpacked by row_format) for
+    which pred holds, failing after timeout_s."""
+    c.request(ord("V"), struct.pack(">H", 2))
+    c.request(ord("O"), struct.pack(">d", 500.0) + outputs)
+    regs = ",".join(["input_int_register_24"] + [f"input_double_register_{24 + i}" for i in range(8)]
+                    + ["input_int_register_25"]).encode()
+    assert c.request(ord("I"), regs)[1].startswith(b"\x01")
+    c.request(ord("S"))
+    fmt = struct.Struct(row_format)
+
+    def wait_for(pred):
+        deadline = time.monotonic() + timeout_s
+        while True:
+            k, p = c.recv_frame()
+            if k == ord("U"):
+                row = fmt.unpack(p)
+                if pred(row):
+                    return row
+            assert time.monotonic() < deadline
+
+    return wait_for
+
+
 def _start_control_program(sim) -> None:
     with socket.create_connection((sim.host, SCRIPT_PORT), timeout=2.0) as s:
         s.sendall(CONTROL_PROGRAM.encode())
@@ -354,24 +363,8 @@ def test_movel_command_code_over_raw_registers():
     c = Rtde(sim.host)
     try:
         _start_control_program(sim)
-        c.request(ord("V"), struct.pack(">H", 2))
-        c.request(ord("O"), struct.pack(">d", 500.0)
-                  + b"output_int_register_24,output_int_register_26,actual_TCP_pose,actual_qd")
-        regs = ",".join(["input_int_register_24"] + [f"input_double_register_{24 + i}" for i in range(8)]
-                        + ["input_int_register_25"]).encode()
-        assert c.request(ord("I"), regs)[1].startswith(b"\x01")
-        c.request(ord("S"))
-        fmt = struct.Struct(">B i i 6d 6d")
-
-        def wait_for(pred, timeout_s=5.0):
-            deadline = time.monotonic() + timeout_s
-            while True:
-                k, p = c.recv_frame()
-                if k == ord("U"):
-                    row = fmt.unpack(p)
-                    if pred(row):
-                        return row
-                assert time.monotonic() < deadline
+        wait_for = _register_session(c, b"output_int_register_24,output_int_register_26,actual_TCP_pose,actual_qd",
+                                     ">B i i 6d 6d", timeout_s=5.0)
 
         def send(cmd, vals, asynchronous):
             c.s.sendall(frame(ord("U"), struct.pack(">Bi8di", 1, cmd, *vals, asynchronous)))
@@ -418,25 +411,9 @@ def test_script_queries_and_an_unemulated_command_over_raw_registers():
     c = Rtde(sim.host)
     try:
         _start_control_program(sim)
-        c.request(ord("V"), struct.pack(">H", 2))
         outs = ",".join(["output_int_register_24", "output_int_register_25"]
                         + [f"output_double_register_{24 + i}" for i in range(6)]).encode()
-        c.request(ord("O"), struct.pack(">d", 500.0) + outs)
-        regs = ",".join(["input_int_register_24"] + [f"input_double_register_{24 + i}" for i in range(8)]
-                        + ["input_int_register_25"]).encode()
-        assert c.request(ord("I"), regs)[1].startswith(b"\x01")
-        c.request(ord("S"))
-        fmt = struct.Struct(">B i i 6d")
-
-        def wait_for(pred, timeout_s=3.0):
-            deadline = time.monotonic() + timeout_s
-            while True:
-                k, p = c.recv_frame()
-                if k == ord("U"):
-                    row = fmt.unpack(p)
-                    if pred(row):
-                        return row
-                assert time.monotonic() < deadline
+        wait_for = _register_session(c, outs, ">B i i 6d", timeout_s=3.0)
 
         def send(cmd, vals=(0.0,) * 6):
             c.s.sendall(frame(ord("U"), struct.pack(">Bi8di", 1, cmd, *vals, 0.0, 0.0, 0)))
