@@ -74,6 +74,11 @@ class PoseMetrics:
         }
 
 
+def rms(v: ArrayLike) -> float:
+    """Root mean square of the values of v (any shape), as a float."""
+    return float(np.sqrt(np.mean(np.asarray(v, dtype=np.float64) ** 2)))
+
+
 def _poses(T: ArrayLike, name: str) -> F64:
     T = np.asarray(T, dtype=np.float64)
     if T.ndim == 2:

@@ -56,6 +56,13 @@ class PoseUncertainty:
         return float(np.sqrt(np.mean(self.rotation_rad**2)))
 
 
+def block_sigma(M: F64, sl: slice) -> F64:
+    """(V,) sqrt of the trace of each shot's diagonal block sl of the (V, 6, 6) covariances M: the 1σ
+    position (sl = 0:3, m) or rotation (3:6, rad) error's RMS length (a tiny negative trace is 0)."""
+    out: F64 = np.sqrt(np.maximum(np.trace(M[:, sl, sl], axis1=1, axis2=2), 0.0))
+    return out
+
+
 def _offset_cols(model: KinematicModel) -> list[int]:
     return [i for i, p in enumerate(model.candidates) if p.kind == "offset"]
 
@@ -89,12 +96,9 @@ def predict_pose_uncertainty(
         Cr = encoder_sigma_rad**2 * (Jq @ np.swapaxes(Jq, 1, 2))
     tot = Cm + Cr
 
-    def rms(M: F64, sl: slice) -> F64:
-        out: F64 = np.sqrt(np.maximum(np.trace(M[:, sl, sl], axis1=1, axis2=2), 0.0))
-        return out
-
     p, r = slice(0, 3), slice(3, 6)
-    return PoseUncertainty(rms(tot, p), rms(tot, r), rms(Cm, p), rms(Cm, r), rms(Cr, p), rms(Cr, r), tot)
+    return PoseUncertainty(block_sigma(tot, p), block_sigma(tot, r), block_sigma(Cm, p), block_sigma(Cm, r),
+                           block_sigma(Cr, p), block_sigma(Cr, r), tot)
 
 
 def shot_noise_covariance(model: KinematicModel, q: ArrayLike, x: ArrayLike, T0_board_base: ArrayLike,

@@ -649,7 +649,7 @@ def independent_verification(vds: Dataset, options: CalibrateOptions, model: Kin
     covariance of chosen.x[params]; s_q: the joint-reading noise (rad); src: where they come from.
     DatasetError when no shot of vds is usable."""
     from calib.se3 import rotation_angle
-    from calib.uncertainty import predict_pose_uncertainty
+    from calib.uncertainty import block_sigma, predict_pose_uncertainty
     from station.independent import IndependentVerification, station_fingerprint
 
     used, excluded = observe_dataset(vds, options, progress)
@@ -683,10 +683,6 @@ def independent_verification(vds: Dataset, options: CalibrateOptions, model: Kin
     S = u.cov  # (V, 6, 6): model + reading, the error against the truth
     pnp = _covariances(used)
     S_meas = S + pnp if pnp is not None else S
-    def rms(M: F64, sl: slice) -> F64:  # (V,) sqrt of the trace of each (V, 6, 6) block
-        tr: F64 = np.asarray(np.trace(M[:, sl, sl], axis1=1, axis2=2), dtype=np.float64)
-        return np.sqrt(np.maximum(tr, 0.0))
-
     P, R = slice(0, 3), slice(3, 6)
     truth = all(s.T_true is not None for s in used)
     # signed error vectors (dP, board-frame rotation vector) for the chi-square, against the reference z uses
@@ -714,7 +710,7 @@ def independent_verification(vds: Dataset, options: CalibrateOptions, model: Kin
     near_m = np.min(np.linalg.norm(T_meas[:, None, :3, 3] - P_id[None], axis=2), axis=1)
     return IndependentVerification(
         str(vds.folder), vds.fingerprint(), station_fingerprint(vds), len(vds.shots), tuple(int(s.id) for s in used),
-        tuple(excluded), ep, er, rp, tp, tr, rms(S, P), rms(S, R), rms(S_meas, P), rms(S_meas, R),
+        tuple(excluded), ep, er, rp, tp, tr, block_sigma(S, P), block_sigma(S, R), block_sigma(S_meas, P), block_sigma(S_meas, R),
         chi2(dP, Sz[:, P, P]), chi2(dW, Sz[:, R, R]), near_q, near_m, table, float(s_q), src)
 
 

@@ -265,10 +265,9 @@ class IndependentVerification:
         # The chi-square tail scipy.stats' chi2.sf computes, without that module's ~0.45 s import.
         from scipy.special import chdtrc
 
-        zp, zr = self.z()
-        def rms(v: F64) -> float:
-            return float(np.sqrt(np.mean(np.asarray(v, dtype=np.float64) ** 2)))
+        from calib.metrics import rms
 
+        zp, zr = self.z()
         ep = self.truth_position_m if self.truth_position_m is not None else self.position_m
         er = self.truth_rotation_rad if self.truth_rotation_rad is not None else self.rotation_rad
         sp = self.predicted_position_m if self.truth_position_m is not None else self.predicted_meas_position_m

@@ -255,8 +255,7 @@ class VerificationUncertainty:
         """Achieved / predicted RMS position and rotation error (against the truth when known)."""
         ep = self.truth_position_m if self.truth_position_m is not None else self.error_position_m
         er = self.truth_rotation_rad if self.truth_rotation_rad is not None else self.error_rotation_rad
-        def rms(v: F64) -> float:
-            return float(np.sqrt(np.mean(np.asarray(v) ** 2)))
+        from calib.metrics import rms
 
         return rms(ep) / max(rms(self.predicted_position_m), 1e-300), rms(er) / max(rms(self.predicted_rotation_rad), 1e-300)
 

@@ -11,15 +11,10 @@ import weakref
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike
 
 from station.results import CalibrationRun
 
 MAP_POINTS = 400  # configurations of the workspace map
-
-
-def _rms(v: ArrayLike) -> float:
-    return float(np.sqrt(np.mean(np.asarray(v, dtype=np.float64) ** 2)))
 
 
 def ml_json(run: CalibrationRun) -> dict[str, Any]:
