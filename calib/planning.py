@@ -421,53 +421,31 @@ def _tf(M: pin.SE3) -> coal.Transform3s:
 
 
 class _BatchFK:
-    """T_base_tool of a Chain at many configurations at once (numpy, for the path checks: a path
-    is a hundred or so configurations, one pinocchio call each is most of the planning time).
-    Revolute and prismatic joints (axis-aligned or not) only; ``ok`` is False when the chain has
-    another kind or the batch disagrees with Chain.fk (the caller then loops over Chain.fk)."""
+    """T_base_tool of a Chain at many configurations at once (for the path checks: a path is a
+    hundred or so configurations, one pinocchio call each is most of the planning time), through
+    the calibration model's batched chain (``KinematicModel.fk_base_flange`` at the nominal
+    parameters) times the chain's tool. ``ok`` is False when that model cannot be built for the
+    chain or disagrees with Chain.fk (the caller then loops over Chain.fk)."""
 
-    def __init__(self, chain: Chain) -> None:
+    def __init__(self, chain: Chain, urdf_text: str, base_frame: str, flange_frame: str) -> None:
+        from calib.model import KinematicModel
+
         self.chain = chain
-        m = chain.model
-        frame = m.frames[chain.tool_id]
-        self.steps: list[tuple[F64, F64, bool, int]] = []  # (placement (4, 4), axis (3,), revolute, q index)
-        self.ok = True
-        axes = {"X": np.array([1.0, 0, 0]), "Y": np.array([0, 1.0, 0]), "Z": np.array([0, 0, 1.0])}
-        for j in list(m.supports[frame.parentJoint])[1:]:
-            jm = m.joints[j]
-            name = jm.shortname()
-            if name in ("JointModelRevoluteUnaligned", "JointModelPrismaticUnaligned"):
-                axis = np.asarray(jm.extract().axis, dtype=np.float64).reshape(3)
-            elif name[:-1] in ("JointModelR", "JointModelP") and name[-1] in axes:
-                axis = axes[name[-1]]
-            else:
-                self.ok = False
-                return
-            self.steps.append((m.jointPlacements[j].homogeneous.copy(), axis / np.linalg.norm(axis),
-                               name.startswith("JointModelR"), int(jm.idx_q)))
-        self.T_last = frame.placement.homogeneous.copy()
-        self.baseMo = chain.baseMo.homogeneous.copy()
+        try:
+            self.model: KinematicModel | None = KinematicModel.from_urdf(urdf_text, base_frame, flange_frame)
+        except (ModelError, CalibrationError):
+            self.model, self.ok = None, False
+            return
         rng = np.random.default_rng(0)
         Q = rng.uniform(np.maximum(chain.lower, -np.pi), np.minimum(chain.upper, np.pi), (5, chain.nq))
         ref = np.array([chain.fk(q) for q in Q])
-        self.ok = bool(np.allclose(self.fk(Q), ref, atol=1e-9))
+        self.ok = self.model.n == chain.nq and bool(np.allclose(self.fk(Q), ref, atol=1e-9))
 
     def fk(self, Q: ArrayLike) -> F64:
         """(m, n) rad -> (m, 4, 4) T_base_tool."""
+        assert self.model is not None  # ok
         Qa = np.atleast_2d(np.asarray(Q, dtype=np.float64)) + self.chain.q_offset
-        m = Qa.shape[0]
-        T = np.broadcast_to(self.baseMo, (m, 4, 4)).copy()
-        for P, a, revolute, iq in self.steps:
-            x = Qa[:, iq]
-            M = np.broadcast_to(np.eye(4), (m, 4, 4)).copy()
-            if revolute:
-                K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-                s, c = np.sin(x)[:, None, None], np.cos(x)[:, None, None]
-                M[:, :3, :3] = np.eye(3) + s * K + (1.0 - c) * (K @ K)
-            else:
-                M[:, :3, 3] = x[:, None] * a
-            T = T @ P @ M
-        out: F64 = T @ self.T_last
+        out: F64 = self.model.fk_base_flange(Qa) @ self.chain.T_tip_tool
         return out
 
 
@@ -538,7 +516,7 @@ class PlanningScene:
         self._check_static(gm.geometryObjects)
         self._set_reach(flange_frame)
         self.T_camera_flange = se3.inv(T_tool)  # the tool's (eye-to-hand: the board's) flange pose
-        self._batch = _BatchFK(self.chain)
+        self._batch = _BatchFK(self.chain, urdf_text, base_frame, flange_frame)
 
     def _add_environment(self, flange_frame: str, T_fixed: F64, T_tool: F64, table_z_m: float | None,
                          camera_body_m: tuple[float, float, float]) -> None:
